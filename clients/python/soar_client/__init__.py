@@ -1,0 +1,1 @@
+"""Light SOAR client for drones: scan codec, gRPC client and CLI."""

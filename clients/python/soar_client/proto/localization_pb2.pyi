@@ -1,0 +1,182 @@
+from google.protobuf.internal import containers as _containers
+from google.protobuf import descriptor as _descriptor
+from google.protobuf import message as _message
+from collections.abc import Iterable as _Iterable, Mapping as _Mapping
+from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
+
+DESCRIPTOR: _descriptor.FileDescriptor
+
+class Scan(_message.Message):
+    __slots__ = ("payload",)
+    PAYLOAD_FIELD_NUMBER: _ClassVar[int]
+    payload: bytes
+    def __init__(self, payload: _Optional[bytes] = ...) -> None: ...
+
+class LocalizeRequest(_message.Message):
+    __slots__ = ("map_id", "request_id", "scan", "map_version")
+    MAP_ID_FIELD_NUMBER: _ClassVar[int]
+    REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
+    SCAN_FIELD_NUMBER: _ClassVar[int]
+    MAP_VERSION_FIELD_NUMBER: _ClassVar[int]
+    map_id: str
+    request_id: str
+    scan: Scan
+    map_version: str
+    def __init__(self, map_id: _Optional[str] = ..., request_id: _Optional[str] = ..., scan: _Optional[_Union[Scan, _Mapping]] = ..., map_version: _Optional[str] = ...) -> None: ...
+
+class LocalizeResponse(_message.Message):
+    __slots__ = ("result",)
+    RESULT_FIELD_NUMBER: _ClassVar[int]
+    result: LocalizeResult
+    def __init__(self, result: _Optional[_Union[LocalizeResult, _Mapping]] = ...) -> None: ...
+
+class LocalizeStreamRequest(_message.Message):
+    __slots__ = ("map_id", "request_id", "scan", "map_version")
+    MAP_ID_FIELD_NUMBER: _ClassVar[int]
+    REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
+    SCAN_FIELD_NUMBER: _ClassVar[int]
+    MAP_VERSION_FIELD_NUMBER: _ClassVar[int]
+    map_id: str
+    request_id: str
+    scan: Scan
+    map_version: str
+    def __init__(self, map_id: _Optional[str] = ..., request_id: _Optional[str] = ..., scan: _Optional[_Union[Scan, _Mapping]] = ..., map_version: _Optional[str] = ...) -> None: ...
+
+class LocalizeStreamResponse(_message.Message):
+    __slots__ = ("request_id", "result", "error")
+    REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
+    RESULT_FIELD_NUMBER: _ClassVar[int]
+    ERROR_FIELD_NUMBER: _ClassVar[int]
+    request_id: str
+    result: LocalizeResult
+    error: Error
+    def __init__(self, request_id: _Optional[str] = ..., result: _Optional[_Union[LocalizeResult, _Mapping]] = ..., error: _Optional[_Union[Error, _Mapping]] = ...) -> None: ...
+
+class Error(_message.Message):
+    __slots__ = ("code", "message")
+    CODE_FIELD_NUMBER: _ClassVar[int]
+    MESSAGE_FIELD_NUMBER: _ClassVar[int]
+    code: int
+    message: str
+    def __init__(self, code: _Optional[int] = ..., message: _Optional[str] = ...) -> None: ...
+
+class Pose(_message.Message):
+    __slots__ = ("tx", "ty", "tz", "qw", "qx", "qy", "qz", "matrix")
+    TX_FIELD_NUMBER: _ClassVar[int]
+    TY_FIELD_NUMBER: _ClassVar[int]
+    TZ_FIELD_NUMBER: _ClassVar[int]
+    QW_FIELD_NUMBER: _ClassVar[int]
+    QX_FIELD_NUMBER: _ClassVar[int]
+    QY_FIELD_NUMBER: _ClassVar[int]
+    QZ_FIELD_NUMBER: _ClassVar[int]
+    MATRIX_FIELD_NUMBER: _ClassVar[int]
+    tx: float
+    ty: float
+    tz: float
+    qw: float
+    qx: float
+    qy: float
+    qz: float
+    matrix: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, tx: _Optional[float] = ..., ty: _Optional[float] = ..., tz: _Optional[float] = ..., qw: _Optional[float] = ..., qx: _Optional[float] = ..., qy: _Optional[float] = ..., qz: _Optional[float] = ..., matrix: _Optional[_Iterable[float]] = ...) -> None: ...
+
+class Timings(_message.Message):
+    __slots__ = ("decode_ms", "preprocess_ms", "inference_ms", "solver_ms", "queue_ms", "total_ms")
+    DECODE_MS_FIELD_NUMBER: _ClassVar[int]
+    PREPROCESS_MS_FIELD_NUMBER: _ClassVar[int]
+    INFERENCE_MS_FIELD_NUMBER: _ClassVar[int]
+    SOLVER_MS_FIELD_NUMBER: _ClassVar[int]
+    QUEUE_MS_FIELD_NUMBER: _ClassVar[int]
+    TOTAL_MS_FIELD_NUMBER: _ClassVar[int]
+    decode_ms: float
+    preprocess_ms: float
+    inference_ms: float
+    solver_ms: float
+    queue_ms: float
+    total_ms: float
+    def __init__(self, decode_ms: _Optional[float] = ..., preprocess_ms: _Optional[float] = ..., inference_ms: _Optional[float] = ..., solver_ms: _Optional[float] = ..., queue_ms: _Optional[float] = ..., total_ms: _Optional[float] = ...) -> None: ...
+
+class LocalizeResult(_message.Message):
+    __slots__ = ("request_id", "map_id", "map_version", "success", "pose", "num_points", "num_correspondences", "num_inliers", "inlier_ratio", "confidence", "timings")
+    REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
+    MAP_ID_FIELD_NUMBER: _ClassVar[int]
+    MAP_VERSION_FIELD_NUMBER: _ClassVar[int]
+    SUCCESS_FIELD_NUMBER: _ClassVar[int]
+    POSE_FIELD_NUMBER: _ClassVar[int]
+    NUM_POINTS_FIELD_NUMBER: _ClassVar[int]
+    NUM_CORRESPONDENCES_FIELD_NUMBER: _ClassVar[int]
+    NUM_INLIERS_FIELD_NUMBER: _ClassVar[int]
+    INLIER_RATIO_FIELD_NUMBER: _ClassVar[int]
+    CONFIDENCE_FIELD_NUMBER: _ClassVar[int]
+    TIMINGS_FIELD_NUMBER: _ClassVar[int]
+    request_id: str
+    map_id: str
+    map_version: str
+    success: bool
+    pose: Pose
+    num_points: int
+    num_correspondences: int
+    num_inliers: int
+    inlier_ratio: float
+    confidence: float
+    timings: Timings
+    def __init__(self, request_id: _Optional[str] = ..., map_id: _Optional[str] = ..., map_version: _Optional[str] = ..., success: _Optional[bool] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., num_points: _Optional[int] = ..., num_correspondences: _Optional[int] = ..., num_inliers: _Optional[int] = ..., inlier_ratio: _Optional[float] = ..., confidence: _Optional[float] = ..., timings: _Optional[_Union[Timings, _Mapping]] = ...) -> None: ...
+
+class ListMapsRequest(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class ListMapsResponse(_message.Message):
+    __slots__ = ("maps",)
+    MAPS_FIELD_NUMBER: _ClassVar[int]
+    maps: _containers.RepeatedCompositeFieldContainer[MapInfo]
+    def __init__(self, maps: _Optional[_Iterable[_Union[MapInfo, _Mapping]]] = ...) -> None: ...
+
+class GetMapRequest(_message.Message):
+    __slots__ = ("map_id",)
+    MAP_ID_FIELD_NUMBER: _ClassVar[int]
+    map_id: str
+    def __init__(self, map_id: _Optional[str] = ...) -> None: ...
+
+class GetMapResponse(_message.Message):
+    __slots__ = ("map",)
+    MAP_FIELD_NUMBER: _ClassVar[int]
+    map: MapInfo
+    def __init__(self, map: _Optional[_Union[MapInfo, _Mapping]] = ...) -> None: ...
+
+class MapInfo(_message.Message):
+    __slots__ = ("map_id", "version", "versions", "loaded", "ready", "voxel_size_m", "min_range_m", "max_range_m", "model_config", "model_bytes", "metrics", "min_points", "max_points")
+    class MetricsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: float
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[float] = ...) -> None: ...
+    MAP_ID_FIELD_NUMBER: _ClassVar[int]
+    VERSION_FIELD_NUMBER: _ClassVar[int]
+    VERSIONS_FIELD_NUMBER: _ClassVar[int]
+    LOADED_FIELD_NUMBER: _ClassVar[int]
+    READY_FIELD_NUMBER: _ClassVar[int]
+    VOXEL_SIZE_M_FIELD_NUMBER: _ClassVar[int]
+    MIN_RANGE_M_FIELD_NUMBER: _ClassVar[int]
+    MAX_RANGE_M_FIELD_NUMBER: _ClassVar[int]
+    MODEL_CONFIG_FIELD_NUMBER: _ClassVar[int]
+    MODEL_BYTES_FIELD_NUMBER: _ClassVar[int]
+    METRICS_FIELD_NUMBER: _ClassVar[int]
+    MIN_POINTS_FIELD_NUMBER: _ClassVar[int]
+    MAX_POINTS_FIELD_NUMBER: _ClassVar[int]
+    map_id: str
+    version: str
+    versions: _containers.RepeatedScalarFieldContainer[str]
+    loaded: bool
+    ready: bool
+    voxel_size_m: float
+    min_range_m: float
+    max_range_m: float
+    model_config: str
+    model_bytes: int
+    metrics: _containers.ScalarMap[str, float]
+    min_points: int
+    max_points: int
+    def __init__(self, map_id: _Optional[str] = ..., version: _Optional[str] = ..., versions: _Optional[_Iterable[str]] = ..., loaded: _Optional[bool] = ..., ready: _Optional[bool] = ..., voxel_size_m: _Optional[float] = ..., min_range_m: _Optional[float] = ..., max_range_m: _Optional[float] = ..., model_config: _Optional[str] = ..., model_bytes: _Optional[int] = ..., metrics: _Optional[_Mapping[str, float]] = ..., min_points: _Optional[int] = ..., max_points: _Optional[int] = ...) -> None: ...

@@ -1,0 +1,1 @@
+"""Synthetic UAV LiDAR benchmark (scenes, simulator, flights) and readers of real recordings."""

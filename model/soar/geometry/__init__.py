@@ -1,0 +1,1 @@
+"""Preprocessing shared by training, evaluation and serving: numpy only, never torch."""

@@ -1,0 +1,1 @@
+"""The SOAR network in torch."""

@@ -1,0 +1,1 @@
+"""Pose solving from predicted scene coordinates, and its confidence: numpy only, never torch."""

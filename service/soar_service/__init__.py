@@ -1,0 +1,1 @@
+"""The SOAR localization service: gRPC and REST over a registry of map packages."""
