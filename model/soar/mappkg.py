@@ -1,0 +1,378 @@
+"""Map packages: the on-disk unit the service serves, and its loader.
+
+A map package is ``MAP_STORE/<map_id>/<version>/`` holding ``model.onnx`` and
+``manifest.json`` (see docs/design.md). This module needs only numpy and onnxruntime: it
+is the engine of the service and of ``soar localize``. It runs exactly the steps of
+training and evaluation: ``soar.geometry.preprocess`` -> network -> ``soar.pose.solve_pose``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import re
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+SCHEMA_VERSION = 1
+MODEL_FILE = "model.onnx"
+MANIFEST_FILE = "manifest.json"
+MAP_ID_PATTERN = re.compile(r"^[a-z0-9][a-z0-9._-]{0,63}$")
+VERSION_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+DEFAULT_LIMITS = {"min_points": 100, "max_points": 400_000}
+
+
+class MapError(Exception):
+    """A map package that cannot be served: missing, malformed or corrupt."""
+
+
+class DeadlineExceeded(TimeoutError):
+    """The request's deadline passed; the remaining stages were not run."""
+
+
+def validate_map_id(map_id: str) -> str:
+    """Return ``map_id`` if it is a safe store key (no path traversal), else raise ValueError."""
+    if not isinstance(map_id, str) or not MAP_ID_PATTERN.fullmatch(map_id):
+        raise ValueError(f"invalid map id {map_id!r}: expected [a-z0-9][a-z0-9._-]{{0,63}}")
+    if ".." in map_id:
+        raise ValueError(f"invalid map id {map_id!r}: '..' is not allowed")
+    return map_id
+
+
+def new_version() -> str:
+    """A version name that sorts by creation time (UTC, microseconds)."""
+    return datetime.now(UTC).strftime("%Y%m%dT%H%M%S%fZ")
+
+
+def list_versions(store: Path, map_id: str) -> list[str]:
+    """Version directories of a map, oldest first. Hidden (in-progress) directories are skipped."""
+    root = Path(store) / validate_map_id(map_id)
+    if not root.is_dir():
+        return []
+    names = [p.name for p in root.iterdir() if p.is_dir() and VERSION_PATTERN.fullmatch(p.name)]
+    return sorted(names)
+
+
+def list_map_ids(store: Path) -> list[str]:
+    """Map ids present in a store (directories with a valid id)."""
+    store = Path(store)
+    if not store.is_dir():
+        return []
+    return sorted(p.name for p in store.iterdir() if p.is_dir() and MAP_ID_PATTERN.fullmatch(p.name))
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+# --- manifest ---------------------------------------------------------------------------
+
+_REQUIRED: dict[str, type | tuple[type, ...]] = {
+    "schema_version": int,
+    "map_id": str,
+    "version": str,
+    "model": dict,
+    "geometry": dict,
+    "scene_centre": list,
+    "ransac": dict,
+    "confidence": dict,
+    "sensor": dict,
+    "limits": dict,
+    "metrics": dict,
+}
+
+
+def validate_manifest(manifest: Any, *, where: str = "manifest") -> dict[str, Any]:
+    """Check the manifest's schema; raise MapError naming the first problem."""
+    if not isinstance(manifest, dict):
+        raise MapError(f"{where}: not a JSON object")
+    for key, kind in _REQUIRED.items():
+        if key not in manifest:
+            raise MapError(f"{where}: missing field {key!r}")
+        if not isinstance(manifest[key], kind):
+            raise MapError(f"{where}: field {key!r} has the wrong type")
+    if manifest["schema_version"] != SCHEMA_VERSION:
+        raise MapError(f"{where}: schema_version {manifest['schema_version']} is not {SCHEMA_VERSION}")
+    try:
+        validate_map_id(manifest["map_id"])
+    except ValueError as exc:
+        raise MapError(f"{where}: {exc}") from None
+    model = manifest["model"]
+    for key in ("file", "sha256", "inputs", "outputs"):
+        if key not in model:
+            raise MapError(f"{where}: model.{key} is missing")
+    if Path(model["file"]).name != model["file"]:
+        raise MapError(f"{where}: model.file must be a plain file name")
+    centre = manifest["scene_centre"]
+    if len(centre) != 3 or not all(isinstance(c, int | float) and math.isfinite(c) for c in centre):
+        raise MapError(f"{where}: scene_centre must be three finite numbers")
+    limits = manifest["limits"]
+    if not (0 < int(limits.get("min_points", 1)) <= int(limits.get("max_points", 1))):
+        raise MapError(f"{where}: limits must satisfy 0 < min_points <= max_points")
+    if "voxel_size" not in manifest["geometry"]:
+        raise MapError(f"{where}: geometry.voxel_size is missing")
+    return manifest
+
+
+def read_manifest(version_dir: Path) -> dict[str, Any]:
+    path = Path(version_dir) / MANIFEST_FILE
+    try:
+        manifest = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise MapError(f"{version_dir}: no {MANIFEST_FILE}") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise MapError(f"{path}: unreadable manifest ({exc})") from None
+    return validate_manifest(manifest, where=str(path))
+
+
+# --- writing ----------------------------------------------------------------------------
+
+
+def write_map_package(
+    store: Path, manifest: dict[str, Any], model_path: Path, *, version: str | None = None
+) -> Path:
+    """Write a version atomically: build it in a hidden directory, then rename into place.
+
+    A reader never sees a half-written version: ``list_versions`` skips hidden directories
+    and ``rename`` within one file system is atomic.
+    """
+    map_id = validate_map_id(manifest["map_id"])
+    version = version or manifest.get("version") or new_version()
+    if not VERSION_PATTERN.fullmatch(version):
+        raise ValueError(f"invalid version {version!r}")
+    root = Path(store) / map_id
+    root.mkdir(parents=True, exist_ok=True)
+    final = root / version
+    if final.exists():
+        raise FileExistsError(f"{final} already exists")
+    tmp = Path(tempfile.mkdtemp(prefix=f".{version}.", dir=root))
+    try:
+        shutil.copyfile(model_path, tmp / MODEL_FILE)
+        manifest = dict(manifest)
+        manifest["version"] = version
+        manifest["model"] = dict(manifest["model"], file=MODEL_FILE, sha256=sha256_file(tmp / MODEL_FILE))
+        manifest["model"]["bytes"] = (tmp / MODEL_FILE).stat().st_size
+        validate_manifest(manifest)
+        (tmp / MANIFEST_FILE).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+        for name in (MODEL_FILE, MANIFEST_FILE):
+            with open(tmp / name, "rb") as f:
+                os.fsync(f.fileno())
+        os.chmod(tmp, 0o755)
+        os.rename(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return final
+
+
+# --- loading and localizing ---------------------------------------------------------------
+
+
+@dataclass
+class Localization:
+    """The answer to one scan: pose (sensor -> map), support and confidence, stage timings."""
+
+    success: bool
+    pose: np.ndarray
+    num_points: int
+    num_correspondences: int
+    num_inliers: int
+    inlier_ratio: float
+    confidence: float
+    timings: dict[str, float] = field(default_factory=dict)
+    stats: dict[str, float] = field(default_factory=dict)
+
+
+def check_points(points: Any, limits: dict[str, int]) -> np.ndarray:
+    """Validate a scan: (N, 3) finite numbers within the map's point limits -> float32."""
+    arr = np.asarray(points)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {arr.shape}")
+    if not np.issubdtype(arr.dtype, np.number):
+        raise ValueError(f"points must be numbers, got dtype {arr.dtype}")
+    n = arr.shape[0]
+    if n == 0:
+        raise ValueError("the scan is empty")
+    if n < limits["min_points"]:
+        raise ValueError(f"the scan has {n} points; this map needs at least {limits['min_points']}")
+    if n > limits["max_points"]:
+        raise ValueError(f"the scan has {n} points; this map accepts at most {limits['max_points']}")
+    arr = arr.astype(np.float32, copy=False)
+    if not np.isfinite(arr).all():
+        raise ValueError("the scan contains NaN or infinite coordinates")
+    return arr
+
+
+def _check_deadline(deadline: float | None, stage: str) -> None:
+    if deadline is not None and time.monotonic() > deadline:
+        raise DeadlineExceeded(f"deadline exceeded before {stage}")
+
+
+class MapModel:
+    """A loaded map: ONNX session + manifest. ``localize`` is the whole query pipeline."""
+
+    def __init__(self, version_dir: Path, *, threads: int | None = None, verify: bool = True) -> None:
+        import onnxruntime as ort
+
+        from soar.geometry import GeometryConfig
+        from soar.pose import Confidence, RansacParams
+
+        self.path = Path(version_dir)
+        self.manifest = read_manifest(self.path)
+        model = self.manifest["model"]
+        model_path = self.path / model["file"]
+        if not model_path.is_file():
+            raise MapError(f"{self.path}: model file {model['file']} is missing")
+        if verify:
+            digest = sha256_file(model_path)
+            if digest != model["sha256"]:
+                raise MapError(
+                    f"{model_path}: checksum mismatch (sha256 {digest[:12]}..., manifest says "
+                    f"{model['sha256'][:12]}...): the model file is corrupt"
+                )
+        try:
+            self.geometry = GeometryConfig.from_dict(self.manifest["geometry"])
+            self.ransac = RansacParams(**self.manifest["ransac"])
+            self.confidence = Confidence.from_dict(self.manifest["confidence"])
+        except (TypeError, ValueError, KeyError) as exc:
+            raise MapError(f"{self.path}: bad manifest parameters ({exc})") from None
+        opts = ort.SessionOptions()
+        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        threads = threads if threads is not None else int(os.environ.get("SOAR_ORT_THREADS", "0"))
+        if threads > 0:
+            opts.intra_op_num_threads = threads
+        opts.inter_op_num_threads = 1
+        try:
+            self.session = ort.InferenceSession(str(model_path), opts, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own exception types for bad graphs
+            raise MapError(f"{model_path}: onnxruntime cannot load the model ({exc})") from None
+        self.input_names = [i.name for i in self.session.get_inputs()]
+        missing = set(model["inputs"]) ^ set(self.input_names)
+        if missing:
+            raise MapError(f"{model_path}: graph inputs do not match the manifest ({sorted(missing)})")
+        self.centre = np.asarray(self.manifest["scene_centre"], dtype=np.float64)
+        self.limits = {**DEFAULT_LIMITS, **self.manifest["limits"]}
+
+    # Descriptive attributes the service and clients need.
+    @property
+    def map_id(self) -> str:
+        return self.manifest["map_id"]
+
+    @property
+    def version(self) -> str:
+        return self.manifest["version"]
+
+    @property
+    def voxel_size(self) -> float:
+        return float(self.manifest["geometry"]["voxel_size"])
+
+    @property
+    def sensor(self) -> dict[str, Any]:
+        return self.manifest["sensor"]
+
+    @property
+    def metrics(self) -> dict[str, float]:
+        return {k: float(v) for k, v in self.manifest["metrics"].items() if isinstance(v, int | float)}
+
+    @property
+    def model_bytes(self) -> int:
+        return int(self.manifest["model"].get("bytes", (self.path / MODEL_FILE).stat().st_size))
+
+    @property
+    def config_name(self) -> str:
+        return str(self.manifest["model"].get("config", ""))
+
+    def memory_bytes(self) -> int:
+        """Estimate of resident memory: weights (held twice by onnxruntime while optimising) + arenas."""
+        return 3 * self.model_bytes + 64 * 1024 * 1024
+
+    def predict(self, points: np.ndarray):
+        """Network only: scene-coordinate correspondences for a scan (used by evaluation)."""
+        from soar.geometry import preprocess
+
+        geo = preprocess(check_points(points, self.limits), self.geometry)
+        return self._correspondences(geo)
+
+    def _correspondences(self, geo):
+        from soar.geometry import Correspondences
+
+        arrays = geo.as_arrays()
+        feeds = {name: arrays[name] for name in self.input_names}
+        (offsets,) = self.session.run(["offsets"], feeds)
+        dst = offsets.astype(np.float64) + self.centre
+        return Correspondences(src=np.asarray(geo.coarse_xyz, dtype=np.float64), dst=dst)
+
+    def localize(self, points: np.ndarray, *, deadline: float | None = None, seed: int = 0) -> Localization:
+        """Scan (sensor frame) -> pose in the map, with inlier ratio, confidence and timings."""
+        from soar.geometry import preprocess
+        from soar.pose import solve_pose
+
+        pts = check_points(points, self.limits)
+        _check_deadline(deadline, "preprocessing")
+        t0 = time.perf_counter()
+        geo = preprocess(pts, self.geometry)
+        t1 = time.perf_counter()
+        _check_deadline(deadline, "inference")
+        corr = self._correspondences(geo)
+        t2 = time.perf_counter()
+        _check_deadline(deadline, "pose solving")
+        result = solve_pose(corr.src, corr.dst, self.ransac, seed=seed)
+        t3 = time.perf_counter()
+        confidence = float(self.confidence.predict(result.stats)) if result.success else 0.0
+        return Localization(
+            success=bool(result.success),
+            pose=np.asarray(result.pose, dtype=np.float64),
+            num_points=int(pts.shape[0]),
+            num_correspondences=int(result.num_correspondences),
+            num_inliers=int(result.num_inliers),
+            inlier_ratio=float(result.inlier_ratio),
+            confidence=confidence,
+            timings={
+                "preprocess_ms": (t1 - t0) * 1e3,
+                "inference_ms": (t2 - t1) * 1e3,
+                "solver_ms": (t3 - t2) * 1e3,
+            },
+            stats=dict(result.stats),
+        )
+
+    def warmup(self) -> None:
+        """One full query on a synthetic scan, so the first real request pays no start-up cost."""
+        rng = np.random.default_rng(0)
+        n = max(self.limits["min_points"], 4000)
+        xy = rng.uniform(-40.0, 40.0, size=(n, 2))
+        z = -50.0 + 2.0 * np.sin(xy[:, :1] / 7.0) + rng.normal(0, 0.05, size=(n, 1))
+        self.localize(np.hstack([xy, z]).astype(np.float32))
+
+
+def load_map(version_dir: Path, **kwargs: Any) -> MapModel:
+    """Load and validate one map version; raises MapError with a clear message."""
+    version_dir = Path(version_dir)
+    if not version_dir.is_dir():
+        raise MapError(f"{version_dir}: no such map version")
+    return MapModel(version_dir, **kwargs)
+
+
+def load_newest(store: Path, map_id: str, **kwargs: Any) -> MapModel:
+    """The newest version of a map that validates (older ones are tried in turn)."""
+    errors = []
+    for version in reversed(list_versions(store, map_id)):
+        try:
+            return load_map(Path(store) / map_id / version, **kwargs)
+        except MapError as exc:
+            errors.append(str(exc))
+    if not errors:
+        raise MapError(f"map {map_id!r} has no versions in {store}")
+    raise MapError(f"no valid version of map {map_id!r}: " + "; ".join(errors))
