@@ -1,0 +1,457 @@
+"""The scan codec: one implementation for the drone client and the server.
+
+A payload is a fixed 28-byte header, an encoding-specific parameter block and a body
+(layout in docs/client.md). Encodings:
+
+- ``raw-f32``: little-endian float32 x, y, z per point.
+- ``zstd-q``: points quantized to ``step`` metres, sorted along a Morton (z-order) curve so
+  neighbours in the stream are neighbours in space, delta-coded per axis, zigzag-mapped,
+  split into byte planes (the high planes of small deltas are almost all zero) and zstd'd.
+  The point order is not kept; the set of points is.
+- ``range-image``: an organized spinning-LiDAR scan as a beams x columns image of ranges
+  quantized to ``step``, with the beam elevations and column azimuths in the parameters;
+  0 marks an empty cell. Ranges are delta-coded along each beam, byte-planed and zstd'd.
+
+The decoder trusts nothing: every declared size is checked against the payload length
+and the caller's limits before anything is allocated or decompressed.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+import zstandard
+
+MAGIC = b"SOAR"
+VERSION = 1
+ENCODINGS = ("raw-f32", "zstd-q", "range-image")
+_ENCODING_IDS = {name: i for i, name in enumerate(ENCODINGS)}
+
+# magic, version, encoding id, flags, num_points, step (float64), params length, body length
+_HEADER = struct.Struct("<4sBBHIdII")
+HEADER_BYTES = _HEADER.size  # 28
+
+# Range-image parameters: beams, columns, then elevations and azimuths.
+_RI_DIMS = struct.Struct("<II")
+_RI_UNIFORM = struct.Struct("<dd")  # first azimuth, azimuth increment (radians)
+
+FLAG_WIDE = 0x1  # range-image cells are uint32 instead of uint16
+FLAG_UNIFORM_AZIMUTH = 0x2  # range-image azimuths are az0 + j * daz instead of a table
+_KNOWN_FLAGS = FLAG_WIDE | FLAG_UNIFORM_AZIMUTH
+
+DEFAULT_MAX_POINTS = 400_000
+DEFAULT_MAX_BYTES = 32 * 1024 * 1024
+DEFAULT_MAX_CELLS = 1 << 21
+_MORTON_BITS = 21  # per axis: 2^21 steps of 1 cm is 21 km, far past any sensor's range
+
+
+class CodecError(ValueError):
+    """A payload that cannot be encoded or decoded; the message says why."""
+
+
+@dataclass(frozen=True)
+class Header:
+    """What a payload declares about itself, read without decoding the body."""
+
+    encoding: str
+    version: int
+    flags: int
+    num_points: int
+    step: float
+    param_bytes: int
+    body_bytes: int
+    total_bytes: int
+    beams: int = 0
+    columns: int = 0
+
+
+# ---------------------------------------------------------------- helpers
+
+
+def _zigzag(d: np.ndarray) -> np.ndarray:
+    """int32 -> uint32 so that small negative deltas become small numbers too."""
+    d = d.astype(np.int32, copy=False)
+    return ((d << 1) ^ (d >> 31)).view(np.uint32)
+
+
+def _unzigzag(u: np.ndarray) -> np.ndarray:
+    u = u.astype(np.uint32, copy=False)
+    return ((u >> 1) ^ (-(u & 1).astype(np.int64)).astype(np.uint32)).view(np.int32)
+
+
+def _shuffle(a: np.ndarray) -> bytes:
+    """Byte planes: all first bytes, then all second bytes, ... (little-endian)."""
+    a = np.ascontiguousarray(a)
+    return a.view(np.uint8).reshape(a.size, a.itemsize).T.tobytes()
+
+
+def _unshuffle(buf: bytes, dtype: np.dtype, count: int) -> np.ndarray:
+    itemsize = np.dtype(dtype).itemsize
+    planes = np.frombuffer(buf, dtype=np.uint8).reshape(itemsize, count)
+    return np.ascontiguousarray(planes.T).view(dtype).reshape(count)
+
+
+def _spread_bits(v: np.ndarray) -> np.ndarray:
+    """Put bit i of a 21-bit integer at bit 3i (the classic magic-number Morton spread)."""
+    v = v.astype(np.uint64) & np.uint64(0x1FFFFF)
+    v = (v | (v << np.uint64(32))) & np.uint64(0x1F00000000FFFF)
+    v = (v | (v << np.uint64(16))) & np.uint64(0x1F0000FF0000FF)
+    v = (v | (v << np.uint64(8))) & np.uint64(0x100F00F00F00F00F)
+    v = (v | (v << np.uint64(4))) & np.uint64(0x10C30C30C30C30C3)
+    v = (v | (v << np.uint64(2))) & np.uint64(0x1249249249249249)
+    return v
+
+
+def _spatial_order(q: np.ndarray) -> np.ndarray:
+    """An order that visits neighbouring cells one after another: Morton when it fits."""
+    g = q.astype(np.int64) - q.min(axis=0)
+    if int(g.max(initial=0)) < (1 << _MORTON_BITS):
+        code = _spread_bits(g[:, 0]) | (_spread_bits(g[:, 1]) << np.uint64(1))
+        code |= _spread_bits(g[:, 2]) << np.uint64(2)
+        return np.argsort(code, kind="stable")
+    return np.lexsort((g[:, 2], g[:, 1], g[:, 0]))
+
+
+def _check_points(points: np.ndarray) -> np.ndarray:
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise CodecError(f"points must have shape (N, 3), got {pts.shape}")
+    if not np.issubdtype(pts.dtype, np.number):
+        raise CodecError(f"points must be numeric, got dtype {pts.dtype}")
+    if pts.shape[0] >= 1 << 32:
+        raise CodecError("too many points for one payload")
+    pts = pts.astype(np.float32, copy=False)
+    if not np.isfinite(pts).all():
+        raise CodecError("points contain NaN or inf")
+    return pts
+
+
+def _check_step(step: float) -> float:
+    step = float(step)
+    if not math.isfinite(step) or step <= 0.0:
+        raise CodecError(f"step must be a positive finite number of metres, got {step}")
+    return step
+
+
+def _quantize(values: np.ndarray, step: float, lo: int, hi: int, what: str) -> np.ndarray:
+    q = np.rint(values.astype(np.float64) / step)
+    if q.size and (q.min() < lo or q.max() > hi):
+        raise CodecError(f"{what} do not fit the quantizer at step {step} m; use a larger step")
+    return q.astype(np.int64)
+
+
+def _pack(encoding: str, flags: int, num_points: int, step: float, params: bytes, body: bytes) -> bytes:
+    head = _HEADER.pack(
+        MAGIC, VERSION, _ENCODING_IDS[encoding], flags, num_points, step, len(params), len(body)
+    )
+    return head + params + body
+
+
+def _compress(data: bytes, level: int) -> bytes:
+    if not -7 <= int(level) <= 22:
+        raise CodecError(f"zstd level must be in [-7, 22], got {level}")
+    # write_content_size lets the decoder check the frame's declared size before inflating it.
+    return zstandard.ZstdCompressor(level=int(level), write_content_size=True).compress(data)
+
+
+def _decompress(body: bytes, expected: int) -> bytes:
+    try:
+        declared = zstandard.frame_content_size(body)
+    except zstandard.ZstdError as exc:
+        raise CodecError(f"body is not a zstd frame: {exc}") from exc
+    if declared < 0:
+        raise CodecError("zstd frame does not declare its size; refused unbounded decompression")
+    if declared != expected:
+        raise CodecError(f"zstd frame declares {declared} bytes, the header implies {expected}")
+    dobj = zstandard.ZstdDecompressor().decompressobj()
+    try:
+        # Bounded by the size checked above: libzstd stops a frame that inflates past its
+        # declared content size ("destination buffer is too small").
+        out = dobj.decompress(body)
+    except zstandard.ZstdError as exc:
+        raise CodecError(f"corrupt zstd body: {exc}") from exc
+    if len(out) != expected or not dobj.eof:
+        raise CodecError(f"zstd body is truncated: {len(out)} of {expected} bytes")
+    if dobj.unused_data:
+        raise CodecError(f"{len(dobj.unused_data)} bytes of trailing data after the zstd frame")
+    return out
+
+
+# ---------------------------------------------------------------- encode
+
+
+def encode(
+    points: np.ndarray,
+    encoding: str = "zstd-q",
+    *,
+    step: float = 0.01,
+    level: int = 3,
+    elevations_rad: np.ndarray | None = None,
+    azimuths_rad: np.ndarray | int | None = None,
+) -> bytes:
+    """Encode a scan. ``points`` is (N, 3); for ``range-image`` it may also be an organized
+    (beams, columns, 3) array (empty cells all zero or NaN), whose beam and column angles
+    are measured from the points unless given."""
+    if encoding not in _ENCODING_IDS:
+        raise CodecError(f"unknown encoding {encoding!r}; expected one of {', '.join(ENCODINGS)}")
+    if encoding == "range-image":
+        return _encode_organized(np.asarray(points), step, level, elevations_rad, azimuths_rad)
+    pts = _check_points(points)
+    n = pts.shape[0]
+    if encoding == "raw-f32":
+        return _pack(encoding, 0, n, 0.0, b"", pts.astype("<f4").tobytes())
+    step = _check_step(step)
+    q = _quantize(pts, step, -(2**31) + 1, 2**31 - 1, "points")
+    if n:
+        q = q[_spatial_order(q)]
+    # Modular int32 deltas are lossless whatever the spread (cumsum wraps back the same way).
+    deltas = np.diff(q, axis=0, prepend=np.zeros((1, 3), np.int64)).astype(np.int64)
+    zz = _zigzag(((deltas + 2**31) % 2**32 - 2**31).astype(np.int32))
+    # Axis-major then byte planes: x's deltas, y's, z's, each split into 4 planes.
+    body = _compress(_shuffle(np.ascontiguousarray(zz.T).reshape(-1)), level)
+    return _pack(encoding, 0, n, step, b"", body)
+
+
+def encode_range_image(
+    ranges: np.ndarray,
+    elevations_rad: np.ndarray,
+    azimuths_rad: np.ndarray | int,
+    step: float = 0.01,
+    *,
+    level: int = 3,
+    azimuth0_rad: float = 0.0,
+) -> bytes:
+    """Encode an organized scan given as ranges (beams, columns) in metres, 0 or NaN for an
+    empty cell. ``azimuths_rad`` is one angle per column, or the number of columns for
+    ``azimuth0_rad + j * 2 pi / columns``. Point (b, c) is
+    ``r * (cos(el_b) cos(az_c), cos(el_b) sin(az_c), sin(el_b))``."""
+    step = _check_step(step)
+    r = np.asarray(ranges, dtype=np.float64)
+    if r.ndim != 2 or r.shape[0] == 0 or r.shape[1] == 0:
+        raise CodecError(f"ranges must have shape (beams, columns), got {r.shape}")
+    beams, columns = r.shape
+    el = np.asarray(elevations_rad, dtype=np.float64).reshape(-1)
+    if el.shape != (beams,) or not np.isfinite(el).all():
+        raise CodecError(f"elevations_rad must be {beams} finite angles, got shape {el.shape}")
+    flags = 0
+    if isinstance(azimuths_rad, int | np.integer):
+        if int(azimuths_rad) != columns:
+            raise CodecError(f"n_columns {azimuths_rad} does not match the ranges' {columns} columns")
+        if not math.isfinite(azimuth0_rad):
+            raise CodecError("azimuth0_rad must be finite")
+        flags |= FLAG_UNIFORM_AZIMUTH
+        az_params = _RI_UNIFORM.pack(float(azimuth0_rad), 2.0 * math.pi / columns)
+    else:
+        az = np.asarray(azimuths_rad, dtype=np.float64).reshape(-1)
+        if az.shape != (columns,) or not np.isfinite(az).all():
+            raise CodecError(f"azimuths_rad must be {columns} finite angles, got shape {az.shape}")
+        az_params = az.astype("<f4").tobytes()
+    empty = ~np.isfinite(r) | (r <= 0.0)
+    q = _quantize(np.where(empty, 0.0, r), step, 0, 2**32 - 1, "ranges")
+    # A real range that rounds to 0 would read as empty: keep it at one step.
+    q[(~empty) & (q == 0)] = 1
+    if q.max() >= 1 << 16:
+        flags |= FLAG_WIDE
+    dtype = np.uint32 if flags & FLAG_WIDE else np.uint16
+    cells = q.astype(dtype)
+    # Along-beam deltas in the cell's own modular arithmetic: lossless, small on surfaces.
+    deltas = np.diff(cells, axis=1, prepend=np.zeros((beams, 1), dtype))
+    body = _compress(_shuffle(_zigzag_cells(deltas, dtype)), level)
+    params = _RI_DIMS.pack(beams, columns) + el.astype("<f4").tobytes() + az_params
+    return _pack("range-image", flags, int((~empty).sum()), step, params, body)
+
+
+def _zigzag_cells(deltas: np.ndarray, dtype: type) -> np.ndarray:
+    signed = deltas.view(np.int16 if dtype is np.uint16 else np.int32).astype(np.int64)
+    bits = 16 if dtype is np.uint16 else 32
+    return (((signed << 1) ^ (signed >> (bits - 1))) & ((1 << bits) - 1)).astype(dtype).reshape(-1)
+
+
+def _unzigzag_cells(u: np.ndarray, dtype: type) -> np.ndarray:
+    v = u.astype(np.int64)
+    bits = 16 if dtype is np.uint16 else 32
+    return ((v >> 1) ^ -(v & 1)) & ((1 << bits) - 1)
+
+
+def _encode_organized(
+    grid: np.ndarray,
+    step: float,
+    level: int,
+    elevations_rad: np.ndarray | None,
+    azimuths_rad: np.ndarray | int | None,
+) -> bytes:
+    """(B, C, 3) points -> range image; angles measured per beam and per column."""
+    if grid.ndim != 3 or grid.shape[2] != 3 or grid.shape[0] == 0 or grid.shape[1] == 0:
+        raise CodecError(
+            f"range-image needs an organized (beams, columns, 3) scan, got shape {grid.shape}; "
+            "use zstd-q for an unorganized cloud"
+        )
+    step = _check_step(step)
+    g = grid.astype(np.float64)
+    r = np.linalg.norm(g, axis=2)
+    valid = np.isfinite(r) & (r > 0.0)
+    if not valid.any():
+        raise CodecError("organized scan has no valid point")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        el_cell = np.arcsin(np.clip(g[..., 2] / r, -1.0, 1.0))
+        az_cell = np.arctan2(g[..., 1], g[..., 0])
+    el = np.asarray(elevations_rad, np.float64) if elevations_rad is not None else _row_angle(el_cell, valid)
+    az = azimuths_rad if azimuths_rad is not None else _column_azimuths(az_cell, valid)
+    payload = encode_range_image(np.where(valid, r, 0.0), el, az, step, level=level)
+    # The angles are shared per beam and per column: refuse a scan they do not describe.
+    back, _ = _range_image(payload)
+    err = np.abs(back - np.where(valid[..., None], g, 0.0))[valid].max()
+    if err > step / 2 + 1e-4 * step + 2e-7 * float(r[valid].max()):
+        raise CodecError(f"scan is not on fixed beam/column angles (error {err:.4f} m > step/2); use zstd-q")
+    return payload
+
+
+def _row_angle(angle: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    rows = np.where(valid, angle, np.nan)
+    with np.errstate(all="ignore"):
+        med = np.nanmedian(rows, axis=1) if valid.any(axis=1).all() else _nanmedian_rows(rows)
+    return np.nan_to_num(med, nan=0.0)
+
+
+def _nanmedian_rows(rows: np.ndarray) -> np.ndarray:
+    out = np.zeros(rows.shape[0])
+    for i, row in enumerate(rows):
+        finite = row[np.isfinite(row)]
+        out[i] = np.median(finite) if finite.size else 0.0
+    return out
+
+
+def _column_azimuths(az_cell: np.ndarray, valid: np.ndarray) -> np.ndarray | int:
+    """Per-column azimuth from the points (circular mean); a uniform ring becomes an int."""
+    c, s = np.where(valid, np.cos(az_cell), 0.0).sum(0), np.where(valid, np.sin(az_cell), 0.0).sum(0)
+    az = np.arctan2(s, c)
+    filled = valid.any(axis=0)
+    columns = az.shape[0]
+    uniform = 2.0 * math.pi * np.arange(columns) / columns
+    if filled.any():
+        wrapped = np.angle(np.exp(1j * (az[filled] - uniform[filled])))
+        if np.abs(wrapped).max() < 1e-6:
+            return columns
+    # Empty columns get the angle they would have on an evenly spaced ring.
+    return np.where(filled, az, uniform)
+
+
+# ---------------------------------------------------------------- decode
+
+
+def peek_header(
+    payload: bytes, *, max_points: int = DEFAULT_MAX_POINTS, max_bytes: int = DEFAULT_MAX_BYTES
+) -> Header:
+    """Parse and check the header (and range-image dimensions) without touching the body."""
+    if not isinstance(payload, bytes | bytearray | memoryview):
+        raise CodecError(f"payload must be bytes, got {type(payload).__name__}")
+    total = len(payload)
+    if total > max_bytes:
+        raise CodecError(f"payload of {total} bytes exceeds the limit of {max_bytes}")
+    if total < HEADER_BYTES:
+        raise CodecError(f"payload of {total} bytes is shorter than the {HEADER_BYTES}-byte header")
+    magic, version, enc_id, flags, n, step, plen, blen = _HEADER.unpack_from(payload, 0)
+    if magic != MAGIC:
+        raise CodecError(f"bad magic {bytes(magic)!r}; not a SOAR scan payload")
+    if version != VERSION:
+        raise CodecError(f"unsupported codec version {version}; this decoder reads version {VERSION}")
+    if enc_id >= len(ENCODINGS):
+        raise CodecError(f"unknown encoding id {enc_id}")
+    if flags & ~_KNOWN_FLAGS:
+        raise CodecError(f"unknown flags 0x{flags:04x}")
+    if HEADER_BYTES + plen + blen != total:
+        raise CodecError(f"payload is {total} bytes but the header declares {HEADER_BYTES} + {plen} + {blen}")
+    if n > max_points:
+        raise CodecError(f"scan declares {n} points, more than the limit of {max_points}")
+    encoding = ENCODINGS[enc_id]
+    if encoding != "raw-f32":
+        _check_step_decoded(step)
+    beams = columns = 0
+    if encoding == "range-image":
+        if plen < _RI_DIMS.size:
+            raise CodecError("range-image parameters are truncated")
+        beams, columns = _RI_DIMS.unpack_from(payload, HEADER_BYTES)
+        az_len = _RI_UNIFORM.size if flags & FLAG_UNIFORM_AZIMUTH else 4 * columns
+        if beams == 0 or columns == 0:
+            raise CodecError(f"range image of {beams} x {columns} cells is empty")
+        if plen != _RI_DIMS.size + 4 * beams + az_len:
+            raise CodecError(f"range-image parameters are {plen} bytes, {beams} x {columns} needs more")
+        if n > beams * columns:
+            raise CodecError(f"{n} points do not fit a {beams} x {columns} range image")
+    elif plen != 0:
+        raise CodecError(f"{encoding} takes no parameters, got {plen} bytes")
+    return Header(encoding, version, flags, n, step, plen, blen, total, beams, columns)
+
+
+def _check_step_decoded(step: float) -> None:
+    if not math.isfinite(step) or step <= 0.0:
+        raise CodecError(f"header step {step} is not a positive finite number")
+
+
+def decode(
+    payload: bytes,
+    *,
+    max_points: int = DEFAULT_MAX_POINTS,
+    max_bytes: int = DEFAULT_MAX_BYTES,
+    max_cells: int = DEFAULT_MAX_CELLS,
+) -> np.ndarray:
+    """Payload -> (N, 3) float32 points; ``CodecError`` on anything malformed or over a limit."""
+    h = peek_header(payload, max_points=max_points, max_bytes=max_bytes)
+    body = bytes(payload[HEADER_BYTES + h.param_bytes :])
+    if h.encoding == "raw-f32":
+        if h.body_bytes != 12 * h.num_points:
+            raise CodecError(
+                f"raw-f32 body is {h.body_bytes} bytes, {h.num_points} points need {12 * h.num_points}"
+            )
+        pts = np.frombuffer(body, dtype="<f4").reshape(h.num_points, 3).astype(np.float32)
+    elif h.encoding == "zstd-q":
+        raw = _decompress(body, 12 * h.num_points)
+        zz = _unshuffle(raw, np.dtype(np.uint32), 3 * h.num_points).reshape(3, h.num_points)
+        q = np.cumsum(_unzigzag(zz).astype(np.int64), axis=1)
+        q = (q + 2**31) % 2**32 - 2**31
+        pts = (q.T.astype(np.float64) * h.step).astype(np.float32)
+    else:
+        if h.beams * h.columns > max_cells:
+            raise CodecError(f"range image of {h.beams} x {h.columns} cells exceeds the limit of {max_cells}")
+        grid, valid = _range_image(payload, h)
+        pts = grid[valid].astype(np.float32)
+        if pts.shape[0] != h.num_points:
+            raise CodecError(f"range image holds {pts.shape[0]} points, the header declares {h.num_points}")
+    if not np.isfinite(pts).all():
+        raise CodecError("decoded points contain NaN or inf")
+    return pts
+
+
+def _range_cells(payload: bytes, h: Header) -> np.ndarray:
+    dtype = np.uint32 if h.flags & FLAG_WIDE else np.uint16
+    size = h.beams * h.columns
+    raw = _decompress(bytes(payload[HEADER_BYTES + h.param_bytes :]), size * np.dtype(dtype).itemsize)
+    deltas = _unzigzag_cells(_unshuffle(raw, np.dtype(dtype), size), dtype).reshape(h.beams, h.columns)
+    return np.cumsum(deltas, axis=1) & ((1 << (8 * np.dtype(dtype).itemsize)) - 1)
+
+
+def _range_image(payload: bytes, h: Header | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Payload -> (beams, columns, 3) float64 points (zeros in empty cells) and the valid mask."""
+    h = h or peek_header(payload, max_points=2**32, max_bytes=len(payload))
+    off = HEADER_BYTES + _RI_DIMS.size
+    el = np.frombuffer(payload, "<f4", h.beams, off).astype(np.float64)
+    off += 4 * h.beams
+    if h.flags & FLAG_UNIFORM_AZIMUTH:
+        az0, daz = _RI_UNIFORM.unpack_from(payload, off)
+        if not (math.isfinite(az0) and math.isfinite(daz)):
+            raise CodecError("range-image azimuths are not finite")
+        az = az0 + daz * np.arange(h.columns)
+    else:
+        az = np.frombuffer(payload, "<f4", h.columns, off).astype(np.float64)
+    if not (np.isfinite(el).all() and np.isfinite(az).all()):
+        raise CodecError("range-image angles are not finite")
+    cells = _range_cells(payload, h)
+    r = cells.astype(np.float64) * h.step
+    ce = np.cos(el)[:, None]
+    grid = np.stack(
+        [r * ce * np.cos(az)[None, :], r * ce * np.sin(az)[None, :], r * np.sin(el)[:, None]], axis=2
+    )
+    return grid, cells > 0
