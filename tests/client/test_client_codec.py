@@ -304,7 +304,8 @@ def test_decompression_bombs_are_refused_without_allocating() -> None:
     liar_frame = bomb[:HEADER_BYTES] + bytes(frame)
     assert _peak_bytes(lambda: codec.decode(liar_frame)) < 2_000_000
     # 3b. An empty scan whose frame hides a payload.
-    assert _peak_bytes(lambda: codec.decode(_zstd_q_payload(0, huge, content_size=False))) < 2_000_000
+    hidden_empty = _zstd_q_payload(0, huge, content_size=False)
+    assert _peak_bytes(lambda: codec.decode(hidden_empty)) < 2_000_000
     # 4. The header itself declares a billion points.
     liar = _zstd_q_payload(1_000_000_000, b"")
     assert _peak_bytes(lambda: codec.decode(liar)) < 100_000
