@@ -1,0 +1,93 @@
+"""Network configurations: the paper's sizes and a CPU-sized one, plus the ablation switches."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+from typing import Any
+
+from soar.geometry import GeometryConfig
+
+FORMS = ("soar", "literal")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Sizes of SoarNet. Level 0 holds the first (softmax-free) LoSWAtt; stage s pools into
+    level s+1 and runs ``blocks[s]`` LoSWAtt blocks there.
+
+    form: "literal" is the paper's equations in a pre-norm residual block (values from
+    features only); "soar" feeds the invariant window tokens into the values as well as the
+    bias and normalizes the first layer's output without the constant residual.
+    """
+
+    form: str = "soar"
+    init_dim: int = 64
+    init_heads: int = 2
+    dims: tuple[int, ...] = (128, 256, 512)
+    heads: tuple[int, ...] = (4, 8, 16)
+    blocks: tuple[int, ...] = (2, 2, 4)
+    pos_dim: int = 16  # D2 per head of the positional bias
+    token_hidden: int = 32
+    mlp_ratio: int = 2
+    head_width: int = 1024
+    head_layers: int = 6
+    xyz_input: bool = False
+    first_softmax: bool = False
+    no_pos: bool = False
+
+    def __post_init__(self) -> None:
+        if self.form not in FORMS:
+            raise ValueError(f"form must be one of {FORMS}, got {self.form!r}")
+        if not len(self.dims) == len(self.heads) == len(self.blocks):
+            raise ValueError("dims, heads and blocks need one entry per stage")
+        for d, h in [(self.init_dim, self.init_heads), *zip(self.dims, self.heads, strict=True)]:
+            if d % h:
+                raise ValueError(f"dim {d} is not divisible by {h} heads")
+        if self.head_layers < 1:
+            raise ValueError("head_layers must be >= 1")
+
+    @property
+    def num_levels(self) -> int:
+        return 1 + len(self.dims)
+
+    def orders_per_level(self, available: int = 4) -> tuple[int, ...]:
+        return (1, *(min(b, available) for b in self.blocks))
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown model config keys: {sorted(unknown)}")
+        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
+
+
+PAPER = ModelConfig()
+CPU = ModelConfig(
+    init_dim=64,
+    init_heads=4,
+    dims=(64, 96, 128),
+    heads=(4, 4, 8),
+    blocks=(1, 1, 2),
+    pos_dim=8,
+    token_hidden=32,
+    head_width=256,
+    head_layers=3,
+)
+NAMED = {"paper": (PAPER, (8, 8, 8, 16)), "cpu": (CPU, (4, 4, 4, 8))}
+
+
+def named_config(
+    name: str, form: str | None = None, voxel_size: float = 0.3, **switches: bool
+) -> tuple[ModelConfig, GeometryConfig]:
+    """(model config, matching geometry config) of a named configuration."""
+    if name not in NAMED:
+        raise ValueError(f"unknown config {name!r}; choose from {sorted(NAMED)}")
+    model, half_windows = NAMED[name]
+    model = replace(model, **({"form": form} if form else {}), **switches)
+    geom = GeometryConfig(
+        voxel_size=voxel_size, half_windows=half_windows, orders_per_level=model.orders_per_level()
+    )
+    return model, geom

@@ -1,0 +1,173 @@
+"""SoarNet: CIPCS -> softmax-free LoSWAtt -> pooled LoSWAtt stages -> regression head.
+
+Reads bottom-up: blocks, pooling, the network. The forward takes the arrays of
+``soar.geometry.FrameGeometry.as_arrays()`` by name (a dict) or positionally in the order
+of ``SoarNet.input_names``; it returns (M, 3) offsets in metres from the scene centre.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from soar.geometry import GeometryConfig, input_names
+from soar.nn.config import ModelConfig
+from soar.nn.loswatt import LoSWAtt
+
+
+def mlp(dim: int, ratio: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(dim, dim * ratio), nn.GELU(), nn.Linear(dim * ratio, dim))
+
+
+class Block(nn.Module):
+    """Pre-norm residual block: x + LoSWAtt(LN x), then x + MLP(LN x)."""
+
+    def __init__(self, dim: int, attn: LoSWAtt, ratio: int) -> None:
+        super().__init__()
+        self.norm1, self.attn = nn.LayerNorm(dim), attn
+        self.norm2, self.mlp = nn.LayerNorm(dim), mlp(dim, ratio)
+
+    def forward(self, x: torch.Tensor, *order: torch.Tensor) -> torch.Tensor:
+        x = x + self.attn(self.norm1(x), *order)
+        return x + self.mlp(self.norm2(x))
+
+
+class FirstLayer(nn.Module):
+    """The first LoSWAtt on the CIPCS features.
+
+    literal: the paper's layer inside a pre-norm residual block (the constant embedding stays
+    on the residual path). soar: LayerNorm of the attention output itself, no constant
+    residual, so the geometry the layer extracts is all that flows on.
+    """
+
+    def __init__(self, cfg: ModelConfig, attn: LoSWAtt) -> None:
+        super().__init__()
+        self.form = cfg.form
+        d = cfg.init_dim
+        if self.form == "literal":
+            self.block = Block(d, attn, cfg.mlp_ratio)
+        else:
+            self.attn, self.norm = attn, nn.LayerNorm(d)
+            self.norm2, self.mlp = nn.LayerNorm(d), mlp(d, cfg.mlp_ratio)
+
+    def forward(self, x: torch.Tensor, *order: torch.Tensor) -> torch.Tensor:
+        if self.form == "literal":
+            return self.block(x, *order)
+        x = self.norm(self.attn(x, *order))
+        return x + self.mlp(self.norm2(x))
+
+
+class Pool(nn.Module):
+    """Kernel-2 pooling: mean of the children's features (scatter-add), then a projection."""
+
+    def __init__(self, dim_in: int, dim_out: int) -> None:
+        super().__init__()
+        self.proj, self.norm = nn.Linear(dim_in, dim_out), nn.LayerNorm(dim_out)
+
+    def forward(self, x: torch.Tensor, parent: torch.Tensor, count: torch.Tensor) -> torch.Tensor:
+        zeros = torch.zeros_like(count).unsqueeze(1).repeat(1, x.shape[1])  # (M, C), M from the input
+        # scatter_add exports as ScatterElements(reduction="add"); index_add's export overwrites duplicates
+        pooled = zeros.scatter_add(0, parent.unsqueeze(1).expand(-1, x.shape[1]), x) / count.unsqueeze(1)
+        return self.norm(self.proj(pooled))
+
+
+class SoarNet(nn.Module):
+    output_names = ("offsets",)
+
+    def __init__(self, cfg: ModelConfig, geom: GeometryConfig, target_scale: float = 1.0) -> None:
+        super().__init__()
+        if geom.num_levels != cfg.num_levels:
+            raise ValueError(f"geometry has {geom.num_levels} levels, the model needs {cfg.num_levels}")
+        need = cfg.orders_per_level(len(geom.orders))
+        if any(g < n for g, n in zip(geom.orders_per_level, need, strict=True)):
+            raise ValueError(
+                f"geometry serializes {geom.orders_per_level} orders per level, model needs {need}"
+            )
+        self.cfg, self.geom = cfg, geom
+        self.input_names = input_names(geom, xyz=cfg.xyz_input)
+        self.register_buffer("target_scale", torch.tensor(float(target_scale)))
+        soar = cfg.form == "soar"
+        common = {"pos": not cfg.no_pos, "pos_values": soar, "pos_dim": cfg.pos_dim}
+        common |= {"num_tokens": 3 if soar else 2, "token_hidden": cfg.token_hidden}
+
+        d0 = cfg.init_dim
+        self.cipcs = nn.Sequential(nn.Linear(3 if cfg.xyz_input else 1, d0), nn.GELU(), nn.Linear(d0, d0))
+        first = LoSWAtt(
+            d0, d0, cfg.init_heads, geom.half_windows[0], softmax=cfg.first_softmax,
+            level_scale=geom.level_voxel(0), mean_free=soar, **common,
+        )  # fmt: skip
+        self.first = FirstLayer(cfg, first)
+        self.pools, self.stages, self.block_orders = nn.ModuleList(), nn.ModuleList(), []
+        dim_prev = d0
+        for s, (dim, heads, nb) in enumerate(zip(cfg.dims, cfg.heads, cfg.blocks, strict=True)):
+            level = s + 1
+            self.pools.append(Pool(dim_prev, dim))
+            blocks = nn.ModuleList()
+            for b in range(nb):
+                attn = LoSWAtt(
+                    dim, dim, heads, geom.half_windows[level],
+                    level_scale=geom.level_voxel(level), **common,
+                )  # fmt: skip
+                blocks.append(Block(dim, attn, cfg.mlp_ratio))
+                self.block_orders.append((level, b % need[level]))
+            self.stages.append(blocks)
+            dim_prev = dim
+        layers: list[nn.Module] = []
+        width = dim_prev
+        for _ in range(cfg.head_layers - 1):
+            layers += [nn.Linear(width, cfg.head_width), nn.GELU()]
+            width = cfg.head_width
+        layers.append(nn.Linear(width, 3))
+        self.head = nn.Sequential(*layers)
+
+    def dynamic_axes(self) -> dict[str, dict[int, str]]:
+        """Dynamic dimensions for ``torch.onnx.export``: one point count per level."""
+        axes: dict[str, dict[int, str]] = {"offsets": {0: f"n{self.cfg.num_levels - 1}"}}
+        for name in self.input_names:
+            level = "n0" if name == "xyz" else f"n{int(name[1:].split('_')[0])}"
+            if name.endswith("_parent"):
+                level = f"n{int(name[1:].split('_')[0]) - 1}"
+            axes[name] = {0: level}
+        return axes
+
+    def _inputs(self, args: tuple, kwargs: dict) -> dict[str, torch.Tensor]:
+        if len(args) == 1 and isinstance(args[0], dict):
+            d = args[0]
+        elif args:
+            if len(args) != len(self.input_names):
+                raise ValueError(
+                    f"expected {len(self.input_names)} inputs ({self.input_names}), got {len(args)}"
+                )
+            d = dict(zip(self.input_names, args, strict=True))
+        else:
+            d = kwargs
+        missing = [n for n in self.input_names if n not in d]
+        if missing:
+            raise ValueError(f"missing network inputs: {missing}")
+        return d
+
+    def _order(self, d: dict[str, torch.Tensor], level: int, o: int) -> tuple[torch.Tensor, ...]:
+        p = f"l{level}_o{o}_"
+        return d[p + "perm"], d[p + "inv"], d[p + "tok"], d[p + "mask"]
+
+    def encode(self, *args: object, **kwargs: object) -> list[torch.Tensor]:
+        """Features after the first layer and after each stage (the last one feeds the head)."""
+        d = self._inputs(args, kwargs)
+        order0 = self._order(d, 0, 0)
+        # CIPCS: the constant 1 for each voxel; the ablation feeds metres scaled to order one
+        raw = d["xyz"] / 20.0 if self.cfg.xyz_input else torch.ones_like(order0[3][:, :1])
+        x = self.first(self.cipcs(raw), *order0)
+        feats = [x]
+        bi = 0
+        for s, (pool, blocks) in enumerate(zip(self.pools, self.stages, strict=True)):
+            level = s + 1
+            x = pool(x, d[f"l{level}_parent"], d[f"l{level}_count"])
+            for block in blocks:
+                x = block(x, *self._order(d, *self.block_orders[bi]))
+                bi += 1
+            feats.append(x)
+        return feats
+
+    def forward(self, *args: object, **kwargs: object) -> torch.Tensor:
+        """(M, 3) offsets in metres of the coarse points from the scene centre."""
+        return self.head(self.encode(*args, **kwargs)[-1]) * self.target_scale
