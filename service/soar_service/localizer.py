@@ -1,0 +1,161 @@
+"""One localization request, shared by the gRPC and REST front ends:
+scan bytes -> points -> admitted job (lease the map, m.localize with the deadline) -> outcome.
+
+Decoding and validation run on the caller's thread and are not counted by admission
+(bad input is answered without taking a worker); the map's work runs in the bounded pool.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import uuid
+from concurrent.futures import Future
+
+import numpy as np
+
+from soar.mappkg import DeadlineExceeded, MapError
+from soar_service.errors import ServiceError, deadline, invalid, unavailable
+from soar_service.executor import AdmissionExecutor
+from soar_service.registry import MapRegistry, check_map_id
+from soar_service.results import LocalizeOutcome
+from soar_service.settings import Settings
+
+log = logging.getLogger("soar_service.localizer")
+
+# REST content types of plain point files (debugging uploads) -> soar_client.pointfiles format.
+FILE_CONTENT_TYPES = {
+    "application/x-pcd": "pcd",
+    "application/x-ply": "ply",
+    "application/x-kitti-bin": "bin",
+    "application/x-npy": "npy",
+}
+FILE_FORMATS = ("pcd", "ply", "bin", "npy")
+
+
+def new_request_id() -> str:
+    return uuid.uuid4().hex[:16]
+
+
+class Localizer:
+    def __init__(self, settings: Settings, registry: MapRegistry, executor: AdmissionExecutor) -> None:
+        self.settings = settings
+        self.registry = registry
+        self.executor = executor
+
+    # ---- input -----------------------------------------------------------------------------
+    def decode_payload(self, payload: bytes) -> np.ndarray:
+        """Codec bytes -> checked (N, 3) float32; CodecError and friends become INVALID_ARGUMENT."""
+        from soar_client import codec
+
+        if not payload:
+            raise invalid("empty scan payload")
+        try:
+            points = codec.decode(payload, max_points=self.settings.max_points)
+        except ValueError as exc:  # CodecError is a ValueError
+            raise invalid(f"bad scan payload: {exc}") from exc
+        return self.check_points(points)
+
+    def decode_file(self, data: bytes, fmt: str) -> np.ndarray:
+        from soar_client import pointfiles
+
+        if fmt not in FILE_FORMATS:
+            raise invalid(f"unknown point file format {fmt!r}: expected one of {', '.join(FILE_FORMATS)}")
+        if not data:
+            raise invalid("empty point file")
+        try:
+            points = pointfiles.read_points(data, fmt)
+        except ValueError as exc:  # PointFileError is a ValueError
+            raise invalid(f"bad {fmt} file: {exc}") from exc
+        return self.check_points(points)
+
+    def check_points(self, points: object) -> np.ndarray:
+        try:
+            arr = np.asarray(points, dtype=np.float32)
+        except (TypeError, ValueError) as exc:
+            raise invalid(f"points are not numbers: {exc}") from exc
+        if arr.ndim != 2 or arr.shape[1] != 3:
+            raise invalid(f"points must have shape (N, 3), got {arr.shape}")
+        n = arr.shape[0]
+        if n == 0:
+            raise invalid("scan has no points")
+        if n < self.settings.min_points:
+            raise invalid(f"scan has {n} points, fewer than the minimum {self.settings.min_points}")
+        if n > self.settings.max_points:
+            raise invalid(f"scan has {n} points, more than the maximum {self.settings.max_points}")
+        if not np.isfinite(arr).all():
+            raise invalid("scan has NaN or infinite coordinates")
+        return np.ascontiguousarray(arr)
+
+    # ---- execution -------------------------------------------------------------------------
+    def deadline_at(self, remaining_s: float | None) -> float:
+        """Absolute time.monotonic() deadline from the caller's remaining time (or the default)."""
+        if remaining_s is None:
+            remaining_s = self.settings.default_deadline_s
+        return time.monotonic() + max(0.0, remaining_s)
+
+    def submit(
+        self,
+        map_id: str,
+        points: np.ndarray,
+        *,
+        request_id: str,
+        deadline_at: float,
+        version: str | None = None,
+        decode_ms: float = 0.0,
+        received_at: float | None = None,
+    ) -> Future[LocalizeOutcome]:
+        """Admit the work for one scan (RESOURCE_EXHAUSTED now when full)."""
+        check_map_id(map_id)
+        self.registry.require(map_id)  # NOT_FOUND before taking a place in the queue
+        received_at = received_at if received_at is not None else time.monotonic()
+        queued_at = time.monotonic()
+
+        def job() -> LocalizeOutcome:
+            started = time.monotonic()
+            try:
+                with self.registry.lease(map_id, version or None) as model:
+                    loc = model.localize(points, deadline=deadline_at)
+            except ServiceError:
+                raise
+            except DeadlineExceeded as exc:
+                raise deadline(f"deadline exceeded during localization: {exc}") from exc
+            except MapError as exc:
+                raise unavailable(str(exc)) from exc
+            except ValueError as exc:  # unusable points, e.g. too few after voxelization
+                raise invalid(str(exc)) from exc
+            timings = {k: float(v) for k, v in dict(loc.timings).items()}
+            timings["decode_ms"] = decode_ms
+            timings["queue_ms"] = 1000.0 * (started - queued_at)
+            timings["total_ms"] = 1000.0 * (time.monotonic() - received_at)
+            return LocalizeOutcome(
+                request_id=request_id,
+                map_id=map_id,
+                map_version=model.version,
+                success=bool(loc.success),
+                pose=np.asarray(loc.pose, dtype=np.float64).reshape(4, 4),
+                num_points=int(loc.num_points),
+                num_correspondences=int(loc.num_correspondences),
+                num_inliers=int(loc.num_inliers),
+                inlier_ratio=float(loc.inlier_ratio),
+                confidence=float(loc.confidence),
+                timings=timings,
+            )
+
+        return self.executor.submit(job, deadline_at)
+
+    def wait(self, future: Future[LocalizeOutcome], deadline_at: float) -> LocalizeOutcome:
+        """Block until the outcome or the deadline (then DEADLINE_EXCEEDED; the job stops at
+        its next stage boundary, or is dropped unstarted if still queued)."""
+        import concurrent.futures
+
+        try:
+            return future.result(timeout=max(0.0, deadline_at - time.monotonic()))
+        except concurrent.futures.TimeoutError as exc:
+            future.cancel()
+            raise deadline("deadline exceeded") from exc
+        except ServiceError:
+            raise
+        except Exception as exc:
+            log.exception("localization failed")
+            raise ServiceError("INTERNAL", f"internal error: {type(exc).__name__}") from exc

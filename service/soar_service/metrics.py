@@ -1,0 +1,52 @@
+"""Prometheus metrics of one service instance (its own CollectorRegistry, so several
+instances in one process, as in tests, never collide)."""
+
+from __future__ import annotations
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, ProcessCollector, generate_latest
+
+from soar_service.registry import MAP_ID_RE, MapRegistry
+from soar_service.results import LocalizeOutcome
+
+STAGE_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
+STAGES = ("decode", "queue", "preprocess", "inference", "solver", "total")
+
+
+class ServiceMetrics:
+    def __init__(self, registry: MapRegistry) -> None:
+        self.prom = CollectorRegistry()
+        ProcessCollector(registry=self.prom)  # process_resident_memory_bytes and friends
+        self.requests = Counter(
+            "soar_requests",
+            "Localization requests by map, status code and transport",
+            ["map_id", "code", "transport"],
+            registry=self.prom,
+        )
+        self.stage = Histogram(
+            "soar_stage_seconds", "Time spent per stage", ["stage"], buckets=STAGE_BUCKETS, registry=self.prom
+        )
+        self.inlier_ratio = Histogram(
+            "soar_inlier_ratio",
+            "RANSAC inlier ratio of answered requests",
+            buckets=tuple(i / 10 for i in range(1, 11)),
+            registry=self.prom,
+        )
+        loaded = Gauge("soar_loaded_maps", "Maps loaded in memory", registry=self.prom)
+        loaded.set_function(lambda: len(registry.loaded_ids()))
+        mem = Gauge("soar_maps_memory_bytes", "Estimated memory of the loaded maps", registry=self.prom)
+        mem.set_function(registry.memory_bytes)
+        self._known = registry
+
+    def observe(self, transport: str, map_id: str, code: str, outcome: LocalizeOutcome | None) -> None:
+        # Label only ids that name a map in the store, so random ids cannot grow the series.
+        label = map_id if MAP_ID_RE.fullmatch(map_id or "") and code != "NOT_FOUND" else "_other"
+        self.requests.labels(map_id=label, code=code, transport=transport).inc()
+        if outcome is not None:
+            for stage in STAGES:
+                ms = outcome.timings.get(f"{stage}_ms")
+                if ms is not None:
+                    self.stage.labels(stage=stage).observe(ms / 1000.0)
+            self.inlier_ratio.observe(outcome.inlier_ratio)
+
+    def render(self) -> bytes:
+        return generate_latest(self.prom)

@@ -1,0 +1,458 @@
+"""The registry of map packages: which maps exist, which are loaded, and which version serves.
+
+- Map ids are validated before they touch the file system (no path traversal).
+- A map loads lazily on its first request, once however many requests wait (a per-map lock),
+  and is warmed up before it serves.
+- Loaded maps share a memory budget; the least recently used map without leases is evicted.
+  `with registry.lease(map_id) as m:` holds a map in memory for the length of a request.
+- Hot reload (polling thread or admin call) loads the new version beside the old one and
+  swaps atomically; a version that fails validation is remembered (until its files change)
+  and the old one keeps serving. A map with no valid version is UNAVAILABLE on its own.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from soar.mappkg import MapError, MapModel, list_versions, load_map
+from soar_service.errors import ServiceError, invalid, not_found, unavailable
+
+log = logging.getLogger("soar_service.registry")
+
+MAP_ID_RE = re.compile(r"[a-z0-9][a-z0-9._-]{0,63}")
+VERSION_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+
+# Listeners hear (map_id, state) with state "serving", "not_serving" or "removed".
+Listener = Callable[[str, str], None]
+
+
+def check_map_id(map_id: str) -> str:
+    if not isinstance(map_id, str) or not MAP_ID_RE.fullmatch(map_id):
+        raise invalid(f"invalid map id {map_id!r}: expected [a-z0-9][a-z0-9._-]{{0,63}}")
+    return map_id
+
+
+def check_version(version: str) -> str:
+    if not VERSION_RE.fullmatch(version) or ".." in version:
+        raise invalid(f"invalid map version {version!r}")
+    return version
+
+
+def _version_signature(path: Path) -> tuple[int, ...]:
+    """Changes whenever the files of a version change: a failed version is retried then."""
+    sig: list[int] = []
+    for name in ("manifest.json", "model.onnx"):
+        try:
+            st = (path / name).stat()
+            sig += [st.st_mtime_ns, st.st_size]
+        except OSError:
+            sig += [-1, -1]
+    return tuple(sig)
+
+
+@dataclass
+class _Entry:
+    map_id: str
+    load_lock: threading.Lock = field(default_factory=threading.Lock)
+    model: MapModel | None = None
+    leases: int = 0
+    last_used: float = 0.0
+    error: str | None = None  # why the last load failed
+    ever_loaded: bool = False
+    # version -> (file signature, why it failed): skipped until its files change
+    bad_versions: dict[str, tuple[tuple[int, ...], str]] = field(default_factory=dict)
+
+
+class MapRegistry:
+    def __init__(
+        self,
+        store: Path,
+        *,
+        pinned: dict[str, str] | None = None,
+        memory_budget_bytes: int = 2 << 30,
+        reload_interval_s: float = 0.0,
+    ) -> None:
+        self.store = Path(store)
+        self.memory_budget_bytes = memory_budget_bytes
+        self.reload_interval_s = reload_interval_s
+        self._pins = dict(pinned or {})
+        self._lock = threading.RLock()  # guards entries, models and leases (never held while loading)
+        self._entries: dict[str, _Entry] = {}
+        self._listeners: list[Listener] = []
+        self._stop = threading.Event()
+        self._poller: threading.Thread | None = None
+        self._preload_ids: list[str] = []
+        self._preload_done = threading.Event()
+        self._preload_ok = False
+        self._started = False
+        self.evictions = 0
+        self.loads = 0
+
+    # ---- discovery -------------------------------------------------------------------------
+    def map_ids(self) -> list[str]:
+        """Every map in the store with at least one version directory (loaded or not)."""
+        if not self.store.is_dir():
+            return []
+        ids = []
+        for child in sorted(self.store.iterdir()):
+            if child.is_dir() and MAP_ID_RE.fullmatch(child.name) and self._versions(child.name):
+                ids.append(child.name)
+        return ids
+
+    def _versions(self, map_id: str) -> list[str]:
+        try:
+            return [v for v in list_versions(self.store, map_id) if VERSION_RE.fullmatch(v)]
+        except (MapError, OSError, ValueError):
+            return []
+
+    def _entry(self, map_id: str) -> _Entry:
+        check_map_id(map_id)
+        with self._lock:
+            entry = self._entries.get(map_id)
+            if entry is not None and (entry.model is not None or self._versions(map_id)):
+                return entry
+        if not self._versions(map_id):
+            raise not_found(f"map {map_id!r} is not in the store")
+        with self._lock:
+            return self._entries.setdefault(map_id, _Entry(map_id))
+
+    def require(self, map_id: str) -> None:
+        """INVALID_ARGUMENT for a bad id, NOT_FOUND for a map the store does not hold."""
+        self._entry(map_id)
+
+    def pinned_version(self, map_id: str) -> str | None:
+        with self._lock:
+            return self._pins.get(map_id)
+
+    # ---- leases ----------------------------------------------------------------------------
+    @contextmanager
+    def lease(self, map_id: str, version: str | None = None) -> Iterator[MapModel]:
+        """Hold the serving model of `map_id` for one request; loads it on first use."""
+        entry = self._entry(map_id)
+        model = self._acquire(entry)
+        try:
+            if version and model.version != version:
+                check_version(version)
+                if version not in self._versions(map_id):
+                    raise not_found(f"map {map_id!r} has no version {version!r}")
+                raise ServiceError(
+                    "FAILED_PRECONDITION",
+                    f"map {map_id!r} serves version {model.version!r}, not {version!r}; "
+                    "pin it with the admin LoadMap call",
+                )
+            yield model
+        finally:
+            with self._lock:
+                entry.leases -= 1
+
+    def _acquire(self, entry: _Entry) -> MapModel:
+        with self._lock:
+            if entry.model is not None:
+                return self._take(entry)
+        with entry.load_lock:  # one load per map: later requests wait here, then find it loaded
+            with self._lock:
+                if entry.model is not None:
+                    return self._take(entry)
+            model = self._load(entry)
+            with self._lock:
+                entry.model = model
+                model = self._take(entry)
+        self._notify(entry.map_id, "serving")
+        self._enforce_budget(keep=entry.map_id)
+        return model
+
+    def _take(self, entry: _Entry) -> MapModel:
+        assert entry.model is not None
+        entry.leases += 1
+        entry.last_used = time.monotonic()
+        return entry.model
+
+    # ---- loading ---------------------------------------------------------------------------
+    def _load(self, entry: _Entry, only_newer_than: str | None = None) -> MapModel:
+        """Load and warm the version that should serve: the pinned one or the newest valid one."""
+        map_id = entry.map_id
+        versions = self._versions(map_id)
+        pin = self.pinned_version(map_id)
+        if pin is not None:
+            if pin not in versions:
+                raise self._fail(entry, f"map {map_id!r}: pinned version {pin!r} is not in the store")
+            candidates = [pin]
+        else:
+            candidates = list(reversed(versions))
+            if only_newer_than is not None:
+                candidates = [v for v in candidates if v > only_newer_than]
+        reasons = []
+        for version in candidates:
+            path = self.store / map_id / version
+            sig = _version_signature(path)
+            known = entry.bad_versions.get(version)
+            if known is not None and known[0] == sig:
+                reasons.append(f"{version}: {known[1]}")
+                continue
+            try:
+                started = time.monotonic()
+                model = load_map(path)
+                model.warmup()
+            except Exception as exc:  # any broken package must fail this map only
+                reason = str(exc) or type(exc).__name__
+                entry.bad_versions[version] = (sig, reason)
+                reasons.append(f"{version}: {reason}")
+                log.warning("map %s version %s failed validation, skipped: %s", map_id, version, reason)
+                continue
+            entry.bad_versions.pop(version, None)
+            entry.error = None
+            entry.ever_loaded = True
+            self.loads += 1
+            log.info(
+                "loaded map %s version %s in %.0f ms (%.1f MB)",
+                map_id,
+                version,
+                1000 * (time.monotonic() - started),
+                model.memory_bytes() / 1e6,
+            )
+            return model
+        if only_newer_than is not None and not reasons:
+            raise ServiceError("OK", "no newer version")
+        raise self._fail(entry, f"map {map_id!r} has no loadable version: " + "; ".join(reasons))
+
+    def _fail(self, entry: _Entry, message: str) -> ServiceError:
+        entry.error = message
+        if entry.model is None:
+            self._notify(entry.map_id, "not_serving")
+        return unavailable(message)
+
+    # ---- memory budget ---------------------------------------------------------------------
+    def memory_bytes(self) -> int:
+        with self._lock:
+            return sum(e.model.memory_bytes() for e in self._entries.values() if e.model is not None)
+
+    def loaded_ids(self) -> list[str]:
+        with self._lock:
+            return [m for m, e in self._entries.items() if e.model is not None]
+
+    def _enforce_budget(self, keep: str) -> None:
+        evicted = []
+        with self._lock:
+            while self.memory_bytes() > self.memory_budget_bytes:
+                idle = [
+                    e
+                    for e in self._entries.values()
+                    if e.model is not None and e.leases == 0 and e.map_id != keep
+                ]
+                if not idle:
+                    log.warning(
+                        "memory budget %.0f MB exceeded (%.0f MB) but every loaded map is in use",
+                        self.memory_budget_bytes / 1e6,
+                        self.memory_bytes() / 1e6,
+                    )
+                    break
+                victim = min(idle, key=lambda e: e.last_used)
+                victim.model = None
+                self.evictions += 1
+                evicted.append(victim.map_id)
+        for map_id in evicted:
+            log.info("evicted map %s (least recently used, memory budget)", map_id)
+
+    # ---- admin -----------------------------------------------------------------------------
+    def load(self, map_id: str, version: str | None = None) -> dict[str, Any]:
+        """Load (and pin, when `version` is given) a map now; swaps if another version serves."""
+        entry = self._entry(map_id)
+        with entry.load_lock:
+            if version:
+                check_version(version)
+                if version not in self._versions(map_id):
+                    raise not_found(f"map {map_id!r} has no version {version!r}")
+                with self._lock:
+                    self._pins[map_id] = version
+                if entry.model is None or entry.model.version != version:
+                    self._swap(entry, self._load(entry))
+            elif entry.model is None:
+                self._swap(entry, self._load(entry))
+        self._enforce_budget(keep=map_id)
+        return self.info(map_id)
+
+    def unload(self, map_id: str) -> bool:
+        """Drop a map; requests holding a lease finish on the model they hold."""
+        check_map_id(map_id)
+        with self._lock:
+            entry = self._entries.get(map_id)
+            was_loaded = entry is not None and entry.model is not None
+            if was_loaded:
+                entry.model = None
+        if was_loaded:
+            log.info("unloaded map %s", map_id)
+        return was_loaded
+
+    def reload(self, map_id: str) -> tuple[dict[str, Any], bool, str]:
+        """Swap to the version that should serve now; keep the old one when the new one fails."""
+        entry = self._entry(map_id)
+        with entry.load_lock:
+            current = entry.model
+            if current is None:
+                self._swap(entry, self._load(entry))
+                return self.info(map_id), True, f"loaded version {entry.model.version}"
+            target = self._target_version(map_id)
+            if target == current.version:
+                return self.info(map_id), False, f"version {current.version} is already the newest"
+            try:
+                pin = self.pinned_version(map_id)
+                new = self._load(entry, only_newer_than=None if pin else current.version)
+            except ServiceError as exc:
+                entry.error = None  # the old version still serves
+                msg = f"kept version {current.version}: {exc.message}"
+                log.warning("reload of map %s: %s", map_id, msg)
+                return self.info(map_id), False, msg
+            self._swap(entry, new)
+        self._enforce_budget(keep=map_id)
+        return self.info(map_id), True, f"swapped {current.version} -> {new.version}"
+
+    def _swap(self, entry: _Entry, model: MapModel) -> None:
+        with self._lock:
+            entry.model = model  # atomic for readers: leases taken after this see the new model
+        self._notify(entry.map_id, "serving")
+
+    def _target_version(self, map_id: str) -> str | None:
+        pin = self.pinned_version(map_id)
+        if pin is not None:
+            return pin
+        versions = self._versions(map_id)
+        return versions[-1] if versions else None
+
+    # ---- description -----------------------------------------------------------------------
+    def info(self, map_id: str) -> dict[str, Any]:
+        """What a client needs to know about a map, read from the manifest when not loaded."""
+        check_map_id(map_id)
+        versions = self._versions(map_id)
+        with self._lock:
+            entry = self._entries.get(map_id)
+            model = entry.model if entry is not None else None
+            error = entry.error if entry is not None else None
+            bad = dict(entry.bad_versions) if entry is not None else {}
+        if model is None and not versions:
+            raise not_found(f"map {map_id!r} is not in the store")
+        if model is not None:
+            manifest, version = model.manifest, model.version
+        else:
+            pin = self.pinned_version(map_id)
+            good = [v for v in versions if v not in bad]
+            version = pin or (good[-1] if good else versions[-1])
+            manifest = _read_manifest(self.store / map_id / version)
+        sensor = manifest.get("sensor") or {}
+        limits = manifest.get("limits") or {}
+        model_meta = manifest.get("model") or {}
+        metrics = {k: float(v) for k, v in (manifest.get("metrics") or {}).items() if _is_number(v)}
+        return {
+            "map_id": map_id,
+            "version": version,
+            "versions": versions,
+            "loaded": model is not None,
+            "ready": model is not None,  # maps are warmed before they are installed
+            "voxel_size_m": float((manifest.get("geometry") or {}).get("voxel_size", 0.0)),
+            "min_range_m": float(sensor.get("min_range", 0.0)),
+            "max_range_m": float(sensor.get("max_range", 0.0)),
+            "model_config": str(model_meta.get("config", "")),
+            "model_bytes": int(model_meta.get("bytes", 0)),
+            "metrics": metrics,
+            "min_points": int(limits.get("min_points", 0)),
+            "max_points": int(limits.get("max_points", 0)),
+            "error": error,
+        }
+
+    # ---- lifecycle -------------------------------------------------------------------------
+    def add_listener(self, listener: Listener) -> None:
+        self._listeners.append(listener)
+
+    def _notify(self, map_id: str, state: str) -> None:
+        for listener in self._listeners:
+            try:
+                listener(map_id, state)
+            except Exception:
+                log.exception("registry listener failed")
+
+    def start(self, preload: list[str]) -> None:
+        """Preload (in the background) and start polling for new versions."""
+        self._preload_ids = list(preload)
+        self._started = True
+        for map_id in self.map_ids():
+            self._notify(map_id, "serving")  # loadable on demand
+        threading.Thread(target=self._preload, name="soar-preload", daemon=True).start()
+        if self.reload_interval_s > 0:
+            self._poller = threading.Thread(target=self._poll, name="soar-reload", daemon=True)
+            self._poller.start()
+
+    def _preload(self) -> None:
+        ok = True
+        for map_id in self._preload_ids:
+            try:
+                with self.lease(map_id):
+                    pass
+            except ServiceError as exc:
+                ok = False
+                log.error("preload of map %s failed: %s", map_id, exc.message)
+        self._preload_ok = ok
+        self._preload_done.set()
+
+    def wait_ready(self, timeout: float | None = None) -> bool:
+        return self._preload_done.wait(timeout) and self._preload_ok
+
+    @property
+    def ready(self) -> bool:
+        """Started, and every map that should be preloaded loaded and warmed."""
+        return self._started and self._preload_done.is_set() and self._preload_ok
+
+    def _poll(self) -> None:
+        known: set[str] = set(self.map_ids())
+        while not self._stop.wait(self.reload_interval_s):
+            try:
+                self.poll_once(known)
+            except Exception:
+                log.exception("map store poll failed")
+
+    def poll_once(self, known: set[str] | None = None) -> None:
+        """One polling round: reload loaded maps with a newer version; report new/removed maps."""
+        ids = set(self.map_ids())
+        if known is not None:
+            for map_id in ids - known:
+                self._notify(map_id, "serving")
+            for map_id in known - ids:
+                self._notify(map_id, "removed")
+            known.clear()
+            known.update(ids)
+        for map_id in self.loaded_ids():
+            with self._lock:
+                entry = self._entries[map_id]
+                current = entry.model.version if entry.model is not None else None
+            target = self._target_version(map_id)
+            if current is None or target is None or target == current:
+                continue
+            known_bad = entry.bad_versions.get(target)
+            if known_bad is not None and known_bad[0] == _version_signature(self.store / map_id / target):
+                continue
+            _, _swapped, message = self.reload(map_id)
+            log.info("poll: map %s: %s", map_id, message)
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._poller is not None:
+            self._poller.join(timeout=5)
+
+
+def _read_manifest(path: Path) -> dict[str, Any]:
+    try:
+        data = json.loads((path / "manifest.json").read_text())
+        return data if isinstance(data, dict) else {}
+    except (OSError, ValueError):
+        return {}
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)

@@ -1,0 +1,73 @@
+"""The outcome of one localization and its two wire forms (protobuf and JSON)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from soar.rotations import matrix_to_quaternion as quaternion_wxyz
+from soar_client.proto import localization_pb2 as pb
+
+TIMING_KEYS = ("decode_ms", "preprocess_ms", "inference_ms", "solver_ms", "queue_ms", "total_ms")
+
+
+@dataclass
+class LocalizeOutcome:
+    request_id: str
+    map_id: str
+    map_version: str
+    success: bool
+    pose: np.ndarray  # (4, 4) float64, sensor -> map
+    num_points: int
+    num_correspondences: int
+    num_inliers: int
+    inlier_ratio: float
+    confidence: float
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def to_proto(self) -> pb.LocalizeResult:
+        q = quaternion_wxyz(self.pose[:3, :3])
+        t = self.pose[:3, 3]
+        return pb.LocalizeResult(
+            request_id=self.request_id,
+            map_id=self.map_id,
+            map_version=self.map_version,
+            success=self.success,
+            pose=pb.Pose(
+                tx=float(t[0]),
+                ty=float(t[1]),
+                tz=float(t[2]),
+                qw=float(q[0]),
+                qx=float(q[1]),
+                qy=float(q[2]),
+                qz=float(q[3]),
+                matrix=[float(v) for v in self.pose.reshape(-1)],
+            ),
+            num_points=self.num_points,
+            num_correspondences=self.num_correspondences,
+            num_inliers=self.num_inliers,
+            inlier_ratio=self.inlier_ratio,
+            confidence=self.confidence,
+            timings=pb.Timings(**{k: float(self.timings.get(k, 0.0)) for k in TIMING_KEYS}),
+        )
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "request_id": self.request_id,
+            "map_id": self.map_id,
+            "map_version": self.map_version,
+            "success": self.success,
+            "pose": {
+                "translation": [float(v) for v in self.pose[:3, 3]],
+                "quaternion_wxyz": [float(v) for v in quaternion_wxyz(self.pose[:3, :3])],
+                "matrix": [[float(v) for v in row] for row in self.pose],
+            },
+            "num_points": self.num_points,
+            "num_correspondences": self.num_correspondences,
+            "num_inliers": self.num_inliers,
+            "inlier_ratio": self.inlier_ratio,
+            "confidence": self.confidence,
+            "timings": {k: float(self.timings.get(k, 0.0)) for k in TIMING_KEYS},
+        }

@@ -1,0 +1,137 @@
+"""Runs gRPC and REST in one process over one registry and one worker pool.
+
+`Service.start()` binds and starts both front ends (uvicorn in a thread on a socket bound
+here, so port 0 works); `Service.stop()` drains: readiness goes false, gRPC stops accepting
+and waits `grace` for calls in flight, uvicorn finishes its open requests, then the pool.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import socket
+import threading
+import time
+
+import grpc
+import uvicorn
+
+from soar_service.executor import AdmissionExecutor
+from soar_service.grpc_server import create_grpc_server
+from soar_service.metrics import ServiceMetrics
+from soar_service.registry import MapRegistry
+from soar_service.rest_app import create_app
+from soar_service.settings import Settings
+
+log = logging.getLogger("soar_service.server")
+
+
+def build_registry(settings: Settings) -> MapRegistry:
+    return MapRegistry(
+        settings.store,
+        pinned=settings.pinned,
+        memory_budget_bytes=int(settings.memory_budget_mb * 1024 * 1024),
+        reload_interval_s=settings.reload_interval_s,
+    )
+
+
+class Service:
+    def __init__(self, settings: Settings) -> None:
+        if not (settings.enable_grpc or settings.enable_http):
+            raise ValueError("both gRPC and HTTP are disabled: nothing to serve")
+        self.settings = settings
+        self.registry = build_registry(settings)
+        self.executor = AdmissionExecutor(settings.pool_size, settings.queue_size)
+        self.metrics = ServiceMetrics(self.registry)
+        self.grpc_server: grpc.Server | None = None
+        self.grpc_port: int | None = None
+        self.http_port: int | None = None
+        self._uvicorn: uvicorn.Server | None = None
+        self._http_thread: threading.Thread | None = None
+        self.app = None
+        self._stopped = False
+
+    @property
+    def grpc_target(self) -> str:
+        return f"{_client_host(self.settings.host)}:{self.grpc_port}"
+
+    @property
+    def http_url(self) -> str:
+        return f"http://{_client_host(self.settings.host)}:{self.http_port}"
+
+    def start(self) -> None:
+        s = self.settings
+        if s.enable_grpc:
+            self.grpc_server, self.grpc_port = create_grpc_server(
+                s, self.registry, self.executor, self.metrics
+            )
+            self.grpc_server.start()
+            log.info("gRPC listening on %s:%d", s.host, self.grpc_port)
+        if s.enable_http:
+            self.app = create_app(s, self.registry, self.executor, self.metrics)
+            sock = socket.socket(socket.AF_INET6 if ":" in s.host else socket.AF_INET, socket.SOCK_STREAM)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            sock.bind((s.host, s.http_port))
+            sock.listen(128)
+            sock.set_inheritable(True)
+            self.http_port = sock.getsockname()[1]
+            config = uvicorn.Config(
+                self.app,
+                log_config=None,
+                access_log=False,  # one structured line per request comes from the app itself
+                timeout_graceful_shutdown=max(1, int(s.shutdown_grace_s)),
+                lifespan="off",
+            )
+            self._uvicorn = uvicorn.Server(config)
+            self._http_thread = threading.Thread(
+                target=self._uvicorn.run, kwargs={"sockets": [sock]}, name="soar-http", daemon=True
+            )
+            self._http_thread.start()
+            deadline = time.monotonic() + 10
+            while not self._uvicorn.started and self._http_thread.is_alive() and time.monotonic() < deadline:
+                time.sleep(0.01)
+            if not self._uvicorn.started:
+                raise RuntimeError("HTTP server did not start")
+            log.info("HTTP listening on %s", self.http_url)
+        ids = self.registry.map_ids()
+        self.registry.start(s.preload_ids(ids))
+
+    def stop(self, grace: float | None = None) -> None:
+        """Drain and stop; safe to call twice."""
+        if self._stopped:
+            return
+        self._stopped = True
+        grace = self.settings.shutdown_grace_s if grace is None else grace
+        log.info("shutting down: draining requests in flight (grace %.1f s)", grace)
+        if self.app is not None:
+            self.app.state.draining = True
+        waits = []
+        if self.grpc_server is not None:
+            self.grpc_server.soar_health.shutdown()  # type: ignore[attr-defined]
+            waits.append(self.grpc_server.stop(grace))
+        if self._uvicorn is not None:
+            self._uvicorn.should_exit = True
+        for event in waits:
+            event.wait(grace + 1)
+        if self._http_thread is not None:
+            self._http_thread.join(grace + 2)
+        self.executor.shutdown(wait=True)
+        self.registry.stop()
+        log.info("stopped")
+
+
+def _client_host(host: str) -> str:
+    return {"0.0.0.0": "127.0.0.1", "::": "::1", "": "127.0.0.1"}.get(host, host)
+
+
+def serve(settings: Settings) -> None:
+    """Run until SIGTERM or SIGINT, then drain and exit."""
+    service = Service(settings)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    service.start()
+    try:
+        stop.wait()
+    finally:
+        service.stop()
