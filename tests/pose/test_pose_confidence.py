@@ -1,0 +1,111 @@
+"""The confidence model: calibration on a constructed case, separation, serialisation, defaults."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from test_pose_synth import make_correspondences
+
+from soar.metrics import auroc, expected_calibration_error
+from soar.pose import Confidence, solve_pose
+
+
+def _stats(n_inliers: np.ndarray, ratio: np.ndarray, rng: np.random.Generator) -> list[dict]:
+    return [
+        {
+            "num_inliers": float(n),
+            "inlier_ratio": float(r),
+            "residual_median": float(rng.uniform(0.2, 0.4)),
+            "spread_min": float(rng.uniform(1, 10)),
+            "runner_up_ratio": float(rng.uniform(0, 0.3)),
+        }
+        for n, r in zip(n_inliers, ratio, strict=True)
+    ]
+
+
+def test_calibrated_on_a_known_logistic_law() -> None:
+    # Success probability is a known logistic function of log inlier count and inlier ratio.
+    rng = np.random.default_rng(0)
+    n = 4000
+    inl = rng.integers(5, 400, n)
+    ratio = rng.uniform(0.02, 0.6, n)
+    p_true = 1 / (1 + np.exp(-(1.5 * (np.log1p(inl) - np.log(40)) + 6 * (ratio - 0.25))))
+    y = rng.random(n) < p_true
+    stats = _stats(inl, ratio, rng)
+    conf = Confidence().fit(stats[:3000], y[:3000])
+    p = conf.predict_many(stats[3000:])
+    assert expected_calibration_error(p, y[3000:]) < 0.05
+    assert np.abs(p - p_true[3000:]).mean() < 0.05
+    assert auroc(p, y[3000:]) > 0.8
+
+
+def test_separable_data_stays_finite_and_separates() -> None:
+    rng = np.random.default_rng(1)
+    good = _stats(rng.integers(150, 400, 50), rng.uniform(0.3, 0.6, 50), rng)
+    bad = _stats(rng.integers(3, 30, 50), rng.uniform(0.0, 0.05, 50), rng)
+    conf = Confidence().fit(good + bad, [True] * 50 + [False] * 50)
+    assert np.isfinite(conf.weights).all() and np.isfinite(conf.bias)
+    p = conf.predict_many(good + bad)
+    assert auroc(p, [True] * 50 + [False] * 50) > 0.9
+    assert p[:50].min() > 0.5 > p[50:].max()
+
+
+def test_round_trip_through_json() -> None:
+    rng = np.random.default_rng(2)
+    stats = _stats(rng.integers(5, 400, 200), rng.uniform(0, 0.6, 200), rng)
+    y = rng.random(200) < 0.5
+    conf = Confidence().fit(stats, y)
+    back = Confidence.from_dict(json.loads(json.dumps(conf.to_dict())))
+    assert np.allclose(back.predict_many(stats), conf.predict_many(stats))
+
+
+def test_prior_without_data_is_sane() -> None:
+    prior = Confidence().fit([], [])
+    assert prior.kind == "prior" and Confidence.from_dict({}).kind == "prior"
+    strong = {"num_inliers": 500, "inlier_ratio": 0.4}
+    weak = {"num_inliers": 8, "inlier_ratio": 0.02}
+    assert prior.predict(strong) > 0.9 and prior.predict(weak) < 0.1
+    assert prior.predict({}) == 0.0  # no inliers, no pose
+
+
+def test_one_class_gives_the_smoothed_rate() -> None:
+    rng = np.random.default_rng(3)
+    stats = _stats(rng.integers(50, 400, 20), rng.uniform(0.2, 0.6, 20), rng)
+    conf = Confidence().fit(stats, [True] * 20)
+    assert conf.kind == "constant"
+    assert conf.predict(stats[0]) == pytest.approx(20.5 / 21)
+
+
+def test_real_solver_stats_feed_the_model() -> None:
+    stats, y = [], []
+    for seed in range(6):
+        outliers = 0.5 if seed % 2 == 0 else 0.995
+        src, dst, _, _ = make_correspondences(m=400, outliers=outliers, noise=0.1, seed=seed)
+        res = solve_pose(src, dst, seed=seed)
+        stats.append(res.stats)
+        y.append(res.success)
+    p = Confidence().fit(stats, y).predict_many(stats)
+    assert ((p >= 0) & (p <= 1)).all()
+
+
+MALFORMED = [
+    {"kind": "magic"},
+    {"kind": "logistic", "weights": [1.0]},
+    {"kind": "logistic", "scale": [0, 1, 1, 1, 1]},
+    {"kind": "logistic", "features": ["x"]},
+    {"kind": "logistic", "bias": "nan"},
+    "text",
+]
+
+
+@pytest.mark.parametrize("bad", MALFORMED)
+def test_malformed_dict_is_refused(bad) -> None:
+    with pytest.raises(ValueError):
+        Confidence.from_dict(bad)
+
+
+def test_fit_input_checks() -> None:
+    with pytest.raises(ValueError, match="labels"):
+        Confidence().fit([{}], [True, False])
