@@ -1,0 +1,224 @@
+"""UAV flights over a scene: routes, speeds, altitude profiles, headings and attitude.
+
+Each sequence has its own route family (lawn-mower sweeps at different angles and lane
+offsets, loops, random waypoint tours), a smooth varying speed, an altitude profile with
+climbs, descents and slow drift within 40-85 m, and a heading that is only sometimes tied to
+the direction of travel: crab flight, backwards flight, spins and fixed world headings turn
+it through the full circle. Roll and pitch follow from the acceleration as for a multirotor
+(the thrust vector tilts towards the acceleration), plus a little turbulence.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+G = 9.81
+DT = 0.1  # internal simulation step (s); frames are sampled from it
+MAX_TILT_DEG = 8.0
+
+
+@dataclass(frozen=True)
+class FlightPlan:
+    """What makes one sequence differ from another."""
+
+    route: str  # "lawnmower" | "loop" | "tour"
+    angle_deg: float  # main direction of the route
+    lane_spacing: float
+    lane_offset: float
+    alt_start: float
+    alt_end: float
+    speed_mean: float
+
+
+def default_plans(rng: np.random.Generator) -> dict[str, FlightPlan]:
+    """Four sequences: 01/02 train, 03/04 test; tests cross the training routes at other angles/altitudes."""
+    u = rng.uniform
+    a = u(0, 180)
+    return {
+        "01": FlightPlan("lawnmower", a, u(55, 70), 0.0, u(45, 55), u(60, 70), 5.5),
+        "02": FlightPlan("loop", a + 90, 0.0, 0.0, u(65, 75), u(75, 85), 6.0),
+        "03": FlightPlan("lawnmower", a + u(30, 60), u(60, 80), u(15, 30), u(75, 85), u(45, 55), 5.0),
+        "04": FlightPlan("tour", a + u(100, 150), 0.0, 0.0, u(40, 50), u(70, 80), 6.5),
+    }
+
+
+def _rot2(deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    return np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+
+
+def _waypoints(plan: FlightPlan, rng: np.random.Generator, half: float) -> np.ndarray:
+    lim = half
+    if plan.route == "lawnmower":
+        lanes = np.arange(-lim + plan.lane_offset, lim, plan.lane_spacing)
+        pts = []
+        for i, y in enumerate(lanes):
+            xs = (-lim, lim) if i % 2 == 0 else (lim, -lim)
+            jitter = rng.normal(0, 6, 2)
+            pts += [
+                (xs[0], y + jitter[0]),
+                (0.0 + rng.normal(0, 20), y + rng.normal(0, 8)),
+                (xs[1], y + jitter[1]),
+            ]
+        wp = np.array(pts) @ _rot2(plan.angle_deg).T
+    elif plan.route == "loop":
+        # Two laps of a wobbly ellipse with different radii, then a diagonal cross.
+        ang = np.linspace(0, 4 * np.pi, 17)[:-1] + np.radians(plan.angle_deg)
+        radius = (
+            lim
+            * (0.85 - 0.3 * (ang > 2 * np.pi + np.radians(plan.angle_deg)))
+            * rng.uniform(0.85, 1.1, ang.size)
+        )
+        wp = np.column_stack([np.cos(ang) * radius, np.sin(ang) * radius * rng.uniform(0.6, 0.9)])
+        wp = np.concatenate(
+            [wp, [[-lim * 0.7, lim * 0.6], [lim * 0.7, -lim * 0.6]] @ _rot2(plan.angle_deg).T]
+        )
+    elif plan.route == "tour":
+        pts = [rng.uniform(-lim, lim, 2)]
+        while len(pts) < 14:  # random waypoints at least 90 m apart: long irregular legs
+            p = rng.uniform(-lim, lim, 2)
+            if np.linalg.norm(p - pts[-1]) > 90:
+                pts.append(p)
+        wp = np.array(pts)
+    else:
+        raise ValueError(f"unknown route {plan.route!r}")
+    return np.clip(wp, -lim, lim)
+
+
+def _catmull_rom(wp: np.ndarray, samples_per_leg: int = 60) -> np.ndarray:
+    p = np.concatenate([wp[:1], wp, wp[-1:]])
+    t = np.linspace(0, 1, samples_per_leg, endpoint=False)[:, None]
+    out = []
+    for i in range(1, len(p) - 2):
+        p0, p1, p2, p3 = p[i - 1], p[i], p[i + 1], p[i + 2]
+        out.append(
+            0.5
+            * (
+                (2 * p1)
+                + (-p0 + p2) * t
+                + (2 * p0 - 5 * p1 + 4 * p2 - p3) * t**2
+                + (-p0 + 3 * p1 - 3 * p2 + p3) * t**3
+            )
+        )
+    out.append(p[-2:-1])
+    return np.concatenate(out)
+
+
+def _smooth_noise(rng: np.random.Generator, n: int, scale_steps: float) -> np.ndarray:
+    """Zero-mean smooth noise of unit std with correlation length `scale_steps`."""
+    x = rng.normal(size=n + int(6 * scale_steps))
+    k = np.exp(-0.5 * (np.arange(-3 * scale_steps, 3 * scale_steps + 1) / scale_steps) ** 2)
+    y = np.convolve(x, k / k.sum(), mode="same")[:n]
+    return (y - y.mean()) / (y.std() + 1e-12)
+
+
+def _lowpass(x: np.ndarray, seconds: float) -> np.ndarray:
+    w = max(int(seconds / DT), 1)
+    k = np.ones(2 * w + 1) / (2 * w + 1)
+    return np.convolve(np.pad(x, w, mode="edge"), k, mode="valid")
+
+
+def _yaw_offsets(rng: np.random.Generator, heading: np.ndarray) -> np.ndarray:
+    """Unwrapped yaw (rad) from a random sequence of heading modes."""
+    n = len(heading)
+    yaw = np.empty(n)
+    i = 0
+    current = heading[0]
+    while i < n:
+        mode = rng.choice(["follow", "crab", "backwards", "spin", "fixed"], p=[0.3, 0.2, 0.1, 0.2, 0.2])
+        length = int(rng.uniform(8, 30) / DT)
+        seg = slice(i, min(i + length, n))
+        m = seg.stop - seg.start
+        if mode == "follow":
+            target = heading[seg] + rng.normal(0, 0.15)
+        elif mode == "crab":
+            target = heading[seg] + rng.choice([-1, 1]) * np.pi / 2 + rng.normal(0, 0.2)
+        elif mode == "backwards":
+            target = heading[seg] + np.pi
+        elif mode == "spin":  # a full turn (or more) at 20-45 deg/s
+            rate = rng.choice([-1, 1]) * np.radians(rng.uniform(20, 45))
+            target = current + rate * DT * np.arange(1, m + 1)
+        else:  # a fixed world heading, whatever the path does
+            target = np.full(m, current + rng.uniform(-np.pi, np.pi))
+        # Choose the 2*pi branch nearest the current yaw so a mode switch is no full spin.
+        target = target + 2 * np.pi * np.round((current - target[0]) / (2 * np.pi))
+        yaw[seg] = target
+        current = target[-1]
+        i = seg.stop
+    return _lowpass(yaw, 1.5)
+
+
+def _attitude(acc: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """R_world_body (n, 3, 3): body z along the thrust (acc + g up), body x towards the yaw heading."""
+    a = acc.copy()
+    horiz = np.linalg.norm(a[:, :2], axis=1)
+    cap = G * np.tan(np.radians(MAX_TILT_DEG))
+    a[:, :2] *= np.minimum(1.0, cap / np.maximum(horiz, 1e-9))[:, None]
+    z = a + np.array([0.0, 0.0, G])
+    z /= np.linalg.norm(z, axis=1, keepdims=True)
+    h = np.column_stack([np.cos(yaw), np.sin(yaw), np.zeros_like(yaw)])
+    x = h - (h * z).sum(1, keepdims=True) * z
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    y = np.cross(z, x)
+    return np.stack([x, y, z], axis=-1)
+
+
+def _small_rotations(rng: np.random.Generator, n: int, std_deg: float) -> np.ndarray:
+    """Smooth small roll/pitch perturbations (turbulence) as rotation matrices."""
+    r = np.radians(std_deg) * _smooth_noise(rng, n, 15)
+    p = np.radians(std_deg) * _smooth_noise(rng, n, 15)
+    cr, sr, cp, sp = np.cos(r), np.sin(r), np.cos(p), np.sin(p)
+    out = np.zeros((n, 3, 3))
+    # R_y(p) @ R_x(r)
+    out[:, 0] = np.stack([cp, sp * sr, sp * cr], -1)
+    out[:, 1] = np.stack([np.zeros(n), cr, -sr], -1)
+    out[:, 2] = np.stack([-sp, cp * sr, cp * cr], -1)
+    return out
+
+
+def fly(
+    plan: FlightPlan,
+    rng: np.random.Generator,
+    half_extent: float,
+    ground_ref: float,
+    frames: int,
+    rate_hz: float,
+    margin: float = 30.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Body->world poses (frames, 4, 4) float64 and timestamps (frames,) of one flight."""
+    if frames < 1 or rate_hz <= 0:
+        raise ValueError("frames must be >= 1 and rate_hz > 0")
+    duration = frames / rate_hz
+    n = int(np.ceil(duration / DT)) + 1
+    path = _catmull_rom(_waypoints(plan, rng, half_extent - margin))
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    s_path = np.concatenate([[0], np.cumsum(seg)])
+    # Speed varies smoothly between about 0.4x and 1.6x its mean, never below 1 m/s (hover-ish).
+    speed = np.maximum(plan.speed_mean * (1 + 0.35 * _smooth_noise(rng, n, 80)), 1.0)
+    s = np.concatenate([[0], np.cumsum(speed[:-1] * DT)]) + rng.uniform(0, 0.1) * s_path[-1]
+    s = np.abs((s + s_path[-1]) % (2 * s_path[-1]) - s_path[-1])  # turn back at the route's end
+    xy = np.column_stack([np.interp(s, s_path, path[:, 0]), np.interp(s, s_path, path[:, 1])])
+    xy = np.column_stack([_lowpass(xy[:, 0], 1.0), _lowpass(xy[:, 1], 1.0)])
+    # Altitude above the scene datum: a ramp start -> end, a mid-flight step and slow drift.
+    t = np.arange(n) * DT
+    ramp = plan.alt_start + (plan.alt_end - plan.alt_start) * np.clip(t / duration, 0, 1)
+    step = rng.uniform(-8, 8) * (1 / (1 + np.exp(-(t - rng.uniform(0.3, 0.7) * duration) / 6)))
+    alt = np.clip(ramp + step + 3.0 * _smooth_noise(rng, n, 200), 40.0, 85.0)
+    alt = _lowpass(alt, 2.0)
+    pos = np.column_stack([xy, ground_ref + alt])
+    vel = np.gradient(pos, DT, axis=0)
+    acc = np.gradient(_lowpass_cols(vel, 1.0), DT, axis=0)
+    heading = np.unwrap(np.arctan2(vel[:, 1], vel[:, 0]))
+    yaw = _yaw_offsets(rng, heading)
+    rot = _attitude(acc, yaw) @ _small_rotations(rng, n, 0.7)
+    idx = np.minimum(np.round(np.arange(frames) / rate_hz / DT).astype(int), n - 1)
+    poses = np.tile(np.eye(4), (frames, 1, 1))
+    poses[:, :3, :3] = rot[idx]
+    poses[:, :3, 3] = pos[idx]
+    return poses, np.arange(frames) / rate_hz
+
+
+def _lowpass_cols(x: np.ndarray, seconds: float) -> np.ndarray:
+    return np.column_stack([_lowpass(x[:, k], seconds) for k in range(x.shape[1])])

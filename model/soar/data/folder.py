@@ -1,0 +1,158 @@
+"""A folder of PLY or PCD scans with a TUM-style pose file (the released UAVLoc layout).
+
+Scan times come from a `timestamps.txt` (one per scan, in file-name order) or from numeric
+file names (seconds, or milli/micro/nanoseconds, told apart by magnitude). The pose file
+(`poses.txt`, `poses.csv`, `groundtruth.txt` or `*_poses.txt`) holds `timestamp tx ty tz
+qx qy qz qw` per line; each scan takes the pose nearest in time, and scans with no pose
+within `tolerance` seconds are skipped.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from soar.data.sequence import DatasetError, Sequence
+from soar_client.pointfiles import PointFileError, read_points
+
+SCAN_SUFFIXES = (".pcd", ".ply")
+POSE_NAMES = ("poses.txt", "poses.csv", "groundtruth.txt", "gt.txt", "trajectory.txt")
+
+
+def scan_files(path: Path) -> list[Path]:
+    for sub in (path, path / "scans", path / "pcd", path / "ply", path / "lidar"):
+        if sub.is_dir():
+            files = sorted(f for f in sub.iterdir() if f.suffix.lower() in SCAN_SUFFIXES)
+            if files:
+                return files
+    return []
+
+
+def find_pose_file(path: Path) -> Path | None:
+    for name in POSE_NAMES:
+        if (path / name).is_file():
+            return path / name
+    extra = sorted(path.glob("*pose*.txt")) + sorted(path.glob("*pose*.csv"))
+    return extra[0] if extra else None
+
+
+def is_scan_folder(path: Path) -> bool:
+    return bool(scan_files(path)) and find_pose_file(path) is not None
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """(N, 4) quaternions x, y, z, w (normalised here) -> (N, 3, 3)."""
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    x, y, z, w = q.T
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        axis=1,
+    )
+
+
+def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(timestamps, poses (N, 4, 4) float64) of a TUM file; '#' comments and commas allowed."""
+    rows = []
+    for k, line in enumerate(path.read_text().splitlines()):
+        line = line.split("#", 1)[0].replace(",", " ").strip()
+        if not line:
+            continue
+        try:
+            vals = np.array(line.split(), dtype=np.float64)
+        except ValueError:
+            if not rows:  # a header line such as "timestamp tx ty ..."
+                continue
+            raise DatasetError(f"{path}:{k + 1}: non-numeric pose line") from None
+        if vals.size != 8:
+            raise DatasetError(f"{path}:{k + 1}: expected 8 values (t tx ty tz qx qy qz qw), got {vals.size}")
+        rows.append(vals)
+    if not rows:
+        raise DatasetError(f"{path}: no poses")
+    table = np.stack(rows)
+    if not np.isfinite(table).all() or (np.linalg.norm(table[:, 4:], axis=1) < 1e-9).any():
+        raise DatasetError(f"{path}: non-finite values or zero quaternions")
+    poses = np.tile(np.eye(4), (len(table), 1, 1))
+    poses[:, :3, :3] = quat_to_matrix(table[:, 4:])
+    poses[:, :3, 3] = table[:, 1:4]
+    return table[:, 0], poses
+
+
+def stamp_from_name(name: str) -> float | None:
+    """Seconds from a numeric file stem: 1700000000.123, 1700000000123 (ms), ...456789 (ns)."""
+    m = re.fullmatch(r"[^\d]*?(\d+(?:[._]\d+)?)", Path(name).stem)
+    if not m:
+        return None
+    text = m.group(1).replace("_", ".")
+    value = float(text)
+    if "." in text:
+        return value
+    for threshold, scale in ((1e17, 1e-9), (1e14, 1e-6), (1e11, 1e-3)):
+        if value > threshold:
+            return value * scale
+    return value
+
+
+def match_nearest(query: np.ndarray, stamps: np.ndarray, tolerance: float) -> np.ndarray:
+    """Index into `stamps` nearest each query time, -1 where none lies within `tolerance`."""
+    order = np.argsort(stamps)
+    s = stamps[order]
+    j = np.clip(np.searchsorted(s, query), 1, len(s) - 1) if len(s) > 1 else np.zeros(len(query), int)
+    if len(s) > 1:
+        left_closer = np.abs(query - s[j - 1]) <= np.abs(s[j] - query)
+        j = np.where(left_closer, j - 1, j)
+    best = order[j]
+    return np.where(np.abs(stamps[best] - query) <= tolerance, best, -1)
+
+
+class FolderSequence(Sequence):
+    def __init__(self, path: str | Path, tolerance: float = 0.05):
+        self.path = Path(path)
+        self.name = self.path.name
+        files = scan_files(self.path)
+        pose_file = find_pose_file(self.path)
+        if not files or pose_file is None:
+            raise DatasetError(
+                f"{self.path}: needs .pcd/.ply scans and a pose file ({', '.join(POSE_NAMES)})"
+            )
+        stamps_file = next(
+            (self.path / n for n in ("timestamps.txt", "times.txt") if (self.path / n).is_file()), None
+        )
+        if stamps_file is not None:
+            scan_t = np.loadtxt(stamps_file, dtype=np.float64, ndmin=1)
+            if len(scan_t) != len(files):
+                raise DatasetError(f"{stamps_file}: {len(scan_t)} times for {len(files)} scans")
+        else:
+            parsed = [stamp_from_name(f.name) for f in files]
+            if any(t is None for t in parsed):
+                raise DatasetError(
+                    f"{self.path}: scan names are not timestamps and there is no timestamps.txt"
+                )
+            scan_t = np.array(parsed, dtype=np.float64)
+        pose_t, poses = read_tum(pose_file)
+        match = match_nearest(scan_t, pose_t, tolerance)
+        keep = match >= 0
+        if not keep.any():
+            raise DatasetError(f"{self.path}: no scan has a pose within {tolerance} s")
+        self.skipped = int((~keep).sum())
+        order = np.argsort(scan_t[keep], kind="stable")
+        self._files = [f for f, k in zip(files, keep, strict=True) if k]
+        self._files = [self._files[i] for i in order]
+        self.timestamps = scan_t[keep][order]
+        self.poses = poses[match[keep]][order]
+        self.sensor = {
+            "format": "scan-folder",
+            "pose_file": pose_file.name,
+            "skipped_unmatched": self.skipped,
+        }
+
+    def load_points(self, i: int) -> np.ndarray:
+        try:
+            return read_points(self._files[i])
+        except PointFileError as exc:
+            raise DatasetError(str(exc)) from exc

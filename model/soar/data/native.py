@@ -1,0 +1,107 @@
+"""The native on-disk layout (docs/data.md): writer and reader.
+
+```
+<seq>/sensor.json   sensor preset and mount
+<seq>/poses.txt     timestamp_s + 12 values of the 3x4 sensor->world matrix per line
+<seq>/scans/NNNNNN.bin   float32 little-endian x, y, z
+```
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from soar.data.sequence import DatasetError, Sequence
+
+
+def is_native(path: Path) -> bool:
+    return (path / "poses.txt").is_file() and (path / "scans").is_dir()
+
+
+def format_poses(poses: np.ndarray, timestamps: np.ndarray) -> str:
+    """poses.txt text: one line per frame, `%.9f` throughout (exact for byte-level determinism)."""
+    rows = np.column_stack([timestamps, np.asarray(poses)[:, :3, :4].reshape(len(poses), 12)])
+    return "".join(" ".join(f"{v:.9f}" for v in row) + "\n" for row in rows)
+
+
+def parse_poses(text: str, source: str) -> tuple[np.ndarray, np.ndarray]:
+    """(timestamps (F,), poses (F, 4, 4)) from poses.txt text; 12 columns = no timestamps."""
+    try:
+        rows = [np.array(line.split(), dtype=np.float64) for line in text.splitlines() if line.strip()]
+    except ValueError as exc:
+        raise DatasetError(f"{source}: non-numeric value ({exc})") from exc
+    if not rows:
+        return np.zeros(0), np.zeros((0, 4, 4))
+    widths = {len(r) for r in rows}
+    if len(widths) != 1 or widths.pop() not in (12, 13):
+        raise DatasetError(f"{source}: every line needs 13 values (timestamp + 3x4) or 12 (3x4)")
+    table = np.stack(rows)
+    if table.shape[1] == 12:
+        stamps, mats = np.arange(len(table), dtype=np.float64), table
+    else:
+        stamps, mats = table[:, 0], table[:, 1:]
+    poses = np.tile(np.eye(4), (len(table), 1, 1))
+    poses[:, :3, :4] = mats.reshape(-1, 3, 4)
+    if not np.isfinite(poses).all():
+        raise DatasetError(f"{source}: non-finite pose values")
+    return stamps, poses
+
+
+class SequenceWriter:
+    """Writes one native sequence frame by frame."""
+
+    def __init__(self, path: str | Path, sensor: dict):
+        self.path = Path(path)
+        (self.path / "scans").mkdir(parents=True, exist_ok=True)
+        (self.path / "sensor.json").write_text(json.dumps(sensor, indent=2, sort_keys=True) + "\n")
+        self._poses: list[np.ndarray] = []
+        self._stamps: list[float] = []
+
+    def add(self, points: np.ndarray, pose: np.ndarray, timestamp: float) -> None:
+        pts = np.asarray(points, dtype="<f4")
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ValueError(f"points must be (N, 3), got {pts.shape}")
+        (self.path / "scans" / f"{len(self._poses):06d}.bin").write_bytes(pts.tobytes())
+        self._poses.append(np.asarray(pose, dtype=np.float64))
+        self._stamps.append(float(timestamp))
+
+    def close(self) -> None:
+        text = format_poses(np.array(self._poses).reshape(-1, 4, 4), np.array(self._stamps))
+        (self.path / "poses.txt").write_text(text)
+
+    def __enter__(self) -> SequenceWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if exc[0] is None:
+            self.close()
+
+
+class NativeSequence(Sequence):
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        if not is_native(self.path):
+            raise DatasetError(f"{self.path}: missing poses.txt or scans/")
+        self.name = self.path.name
+        self.timestamps, self.poses = parse_poses(
+            (self.path / "poses.txt").read_text(), str(self.path / "poses.txt")
+        )
+        self._files = sorted((self.path / "scans").glob("*.bin"))
+        if len(self._files) != len(self.poses):
+            raise DatasetError(f"{self.path}: {len(self._files)} scans but {len(self.poses)} poses")
+        sensor_file = self.path / "sensor.json"
+        try:
+            self.sensor = json.loads(sensor_file.read_text()) if sensor_file.exists() else {}
+        except json.JSONDecodeError as exc:
+            raise DatasetError(f"{sensor_file}: {exc}") from exc
+
+    def load_points(self, i: int) -> np.ndarray:
+        data = self._files[i].read_bytes()
+        if len(data) % 12:
+            raise DatasetError(
+                f"{self._files[i]}: {len(data)} bytes is not a whole number of xyz float32 points"
+            )
+        return np.frombuffer(data, dtype="<f4").reshape(-1, 3).copy()

@@ -1,0 +1,97 @@
+"""Build the synthetic benchmark: scenes, flights and simulated scans in the native layout."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from soar.data.flights import FlightPlan, default_plans, fly
+from soar.data.native import SequenceWriter
+from soar.data.scenes import KINDS, Scene, build_scene
+from soar.data.sensor import SensorConfig, preset
+from soar_client.pointfiles import write_ply
+
+TRAIN, TEST = ("01", "02"), ("03", "04")
+BATCH = 8  # frames per ray-casting call
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    scenes: tuple[str, ...] = KINDS
+    seed: int = 0
+    preset: str = "os1-32-512"
+    extent: float = 320.0
+    frames: int = 200  # stored frames per sequence
+    rate_hz: float = 1.0  # stored frame rate; the sensor itself spins at 20 Hz
+
+    def __post_init__(self) -> None:
+        bad = [s for s in self.scenes if s not in KINDS]
+        if bad:
+            raise ValueError(f"unknown scenes {bad}; expected some of {', '.join(KINDS)}")
+        if self.frames < 1 or self.rate_hz <= 0:
+            raise ValueError("frames must be >= 1 and rate_hz > 0")
+
+
+def ground_datum(scene: Scene) -> float:
+    """The altitude datum: the median terrain height of the flyable area (like a take-off altitude)."""
+    h = scene.extent / 2
+    xs, ys = scene.ground_xs, scene.ground_ys
+    inner = np.ix_((ys >= -h) & (ys <= h), (xs >= -h) & (xs <= h))
+    return float(np.median(scene.ground_z[inner]))
+
+
+def synth_sequence(
+    scene: Scene,
+    sensor: SensorConfig,
+    plan: FlightPlan,
+    seq: str,
+    out: Path,
+    cfg: SynthConfig,
+    sim,
+    on_frame: Callable[[], None] | None = None,
+) -> int:
+    """Fly `plan`, simulate and write one sequence; returns the number of points written."""
+    kind_id = KINDS.index(scene.kind)
+    rng = np.random.default_rng([cfg.seed, kind_id, 2, int(seq)])
+    body, stamps = fly(plan, rng, scene.extent / 2, ground_datum(scene), cfg.frames, cfg.rate_hz)
+    poses = body @ sensor.mount_transform
+    sensor_meta = sensor.to_dict() | {"plan": plan.__dict__, "stored_rate_hz": cfg.rate_hz}
+    total = 0
+    with SequenceWriter(out / seq, sensor_meta) as writer:
+        for start in range(0, len(poses), BATCH):
+            chunk = poses[start : start + BATCH]
+            rngs = [
+                np.random.default_rng([cfg.seed, kind_id, 3, int(seq), start + k]) for k in range(len(chunk))
+            ]
+            for k, pts in enumerate(sim.scan_batch(chunk, rngs)):
+                writer.add(pts, chunk[k], stamps[start + k])
+                total += len(pts)
+                if on_frame:
+                    on_frame()
+    return total
+
+
+def synth_scene(kind: str, out_root: Path, cfg: SynthConfig, on_frame=None, sequences=TRAIN + TEST) -> dict:
+    """Build one scene and its sequences under out_root/<kind>; returns a summary."""
+    from soar.data.lidar import LidarSimulator
+
+    scene = build_scene(kind, cfg.seed, cfg.extent)
+    out = out_root / kind
+    out.mkdir(parents=True, exist_ok=True)
+    write_ply(out / "mesh.ply", scene.vertices, scene.faces)
+    meta = scene.meta() | {
+        "sequences": {"train": list(TRAIN), "test": list(TEST)},
+        "ground_datum": ground_datum(scene),
+    }
+    (out / "scene.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    sensor = preset(cfg.preset)
+    sim = LidarSimulator(scene.vertices, scene.faces, sensor)
+    plans = default_plans(np.random.default_rng([cfg.seed, KINDS.index(kind), 1]))
+    points = {
+        seq: synth_sequence(scene, sensor, plans[seq], seq, out, cfg, sim, on_frame) for seq in sequences
+    }
+    return {"scene": kind, "triangles": len(scene.faces), "points": points}
