@@ -1,0 +1,355 @@
+"""Evaluation: scans -> predicted correspondences -> pose solver -> the paper's metrics, plots, JSON.
+
+Works with any predictor that has ``predict(points) -> obj`` with ``.src`` and ``.dst`` (M, 3) (the
+torch checkpoint predictor and the ONNX map package both do) and any sequence with ``len``,
+``seq[i]`` giving ``.points``, ``.pose``, ``.timestamp`` and a ``.name``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from soar import metrics
+from soar.pose import Confidence, PoseResult, RansacParams, solve_pose
+
+SOLVERS = ("own", "open3d")
+
+
+def get_solver(name: str) -> Callable[..., PoseResult]:
+    """The pose solver by name: ``own`` (soar.pose) or ``open3d`` (the reference)."""
+    if name == "own":
+        return solve_pose
+    if name == "open3d":
+        from soar.pose.reference import solve_pose_open3d
+
+        return solve_pose_open3d
+    raise ValueError(f"unknown solver {name!r}; choose one of {SOLVERS}")
+
+
+def _numeric(stats: Mapping[str, Any]) -> dict[str, float | None]:
+    """JSON-safe numeric solver stats (NaN -> None)."""
+    out: dict[str, float | None] = {}
+    for k, v in stats.items():
+        if isinstance(v, bool | int | float | np.floating | np.integer):
+            out[k] = float(v) if math.isfinite(float(v)) else None
+    return out
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def evaluate_frame(
+    predictor: Any,
+    frame: Any,
+    params: RansacParams,
+    solver: Callable[..., PoseResult],
+    confidence: Confidence | None = None,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """One frame -> its per-frame record (errors, success, inliers, confidence, timings, poses)."""
+    gt = np.asarray(frame.pose, dtype=np.float64)
+    t0 = time.perf_counter()
+    try:
+        corr = predictor.predict(frame.points)
+    except ValueError as exc:  # a scan the predictor refuses (too few points, ...) is a failed frame
+        corr, reason = None, f"prediction refused: {exc}"
+    t1 = time.perf_counter()
+    if corr is not None:
+        result = solver(corr.src, corr.dst, params, seed=seed)
+        reason = result.reason
+    t2 = time.perf_counter()
+    solved = corr is not None and result.success
+    if solved:
+        t_err = float(metrics.translation_error(gt, result.pose))
+        r_err = float(metrics.rotation_error(gt, result.pose))
+    else:
+        t_err = r_err = math.nan
+    conf = None
+    if confidence is not None:
+        conf = float(confidence.predict(result.stats)) if solved else 0.0
+    return {
+        "index": int(frame.index) if hasattr(frame, "index") else None,
+        "timestamp": float(getattr(frame, "timestamp", math.nan)),
+        "t_err": _finite_or_none(t_err),
+        "r_err": _finite_or_none(r_err),
+        "success": bool(solved and metrics.is_success(t_err, r_err)),
+        "solved": bool(solved),
+        "reason": reason,
+        "num_correspondences": int(result.num_correspondences) if corr is not None else 0,
+        "num_inliers": int(result.num_inliers) if solved else 0,
+        "inlier_ratio": float(result.inlier_ratio) if solved else 0.0,
+        "confidence": conf,
+        "timings_ms": {"predict": (t1 - t0) * 1e3, "solver": (t2 - t1) * 1e3},
+        "gt_pose": gt.tolist(),
+        "est_pose": result.pose.tolist() if solved else None,
+        "stats": _numeric(result.stats) if corr is not None else {},
+    }
+
+
+def summarize(frames: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """The paper's columns plus timings and mean inlier ratio for a list of per-frame records."""
+    t = [math.nan if f["t_err"] is None else f["t_err"] for f in frames]
+    r = [math.nan if f["r_err"] is None else f["r_err"] for f in frames]
+    out: dict[str, Any] = metrics.sequence_summary(t, r)
+    if frames:
+        pred = [f["timings_ms"]["predict"] for f in frames]
+        solve = [f["timings_ms"]["solver"] for f in frames]
+        out["predict_ms_p50"] = float(np.median(pred))
+        out["solver_ms_p50"] = float(np.median(solve))
+        out["solver_ms_p99"] = float(np.percentile(solve, 99))
+        out["inlier_ratio_mean"] = float(np.mean([f["inlier_ratio"] for f in frames]))
+    return out
+
+
+def evaluate_sequence(
+    predictor: Any,
+    sequence: Any,
+    params: RansacParams = RansacParams(),
+    *,
+    solver: str = "own",
+    every: int = 1,
+    confidence: Confidence | None = None,
+    seed: int = 0,
+    progress: bool = True,
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """Evaluate every ``every``-th frame of a sequence -> (summary, per-frame records)."""
+    if every < 1:
+        raise ValueError(f"every must be >= 1, got {every}")
+    solve = get_solver(solver)
+    name = str(getattr(sequence, "name", "sequence"))
+    indices = range(0, len(sequence), every)
+    frames = []
+    from tqdm import tqdm
+
+    bar = tqdm(indices, desc=f"eval {name}", unit="frame", disable=not progress, leave=False)
+    n_ok = 0
+    for i in bar:
+        frame = sequence[i]
+        rec = evaluate_frame(predictor, frame, params, solve, confidence, seed)
+        if rec["index"] is None:
+            rec["index"] = i
+        frames.append(rec)
+        n_ok += rec["success"]
+        bar.set_postfix(sr=f"{n_ok / len(frames):.2f}")
+    summary = {"sequence": name, "solver": solver, "every": every, **summarize(frames)}
+    return summary, frames
+
+
+# -- confidence calibration ------------------------------------------------------------------------
+
+
+def calibrate(
+    frames_by_seq: Mapping[str, list[dict[str, Any]]], confidence: Confidence | None
+) -> tuple[dict[str, Any], Confidence]:
+    """Calibration report of the confidence on the evaluated frames (and the model used).
+
+    With a given model (a map package carries one) it is scored on every frame. Without one, a model
+    is fitted on the first half of each sequence and scored on the second halves only, so the report
+    never scores a model on the frames it was fitted on. Per-frame ``confidence`` is filled in.
+    """
+    if confidence is not None:
+        fit_frames: list[dict[str, Any]] = []
+        report_frames = [f for frames in frames_by_seq.values() for f in frames]
+        protocol = "model from the map manifest, scored on all evaluated frames"
+    else:
+        fit_frames, report_frames = [], []
+        for frames in frames_by_seq.values():
+            half = len(frames) // 2
+            fit_frames += frames[:half]
+            report_frames += frames[half:]
+        confidence = Confidence().fit([f["stats"] for f in fit_frames], [f["success"] for f in fit_frames])
+        protocol = "fitted on the first half of each sequence, scored on the second halves"
+    for f in fit_frames:
+        f["calibration_split"] = "fit"
+    for f in report_frames:
+        f["calibration_split"] = "report"
+    for frames in frames_by_seq.values():
+        for f in frames:
+            f["confidence"] = float(confidence.predict(f["stats"])) if f["solved"] else 0.0
+    probs = [f["confidence"] for f in report_frames]
+    outcomes = [f["success"] for f in report_frames]
+    report = {
+        "protocol": protocol,
+        "fit_frames": len(fit_frames),
+        **metrics.calibration_summary(probs, outcomes),
+        "model": confidence.to_dict(),
+    }
+    return report, confidence
+
+
+# -- plots -----------------------------------------------------------------------------------------
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_error_cdf(frames_by_seq: Mapping[str, list[dict[str, Any]]], path: Path) -> Path:
+    """Cumulative distribution of translation and rotation errors per sequence (failures never arrive)."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for name, frames in frames_by_seq.items():
+        n = max(len(frames), 1)
+        for ax, key in zip(axes, ("t_err", "r_err"), strict=True):
+            err = np.sort([f[key] for f in frames if f[key] is not None])
+            if len(err):
+                ax.step(np.maximum(err, 1e-3), np.arange(1, len(err) + 1) / n, where="post", label=name)
+    for ax, unit, label in zip(axes, ("m", "deg"), ("translation", "rotation"), strict=True):
+        ax.axvline(metrics.SUCCESS_T_M, color="grey", ls="--", lw=1)
+        ax.set_xscale("log")
+        ax.set_ylim(0, 1)
+        ax.set_xlabel(f"{label} error [{unit}]")
+        ax.set_ylabel("fraction of frames")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    return _save(fig, plt, path)
+
+
+def plot_trajectory(frames: list[dict[str, Any]], path: Path, title: str = "") -> Path:
+    """Top view: ground-truth track, estimated positions coloured by translation error, failures as x."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 6))
+    gt = np.array([np.asarray(f["gt_pose"])[:3, 3] for f in frames]).reshape(-1, 3)
+    ax.plot(gt[:, 0], gt[:, 1], "-", color="grey", lw=1, label="ground truth")
+    solved = [f for f in frames if f["est_pose"] is not None]
+    if solved:
+        est = np.array([np.asarray(f["est_pose"])[:3, 3] for f in solved])
+        err = np.array([f["t_err"] for f in solved])
+        sc = ax.scatter(est[:, 0], est[:, 1], c=np.clip(err, 0, 10), cmap="viridis_r", s=12, vmin=0, vmax=10)
+        fig.colorbar(sc, ax=ax, label="translation error [m] (clipped at 10)")
+    failed = [f for f in frames if f["est_pose"] is None]
+    if failed:
+        fg = np.array([np.asarray(f["gt_pose"])[:3, 3] for f in failed])
+        ax.scatter(fg[:, 0], fg[:, 1], marker="x", color="red", s=20, label="no pose")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(title)
+    ax.legend(loc="best")
+    fig.tight_layout()
+    return _save(fig, plt, path)
+
+
+def _save(fig, plt, path: Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+# -- table and the whole run -----------------------------------------------------------------------
+
+
+def _fmt(x: Any, pct: bool = False) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "-"
+    return f"{100 * x:.1f}%" if pct else f"{x:.2f}"
+
+
+def results_table(summaries: Mapping[str, Mapping[str, Any]], title: str = "SOAR evaluation"):
+    """A rich table with the paper's columns."""
+    from rich.table import Table
+
+    table = Table(title=title)
+    for col in ("sequence", "frames", "Recall@1 (5 m)", "SR (5 m, 5°)", "RTE / RRE", "mean t / r",
+                "median t / r", "solver ms p50"):  # fmt: skip
+        table.add_column(col, justify="right")
+    for name, s in summaries.items():
+        table.add_row(
+            name,
+            str(s["frames"]),
+            _fmt(s["recall_5m"], pct=True),
+            _fmt(s["sr"], pct=True),
+            f"{_fmt(s['rte_m'])} m / {_fmt(s['rre_deg'])}°",
+            f"{_fmt(s['mean_t_m'])} m / {_fmt(s['mean_r_deg'])}°",
+            f"{_fmt(s['median_t_m'])} m / {_fmt(s['median_r_deg'])}°",
+            _fmt(s.get("solver_ms_p50")),
+        )
+    return table
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
+
+
+def _clean(o: Any) -> Any:
+    """NaN/inf -> None recursively, so the JSON is strict."""
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _clean(v) for k, v in o.items()}
+    if isinstance(o, list | tuple):
+        return [_clean(v) for v in o]
+    return o
+
+
+def write_json(obj: Any, path: Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(_clean(obj), indent=1, default=_json_default, allow_nan=False))
+    return path
+
+
+def run_evaluation(
+    predictor: Any,
+    sequences: Sequence[Any],
+    out_dir: Path,
+    params: RansacParams = RansacParams(),
+    *,
+    solver: str = "own",
+    every: int = 1,
+    confidence: Confidence | None = None,
+    seed: int = 0,
+    progress: bool = True,
+    meta: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Evaluate sequences, write summary.json, frames.json and the plots into out_dir; return the summary."""
+    out_dir = Path(out_dir)
+    summaries: dict[str, dict[str, Any]] = {}
+    frames_by_seq: dict[str, list[dict[str, Any]]] = {}
+    for seq in sequences:
+        s, frames = evaluate_sequence(
+            predictor, seq, params, solver=solver, every=every, seed=seed, progress=progress
+        )
+        name = s["sequence"]
+        summaries[name], frames_by_seq[name] = s, frames
+    calibration, _ = calibrate(frames_by_seq, confidence)
+    plots = {"error_cdf": str(plot_error_cdf(frames_by_seq, out_dir / "error_cdf.png").name)}
+    for name, frames in frames_by_seq.items():
+        plots[f"trajectory_{name}"] = plot_trajectory(frames, out_dir / f"trajectory_{name}.png", name).name
+    report = [f for frames in frames_by_seq.values() for f in frames if f["calibration_split"] == "report"]
+    if report:
+        probs = [f["confidence"] for f in report]
+        outcomes = [f["success"] for f in report]
+        plots["reliability"] = metrics.plot_reliability(probs, outcomes, out_dir / "reliability.png").name
+    summary = {
+        **(meta or {}),
+        "solver": solver,
+        "every": every,
+        "ransac": params.to_dict(),
+        "sequences": summaries,
+        "calibration": calibration,
+        "plots": plots,
+    }
+    write_json(summary, out_dir / "summary.json")
+    write_json(frames_by_seq, out_dir / "frames.json")
+    return summary
