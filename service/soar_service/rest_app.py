@@ -71,6 +71,10 @@ LOCALIZE_BODY = {
 }
 
 
+# Module level: FastAPI resolves the string annotations of the endpoints here.
+Auth = Annotated[str | None, Header(description="Bearer <admin token>")]
+
+
 def _request_id(request: Request) -> str:
     rid = getattr(request.state, "request_id", None)
     if rid is None:
@@ -242,8 +246,6 @@ def create_app(
     @app.get("/metrics", summary="Prometheus metrics")
     async def prometheus() -> Response:
         return Response(metrics.render(), media_type=CONTENT_TYPE_LATEST)
-
-    Auth = Annotated[str | None, Header(description="Bearer <admin token>")]
 
     @app.post(
         "/v1/admin/maps/{map_id}/load",
