@@ -52,7 +52,10 @@ def _rot2(deg: float) -> np.ndarray:
 def _waypoints(plan: FlightPlan, rng: np.random.Generator, half: float) -> np.ndarray:
     lim = half
     if plan.route == "lawnmower":
-        lanes = np.arange(-lim + plan.lane_offset, lim, plan.lane_spacing)
+        spacing = min(plan.lane_spacing, lim)  # small scenes still get several lanes
+        lanes = np.arange(-lim + plan.lane_offset % spacing, lim + 1e-9, spacing)
+        if len(lanes) < 2:
+            lanes = np.array([-lim, lim])
         pts = []
         for i, y in enumerate(lanes):
             xs = (-lim, lim) if i % 2 == 0 else (lim, -lim)
@@ -190,6 +193,7 @@ def fly(
     """Body->world poses (frames, 4, 4) float64 and timestamps (frames,) of one flight."""
     if frames < 1 or rate_hz <= 0:
         raise ValueError("frames must be >= 1 and rate_hz > 0")
+    margin = min(margin, 0.3 * half_extent)
     duration = frames / rate_hz
     n = int(np.ceil(duration / DT)) + 1
     path = _catmull_rom(_waypoints(plan, rng, half_extent - margin))
