@@ -1,0 +1,190 @@
+"""The blocking gRPC client: ``Client(target).localize(map_id, points)``."""
+
+from __future__ import annotations
+
+import threading
+import time
+import uuid
+from collections.abc import Callable, Iterable, Iterator
+from typing import TypeVar
+
+import grpc
+import numpy as np
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+from soar_client.errors import SoarError, UnavailableError, from_rpc_error
+from soar_client.link import Backoff, channel_options, is_retryable, make_credentials
+from soar_client.prepare import prepare_query
+from soar_client.proto import localization_pb2 as pb
+from soar_client.proto import localization_pb2_grpc as pb_grpc
+from soar_client.results import LocalizeResult, MapInfo, StreamItem, map_from_proto, result_from_proto
+from soar_client.stream import ResumableStream, ScanInput
+
+T = TypeVar("T")
+
+
+class Client:
+    """A SOAR client over one gRPC channel; thread-safe, reuse it for every call.
+
+    Every call has a deadline (``timeout`` seconds unless given per call); calls that fail
+    with UNAVAILABLE are retried up to ``retries`` times with exponential backoff and full
+    jitter (localization is idempotent); nothing else is retried."""
+
+    def __init__(
+        self,
+        target: str,
+        *,
+        timeout: float = 5.0,
+        retries: int = 3,
+        token: str | None = None,
+        tls: bool = False,
+        root_certificates: bytes | None = None,
+        keepalive_time_ms: int = 20_000,
+        keepalive_timeout_ms: int = 10_000,
+        backoff: Backoff | None = None,
+        step: float = 0.01,
+        options: dict[str, object] | None = None,
+    ) -> None:
+        if timeout <= 0:
+            raise ValueError("timeout must be positive")
+        if retries < 0:
+            raise ValueError("retries must be >= 0")
+        self.target = target
+        self.timeout = float(timeout)
+        self.retries = int(retries)
+        self.backoff = backoff or Backoff()
+        self.step = step
+        self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
+        opts = channel_options(keepalive_time_ms, keepalive_timeout_ms, options)
+        creds = make_credentials(tls, root_certificates)
+        if creds is None:
+            self._channel = grpc.insecure_channel(target, options=opts)
+        else:
+            self._channel = grpc.secure_channel(target, creds, options=opts)
+        self._stub = pb_grpc.LocalizationServiceStub(self._channel)
+        self._health = health_pb2_grpc.HealthStub(self._channel)
+        self._maps: dict[str, MapInfo] = {}
+        self._maps_lock = threading.Lock()
+
+    # ------------------------------------------------------------ plumbing
+
+    def _call(self, fn: Callable[..., T], request: object, timeout: float | None) -> T:
+        deadline = self.timeout if timeout is None else float(timeout)
+        for attempt in range(self.retries + 1):
+            try:
+                return fn(request, timeout=deadline, metadata=self._metadata)
+            except grpc.RpcError as err:
+                if not is_retryable(err.code()) or attempt == self.retries:
+                    raise from_rpc_error(err) from None
+                time.sleep(self.backoff.delay(attempt))
+        raise AssertionError("unreachable")
+
+    def close(self) -> None:
+        self._channel.close()
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------ maps
+
+    def list_maps(self, *, timeout: float | None = None) -> list[MapInfo]:
+        resp = self._call(self._stub.ListMaps, pb.ListMapsRequest(), timeout)
+        return [map_from_proto(m) for m in resp.maps]
+
+    def get_map(self, map_id: str, *, refresh: bool = False, timeout: float | None = None) -> MapInfo:
+        """The map's description, read once and cached (``refresh`` reads it again)."""
+        with self._maps_lock:
+            cached = self._maps.get(map_id)
+        if cached is not None and not refresh:
+            return cached
+        info = map_from_proto(self._call(self._stub.GetMap, pb.GetMapRequest(map_id=map_id), timeout).map)
+        with self._maps_lock:
+            self._maps[map_id] = info
+        return info
+
+    def health(self, service: str = "", *, timeout: float | None = None) -> str:
+        """ "SERVING", "NOT_SERVING", ... for the server ("") or one map (its id)."""
+        resp = self._call(self._health.Check, health_pb2.HealthCheckRequest(service=service), timeout)
+        return health_pb2.HealthCheckResponse.ServingStatus.Name(resp.status)
+
+    # ------------------------------------------------------------ localization
+
+    def localize(
+        self,
+        map_id: str,
+        points: np.ndarray,
+        *,
+        encoding: str | None = None,
+        bandwidth_kbps: float | None = None,
+        prepare: bool = True,
+        request_id: str | None = None,
+        timeout: float | None = None,
+        map_version: str = "",
+    ) -> LocalizeResult:
+        """Localize one scan ((N, 3) or organized (B, C, 3) float metres, sensor frame)."""
+        info = self.get_map(map_id, timeout=timeout) if prepare else None
+        q = prepare_query(
+            points, info, encoding=encoding, bandwidth_kbps=bandwidth_kbps, prepare=prepare, step=self.step
+        )
+        req = pb.LocalizeRequest(
+            map_id=map_id,
+            request_id=request_id or uuid.uuid4().hex,
+            scan=pb.Scan(payload=q.payload),
+            map_version=map_version,
+        )
+        t0 = time.perf_counter()
+        resp = self._call(self._stub.Localize, req, timeout)
+        latency = (time.perf_counter() - t0) * 1000.0
+        return result_from_proto(
+            resp.result, bytes_sent=len(q.payload), encoding=q.encoding, latency_ms=latency
+        )
+
+    def localize_stream(
+        self,
+        map_id: str,
+        scans: Iterable[ScanInput],
+        *,
+        encoding: str | None = None,
+        bandwidth_kbps: float | None = None,
+        prepare: bool = True,
+        window: int = 8,
+        timeout: float | None = None,
+        map_version: str = "",
+    ) -> Iterator[StreamItem]:
+        """Stream scans (arrays, or ``(request_id, points)`` pairs) and yield one answer per scan,
+        in the order the answers arrive. When the link drops mid-stream, a new stream is opened
+        and only the scans without an answer are sent again: every scan gets exactly one
+        answer. ``window`` bounds the scans in flight; ``timeout`` is how long a sent scan
+        may wait for its answer before the stream counts as stalled and reconnects."""
+        info = self.get_map(map_id, timeout=timeout) if prepare else None
+
+        def build(rid: str, points: np.ndarray) -> tuple[pb.LocalizeStreamRequest, int]:
+            q = prepare_query(
+                points,
+                info,
+                encoding=encoding,
+                bandwidth_kbps=bandwidth_kbps,
+                prepare=prepare,
+                step=self.step,
+            )
+            req = pb.LocalizeStreamRequest(
+                map_id=map_id, request_id=rid, scan=pb.Scan(payload=q.payload), map_version=map_version
+            )
+            return req, len(q.payload)
+
+        stream = ResumableStream(
+            open_call=lambda requests: self._stub.LocalizeStream(requests, metadata=self._metadata),
+            build=build,
+            scans=scans,
+            window=window,
+            answer_timeout=self.timeout if timeout is None else float(timeout),
+            retries=self.retries,
+            backoff=self.backoff,
+        )
+        yield from stream.run()
+
+
+__all__ = ["Client", "SoarError", "UnavailableError"]

@@ -1,0 +1,143 @@
+"""Query preparation: send only what the map can use, in the fewest bytes the link needs.
+
+The server voxelizes every scan at the map's voxel size and ignores returns outside the
+sensor's useful range, so cropping and voxel-averaging on the drone loses nothing the map
+would use, and shrinks the query many times before the codec even starts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from soar_client import codec
+from soar_client.codec import CodecError
+from soar_client.results import MapInfo
+
+# Links slower than this get the most compact encoding at a higher zstd level: the extra
+# encode milliseconds are far fewer than the milliseconds the saved bytes take to send.
+SLOW_LINK_KBPS = 2_000.0
+# Links faster than this (loopback, a wired LAN) take raw float32: nothing to gain.
+FAST_LINK_KBPS = 1_000_000.0
+
+
+@dataclass(frozen=True)
+class Prepared:
+    """An encoded query ready to send."""
+
+    payload: bytes
+    encoding: str
+    num_points: int
+
+
+def crop_range(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:
+    """Keep points whose distance from the sensor lies in [min_range, max_range] (0: no bound)."""
+    if min_range <= 0.0 and max_range <= 0.0:
+        return points
+    r2 = np.einsum("ij,ij->i", points, points, dtype=np.float64)
+    keep = np.ones(len(points), dtype=bool)
+    if min_range > 0.0:
+        keep &= r2 >= min_range * min_range
+    if max_range > 0.0:
+        keep &= r2 <= max_range * max_range
+    return points[keep]
+
+
+def voxel_mean(points: np.ndarray, voxel: float) -> np.ndarray:
+    """One point per occupied voxel of side ``voxel``: the mean of its members (float32)."""
+    if voxel <= 0.0 or len(points) == 0:
+        return points.astype(np.float32, copy=False)
+    cell = np.floor(points.astype(np.float64) / voxel).astype(np.int64)
+    cell -= cell.min(axis=0)
+    span = cell.max(axis=0) + 1
+    # One int64 key per voxel (mixed radix) is much faster to unique than rows.
+    if float(span[0]) * float(span[1]) * float(span[2]) < 2**62:
+        key = (cell[:, 0] * span[1] + cell[:, 1]) * span[2] + cell[:, 2]
+        _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    else:
+        _, inverse, counts = np.unique(cell, axis=0, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    out = np.empty((len(counts), 3), dtype=np.float64)
+    for axis in range(3):
+        out[:, axis] = np.bincount(inverse, weights=points[:, axis], minlength=len(counts))
+    return (out / counts[:, None]).astype(np.float32)
+
+
+def _organized_crop(grid: np.ndarray, info: MapInfo | None) -> np.ndarray:
+    """Empty the cells of an organized scan outside the useful range (its shape stays)."""
+    g = np.array(grid, dtype=np.float32)
+    r = np.linalg.norm(g, axis=2)
+    bad = ~np.isfinite(r)
+    if info is not None and info.min_range_m > 0:
+        bad |= r < info.min_range_m
+    if info is not None and info.max_range_m > 0:
+        bad |= r > info.max_range_m
+    g[bad] = 0.0
+    return g
+
+
+def flat_points(points: np.ndarray) -> np.ndarray:
+    """(N, 3) finite points from an (N, 3) or organized (B, C, 3) array (empty cells dropped)."""
+    pts = np.asarray(points)
+    if pts.ndim == 3 and pts.shape[2] == 3:
+        pts = pts.reshape(-1, 3)
+        pts = pts[np.isfinite(pts).all(axis=1) & (np.abs(pts).sum(axis=1) > 0)]
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise CodecError(f"points must have shape (N, 3) or (beams, columns, 3), got {pts.shape}")
+    return pts.astype(np.float32, copy=False)
+
+
+def prepare_query(
+    points: np.ndarray,
+    info: MapInfo | None,
+    *,
+    encoding: str | None = None,
+    bandwidth_kbps: float | None = None,
+    prepare: bool = True,
+    step: float = 0.01,
+) -> Prepared:
+    """Crop, voxel-downsample and encode a scan for ``info``'s map.
+
+    ``encoding`` forces one; otherwise the bandwidth hint picks: on a slow link every
+    candidate is tried at a high zstd level and the smallest wins; on a fast one raw
+    float32; in between zstd-q (or range-image for an organized scan, where smaller)."""
+    arr = np.asarray(points)
+    organized = arr.ndim == 3 and arr.shape[2] == 3 and arr.shape[0] > 1
+    if encoding is not None and encoding not in codec.ENCODINGS:
+        raise CodecError(f"unknown encoding {encoding!r}; expected one of {', '.join(codec.ENCODINGS)}")
+    if encoding == "range-image" and not organized:
+        raise CodecError("range-image needs an organized (beams, columns, 3) scan")
+
+    flat = flat_points(arr)
+    if prepare:
+        # No-return rows (NaN, inf) are not points: a prepared query drops them.
+        flat = flat[np.isfinite(flat).all(axis=1)]
+    if prepare and info is not None:
+        flat = voxel_mean(crop_range(flat, info.min_range_m, info.max_range_m), info.voxel_size_m)
+    if not np.isfinite(flat).all():
+        raise CodecError("points contain NaN or inf")
+
+    slow = bandwidth_kbps is not None and bandwidth_kbps < SLOW_LINK_KBPS
+    level = 12 if slow else 3
+    if encoding is None and bandwidth_kbps is not None and bandwidth_kbps >= FAST_LINK_KBPS:
+        encoding = "raw-f32"
+    if encoding == "raw-f32" or encoding == "zstd-q":
+        return Prepared(codec.encode(flat, encoding, step=step, level=level), encoding, len(flat))
+
+    candidates = [] if encoding == "range-image" else [("zstd-q", flat)]
+    if organized and (encoding == "range-image" or encoding is None):
+        candidates.append(("range-image", _organized_crop(arr, info if prepare else None)))
+    best: Prepared | None = None
+    for name, data in candidates:
+        try:
+            payload = codec.encode(data, name, step=step, level=level)
+        except CodecError:
+            if encoding == name:
+                raise
+            continue  # an organized-looking array the range image cannot describe
+        n = codec.peek_header(payload, max_points=2**32, max_bytes=len(payload)).num_points
+        if best is None or len(payload) < len(best.payload):
+            best = Prepared(payload, name, n)
+    assert best is not None
+    return best

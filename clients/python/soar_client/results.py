@@ -1,0 +1,166 @@
+"""Typed results: what a drone's code reads, with no protobuf in sight."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from soar_client.errors import SoarError
+from soar_client.proto import localization_pb2 as pb
+
+
+@dataclass(frozen=True)
+class Timings:
+    """Server-side milliseconds per stage."""
+
+    decode_ms: float = 0.0
+    preprocess_ms: float = 0.0
+    inference_ms: float = 0.0
+    solver_ms: float = 0.0
+    queue_ms: float = 0.0
+    total_ms: float = 0.0
+
+
+@dataclass(frozen=True)
+class LocalizeResult:
+    """One scan's answer. ``pose`` is 4x4 float64 sensor -> map; quaternion is (w, x, y, z)."""
+
+    request_id: str
+    map_id: str
+    map_version: str
+    success: bool
+    pose: np.ndarray
+    translation: np.ndarray
+    quaternion: np.ndarray
+    num_points: int
+    num_correspondences: int
+    num_inliers: int
+    inlier_ratio: float
+    confidence: float
+    timings: Timings
+    bytes_sent: int = 0
+    encoding: str = ""
+    latency_ms: float = 0.0
+
+    def to_dict(self) -> dict:
+        return {
+            "request_id": self.request_id,
+            "map_id": self.map_id,
+            "map_version": self.map_version,
+            "success": self.success,
+            "translation": self.translation.tolist(),
+            "quaternion_wxyz": self.quaternion.tolist(),
+            "pose": self.pose.tolist(),
+            "num_points": self.num_points,
+            "num_correspondences": self.num_correspondences,
+            "num_inliers": self.num_inliers,
+            "inlier_ratio": self.inlier_ratio,
+            "confidence": self.confidence,
+            "timings": self.timings.__dict__,
+            "bytes_sent": self.bytes_sent,
+            "encoding": self.encoding,
+            "latency_ms": self.latency_ms,
+        }
+
+
+@dataclass(frozen=True)
+class StreamItem:
+    """One answer on a stream: a result, or the error of that scan alone."""
+
+    request_id: str
+    result: LocalizeResult | None = None
+    error: SoarError | None = None
+    bytes_sent: int = 0
+    latency_ms: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return self.result is not None
+
+
+@dataclass(frozen=True)
+class MapInfo:
+    """What the server says about one map: enough to prepare scans for it."""
+
+    map_id: str
+    version: str
+    versions: tuple[str, ...]
+    loaded: bool
+    ready: bool
+    voxel_size_m: float
+    min_range_m: float
+    max_range_m: float
+    model_config: str
+    model_bytes: int
+    metrics: dict[str, float] = field(default_factory=dict)
+    min_points: int = 0
+    max_points: int = 0
+
+
+def quaternion_to_matrix(w: float, x: float, y: float, z: float) -> np.ndarray:
+    q = np.array([w, x, y, z], dtype=np.float64)
+    n = np.linalg.norm(q)
+    if n == 0.0:
+        return np.eye(3)
+    w, x, y, z = q / n
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def result_from_proto(
+    msg: pb.LocalizeResult, *, bytes_sent: int = 0, encoding: str = "", latency_ms: float = 0.0
+) -> LocalizeResult:
+    p = msg.pose
+    t = np.array([p.tx, p.ty, p.tz], dtype=np.float64)
+    q = np.array([p.qw, p.qx, p.qy, p.qz], dtype=np.float64)
+    if len(p.matrix) == 16:
+        pose = np.array(p.matrix, dtype=np.float64).reshape(4, 4)
+    else:
+        pose = np.eye(4)
+        pose[:3, :3] = quaternion_to_matrix(*q)
+        pose[:3, 3] = t
+    tm = msg.timings
+    return LocalizeResult(
+        request_id=msg.request_id,
+        map_id=msg.map_id,
+        map_version=msg.map_version,
+        success=msg.success,
+        pose=pose,
+        translation=t,
+        quaternion=q,
+        num_points=msg.num_points,
+        num_correspondences=msg.num_correspondences,
+        num_inliers=msg.num_inliers,
+        inlier_ratio=msg.inlier_ratio,
+        confidence=msg.confidence,
+        timings=Timings(
+            tm.decode_ms, tm.preprocess_ms, tm.inference_ms, tm.solver_ms, tm.queue_ms, tm.total_ms
+        ),
+        bytes_sent=bytes_sent,
+        encoding=encoding,
+        latency_ms=latency_ms,
+    )
+
+
+def map_from_proto(msg: pb.MapInfo) -> MapInfo:
+    return MapInfo(
+        map_id=msg.map_id,
+        version=msg.version,
+        versions=tuple(msg.versions),
+        loaded=msg.loaded,
+        ready=msg.ready,
+        voxel_size_m=msg.voxel_size_m,
+        min_range_m=msg.min_range_m,
+        max_range_m=msg.max_range_m,
+        model_config=msg.model_config,
+        model_bytes=msg.model_bytes,
+        metrics=dict(msg.metrics),
+        min_points=msg.min_points,
+        max_points=msg.max_points,
+    )
