@@ -1,7 +1,85 @@
-"""Command registration (filled in by the area that owns these commands)."""
+"""`soar export`, `soar localize` and `soar map build`: from a trained network to a served map."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
 
 import typer
 
+map_app = typer.Typer(help="Build maps from training flights.", no_args_is_help=True)
+
+
+def resolve_map_dir(path: Path) -> Path:
+    """Accept a version directory, or a map directory (its newest valid version)."""
+    from soar.mappkg import MANIFEST_FILE, MapError, list_versions
+
+    path = Path(path)
+    if (path / MANIFEST_FILE).is_file():
+        return path
+    versions = list_versions(path.parent, path.name) if path.is_dir() else []
+    if not versions:
+        raise MapError(f"{path}: neither a map version (no {MANIFEST_FILE}) nor a map with versions")
+    return path / versions[-1]
+
+
+def localize_cmd(
+    scan: Path = typer.Argument(
+        ..., help="Scan: .pcd, .ply, KITTI .bin, .npy or a codec payload (.soar)."
+    ),
+    map_dir: Path = typer.Option(None, "--map", help="Map version or map directory (default: the demo map)."),
+    as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
+) -> None:
+    """Localize one scan against a map package, in process (no server)."""
+    from soar.assets import demo_map_dir
+    from soar.mappkg import MapError, load_map
+    from soar_client.codec import CodecError, decode
+    from soar_client.pointfiles import PointFileError, read_points
+
+    try:
+        model = load_map(resolve_map_dir(map_dir or demo_map_dir()))
+        points = decode(scan.read_bytes()) if scan.suffix == ".soar" else read_points(scan)
+        result = model.localize(points)
+    except (MapError, CodecError, PointFileError, ValueError, OSError) as exc:
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(2) from None
+    from soar.rotations import matrix_to_quaternion
+
+    q = matrix_to_quaternion(result.pose[:3, :3])
+    out = {
+        "map_id": model.map_id,
+        "map_version": model.version,
+        "success": result.success,
+        "translation": [float(v) for v in result.pose[:3, 3]],
+        "quaternion_wxyz": [float(v) for v in q],
+        "inlier_ratio": result.inlier_ratio,
+        "num_inliers": result.num_inliers,
+        "num_correspondences": result.num_correspondences,
+        "confidence": result.confidence,
+        "timings_ms": result.timings,
+    }
+    if as_json:
+        typer.echo(json.dumps(out, indent=2))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"{scan.name} in {model.map_id}@{model.version}", show_header=False)
+    for key, value in out.items():
+        if isinstance(value, list):
+            value = ", ".join(f"{v:.3f}" for v in value)
+        elif isinstance(value, dict):
+            value = ", ".join(f"{k} {v:.1f}" for k, v in value.items())
+        elif isinstance(value, float):
+            value = f"{value:.3f}"
+        table.add_row(key, str(value))
+    Console().print(table)
+
 
 def register(app: typer.Typer) -> None:
-    """Add this area's commands to the root app."""
+    from soar.mapbuild import build_cmd, export_cmd
+
+    app.command("localize")(localize_cmd)
+    app.command("export")(export_cmd)
+    map_app.command("build")(build_cmd)
+    app.add_typer(map_app, name="map")

@@ -245,7 +245,7 @@ class MapModel:
                 )
         try:
             self.geometry = GeometryConfig.from_dict(self.manifest["geometry"])
-            self.ransac = RansacParams(**self.manifest["ransac"])
+            self.ransac = RansacParams.from_dict(self.manifest["ransac"])
             self.confidence = Confidence.from_dict(self.manifest["confidence"])
         except (TypeError, ValueError, KeyError) as exc:
             raise MapError(f"{self.path}: bad manifest parameters ({exc})") from None

@@ -1,0 +1,346 @@
+"""From training flights to an evaluated, servable map package.
+
+Phases (each with its progress bar and elapsed time):
+  1. train     the network on the training sequences, every ``holdout_every``-th frame held out
+  2. export    ONNX + parity check against torch
+  3. calibrate fit the confidence on the held-out training frames, through the exported map
+  4. evaluate  the paper's metrics on the test sequences, through the exported map
+  5. package   write ``STORE/<map_id>/<version>/`` atomically with the metrics in the manifest
+
+``soar export`` runs phases 2-5 for an existing checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import typer
+
+# -- frame selection ---------------------------------------------------------------------------
+
+
+class FrameSubset:
+    """A view of some frames of a sequence (the evaluation code reads ``len``, ``[i]``, ``name``)."""
+
+    def __init__(self, seq: Any, indices: list[int], name: str) -> None:
+        self.seq, self.indices, self.name = seq, indices, name
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i: int) -> Any:
+        return self.seq[self.indices[i]]
+
+
+def is_held_out(index: int, holdout_every: int) -> bool:
+    """Frames kept out of training to calibrate the confidence (every k-th, offset so frame 0 trains)."""
+    return holdout_every > 0 and index % holdout_every == holdout_every - 1
+
+
+class TrainingFrames:
+    """Training frames of several sequences without the held-out ones (a ``soar.train`` source)."""
+
+    def __init__(self, paths: list[Path], holdout_every: int) -> None:
+        import hashlib
+
+        from soar.data.sequence import open_sequence
+
+        self.seqs = [open_sequence(p) for p in paths]
+        self.index = [
+            (s, i)
+            for s, seq in enumerate(self.seqs)
+            for i in range(len(seq))
+            if not is_held_out(i, holdout_every)
+        ]
+        self.prefix = [hashlib.sha1(str(Path(p).resolve()).encode()).hexdigest()[:10] for p in paths]
+        if not self.index:
+            raise ValueError(f"no training frames in {[str(p) for p in paths]}")
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def load(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        s, j = self.index[i]
+        frame = self.seqs[s][j]
+        return np.asarray(frame.points, dtype=np.float32), np.asarray(frame.pose, dtype=np.float64)
+
+    def key(self, i: int) -> str:
+        s, j = self.index[i]
+        return f"{self.prefix[s]}-{j:06d}"
+
+
+def held_out_subsets(paths: list[Path], holdout_every: int) -> list[FrameSubset]:
+    from soar.data.sequence import open_sequence
+
+    subsets = []
+    for p in paths:
+        seq = open_sequence(p)
+        idx = [i for i in range(len(seq)) if is_held_out(i, holdout_every)]
+        if idx:
+            subsets.append(FrameSubset(seq, idx, f"{Path(p).name}-holdout"))
+    return subsets
+
+
+# -- metrics for the manifest --------------------------------------------------------------------
+
+SUMMARY_KEYS = ("sr", "recall_5m", "rte_m", "rre_deg", "mean_t_m", "mean_r_deg", "median_t_m", "median_r_deg")
+
+
+def flat_metrics(summary: dict[str, Any]) -> dict[str, float]:
+    """Manifest metrics: frame-weighted overall figures, per-sequence ones, calibration."""
+    seqs = summary["sequences"]
+    out: dict[str, float] = {}
+    total = sum(s["frames"] for s in seqs.values())
+    out["frames"] = float(total)
+    for key in SUMMARY_KEYS:
+        vals = [(s[key], s["frames"]) for s in seqs.values() if s.get(key) is not None]
+        vals = [(v, n) for v, n in vals if isinstance(v, int | float) and math.isfinite(v)]
+        if key.startswith("median"):
+            continue  # medians do not average; per-sequence medians below
+        if vals and total:
+            out[key] = float(sum(v * n for v, n in vals) / sum(n for _, n in vals))
+    for name, s in seqs.items():
+        for key in SUMMARY_KEYS:
+            v = s.get(key)
+            if isinstance(v, int | float) and math.isfinite(v):
+                out[f"{key}_{name}"] = float(v)
+    meds_t = [s["median_t_m"] for s in seqs.values() if s.get("median_t_m") is not None]
+    meds_r = [s["median_r_deg"] for s in seqs.values() if s.get("median_r_deg") is not None]
+    if meds_t:
+        out["median_t_m"] = float(max(meds_t))  # the worst sequence: what a user can count on
+        out["median_r_deg"] = float(max(meds_r))
+    cal = summary.get("calibration", {})
+    for key in ("ece", "brier", "auroc"):
+        v = cal.get(key)
+        if isinstance(v, int | float) and math.isfinite(v):
+            out[key] = float(v)
+    return out
+
+
+# -- the pipeline ----------------------------------------------------------------------------------
+
+
+@dataclass
+class Phase:
+    """Prints a phase's start and its elapsed time; keeps the timings for the report."""
+
+    timings: dict[str, float]
+    name: str
+
+    def __enter__(self) -> Phase:
+        typer.secho(f"[{self.name}] ...", fg=typer.colors.CYAN, err=True)
+        self.t0 = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.timings[self.name] = time.perf_counter() - self.t0
+        typer.secho(f"[{self.name}] done in {self.timings[self.name]:.1f} s", fg=typer.colors.CYAN, err=True)
+
+
+def package_checkpoint(
+    ckpt: Any,
+    *,
+    store: Path,
+    map_id: str,
+    scene_dir: Path | None,
+    calib_seqs: list[str],
+    eval_seqs: list[str],
+    holdout_every: int,
+    eval_every: int,
+    out_dir: Path,
+    timings: dict[str, float],
+    training: dict[str, Any] | None = None,
+    version: str | None = None,
+    config_name: str = "",
+) -> tuple[Path, dict[str, Any]]:
+    """Phases export -> calibrate -> evaluate -> package for a loaded checkpoint."""
+    from soar.data.sequence import open_sequence
+    from soar.evaluate import evaluate_sequence, run_evaluation
+    from soar.export import export_map
+    from soar.mappkg import load_map, write_map_package
+    from soar.pose import Confidence, RansacParams
+
+    net = ckpt.build_model()
+    sensor = {}
+    params = RansacParams()
+    with tempfile.TemporaryDirectory() as tmp:
+        with Phase(timings, "export"):
+            draft_dir, result = export_map(
+                net,
+                ckpt.geometry_config,
+                ckpt.scene_centre,
+                Path(tmp),
+                map_id,
+                config_name=config_name,
+                sensor=sensor,
+                training=training or {},
+            )
+            typer.echo(f"ONNX parity vs torch: max |diff| {result.parity_max_abs_m:.2e} m", err=True)
+        model = load_map(draft_dir)
+        confidence = Confidence()
+        summary: dict[str, Any] = {"sequences": {}, "calibration": {}}
+        if scene_dir is not None:
+            sensor = _sensor_of(scene_dir, (calib_seqs or eval_seqs)[0])
+            with Phase(timings, "calibrate"):
+                frames: list[dict[str, Any]] = []
+                subsets = held_out_subsets([scene_dir / s for s in calib_seqs], holdout_every)
+                for sub in subsets:
+                    _, recs = evaluate_sequence(model, sub, params)
+                    frames += recs
+                if frames:
+                    confidence = Confidence().fit(
+                        [f["stats"] for f in frames], [bool(f["success"]) for f in frames]
+                    )
+                    ok = sum(f["success"] for f in frames)
+                    typer.echo(
+                        f"confidence fitted on {len(frames)} held-out frames ({ok} successes)", err=True
+                    )
+            if eval_seqs:
+                with Phase(timings, "evaluate"):
+                    seqs = [open_sequence(scene_dir / s) for s in eval_seqs]
+                    summary = run_evaluation(
+                        model, seqs, out_dir / "eval", params, every=eval_every, confidence=confidence
+                    )
+        with Phase(timings, "package"):
+            manifest = dict(model.manifest)
+            manifest["confidence"] = confidence.to_dict()
+            manifest["sensor"] = sensor
+            manifest["metrics"] = flat_metrics(summary) if summary["sequences"] else {}
+            manifest["evaluation"] = {
+                "sequences": eval_seqs,
+                "every": eval_every,
+                "per_sequence": summary["sequences"],
+                "calibration_frames": summary.get("calibration", {}).get("fit_frames"),
+            }
+            manifest["build_seconds"] = dict(timings)
+            path = write_map_package(store, manifest, draft_dir / "model.onnx", version=version)
+    return path, summary
+
+
+def _sensor_of(scene_dir: Path, seq: str) -> dict[str, Any]:
+    path = Path(scene_dir) / seq / "sensor.json"
+    if not path.is_file():
+        return {}
+    sensor = json.loads(path.read_text())
+    out = {k: sensor[k] for k in ("preset", "min_range", "max_range", "beams", "columns") if k in sensor}
+    return out or sensor
+
+
+def _split(text: str) -> list[str]:
+    return [s.strip() for s in text.split(",") if s.strip()]
+
+
+def build_cmd(
+    scene: Path = typer.Option(
+        ..., "--scene", help="Scene directory (e.g. data/synth/town)."
+    ),
+    out: Path = typer.Option(..., "--out", help="Where the map goes: STORE/MAP_ID."),
+    train_seqs: str = typer.Option("01,02", help="Training sequences."),
+    test_seqs: str = typer.Option("03,04", help="Test sequences for the metrics in the manifest."),
+    config: str = typer.Option("cpu", help="Network configuration: cpu or paper."),
+    minutes: float = typer.Option(20.0, help="Training time budget."),
+    steps: int = typer.Option(None, help="Training steps (with or instead of --minutes)."),
+    holdout_every: int = typer.Option(
+        10, help="Hold out every k-th training frame for the confidence."
+    ),
+    eval_every: int = typer.Option(1, help="Evaluate every n-th test frame."),
+    work: Path = typer.Option(
+        None, help="Checkpoints and reports (default runs/MAP_ID)."
+    ),
+    resume: bool = typer.Option(False, help="Continue the training in the working directory."),
+    seed: int = typer.Option(0),
+) -> None:
+    """Train, export, calibrate and evaluate a map from a scene's flights, in one command."""
+    from soar.mappkg import validate_map_id
+    from soar.nn.checkpoint import load_checkpoint
+    from soar.nn.config import named_config
+    from soar.train import TrainOptions, train
+
+    store, map_id = out.parent, validate_map_id(out.name)
+    work = work or Path("runs") / map_id
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    model_cfg, geom_cfg = named_config(config)
+    with Phase(timings, "train"):
+        source = TrainingFrames([scene / s for s in _split(train_seqs)], holdout_every)
+        opts = TrainOptions(steps=steps, minutes=minutes, seed=seed, cache_dir=str(work / "cache"))
+        train(source, model_cfg, geom_cfg, opts, work, resume=resume)
+    ckpt = load_checkpoint(work / "last.pt")
+    training = {
+        "scene": scene.name,
+        "sequences": _split(train_seqs),
+        "frames": len(source),
+        "holdout_every": holdout_every,
+        "steps": ckpt.step,
+        "config": config,
+    }
+    path, summary = package_checkpoint(
+        ckpt,
+        store=store,
+        map_id=map_id,
+        scene_dir=scene,
+        calib_seqs=_split(train_seqs),
+        eval_seqs=_split(test_seqs),
+        holdout_every=holdout_every,
+        eval_every=eval_every,
+        out_dir=work,
+        timings=timings,
+        training=training,
+        config_name=config,
+    )
+    _report(path, summary, timings, time.perf_counter() - t0)
+
+
+def export_cmd(
+    checkpoint: Path = typer.Option(..., "--checkpoint", help="A checkpoint written by soar train."),
+    store: Path = typer.Option(Path("maps"), help="Map store."),
+    map_id: str = typer.Option(..., "--map-id"),
+    data: Path = typer.Option(None, help="Scene directory: fit the confidence and measure the metrics."),
+    calib_seqs: str = typer.Option("01,02", help="Sequences whose held-out frames fit the confidence."),
+    holdout_every: int = typer.Option(10, help="The held-out stride used in training."),
+    eval_seqs: str = typer.Option("03,04", help="Test sequences for the metrics in the manifest."),
+    eval_every: int = typer.Option(1),
+    config_name: str = typer.Option("", "--config", help="Configuration name recorded in the manifest."),
+    version: str = typer.Option(None, help="Version name (default: a UTC timestamp)."),
+) -> None:
+    """Export a checkpoint to a map package (ONNX + manifest), with metrics when --data is given."""
+    from soar.mappkg import validate_map_id
+    from soar.nn.checkpoint import load_checkpoint
+
+    t0 = time.perf_counter()
+    ckpt = load_checkpoint(checkpoint)
+    timings: dict[str, float] = {}
+    path, summary = package_checkpoint(
+        ckpt,
+        store=store,
+        map_id=validate_map_id(map_id),
+        scene_dir=data,
+        calib_seqs=_split(calib_seqs),
+        eval_seqs=_split(eval_seqs) if data else [],
+        holdout_every=holdout_every,
+        eval_every=eval_every,
+        out_dir=checkpoint.parent,
+        timings=timings,
+        training=dict(ckpt.extra.get("training", {}), steps=ckpt.step),
+        version=version,
+        config_name=config_name or str(ckpt.extra.get("config", "")),
+    )
+    _report(path, summary, timings, time.perf_counter() - t0)
+
+
+def _report(path: Path, summary: dict[str, Any], timings: dict[str, float], total: float) -> None:
+    if summary.get("sequences"):
+        from rich.console import Console
+
+        from soar.evaluate import results_table
+
+        Console(stderr=True).print(results_table(summary["sequences"], title=f"map {path.parent.name}"))
+    phases = ", ".join(f"{k} {v:.0f} s" for k, v in timings.items())
+    typer.echo(f"wrote {path} in {total:.0f} s ({phases})")
