@@ -60,8 +60,14 @@ class AdmissionExecutor:
             raise ServiceError("UNAVAILABLE", f"server shutting down: {exc}") from exc
         # Released when the future completes in any way, cancellation included, so a caller
         # that gives up (client gone, deadline) can never leak a slot.
-        future.add_done_callback(lambda _: self._release())
+        future.add_done_callback(self._done)
         return future
+
+    def _done(self, future: Future) -> None:
+        if future.cancelled():  # the caller gave up while it was queued: it never ran
+            with self._lock:
+                self.dropped_unstarted += 1
+        self._release()
 
     def _run(self, fn: Callable[[], T], deadline_at: float | None) -> T:
         if deadline_at is not None and time.monotonic() >= deadline_at:

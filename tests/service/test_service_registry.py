@@ -1,0 +1,140 @@
+"""The map registry on its own: one load however many wait, LRU eviction that spares leased
+maps, hot reload (admin and polling) that keeps the old version when the new one is broken."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import pytest
+
+from soar_service.errors import ServiceError
+from soar_service.registry import MapRegistry
+from soar_service.testing import corrupt_copy
+
+testing = pytest.importorskip("soar.testing")
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    # Built once: exporting is the slow part; each test copies what it needs.
+    store = tmp_path_factory.mktemp("built")
+    a1 = Path(testing.make_tiny_map(store, "a", version="20260101T000000Z"))
+    return {"a1": a1, "a2": a1}  # one export serves as every version: versions differ by name
+
+
+def _install(src: Path, store: Path, map_id: str, version: str) -> Path:
+    import json
+    import shutil
+
+    dest = store / map_id / version
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copytree(src, dest)
+    manifest = json.loads((dest / "manifest.json").read_text())
+    manifest.update(map_id=map_id, version=version)
+    (dest / "manifest.json").write_text(json.dumps(manifest))
+    return dest
+
+
+def test_one_load_for_many_waiters(built: dict[str, Path], tmp_path: Path) -> None:
+    _install(built["a1"], tmp_path, "m", "v1")
+    reg = MapRegistry(tmp_path)
+    barrier = threading.Barrier(6)
+    versions: list[str] = []
+
+    def worker() -> None:
+        barrier.wait()
+        with reg.lease("m") as m:
+            versions.append(m.version)
+
+    threads = [threading.Thread(target=worker) for _ in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert versions == ["v1"] * 6 and reg.loads == 1
+
+
+def test_newest_valid_version_and_pins(built: dict[str, Path], tmp_path: Path) -> None:
+    _install(built["a1"], tmp_path, "m", "v1")
+    _install(built["a1"], tmp_path, "m", "v2")
+    corrupt_copy(built["a1"], tmp_path, "m", "v3")  # newest, broken: skipped
+    with MapRegistry(tmp_path).lease("m") as m:
+        assert m.version == "v2"
+    with MapRegistry(tmp_path, pinned={"m": "v1"}).lease("m") as m:
+        assert m.version == "v1"
+    with pytest.raises(ServiceError) as info, MapRegistry(tmp_path, pinned={"m": "v9"}).lease("m"):
+        pass
+    assert info.value.code == "UNAVAILABLE"
+
+
+def test_lru_eviction_never_evicts_a_leased_map(built: dict[str, Path], tmp_path: Path) -> None:
+    for name in ("x", "y", "z"):
+        _install(built["a1"], tmp_path, name, "v1")
+    probe = MapRegistry(tmp_path)
+    with probe.lease("x") as m:
+        one = m.memory_bytes()
+    reg = MapRegistry(tmp_path, memory_budget_bytes=int(1.5 * one))  # room for one map
+    with reg.lease("x"):
+        pass
+    with reg.lease("y"):
+        pass
+    assert reg.loaded_ids() == ["y"] and reg.evictions == 1  # x was least recently used and idle
+    with reg.lease("y"), reg.lease("z"):
+        # y is leased: loading z goes over budget rather than pull y from under its request.
+        assert sorted(reg.loaded_ids()) == ["y", "z"]
+    with reg.lease("x"):
+        pass
+    assert reg.loaded_ids() == ["x"]
+
+
+def test_hot_reload_swaps_and_keeps_old_on_broken(built: dict[str, Path], tmp_path: Path) -> None:
+    _install(built["a1"], tmp_path, "m", "v1")
+    reg = MapRegistry(tmp_path)
+    with reg.lease("m") as m:
+        assert m.version == "v1"
+    _, swapped, msg = reg.reload("m")
+    assert not swapped and "already" in msg
+    _install(built["a2"], tmp_path, "m", "v2")
+    info, swapped, _ = reg.reload("m")
+    assert swapped and info["version"] == "v2"
+    with reg.lease("m") as m:
+        assert m.version == "v2"
+    corrupt_copy(built["a2"], tmp_path, "m", "v3")
+    info, swapped, msg = reg.reload("m")
+    assert not swapped and info["version"] == "v2" and "checksum" in msg
+    with reg.lease("m") as m:
+        assert m.version == "v2"
+
+
+def test_polling_picks_up_a_new_version(built: dict[str, Path], tmp_path: Path) -> None:
+    _install(built["a1"], tmp_path, "m", "v1")
+    reg = MapRegistry(tmp_path)
+    with reg.lease("m"):
+        pass
+    corrupt_copy(built["a1"], tmp_path, "m", "v2")
+    reg.poll_once()
+    with reg.lease("m") as m:
+        assert m.version == "v1"  # broken newer version: the old one keeps serving
+    _install(built["a2"], tmp_path, "m", "v3")
+    reg.poll_once()
+    with reg.lease("m") as m:
+        assert m.version == "v3"
+
+
+def test_corrupt_map_is_unavailable_others_served(built: dict[str, Path], tmp_path: Path) -> None:
+    _install(built["a1"], tmp_path, "good", "v1")
+    corrupt_copy(built["a1"], tmp_path, "bad", "v1")
+    (tmp_path / "empty").mkdir()
+    reg = MapRegistry(tmp_path)
+    assert reg.map_ids() == ["bad", "good"]
+    for _ in range(2):  # the failure is remembered, and stays the same clear error
+        with pytest.raises(ServiceError) as info, reg.lease("bad"):
+            pass
+        assert info.value.code == "UNAVAILABLE" and "checksum" in info.value.message
+    with reg.lease("good") as m:
+        assert m.map_id == "good"
+    for bad, code in (("../good", "INVALID_ARGUMENT"), ("empty", "NOT_FOUND"), ("nope", "NOT_FOUND")):
+        with pytest.raises(ServiceError) as info, reg.lease(bad):
+            pass
+        assert info.value.code == code
