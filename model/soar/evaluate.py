@@ -229,7 +229,7 @@ def plot_trajectory(frames: list[dict[str, Any]], path: Path, title: str = "") -
     if solved:
         est = np.array([np.asarray(f["est_pose"])[:3, 3] for f in solved])
         err = np.array([f["t_err"] for f in solved])
-        sc = ax.scatter(est[:, 0], est[:, 1], c=np.clip(err, 0, 10), cmap="viridis_r", s=12, vmin=0, vmax=10)
+        sc = ax.scatter(est[:, 0], est[:, 1], c=np.clip(err, 0, 10), cmap="turbo", s=12, vmin=0, vmax=10)
         fig.colorbar(sc, ax=ax, label="translation error [m] (clipped at 10)")
     failed = [f for f in frames if f["est_pose"] is None]
     if failed:
