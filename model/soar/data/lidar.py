@@ -27,14 +27,21 @@ class LidarSimulator:
         )
         self._dirs = sensor.ray_directions("sensor").reshape(-1, 3)  # (B*C, 3) float64
 
-    def ranges(self, poses: np.ndarray) -> np.ndarray:
-        """Noise-free hit distances (F, B*C) for sensor->world poses (F, 4, 4); inf = no hit."""
+    def ranges(self, poses: np.ndarray, return_normals: bool = False):
+        """Noise-free hit distances (F, B*C) for sensor->world poses (F, 4, 4); inf = no hit.
+
+        With `return_normals`, also the (F, B*C, 3) world normals of the surfaces hit (to tell
+        ground and roofs from facades).
+        """
         poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
         dirs = np.einsum("fij,nj->fni", poses[:, :3, :3], self._dirs)
         origins = np.broadcast_to(poses[:, None, :3, 3], dirs.shape)
         rays = np.concatenate([origins, dirs], axis=-1).astype(np.float32)
         hits = self._scene.cast_rays(self._o3d.core.Tensor(rays))
-        return hits["t_hit"].numpy().astype(np.float64)
+        t = hits["t_hit"].numpy().astype(np.float64)
+        if return_normals:
+            return t, hits["primitive_normals"].numpy()
+        return t
 
     def scan(
         self, pose: np.ndarray, rng: np.random.Generator | None = None, return_index: bool = False
