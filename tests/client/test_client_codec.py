@@ -345,3 +345,45 @@ def test_peek_header_does_not_decode() -> None:
     assert (h.encoding, h.num_points, h.step) == ("zstd-q", 100, 0.01)
     with pytest.raises(CodecError):
         codec.decode(garbage_body)
+
+
+def _rot(axis: np.ndarray, angle: float) -> np.ndarray:
+    a = axis / np.linalg.norm(axis)
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_range_image_measures_a_tilted_mount(seed: int) -> None:
+    """A LiDAR mounted with its spin axis along the flight direction (the simulator's mount):
+    the codec finds the spin axis and column 0 from the points and carries the rotation."""
+    rng = np.random.default_rng(seed)
+    grid, r = organized_scan(32, 256, seed)
+    rot = _rot(rng.normal(size=3), rng.uniform(0.3, 2.5))
+    tilted = (grid.astype(np.float64) @ rot.T).astype(np.float32)
+    payload = codec.encode(tilted, "range-image")
+    h = codec.peek_header(payload)
+    assert h.flags & codec.FLAG_ROTATED and h.flags & codec.FLAG_UNIFORM_AZIMUTH
+    back = codec.decode(payload)
+    assert np.abs(back - tilted[r > 0]).max() <= 0.005 + 1e-4
+
+
+def test_range_image_refuses_a_broken_rotation() -> None:
+    grid, _ = organized_scan(8, 32)
+    payload = bytearray(
+        codec.encode((grid.astype(np.float64) @ _rot(np.ones(3), 1.0).T).astype(np.float32), "range-image")
+    )
+    off = HEADER_BYTES + 8
+    payload[off : off + 8] = struct.pack("<d", 3.0)  # R[0, 0] = 3: not a rotation
+    with pytest.raises(CodecError, match="rotation"):
+        codec.decode(bytes(payload))
+    with pytest.raises(CodecError, match="orthonormal"):
+        codec.encode_range_image(np.ones((2, 4)), np.zeros(2), 4, rotation=np.eye(3) * 2)
+
+
+def test_zstd_q_keeps_a_smooth_sensor_order() -> None:
+    grid, r = organized_scan(64, 512)
+    pts = grid[r > 0]
+    shuffled = pts[np.random.default_rng(0).permutation(len(pts))]
+    # Sensor order is smoother than a Morton sort here; a shuffled cloud gets the sort.
+    assert len(codec.encode(pts)) < len(codec.encode(shuffled))

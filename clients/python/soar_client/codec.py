@@ -5,9 +5,10 @@ A payload is a fixed 28-byte header, an encoding-specific parameter block and a 
 
 - ``raw-f32``: little-endian float32 x, y, z per point.
 - ``zstd-q``: points quantized to ``step`` metres, sorted along a Morton (z-order) curve so
-  neighbours in the stream are neighbours in space, delta-coded per axis, zigzag-mapped,
-  split into byte planes (the high planes of small deltas are almost all zero) and zstd'd.
-  The point order is not kept; the set of points is.
+  neighbours in the stream are neighbours in space (unless the order given, e.g. a
+  sensor's, has smaller deltas already), delta-coded per axis, zigzag-mapped, split into
+  byte planes (the high planes of small deltas are almost all zero) and zstd'd. The point
+  order is not necessarily kept; the set of points is.
 - ``range-image``: an organized spinning-LiDAR scan as a beams x columns image of ranges
   quantized to ``step``, with the beam elevations and column azimuths in the parameters;
   0 marks an empty cell. Ranges are delta-coded along each beam, byte-planed and zstd'd.
@@ -37,10 +38,12 @@ HEADER_BYTES = _HEADER.size  # 28
 # Range-image parameters: beams, columns, then elevations and azimuths.
 _RI_DIMS = struct.Struct("<II")
 _RI_UNIFORM = struct.Struct("<dd")  # first azimuth, azimuth increment (radians)
+_RI_ROTATION = struct.Struct("<9d")  # row-major 3x3: sensor frame <- LiDAR frame
 
 FLAG_WIDE = 0x1  # range-image cells are uint32 instead of uint16
 FLAG_UNIFORM_AZIMUTH = 0x2  # range-image azimuths are az0 + j * daz instead of a table
-_KNOWN_FLAGS = FLAG_WIDE | FLAG_UNIFORM_AZIMUTH
+FLAG_ROTATED = 0x4  # range-image points are R @ p_lidar, R carried in the parameters
+_KNOWN_FLAGS = FLAG_WIDE | FLAG_UNIFORM_AZIMUTH | FLAG_ROTATED
 
 DEFAULT_MAX_POINTS = 400_000
 DEFAULT_MAX_BYTES = 32 * 1024 * 1024
@@ -115,6 +118,11 @@ def _spatial_order(q: np.ndarray) -> np.ndarray:
     return np.lexsort((g[:, 2], g[:, 1], g[:, 0]))
 
 
+def _delta_bits(q: np.ndarray) -> float:
+    """About how many bits the per-axis deltas of this order cost."""
+    return float(np.log2(np.abs(np.diff(q, axis=0)) + 1.0).sum())
+
+
 def _check_points(points: np.ndarray) -> np.ndarray:
     pts = np.asarray(points)
     if pts.ndim != 2 or pts.shape[1] != 3:
@@ -166,7 +174,7 @@ def _decompress(body: bytes, expected: int) -> bytes:
         raise CodecError("zstd frame does not declare its size; refused unbounded decompression")
     if declared != expected:
         raise CodecError(f"zstd frame declares {declared} bytes, the header implies {expected}")
-    dobj = zstandard.ZstdDecompressor().decompressobj()
+    dobj = zstandard.ZstdDecompressor().decompressobj(write_size=max(expected, 1))
     try:
         # Bounded by the size checked above: libzstd stops a frame that inflates past its
         # declared content size ("destination buffer is too small").
@@ -205,8 +213,12 @@ def encode(
         return _pack(encoding, 0, n, 0.0, b"", pts.astype("<f4").tobytes())
     step = _check_step(step)
     q = _quantize(pts, step, -(2**31) + 1, 2**31 - 1, "points")
-    if n:
-        q = q[_spatial_order(q)]
+    if n > 1:
+        # A scan read in sensor order (along each beam) is often already smoother than any
+        # curve; keep whichever order has the smaller deltas (bits estimated, not compressed).
+        ordered = q[_spatial_order(q)]
+        if _delta_bits(ordered) < _delta_bits(q):
+            q = ordered
     # Modular int32 deltas are lossless whatever the spread (cumsum wraps back the same way).
     deltas = np.diff(q, axis=0, prepend=np.zeros((1, 3), np.int64)).astype(np.int64)
     zz = _zigzag(((deltas + 2**31) % 2**32 - 2**31).astype(np.int32))
@@ -223,11 +235,13 @@ def encode_range_image(
     *,
     level: int = 3,
     azimuth0_rad: float = 0.0,
+    rotation: np.ndarray | None = None,
 ) -> bytes:
     """Encode an organized scan given as ranges (beams, columns) in metres, 0 or NaN for an
     empty cell. ``azimuths_rad`` is one angle per column, or the number of columns for
-    ``azimuth0_rad + j * 2 pi / columns``. Point (b, c) is
-    ``r * (cos(el_b) cos(az_c), cos(el_b) sin(az_c), sin(el_b))``."""
+    ``azimuth0_rad + j * 2 pi / columns``. Point (b, c) is ``R @ p`` with
+    ``p = r * (cos(el_b) cos(az_c), cos(el_b) sin(az_c), sin(el_b))`` in the LiDAR's own
+    frame and ``R`` the ``rotation`` into the sensor frame (a tilted mount; identity if None)."""
     step = _check_step(step)
     r = np.asarray(ranges, dtype=np.float64)
     if r.ndim != 2 or r.shape[0] == 0 or r.shape[1] == 0:
@@ -237,6 +251,16 @@ def encode_range_image(
     if el.shape != (beams,) or not np.isfinite(el).all():
         raise CodecError(f"elevations_rad must be {beams} finite angles, got shape {el.shape}")
     flags = 0
+    rot_params = b""
+    if rotation is not None:
+        rot = np.asarray(rotation, dtype=np.float64)
+        if rot.shape != (3, 3) or not np.isfinite(rot).all():
+            raise CodecError(f"rotation must be a finite 3x3 matrix, got shape {rot.shape}")
+        if np.abs(rot @ rot.T - np.eye(3)).max() > 1e-6:
+            raise CodecError("rotation must be orthonormal")
+        if np.abs(rot - np.eye(3)).max() > 0.0:
+            flags |= FLAG_ROTATED
+            rot_params = _RI_ROTATION.pack(*rot.reshape(-1))
     if isinstance(azimuths_rad, int | np.integer):
         if int(azimuths_rad) != columns:
             raise CodecError(f"n_columns {azimuths_rad} does not match the ranges' {columns} columns")
@@ -260,7 +284,7 @@ def encode_range_image(
     # Along-beam deltas in the cell's own modular arithmetic: lossless, small on surfaces.
     deltas = np.diff(cells, axis=1, prepend=np.zeros((beams, 1), dtype))
     body = _compress(_shuffle(_zigzag_cells(deltas, dtype)), level)
-    params = _RI_DIMS.pack(beams, columns) + el.astype("<f4").tobytes() + az_params
+    params = _RI_DIMS.pack(beams, columns) + rot_params + el.astype("<f4").tobytes() + az_params
     return _pack("range-image", flags, int((~empty).sum()), step, params, body)
 
 
@@ -295,33 +319,75 @@ def _encode_organized(
     valid = np.isfinite(r) & (r > 0.0)
     if not valid.any():
         raise CodecError("organized scan has no valid point")
+    g = np.where(valid[..., None], g, 0.0)
+    rot = _spin_frame(g, r, valid) if elevations_rad is None and azimuths_rad is None else np.eye(3)
+    gl = g @ rot  # into the LiDAR's own frame: p_lidar = R^T p
     with np.errstate(invalid="ignore", divide="ignore"):
-        el_cell = np.arcsin(np.clip(g[..., 2] / r, -1.0, 1.0))
-        az_cell = np.arctan2(g[..., 1], g[..., 0])
+        el_cell = np.arcsin(np.clip(gl[..., 2] / r, -1.0, 1.0))
+        az_cell = np.arctan2(gl[..., 1], gl[..., 0])
     el = np.asarray(elevations_rad, np.float64) if elevations_rad is not None else _row_angle(el_cell, valid)
     az = azimuths_rad if azimuths_rad is not None else _column_azimuths(az_cell, valid)
-    payload = encode_range_image(np.where(valid, r, 0.0), el, az, step, level=level)
+    payload = encode_range_image(np.where(valid, r, 0.0), el, az, step, level=level, rotation=rot)
     # The angles are shared per beam and per column: refuse a scan they do not describe.
-    back, _ = _range_image(payload)
-    err = np.abs(back - np.where(valid[..., None], g, 0.0))[valid].max()
+    h = peek_header(payload, max_points=2**32, max_bytes=len(payload))
+    el32, az32, rot32 = _range_angles(payload, h)
+    r_q = np.rint(np.where(valid, r, 0.0) / step) * step
+    err = np.abs(_ray_points(r_q, el32, az32, rot32) - g)[valid].max()
     if err > step / 2 + 1e-4 * step + 2e-7 * float(r[valid].max()):
         raise CodecError(f"scan is not on fixed beam/column angles (error {err:.4f} m > step/2); use zstd-q")
     return payload
 
 
+def _spin_frame(g: np.ndarray, r: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """The LiDAR's frame in the points' frame, measured from an organized scan.
+
+    Every beam sweeps a cone about the spin axis a (u . a = sin(elevation) along a row), so
+    a is the direction across which the row-centred unit rays vary least. Column 0 fixes x.
+    Returns R with columns (x, y, a): p = R @ p_lidar. Identity when the rows are too few."""
+    u = np.where(valid[..., None], g / np.where(valid, r, 1.0)[..., None], 0.0)
+    scatter = np.zeros((3, 3))
+    rows = 0
+    for b in range(u.shape[0]):
+        ub = u[b][valid[b]]
+        if len(ub) >= 3:
+            d = ub - ub.mean(axis=0)
+            scatter += d.T @ d
+            rows += 1
+    if rows == 0:
+        return np.eye(3)
+    _, vecs = np.linalg.eigh(scatter)
+    a = vecs[:, 0]
+    if a @ np.array([0.0, 0.0, 1.0]) < 0:  # keep an upright spin axis upright (identity stays identity)
+        a = -a
+    helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = helper - (helper @ a) * a
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(a, e1)
+    cols = np.nonzero(valid)[1]
+    uv = u[valid]
+    phi = np.arctan2(uv @ e2, uv @ e1)
+    columns = u.shape[1]
+    step_az = 2.0 * np.pi / columns
+    # The ring must turn positively about a; a scan that turns the other way flips a.
+    if columns > 1 and len(phi) > 1:
+        # Mean turn between consecutive filled cells (row-major: along each beam).
+        slope = np.angle(np.sum(np.exp(1j * np.diff(phi))))
+        if slope < 0:
+            a, e2 = -a, -e2
+            phi = -phi
+    phi0 = np.angle(np.mean(np.exp(1j * (phi - step_az * cols))))
+    x = np.cos(phi0) * e1 + np.sin(phi0) * e2
+    y = np.cross(a, x)
+    rot = np.column_stack([x, y, a])
+    # An upright sensor stays exactly upright: no rotation to carry.
+    return np.eye(3) if np.abs(rot - np.eye(3)).max() < 1e-9 else rot
+
+
 def _row_angle(angle: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    rows = np.where(valid, angle, np.nan)
-    with np.errstate(all="ignore"):
-        med = np.nanmedian(rows, axis=1) if valid.any(axis=1).all() else _nanmedian_rows(rows)
-    return np.nan_to_num(med, nan=0.0)
-
-
-def _nanmedian_rows(rows: np.ndarray) -> np.ndarray:
-    out = np.zeros(rows.shape[0])
-    for i, row in enumerate(rows):
-        finite = row[np.isfinite(row)]
-        out[i] = np.median(finite) if finite.size else 0.0
-    return out
+    """Each beam's elevation: the mean over its filled cells (0 for an empty beam)."""
+    count = valid.sum(axis=1)
+    total = np.where(valid, angle, 0.0).sum(axis=1)
+    return np.where(count > 0, total / np.maximum(count, 1), 0.0)
 
 
 def _column_azimuths(az_cell: np.ndarray, valid: np.ndarray) -> np.ndarray | int:
@@ -375,6 +441,7 @@ def peek_header(
             raise CodecError("range-image parameters are truncated")
         beams, columns = _RI_DIMS.unpack_from(payload, HEADER_BYTES)
         az_len = _RI_UNIFORM.size if flags & FLAG_UNIFORM_AZIMUTH else 4 * columns
+        az_len += _RI_ROTATION.size if flags & FLAG_ROTATED else 0
         if beams == 0 or columns == 0:
             raise CodecError(f"range image of {beams} x {columns} cells is empty")
         if plen != _RI_DIMS.size + 4 * beams + az_len:
@@ -433,10 +500,15 @@ def _range_cells(payload: bytes, h: Header) -> np.ndarray:
     return np.cumsum(deltas, axis=1) & ((1 << (8 * np.dtype(dtype).itemsize)) - 1)
 
 
-def _range_image(payload: bytes, h: Header | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Payload -> (beams, columns, 3) float64 points (zeros in empty cells) and the valid mask."""
-    h = h or peek_header(payload, max_points=2**32, max_bytes=len(payload))
+def _range_angles(payload: bytes, h: Header) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The elevations, azimuths and rotation a range-image payload carries, checked."""
     off = HEADER_BYTES + _RI_DIMS.size
+    rot = None
+    if h.flags & FLAG_ROTATED:
+        rot = np.array(_RI_ROTATION.unpack_from(payload, off)).reshape(3, 3)
+        off += _RI_ROTATION.size
+        if not np.isfinite(rot).all() or np.abs(rot @ rot.T - np.eye(3)).max() > 1e-6:
+            raise CodecError("range-image rotation is not a finite rotation matrix")
     el = np.frombuffer(payload, "<f4", h.beams, off).astype(np.float64)
     off += 4 * h.beams
     if h.flags & FLAG_UNIFORM_AZIMUTH:
@@ -448,10 +520,20 @@ def _range_image(payload: bytes, h: Header | None = None) -> tuple[np.ndarray, n
         az = np.frombuffer(payload, "<f4", h.columns, off).astype(np.float64)
     if not (np.isfinite(el).all() and np.isfinite(az).all()):
         raise CodecError("range-image angles are not finite")
-    cells = _range_cells(payload, h)
-    r = cells.astype(np.float64) * h.step
+    return el, az, rot
+
+
+def _ray_points(r: np.ndarray, el: np.ndarray, az: np.ndarray, rot: np.ndarray | None) -> np.ndarray:
+    """(B, C) ranges on the beams' and columns' rays -> (B, C, 3) points in the sensor frame."""
     ce = np.cos(el)[:, None]
     grid = np.stack(
         [r * ce * np.cos(az)[None, :], r * ce * np.sin(az)[None, :], r * np.sin(el)[:, None]], axis=2
     )
-    return grid, cells > 0
+    return grid @ rot.T if rot is not None else grid
+
+
+def _range_image(payload: bytes, h: Header) -> tuple[np.ndarray, np.ndarray]:
+    """Payload -> (beams, columns, 3) float64 points (zeros in empty cells) and the valid mask."""
+    el, az, rot = _range_angles(payload, h)
+    cells = _range_cells(payload, h)
+    return _ray_points(cells.astype(np.float64) * h.step, el, az, rot), cells > 0
