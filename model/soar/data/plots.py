@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 
 
-def _height_map(mesh: Path, cell: float = 2.0):
-    """Max height of mesh vertices per cell: a cheap top view of terrain and buildings."""
+def _height_map(mesh: Path, cell: float = 5.0):
+    """Max height of mesh vertices per cell (coarser than the 2.5 m terrain grid, so no cell is empty)."""
     from soar_client.pointfiles import read_points
 
     v = read_points(mesh, "ply").astype(np.float64)
