@@ -135,7 +135,7 @@ def test_cli_eval(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     args = ["eval", "--data", str(tmp_path), "--seqs", "03", "--out", str(tmp_path / "o"), "--map", "m"]
     res = runner.invoke(app, args)
     assert res.exit_code == 0, res.output
-    assert "SR" in res.output and (tmp_path / "o" / "summary.json").is_file()
+    assert "SR 5m" in res.output and (tmp_path / "o" / "summary.json").is_file()
     res = runner.invoke(app, [*args, "--solver", "magic"])
     assert res.exit_code != 0 and "--solver" in res.output
     res = runner.invoke(app, ["eval", "--data", str(tmp_path), "--seqs", "09", "--out", "o", "--map", "m"])

@@ -74,18 +74,22 @@ def register(app: typer.Typer) -> None:
             torch.set_num_threads(threads)
         predictor, confidence, ransac, meta = _load_predictor(checkpoint, map_dir)
         params = ransac if isinstance(ransac, RansacParams) else RansacParams()
-        summary = run_evaluation(
-            predictor,
-            sequences,
-            out,
-            params,
-            solver=solver,
-            every=every,
-            confidence=confidence,
-            seed=seed,
-            meta={**meta, "data": str(data)},
-        )
         console = Console()
+        try:
+            summary = run_evaluation(
+                predictor,
+                sequences,
+                out,
+                params,
+                solver=solver,
+                every=every,
+                confidence=confidence,
+                seed=seed,
+                meta={**meta, "data": str(data)},
+            )
+        except (OSError, ValueError) as exc:  # unreadable or malformed scan files mid-run
+            console.print(f"[red]evaluation stopped: {exc}[/red]")
+            raise typer.Exit(1) from None
         console.print(results_table(summary["sequences"], title=f"SOAR evaluation ({solver} solver)"))
         cal = summary["calibration"]
         console.print(

@@ -214,7 +214,8 @@ def plot_error_cdf(frames_by_seq: Mapping[str, list[dict[str, Any]]], path: Path
         ax.set_xlabel(f"{label} error [{unit}]")
         ax.set_ylabel("fraction of frames")
         ax.grid(alpha=0.3)
-        ax.legend()
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend()
     fig.tight_layout()
     return _save(fig, plt, path)
 
@@ -262,22 +263,21 @@ def _fmt(x: Any, pct: bool = False) -> str:
 
 
 def results_table(summaries: Mapping[str, Mapping[str, Any]], title: str = "SOAR evaluation"):
-    """A rich table with the paper's columns."""
+    """A rich table with the paper's columns (errors as metres over degrees)."""
     from rich.table import Table
 
     table = Table(title=title)
-    for col in ("sequence", "frames", "Recall@1 (5 m)", "SR (5 m, 5°)", "RTE / RRE", "mean t / r",
-                "median t / r", "solver ms p50"):  # fmt: skip
-        table.add_column(col, justify="right")
+    for col in ("seq", "frames", "R@1 5m", "SR 5m,5°", "RTE/RRE", "mean", "median", "solver ms"):
+        table.add_column(col, justify="right", overflow="fold")
     for name, s in summaries.items():
         table.add_row(
             name,
             str(s["frames"]),
             _fmt(s["recall_5m"], pct=True),
             _fmt(s["sr"], pct=True),
-            f"{_fmt(s['rte_m'])} m / {_fmt(s['rre_deg'])}°",
-            f"{_fmt(s['mean_t_m'])} m / {_fmt(s['mean_r_deg'])}°",
-            f"{_fmt(s['median_t_m'])} m / {_fmt(s['median_r_deg'])}°",
+            f"{_fmt(s['rte_m'])} m\n{_fmt(s['rre_deg'])}°",
+            f"{_fmt(s['mean_t_m'])} m\n{_fmt(s['mean_r_deg'])}°",
+            f"{_fmt(s['median_t_m'])} m\n{_fmt(s['median_r_deg'])}°",
             _fmt(s.get("solver_ms_p50")),
         )
     return table
