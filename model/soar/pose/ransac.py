@@ -32,16 +32,23 @@ def iterations_needed(inlier_ratio: float, confidence: float, sample_size: int =
     return math.ceil(math.log(1.0 - confidence) / math.log1p(-p))
 
 
-def _edge_check(s: np.ndarray, d: np.ndarray, similarity: float) -> np.ndarray:
-    """Open3D's CorrespondenceCheckerBasedOnEdgeLength on (B, 3, 3) samples: every edge pair similar."""
-    pairs = ((0, 1), (1, 2), (0, 2))
-    ok = np.ones(len(s), dtype=bool)
-    for i, j in pairs:
-        ls = np.linalg.norm(s[:, i] - s[:, j], axis=1)
-        ld = np.linalg.norm(d[:, i] - d[:, j], axis=1)
-        # Strict inequalities as in Open3D: coincident points (zero edges) fail.
-        ok &= (ld > ls * similarity) & (ls > ld * similarity)
-    return ok
+def _edge_check(sc: np.ndarray, dc: np.ndarray, idx: np.ndarray, similarity: float) -> np.ndarray:
+    """Open3D's CorrespondenceCheckerBasedOnEdgeLength on samples idx (B, 3) -> indices of survivors.
+
+    Every edge pair must satisfy l_dst > s * l_src and l_src > s * l_dst (strict, as in Open3D, so
+    coincident points fail). Squared lengths, and each edge tested only on the previous survivors:
+    most random triplets fail the first edge, so the check costs little more than one edge.
+    """
+    keep = np.arange(len(idx))
+    sim2 = similarity * similarity
+    for i, j in ((0, 1), (1, 2), (0, 2)):
+        a, b = idx[keep, i], idx[keep, j]
+        es, ed = sc[a] - sc[b], dc[a] - dc[b]
+        ls, ld = np.einsum("ij,ij->i", es, es), np.einsum("ij,ij->i", ed, ed)
+        keep = keep[(ld > ls * sim2) & (ls > ld * sim2)]
+        if len(keep) == 0:
+            break
+    return keep
 
 
 def _non_collinear(s: np.ndarray) -> np.ndarray:
@@ -130,13 +137,15 @@ def solve_pose(src, dst, params: RansacParams = RansacParams(), seed: int = 0) -
         batch = min(2 * batch, MAX_BATCH)
         idx = rng.integers(0, m, size=(b, SAMPLE_SIZE))
         done += b
-        s3, d3 = sc[idx], dc[idx]  # (b, 3, 3)
-        keep = _edge_check(s3, d3, params.edge_length) & _non_collinear(s3)
-        if not keep.any():
+        keep = _edge_check(sc, dc, idx, params.edge_length)
+        s3, d3 = sc[idx[keep]], dc[idx[keep]]  # (k, 3, 3) survivors only
+        ok = _non_collinear(s3)
+        s3, d3 = s3[ok], d3[ok]
+        if len(s3) == 0:
             continue
-        r, t = kabsch_batch(s3[keep], d3[keep])
+        r, t = kabsch_batch(s3, d3)
         if params.distance_check:
-            res = np.matmul(s3[keep], r.transpose(0, 2, 1)) + t[:, None] - d3[keep]
+            res = np.matmul(s3, r.transpose(0, 2, 1)) + t[:, None] - d3
             ok = (np.einsum("bki,bki->bk", res, res) < thr2).all(axis=1)
             r, t = r[ok], t[ok]
             if len(r) == 0:
