@@ -140,3 +140,13 @@ def test_cli_eval(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     assert res.exit_code != 0 and "--solver" in res.output
     res = runner.invoke(app, ["eval", "--data", str(tmp_path), "--seqs", "09", "--out", "o", "--map", "m"])
     assert res.exit_code != 0
+
+
+def test_open3d_solver_choice(tmp_path: Path) -> None:
+    pytest.importorskip("open3d")
+    poses = _write_sequence(tmp_path / "03", frames=3)
+    seq = open_sequence(tmp_path / "03")
+    summary, _ = evaluate_sequence(GroundTruthPredictor(poses), seq, solver="open3d", progress=False)
+    assert summary["solver"] == "open3d" and summary["sr"] == 1.0
+    with pytest.raises(ValueError, match="unknown solver"):
+        evaluate_sequence(GroundTruthPredictor(poses), seq, solver="magic", progress=False)
