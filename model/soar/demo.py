@@ -1,8 +1,169 @@
-"""`make demo`: the main job on the built-in defaults."""
+"""`make demo`: serve the bundled demo map, localize the bundled scans over gRPC and REST, stop.
+
+Starts `soar serve` as a real process on free loopback ports, waits for /readyz, sends each
+bundled held-out scan once through the Python client (gRPC) and once through curl (REST,
+the codec payload), prints the errors against ground truth, latency and payload sizes,
+then stops the server with SIGTERM (graceful drain) and checks that it exited cleanly.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_ready(url: str, proc: subprocess.Popen, timeout: float = 180.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"the server exited early with code {proc.returncode}")
+        try:
+            with urllib.request.urlopen(url, timeout=2) as r:
+                if r.status == 200:
+                    return
+        except OSError:
+            pass
+        time.sleep(0.3)
+    raise RuntimeError(f"the server was not ready within {timeout:.0f} s")
+
+
+def _errors(gt: np.ndarray, est: np.ndarray) -> tuple[float, float]:
+    from soar.metrics import rotation_error, translation_error
+
+    return float(translation_error(gt, est)), float(rotation_error(gt, est))
 
 
 def main() -> None:
-    print("SOAR demo: nothing to run yet")
+    from rich.console import Console
+    from rich.table import Table
+
+    from soar.assets import DEMO_MAP_ID, demo_scans_dir
+    from soar.data.sequence import open_sequence
+    from soar_client import Client, encode
+
+    console = Console()
+    seq = open_sequence(demo_scans_dir())
+    grpc_port, http_port = _free_port(), _free_port()
+    http = f"http://127.0.0.1:{http_port}"
+    log_path = Path(tempfile.gettempdir()) / "soar-demo-server.log"
+    console.print(f"[bold]SOAR demo[/]: serving the bundled map on gRPC :{grpc_port}, REST :{http_port}")
+    console.print(f"server log: {log_path}")
+    env = dict(os.environ, SOAR_LOG_FORMAT="text")
+    with open(log_path, "w") as log:
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "soar.cli",
+                "serve",
+                "--grpc-port",
+                str(grpc_port),
+                "--http-port",
+                str(http_port),
+            ],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env=env,
+        )
+    try:
+        t0 = time.perf_counter()
+        _wait_ready(f"{http}/readyz", proc)
+        console.print(f"ready in {time.perf_counter() - t0:.1f} s")
+        table = Table(title=f"{len(seq)} held-out scans, map '{DEMO_MAP_ID}'")
+        for col in ("scan", "via", "ok", "t err m", "r err deg", "inliers", "conf", "latency ms", "bytes"):
+            table.add_column(col, justify="right")
+        rows = []
+        with Client(f"127.0.0.1:{grpc_port}", timeout=30.0) as client, tempfile.TemporaryDirectory() as tmp:
+            for i in range(len(seq)):
+                frame = seq[i]
+                res = client.localize(DEMO_MAP_ID, frame.points)
+                t, r = _errors(frame.pose, res.pose)
+                rows.append(("grpc", t, r, res.success))
+                table.add_row(
+                    str(i),
+                    "gRPC",
+                    "yes" if res.success else "no",
+                    f"{t:.2f}",
+                    f"{r:.2f}",
+                    f"{res.inlier_ratio:.2f}",
+                    f"{res.confidence:.2f}",
+                    f"{res.latency_ms:.0f}",
+                    str(res.bytes_sent),
+                )
+                payload = Path(tmp) / f"{i:06d}.soar"
+                payload.write_bytes(encode(frame.points))
+                t_start = time.perf_counter()
+                out = subprocess.run(
+                    [
+                        "curl",
+                        "-sS",
+                        "--fail-with-body",
+                        "-X",
+                        "POST",
+                        "-H",
+                        "Content-Type: application/x-soar-scan",
+                        "--data-binary",
+                        f"@{payload}",
+                        f"{http}/v1/maps/{DEMO_MAP_ID}/localize",
+                    ],
+                    capture_output=True,
+                    text=True,
+                    check=False,
+                )
+                latency = (time.perf_counter() - t_start) * 1e3
+                if out.returncode != 0:
+                    raise RuntimeError(f"curl failed: {out.stdout or out.stderr}")
+                body = json.loads(out.stdout)
+                est = np.asarray(body["pose"]["matrix"], dtype=np.float64).reshape(4, 4)
+                t, r = _errors(frame.pose, est)
+                rows.append(("rest", t, r, body["success"]))
+                table.add_row(
+                    str(i),
+                    "REST/curl",
+                    "yes" if body["success"] else "no",
+                    f"{t:.2f}",
+                    f"{r:.2f}",
+                    f"{body['inlier_ratio']:.2f}",
+                    f"{body['confidence']:.2f}",
+                    f"{latency:.0f}",
+                    str(payload.stat().st_size),
+                )
+        console.print(table)
+        raw = sum(seq[i].points.nbytes for i in range(len(seq))) / len(seq)
+        for via in ("grpc", "rest"):
+            sel = [row for row in rows if row[0] == via]
+            ok = [row[1] <= 5.0 and row[2] <= 5.0 for row in sel]
+            console.print(
+                f"{via}: SR(5 m, 5 deg) {np.mean(ok):.0%}, median error "
+                f"{np.median([row[1] for row in sel]):.2f} m / {np.median([row[2] for row in sel]):.2f} deg"
+            )
+        console.print(f"raw float32 scan: {raw / 1024:.0f} KiB on average")
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            code = proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            code = proc.wait()
+        console.print(f"server stopped (exit code {code})")
+    if code not in (0, -signal.SIGTERM):
+        sys.exit(f"the server did not stop cleanly (exit code {code}); see {log_path}")
 
 
 if __name__ == "__main__":
