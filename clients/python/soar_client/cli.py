@@ -1,0 +1,287 @@
+"""``soar-client``: query a SOAR server from a shell (argparse, so the client stays light).
+
+soar-client [--target HOST:PORT] [--token T] maps
+soar-client localize --map ID SCAN [--json]
+soar-client stream --map ID DIR [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import TextIO
+
+import numpy as np
+
+from soar_client.client import Client
+from soar_client.codec import ENCODINGS, CodecError
+from soar_client.errors import SoarError
+from soar_client.results import LocalizeResult, MapInfo, StreamItem
+
+SCAN_SUFFIXES = (".pcd", ".ply", ".bin", ".npy")
+
+
+def _client(args: argparse.Namespace) -> Client:
+    root = Path(args.root_cert).read_bytes() if args.root_cert else None
+    return Client(
+        args.target,
+        timeout=args.timeout,
+        retries=args.retries,
+        token=args.token,
+        tls=args.tls,
+        root_certificates=root,
+    )
+
+
+def _read_scan(path: Path) -> np.ndarray:
+    from soar_client.pointfiles import read_points
+
+    return read_points(path)
+
+
+# ---------------------------------------------------------------- printing
+
+
+def _table(rows: Sequence[Sequence[object]], out: TextIO) -> None:
+    cells = [[str(c) for c in row] for row in rows]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(cells[0]))]
+    for r in cells:
+        out.write("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip() + "\n")
+
+
+def _map_row(m: MapInfo) -> list[object]:
+    return [
+        m.map_id,
+        m.version,
+        "yes" if m.loaded else "no",
+        "yes" if m.ready else "no",
+        f"{m.voxel_size_m:g}",
+        f"{m.min_range_m:g}-{m.max_range_m:g}",
+        m.model_config,
+        f"{m.metrics.get('sr', float('nan')):.3f}" if "sr" in m.metrics else "-",
+    ]
+
+
+def _print_result(res: LocalizeResult, out: TextIO) -> None:
+    t, q = res.translation, res.quaternion
+    rows = [
+        ["map", f"{res.map_id} @ {res.map_version}"],
+        ["request", res.request_id],
+        ["success", "yes" if res.success else "no"],
+        ["translation (m)", f"{t[0]:.3f} {t[1]:.3f} {t[2]:.3f}"],
+        ["quaternion (w x y z)", f"{q[0]:.5f} {q[1]:.5f} {q[2]:.5f} {q[3]:.5f}"],
+        ["confidence", f"{res.confidence:.3f}"],
+        ["inliers", f"{res.num_inliers} / {res.num_correspondences} ({res.inlier_ratio:.3f})"],
+        ["points sent", str(res.num_points)],
+        ["bytes sent", f"{res.bytes_sent} ({res.encoding})"],
+        ["latency (ms)", f"{res.latency_ms:.1f} (server {res.timings.total_ms:.1f})"],
+    ]
+    _table(rows, out)
+
+
+class ProgressBar:
+    """A one-line text bar on stderr (no tqdm: it is not a client dependency)."""
+
+    def __init__(self, total: int, out: TextIO | None = None, width: int = 30, enabled: bool = True) -> None:
+        self.total, self.width, self.enabled = max(total, 1), width, enabled
+        self.out = out if out is not None else sys.stderr
+        self.t0 = time.monotonic()
+
+    def update(self, done: int, note: str = "") -> None:
+        if not self.enabled:
+            return
+        frac = min(done / self.total, 1.0)
+        fill = round(frac * self.width)
+        rate = done / max(time.monotonic() - self.t0, 1e-9)
+        bar = "#" * fill + "." * (self.width - fill)
+        self.out.write(f"\r[{bar}] {done}/{self.total} {rate:5.1f} scans/s {note}")
+        self.out.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            self.out.write("\n")
+            self.out.flush()
+
+
+def summarize(items: Sequence[StreamItem], elapsed_s: float) -> dict[str, object]:
+    ok = [it for it in items if it.ok]
+    succeeded = [it for it in ok if it.result is not None and it.result.success]
+    lat = np.array([it.latency_ms for it in ok]) if ok else np.zeros(0)
+    conf = [it.result.confidence for it in ok if it.result is not None]
+    sent = int(sum(it.bytes_sent for it in items))
+    return {
+        "answered": len(items),
+        "errors": len(items) - len(ok),
+        "succeeded": len(succeeded),
+        "mean_confidence": float(np.mean(conf)) if conf else 0.0,
+        "latency_p50_ms": float(np.percentile(lat, 50)) if lat.size else 0.0,
+        "latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else 0.0,
+        "bytes_sent": sent,
+        "bytes_per_scan": sent / len(items) if items else 0.0,
+        "elapsed_s": elapsed_s,
+    }
+
+
+# ---------------------------------------------------------------- commands
+
+
+def cmd_maps(args: argparse.Namespace) -> int:
+    with _client(args) as c:
+        maps = c.list_maps()
+    if args.json:
+        print(json.dumps([m.__dict__ | {"versions": list(m.versions)} for m in maps], indent=2))
+        return 0
+    if not maps:
+        print("no maps")
+        return 0
+    _table(
+        [["MAP", "VERSION", "LOADED", "READY", "VOXEL", "RANGE (m)", "MODEL", "SR"]]
+        + [_map_row(m) for m in maps],
+        sys.stdout,
+    )
+    return 0
+
+
+def cmd_health(args: argparse.Namespace) -> int:
+    with _client(args) as c:
+        status = c.health(args.service)
+    print(status)
+    return 0 if status == "SERVING" else 1
+
+
+def cmd_localize(args: argparse.Namespace) -> int:
+    points = _read_scan(Path(args.scan))
+    with _client(args) as c:
+        res = c.localize(
+            args.map,
+            points,
+            encoding=args.encoding,
+            bandwidth_kbps=args.bandwidth_kbps,
+            prepare=not args.no_prepare,
+        )
+    if args.json:
+        print(json.dumps(res.to_dict(), indent=2))
+    else:
+        _print_result(res, sys.stdout)
+    return 0 if res.success else 3
+
+
+def _scan_files(folder: Path) -> list[Path]:
+    if not folder.is_dir():
+        raise SoarError(f"{folder} is not a folder of scans")
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in SCAN_SUFFIXES and p.is_file())
+    if not files:
+        raise SoarError(f"no scans ({', '.join(SCAN_SUFFIXES)}) in {folder}")
+    return files
+
+
+def cmd_stream(args: argparse.Namespace) -> int:
+    files = _scan_files(Path(args.dir))
+    period = 1.0 / args.rate if args.rate > 0 else 0.0
+
+    def scans() -> Iterator[tuple[str, np.ndarray]]:
+        # Read lazily, paced like a sensor when --rate is given: a live stream, not a batch.
+        next_at = time.monotonic()
+        for f in files:
+            if period:
+                time.sleep(max(0.0, next_at - time.monotonic()))
+                next_at += period
+            yield f.stem, _read_scan(f)
+
+    bar = ProgressBar(len(files), enabled=not args.quiet)
+    items: list[StreamItem] = []
+    t0 = time.monotonic()
+    with _client(args) as c:
+        stream = c.localize_stream(
+            args.map,
+            scans(),
+            encoding=args.encoding,
+            bandwidth_kbps=args.bandwidth_kbps,
+            prepare=not args.no_prepare,
+            window=args.window,
+        )
+        try:
+            for it in stream:
+                items.append(it)
+                if args.json:
+                    line = {"request_id": it.request_id, "ok": it.ok, "bytes_sent": it.bytes_sent}
+                    line |= it.result.to_dict() if it.result else {"error": str(it.error)}
+                    sys.stdout.write(json.dumps(line) + "\n")
+                ok = sum(1 for x in items if x.result is not None and x.result.success)
+                bar.update(len(items), f"ok {ok}")
+        finally:
+            bar.close()
+    summary = summarize(items, time.monotonic() - t0)
+    if args.json:
+        sys.stdout.write(json.dumps({"summary": summary}) + "\n")
+    else:
+        _table([[k, f"{v:.3f}" if isinstance(v, float) else v] for k, v in summary.items()], sys.stdout)
+    return 0 if summary["errors"] == 0 else 3
+
+
+# ---------------------------------------------------------------- parser
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="soar-client", description="Query a SOAR relocalization server.")
+    p.add_argument(
+        "--target",
+        default=os.environ.get("SOAR_TARGET", "127.0.0.1:50051"),
+        help="host:port (env SOAR_TARGET)",
+    )
+    p.add_argument("--token", default=os.environ.get("SOAR_TOKEN"), help="bearer token (env SOAR_TOKEN)")
+    p.add_argument("--timeout", type=float, default=10.0, help="deadline of each call, seconds")
+    p.add_argument("--retries", type=int, default=3, help="retries on UNAVAILABLE")
+    p.add_argument("--tls", action="store_true", help="use TLS")
+    p.add_argument("--root-cert", help="PEM root certificates for TLS")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    m = sub.add_parser("maps", help="list the server's maps")
+    m.add_argument("--json", action="store_true")
+    m.set_defaults(fn=cmd_maps)
+
+    h = sub.add_parser("health", help="health of the server or of one service name")
+    h.add_argument("service", nargs="?", default="")
+    h.set_defaults(fn=cmd_health)
+
+    def query_options(q: argparse.ArgumentParser) -> None:
+        q.add_argument("--map", required=True, help="map id")
+        q.add_argument("--encoding", choices=ENCODINGS, help="force an encoding (default: by bandwidth)")
+        q.add_argument("--bandwidth-kbps", type=float, help="link speed hint that picks the encoding")
+        q.add_argument("--no-prepare", action="store_true", help="send every point (no crop, no voxel mean)")
+        q.add_argument("--json", action="store_true")
+
+    lo = sub.add_parser("localize", help="localize one scan file (.pcd, .ply, KITTI .bin, .npy)")
+    query_options(lo)
+    lo.add_argument("scan", help="scan file")
+    lo.set_defaults(fn=cmd_localize)
+
+    st = sub.add_parser("stream", help="stream a folder of scans, in name order, as a live stream")
+    query_options(st)
+    st.add_argument("dir", help="folder of scan files")
+    st.add_argument("--window", type=int, default=8, help="scans in flight")
+    st.add_argument("--rate", type=float, default=0.0, help="pace the scans at this many per second")
+    st.add_argument("--quiet", action="store_true", help="no progress bar")
+    st.set_defaults(fn=cmd_stream)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.fn(args))
+    except (SoarError, CodecError, OSError, ValueError) as exc:
+        # PointFileError is a ValueError: every bad input is one line, never a traceback.
+        print(f"soar-client: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
