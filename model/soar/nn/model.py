@@ -32,11 +32,33 @@ class Block(nn.Module):
         return x + self.mlp(self.norm2(x))
 
 
+class FrameNorm(nn.Module):
+    """Standardize each channel across the tokens of one frame (no running statistics).
+
+    The first layer on constant input gives every token nearly the same vector plus a small
+    geometry-dependent part; LayerNorm (per token) keeps the common part and the features
+    stay nearly identical. Removing the frame mean per channel leaves only what differs
+    between tokens. Statistics come from the frame itself at training and inference, so
+    unlike BatchNorm there is no train/eval gap, and they do not depend on yaw or altitude.
+    """
+
+    def __init__(self, dim: int, eps: float = 1e-5) -> None:
+        super().__init__()
+        self.eps = eps
+        self.weight = nn.Parameter(torch.ones(dim))
+        self.bias = nn.Parameter(torch.zeros(dim))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        mu = x.mean(dim=0, keepdim=True)
+        var = (x - mu).pow(2).mean(dim=0, keepdim=True)
+        return (x - mu) / torch.sqrt(var + self.eps) * self.weight + self.bias
+
+
 class FirstLayer(nn.Module):
     """The first LoSWAtt on the CIPCS features.
 
     literal: the paper's layer inside a pre-norm residual block (the constant embedding stays
-    on the residual path). soar: LayerNorm of the attention output itself, no constant
+    on the residual path). soar: FrameNorm of the attention output itself, no constant
     residual, so the geometry the layer extracts is all that flows on.
     """
 
@@ -47,7 +69,7 @@ class FirstLayer(nn.Module):
         if self.form == "literal":
             self.block = Block(d, attn, cfg.mlp_ratio)
         else:
-            self.attn, self.norm = attn, nn.LayerNorm(d)
+            self.attn, self.norm = attn, FrameNorm(d)
             self.norm2, self.mlp = nn.LayerNorm(d), mlp(d, cfg.mlp_ratio)
 
     def forward(self, x: torch.Tensor, *order: torch.Tensor) -> torch.Tensor:
