@@ -2,13 +2,19 @@
 # Regenerate the Python gRPC code from protos/ into the client package (the only copy).
 # protoc writes imports as `from soar.v1 import ...`, which would collide with the `soar`
 # model package, so they are rewritten to the client's own package path.
+#   scripts/gen_protos.sh            regenerate clients/python/soar_client/proto/
+#   scripts/gen_protos.sh OUT_DIR    write the same files into OUT_DIR (the staleness test)
+# PYTHON picks the interpreter (grpcio-tools must be installed there); default: the
+# project's .venv when present.
 set -euo pipefail
 here=$(cd "$(dirname "$0")/.." && pwd)
-py=${PYTHON:-python}
-out="$here/clients/python/soar_client/proto"
+if [ -z "${PYTHON:-}" ]; then
+  if [ -x "$here/.venv/bin/python" ]; then PYTHON="$here/.venv/bin/python"; else PYTHON=python3; fi
+fi
+out=${1:-"$here/clients/python/soar_client/proto"}
 tmp=$(mktemp -d)
 trap 'rm -rf "$tmp"' EXIT
-"$py" -m grpc_tools.protoc -I "$here/protos" --python_out="$tmp" --pyi_out="$tmp" --grpc_python_out="$tmp" \
+"$PYTHON" -m grpc_tools.protoc -I "$here/protos" --python_out="$tmp" --pyi_out="$tmp" --grpc_python_out="$tmp" \
   "$here"/protos/soar/v1/*.proto
 mkdir -p "$out"
 rm -f "$out"/*_pb2*.py "$out"/*_pb2*.pyi
