@@ -13,12 +13,14 @@ import numpy as np
 
 
 @dataclass
-class TestScene:
+class ProceduralScene:
     points: np.ndarray  # (P, 3) float64 world
     extent: float
 
     @staticmethod
-    def make(seed: int = 0, extent: float = 120.0, buildings: int = 40, spacing: float = 0.6) -> TestScene:
+    def make(
+        seed: int = 0, extent: float = 120.0, buildings: int = 40, spacing: float = 0.6
+    ) -> ProceduralScene:
         rng = np.random.default_rng(seed)
         n = int((extent / spacing) ** 2)
         xy = rng.uniform(-extent / 2, extent / 2, (n, 2))
@@ -39,7 +41,7 @@ class TestScene:
                     w[:, 1 - axis] = c[1 - axis] + rng.uniform(-1, 1, m) * half[1 - axis]
                     w[:, 2] = rng.uniform(0, h, m)
                     parts.append(w)
-        return TestScene(points=np.concatenate(parts), extent=extent)
+        return ProceduralScene(points=np.concatenate(parts), extent=extent)
 
     def scan(
         self, rng: np.random.Generator, num_points: int = 6000, radius: float = 35.0, noise: float = 0.02
