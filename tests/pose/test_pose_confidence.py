@@ -109,3 +109,31 @@ def test_malformed_dict_is_refused(bad) -> None:
 def test_fit_input_checks() -> None:
     with pytest.raises(ValueError, match="labels"):
         Confidence().fit([{}], [True, False])
+
+
+def test_separates_real_solver_outcomes_with_decoys() -> None:
+    # Solver stats from scans of mixed difficulty, some with a decoy: part of the outliers agree on a
+    # wrong pose 20 m away (repetitive structure). Fitted on half, scored on the other half.
+    from soar.metrics import calibration_summary, is_success, rotation_error, translation_error
+
+    rng = np.random.default_rng(0)
+    stats, ok = [], []
+    for k in range(160):
+        src, dst, pose, inl = make_correspondences(
+            m=500, outliers=rng.uniform(0.5, 0.995), noise=rng.uniform(0.1, 0.5), seed=k
+        )
+        if rng.random() < 0.4:
+            sel = np.flatnonzero(~inl)[: int(rng.uniform(0.02, 0.3) * 500)]
+            shift = pose[:3, 3] + rng.normal(size=3) * 20
+            dst[sel] = src[sel] @ pose[:3, :3].T + shift + rng.normal(0, 0.3, (len(sel), 3))
+        res = solve_pose(src, dst, seed=k)
+        t, r = translation_error(pose, res.pose), rotation_error(pose, res.pose)
+        stats.append(res.stats)
+        ok.append(bool(res.success and is_success(t, r)))
+    y = np.array(ok)
+    assert 0.5 < y.mean() < 0.95  # both outcomes are well represented
+    p = Confidence().fit(stats[:80], y[:80]).predict_many(stats[80:])
+    fitted = calibration_summary(p, y[80:])
+    prior = calibration_summary(Confidence().predict_many(stats[80:]), y[80:])
+    assert fitted["auroc"] > 0.7 and fitted["auroc"] > prior["auroc"]  # measured 0.75 vs 0.64
+    assert fitted["ece"] < 0.15  # measured 0.046 (the prior: 0.22)
