@@ -1,5 +1,5 @@
-"""The curl examples of the service documentation work when pasted: every fenced bash block
-runs, in order, against a live server holding a map named `demo`."""
+"""The README's curl examples work when pasted: every fenced bash block of its "REST with curl"
+section runs, in order, against a live server holding a map named `demo`."""
 
 from __future__ import annotations
 
@@ -16,12 +16,17 @@ from soar_service.testing import running_service
 
 testing = pytest.importorskip("soar.testing")
 
-DOC = Path(__file__).resolve().parents[2] / "docs" / "service.md"
+DOC = Path(__file__).resolve().parents[2] / "README.md"
+SECTION = "## REST with curl"
 BLOCK = re.compile(r"^```bash\n(.*?)^```", re.S | re.M)
 
 
 def bash_blocks(path: Path) -> list[str]:
-    return BLOCK.findall(path.read_text())
+    """The bash blocks of the curl section only (the README has set-up commands too)."""
+    text = path.read_text()
+    start = text.index(SECTION)
+    end = text.find("\n## ", start + len(SECTION))
+    return BLOCK.findall(text[start : end if end > 0 else None])
 
 
 def test_docs_have_curl_examples() -> None:
