@@ -4,14 +4,17 @@ A payload is a fixed 28-byte header, an encoding-specific parameter block and a 
 (layout in docs/client.md). Encodings:
 
 - ``raw-f32``: little-endian float32 x, y, z per point.
-- ``zstd-q``: points quantized to ``step`` metres, sorted along a Morton (z-order) curve so
-  neighbours in the stream are neighbours in space (unless the order given, e.g. a
-  sensor's, has smaller deltas already), delta-coded per axis, zigzag-mapped, split into
-  byte planes (the high planes of small deltas are almost all zero) and zstd'd. The point
-  order is not necessarily kept; the set of points is.
+- ``zstd-q``: points quantized to ``step`` metres. The encoder keeps the order given (a
+  sensor's order along each beam is smooth, often smooth enough for second differences)
+  or sorts along a Morton (z-order) curve so neighbours in the stream are neighbours in
+  space (or lexicographically, which suits sparse random clouds), whichever leaves the
+  smallest residuals; the residuals are zigzag-mapped, split
+  into byte planes (the high planes of small numbers are almost all zero) and zstd'd. The
+  point order is not necessarily kept; the set of points is.
 - ``range-image``: an organized spinning-LiDAR scan as a beams x columns image of ranges
-  quantized to ``step``, with the beam elevations and column azimuths in the parameters;
-  0 marks an empty cell. Ranges are delta-coded along each beam, byte-planed and zstd'd.
+  quantized to ``step``, with the beam elevations, the column azimuths and the mount
+  rotation in the parameters. The body is an occupancy bitmap and the filled cells'
+  ranges as second differences along each beam, byte-planed and zstd'd.
 
 The decoder trusts nothing: every declared size is checked against the payload length
 and the caller's limits before anything is allocated or decompressed.
@@ -43,7 +46,8 @@ _RI_ROTATION = struct.Struct("<9d")  # row-major 3x3: sensor frame <- LiDAR fram
 FLAG_WIDE = 0x1  # range-image cells are uint32 instead of uint16
 FLAG_UNIFORM_AZIMUTH = 0x2  # range-image azimuths are az0 + j * daz instead of a table
 FLAG_ROTATED = 0x4  # range-image points are R @ p_lidar, R carried in the parameters
-_KNOWN_FLAGS = FLAG_WIDE | FLAG_UNIFORM_AZIMUTH | FLAG_ROTATED
+FLAG_SECOND_ORDER = 0x8  # zstd-q deltas are second differences (smooth sensor order)
+_KNOWN_FLAGS = FLAG_WIDE | FLAG_UNIFORM_AZIMUTH | FLAG_ROTATED | FLAG_SECOND_ORDER
 
 DEFAULT_MAX_POINTS = 400_000
 DEFAULT_MAX_BYTES = 32 * 1024 * 1024
@@ -118,9 +122,9 @@ def _spatial_order(q: np.ndarray) -> np.ndarray:
     return np.lexsort((g[:, 2], g[:, 1], g[:, 0]))
 
 
-def _delta_bits(q: np.ndarray) -> float:
-    """About how many bits the per-axis deltas of this order cost."""
-    return float(np.log2(np.abs(np.diff(q, axis=0)) + 1.0).sum())
+def _residual_bits(d: np.ndarray) -> float:
+    """About how many bits these residuals cost once coded."""
+    return float(np.log2(np.abs(d) + 1.0).sum())
 
 
 def _check_points(points: np.ndarray) -> np.ndarray:
@@ -213,18 +217,35 @@ def encode(
         return _pack(encoding, 0, n, 0.0, b"", pts.astype("<f4").tobytes())
     step = _check_step(step)
     q = _quantize(pts, step, -(2**31) + 1, 2**31 - 1, "points")
+    flags = 0
     if n > 1:
-        # A scan read in sensor order (along each beam) is often already smoother than any
-        # curve; keep whichever order has the smaller deltas (bits estimated, not compressed).
+        # A scan read in sensor order (along each beam) is often smoother than any curve,
+        # smooth enough that second differences beat first ones; a shuffled cloud wants the
+        # Morton sort. Keep the cheapest (bits estimated from the residuals, not compressed).
         ordered = q[_spatial_order(q)]
-        if _delta_bits(ordered) < _delta_bits(q):
-            q = ordered
-    # Modular int32 deltas are lossless whatever the spread (cumsum wraps back the same way).
-    deltas = np.diff(q, axis=0, prepend=np.zeros((1, 3), np.int64)).astype(np.int64)
-    zz = _zigzag(((deltas + 2**31) % 2**32 - 2**31).astype(np.int32))
-    # Axis-major then byte planes: x's deltas, y's, z's, each split into 4 planes.
+        lex = q[np.lexsort((q[:, 2], q[:, 1], q[:, 0]))]  # sparse random clouds: x deltas tiny
+        d1 = np.diff(q, axis=0)
+        options = [
+            (_residual_bits(np.diff(ordered, axis=0)), ordered, 0),
+            (_residual_bits(np.diff(lex, axis=0)), lex, 0),
+            (_residual_bits(d1), q, 0),
+            (_residual_bits(np.diff(d1, axis=0)), q, FLAG_SECOND_ORDER),
+        ]
+        _, q, flags = min(options, key=lambda o: o[0])
+    residual = _differences(q, 2 if flags & FLAG_SECOND_ORDER else 1)
+    # Modular int32 residuals are lossless whatever the spread (cumsum wraps back the same way).
+    zz = _zigzag(((residual + 2**31) % 2**32 - 2**31).astype(np.int32))
+    # Axis-major then byte planes: x's residuals, y's, z's, each split into 4 planes.
     body = _compress(_shuffle(np.ascontiguousarray(zz.T).reshape(-1)), level)
-    return _pack(encoding, 0, n, step, b"", body)
+    return _pack(encoding, flags, n, step, b"", body)
+
+
+def _differences(q: np.ndarray, order: int) -> np.ndarray:
+    """First or second differences along axis 0, the first rows kept as they are."""
+    d = q.astype(np.int64)
+    for _ in range(order):
+        d = np.diff(d, axis=0, prepend=np.zeros((1, *d.shape[1:]), np.int64))
+    return d
 
 
 def encode_range_image(
@@ -280,10 +301,14 @@ def encode_range_image(
     if q.max() >= 1 << 16:
         flags |= FLAG_WIDE
     dtype = np.uint32 if flags & FLAG_WIDE else np.uint16
-    cells = q.astype(dtype)
-    # Along-beam deltas in the cell's own modular arithmetic: lossless, small on surfaces.
-    deltas = np.diff(cells, axis=1, prepend=np.zeros((beams, 1), dtype))
-    body = _compress(_shuffle(_zigzag_cells(deltas, dtype)), level)
+    # Body: the occupancy bitmap (runs of sky compress to nothing), then the ranges of the
+    # filled cells in row-major order as second differences: along a beam the range changes
+    # almost linearly over the ground, so the residuals are mostly noise. Arithmetic is in
+    # the cell's own width, modular, so it is lossless whatever the jumps.
+    bitmap = np.packbits(~empty.reshape(-1)).tobytes()
+    values = q[~empty].astype(dtype)
+    resid = np.diff(np.diff(values, prepend=dtype(0)), prepend=dtype(0))
+    body = _compress(bitmap + _shuffle(_zigzag_cells(resid, dtype)), level)
     params = _RI_DIMS.pack(beams, columns) + rot_params + el.astype("<f4").tobytes() + az_params
     return _pack("range-image", flags, int((~empty).sum()), step, params, body)
 
@@ -477,7 +502,9 @@ def decode(
     elif h.encoding == "zstd-q":
         raw = _decompress(body, 12 * h.num_points)
         zz = _unshuffle(raw, np.dtype(np.uint32), 3 * h.num_points).reshape(3, h.num_points)
-        q = np.cumsum(_unzigzag(zz).astype(np.int64), axis=1)
+        q = _unzigzag(zz).astype(np.int64)
+        for _ in range(2 if h.flags & FLAG_SECOND_ORDER else 1):
+            q = np.cumsum(q, axis=1)
         q = (q + 2**31) % 2**32 - 2**31
         pts = (q.T.astype(np.float64) * h.step).astype(np.float32)
     else:
@@ -493,11 +520,25 @@ def decode(
 
 
 def _range_cells(payload: bytes, h: Header) -> np.ndarray:
+    """(beams, columns) quantized ranges, 0 in empty cells; the bitmap must match the count."""
     dtype = np.uint32 if h.flags & FLAG_WIDE else np.uint16
+    itemsize = np.dtype(dtype).itemsize
     size = h.beams * h.columns
-    raw = _decompress(bytes(payload[HEADER_BYTES + h.param_bytes :]), size * np.dtype(dtype).itemsize)
-    deltas = _unzigzag_cells(_unshuffle(raw, np.dtype(dtype), size), dtype).reshape(h.beams, h.columns)
-    return np.cumsum(deltas, axis=1) & ((1 << (8 * np.dtype(dtype).itemsize)) - 1)
+    nbitmap = (size + 7) // 8
+    raw = _decompress(bytes(payload[HEADER_BYTES + h.param_bytes :]), nbitmap + h.num_points * itemsize)
+    filled = np.unpackbits(np.frombuffer(raw, np.uint8, nbitmap), count=size).astype(bool)
+    if int(filled.sum()) != h.num_points:
+        raise CodecError(
+            f"range image marks {int(filled.sum())} cells filled, the header declares {h.num_points}"
+        )
+    resid = _unzigzag_cells(_unshuffle(raw[nbitmap:], np.dtype(dtype), h.num_points), dtype)
+    mask = (1 << (8 * itemsize)) - 1
+    values = np.cumsum(np.cumsum(resid) & mask) & mask
+    if h.num_points and values.min() == 0:
+        raise CodecError("range image has a filled cell at range 0")
+    cells = np.zeros(size, np.int64)
+    cells[filled] = values
+    return cells.reshape(h.beams, h.columns)
 
 
 def _range_angles(payload: bytes, h: Header) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
