@@ -147,7 +147,10 @@ def sr_bench(rows: dict[str, dict], n_frames: int) -> dict | None:
     info = MapInfo(
         m["map_id"], m["version"], tuple(versions), True, True, voxel, lo, hi, m["model"]["config"], 0
     )
-    seq_dirs = sorted(p for p in scans_dir.iterdir() if (p / "poses.txt").exists())
+    if (scans_dir / "poses.txt").exists():  # one sequence, or a folder of them
+        seq_dirs = [scans_dir]
+    else:
+        seq_dirs = sorted(p for p in scans_dir.iterdir() if (p / "poses.txt").exists())
     frames = []
     for sd in seq_dirs:
         seq = open_sequence(sd)
