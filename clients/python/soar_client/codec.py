@@ -370,16 +370,16 @@ def _spin_frame(g: np.ndarray, r: np.ndarray, valid: np.ndarray) -> np.ndarray:
     a is the direction across which the row-centred unit rays vary least. Column 0 fixes x.
     Returns R with columns (x, y, a): p = R @ p_lidar. Identity when the rows are too few."""
     u = np.where(valid[..., None], g / np.where(valid, r, 1.0)[..., None], 0.0)
-    scatter = np.zeros((3, 3))
-    rows = 0
-    for b in range(u.shape[0]):
-        ub = u[b][valid[b]]
-        if len(ub) >= 3:
-            d = ub - ub.mean(axis=0)
-            scatter += d.T @ d
-            rows += 1
-    if rows == 0:
+    # Pooled scatter of the row-centred rays: sum over rows of sum (u - m_b)(u - m_b)^T
+    # = sum u u^T - sum_b n_b m_b m_b^T, over the rows with at least 3 returns.
+    n_b = valid.sum(axis=1)
+    rows = n_b >= 3
+    if not rows.any():
         return np.eye(3)
+    used = valid & rows[:, None]
+    uv = u[used]
+    s_b = u[rows].sum(axis=1)  # empty cells are zero rays: they add nothing
+    scatter = uv.T @ uv - (s_b / n_b[rows, None]).T @ s_b
     _, vecs = np.linalg.eigh(scatter)
     a = vecs[:, 0]
     if a @ np.array([0.0, 0.0, 1.0]) < 0:  # keep an upright spin axis upright (identity stays identity)
