@@ -136,7 +136,7 @@ class AsyncClient:
         resp = await self._call(self._stub.Localize, req, timeout)
         latency = (time.perf_counter() - t0) * 1000.0
         return result_from_proto(
-            resp.result, bytes_sent=len(q.payload), encoding=q.encoding, latency_ms=latency
+            resp.result, bytes_sent=req.ByteSize(), encoding=q.encoding, latency_ms=latency
         )
 
     async def localize_stream(
@@ -166,7 +166,7 @@ class AsyncClient:
             req = pb.LocalizeStreamRequest(
                 map_id=map_id, request_id=rid, scan=pb.Scan(payload=q.payload), map_version=map_version
             )
-            return req, len(q.payload)
+            return req, req.ByteSize()
 
         stream = _AsyncResumableStream(
             open_call=lambda: self._stub.LocalizeStream(metadata=self._metadata),

@@ -139,7 +139,7 @@ class Client:
         resp = self._call(self._stub.Localize, req, timeout)
         latency = (time.perf_counter() - t0) * 1000.0
         return result_from_proto(
-            resp.result, bytes_sent=len(q.payload), encoding=q.encoding, latency_ms=latency
+            resp.result, bytes_sent=req.ByteSize(), encoding=q.encoding, latency_ms=latency
         )
 
     def localize_stream(
@@ -173,7 +173,7 @@ class Client:
             req = pb.LocalizeStreamRequest(
                 map_id=map_id, request_id=rid, scan=pb.Scan(payload=q.payload), map_version=map_version
             )
-            return req, len(q.payload)
+            return req, req.ByteSize()
 
         stream = ResumableStream(
             open_call=lambda requests: self._stub.LocalizeStream(requests, metadata=self._metadata),
