@@ -271,7 +271,7 @@ def train(
             target = torch.from_numpy(world_targets(coarse, pose, centre).astype(np.float32)).to(device)
             loss = l1_loss(model(to_tensors(arrays, net.input_names, str(device))), target) / opts.batch
             loss.backward()
-            total += float(loss)
+            total += float(loss.detach())
         optim.step()
         step += 1
         frames_done += opts.batch

@@ -34,6 +34,7 @@ class ModelConfig:
     xyz_input: bool = False
     first_softmax: bool = False
     no_pos: bool = False
+    first_orders: int = 1  # orders the first layer averages over (less dependence on one curve)
 
     def __post_init__(self) -> None:
         if self.form not in FORMS:
@@ -43,6 +44,8 @@ class ModelConfig:
         for d, h in [(self.init_dim, self.init_heads), *zip(self.dims, self.heads, strict=True)]:
             if d % h:
                 raise ValueError(f"dim {d} is not divisible by {h} heads")
+        if self.first_orders < 1:
+            raise ValueError("first_orders must be >= 1")
         if self.head_layers < 1:
             raise ValueError("head_layers must be >= 1")
 
@@ -51,7 +54,7 @@ class ModelConfig:
         return 1 + len(self.dims)
 
     def orders_per_level(self, available: int = 4) -> tuple[int, ...]:
-        return (1, *(min(b, available) for b in self.blocks))
+        return (min(self.first_orders, available), *(min(b, available) for b in self.blocks))
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -86,7 +89,9 @@ def named_config(
     if name not in NAMED:
         raise ValueError(f"unknown config {name!r}; choose from {sorted(NAMED)}")
     model, half_windows = NAMED[name]
-    model = replace(model, **({"form": form} if form else {}), **switches)
+    model = replace(model, **({"form": form} if form else {}))
+    # the soar form averages its first layer over all four curves (see docs/model.md)
+    model = replace(model, first_orders=4 if model.form == "soar" else 1, **switches)
     geom = GeometryConfig(
         voxel_size=voxel_size, half_windows=half_windows, orders_per_level=model.orders_per_level()
     )

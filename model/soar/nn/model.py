@@ -178,7 +178,11 @@ class SoarNet(nn.Module):
         order0 = self._order(d, 0, 0)
         # CIPCS: the constant 1 for each voxel; the ablation feeds metres scaled to order one
         raw = d["xyz"] / 20.0 if self.cfg.xyz_input else torch.ones_like(order0[3][:, :1])
-        x = self.first(self.cipcs(raw), *order0)
+        x0 = self.cipcs(raw)
+        n0 = self.cfg.orders_per_level(len(self.geom.orders))[0]
+        # each curve puts different neighbours in a window; averaging several curves makes
+        # the first features depend less on where one curve's seams fall
+        x = sum(self.first(x0, *self._order(d, 0, o)) for o in range(n0)) / n0
         feats = [x]
         bi = 0
         for s, (pool, blocks) in enumerate(zip(self.pools, self.stages, strict=True)):
