@@ -13,6 +13,7 @@ import asyncio
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from concurrent import futures
 
 import grpc
@@ -46,6 +47,7 @@ class Servicer(pb_grpc.LocalizationServiceServicer):
         self.points_seen: list[int] = []
         self.answer_delay_s = 0.0
         self.hold_once: dict[str, float] = {}  # request_id -> seconds to sit on its first receipt
+        self.on_hold: Callable[[], None] = lambda: None  # called as a held request arrives
         self.lock = threading.Lock()
 
     def _info(self, map_id: str) -> pb.MapInfo:
@@ -58,7 +60,9 @@ class Servicer(pb_grpc.LocalizationServiceServicer):
         with self.lock:
             self.calls[req.request_id] += 1
             hold = self.hold_once.pop(req.request_id, 0.0)
-        time.sleep(hold)
+        if hold:
+            self.on_hold()
+            time.sleep(hold)
         if req.map_id not in MAPS:
             raise _Fail(grpc.StatusCode.NOT_FOUND, f"unknown map {req.map_id!r}")
         if req.map_id == "secret" and context is not None:
@@ -281,11 +285,12 @@ def test_stream_resends_the_scan_in_flight_at_a_cut(client, proxy, server) -> No
     servicer, _ = server
     ids = [f"h{i}" for i in range(10)]
     servicer.hold_once["h3"] = 0.4  # the server sits on h3 when the link is cut
-    threading.Timer(0.2, proxy.cut).start()
+    servicer.on_hold = lambda: threading.Timer(0.1, proxy.cut).start()
     items = list(client.localize_stream("tiny", [(r, scan(500, i)) for i, r in enumerate(ids)], window=4))
     _check_exactly_once(items, ids)
     assert servicer.calls["h3"] == 2  # received, answer lost with the link, sent again, answered once
     assert all(servicer.calls[r] == 1 for r in ids[:3])  # answered before the cut: never resent
+    servicer.on_hold = lambda: None
 
 
 def test_stream_survives_a_link_down_period(proxy, server) -> None:
