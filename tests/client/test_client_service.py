@@ -135,6 +135,14 @@ def test_cli_maps_localize_and_stream(service, tmp_path, capsys) -> None:
     text = capsys.readouterr().out
     assert rc in (0, 3) and "translation" in text and "bytes sent" in text
 
+    organized = tmp_path / "organized.npy"
+    el = np.deg2rad(np.linspace(-30, -5, 16))[:, None]
+    az = (2 * np.pi * np.arange(256) / 256)[None]
+    rays = np.stack(np.broadcast_arrays(np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)), -1)
+    np.save(organized, (rays * (45.0 / -rays[..., 2:3])).astype(np.float32))  # a flat ground 45 m below
+    assert cli_main([*target, "localize", "--map", "tiny", str(organized), "--json"]) in (0, 3)
+    assert json.loads(capsys.readouterr().out)["encoding"] == "range-image"
+
     scans = tmp_path / "scans"
     scans.mkdir()
     for i in range(4):

@@ -39,8 +39,17 @@ def _client(args: argparse.Namespace) -> Client:
 
 
 def _read_scan(path: Path) -> np.ndarray:
+    """A scan file as (N, 3) points, or (beams, columns, 3) for an organized ``.npy`` (which
+    the client may send as a range image, far smaller)."""
     from soar_client.pointfiles import read_points
 
+    if path.suffix.lower() == ".npy" and path.is_file():
+        try:
+            arr = np.load(path, mmap_mode="r", allow_pickle=False)
+        except (ValueError, OSError) as exc:
+            raise ValueError(f"cannot read {path}: {exc}") from exc
+        if arr.ndim == 3 and arr.shape[2] >= 3 and arr.dtype.kind in "fiu":
+            return np.array(arr[..., :3], dtype=np.float32)
     return read_points(path)
 
 
