@@ -12,7 +12,7 @@ import grpc
 import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from soar_client.errors import SoarError, UnavailableError, from_rpc_error
+from soar_client.errors import from_rpc_error
 from soar_client.link import Backoff, channel_options, is_retryable, make_credentials
 from soar_client.prepare import prepare_query
 from soar_client.proto import localization_pb2 as pb
@@ -187,4 +187,4 @@ class Client:
         yield from stream.run()
 
 
-__all__ = ["Client", "SoarError", "UnavailableError"]
+__all__ = ["Client"]
