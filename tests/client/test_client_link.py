@@ -293,6 +293,18 @@ def test_stream_resends_the_scan_in_flight_at_a_cut(client, proxy, server) -> No
     servicer.on_hold = lambda: None
 
 
+def test_stream_reconnects_when_an_answer_stalls(proxy, server) -> None:
+    """A link that stays up but stops delivering (a half-dead radio): past the answer timeout
+    the stream counts as stalled, reconnects and resends; still one answer per scan."""
+    servicer, _ = server
+    ids = [f"st{i}" for i in range(6)]
+    servicer.hold_once["st2"] = 1.5
+    with Client(proxy.target, timeout=0.4, retries=5, backoff=FAST) as c:
+        items = list(c.localize_stream("tiny", [(r, scan(500, i)) for i, r in enumerate(ids)], window=3))
+    _check_exactly_once(items, ids)
+    assert servicer.calls["st2"] == 2  # resent on a new stream (the TCP connection was fine)
+
+
 def test_stream_survives_a_link_down_period(proxy, server) -> None:
     servicer, _ = server
     servicer.answer_delay_s = 0.01
