@@ -224,7 +224,9 @@ def _check_deadline(deadline: float | None, stage: str) -> None:
 class MapModel:
     """A loaded map: ONNX session + manifest. ``localize`` is the whole query pipeline."""
 
-    def __init__(self, version_dir: Path, *, threads: int | None = None, verify: bool = True) -> None:
+    def __init__(
+        self, version_dir: Path, *, threads: int | None = None, verify: bool = True, optimize: bool = True
+    ) -> None:
         import onnxruntime as ort
 
         from soar.geometry import GeometryConfig
@@ -250,7 +252,11 @@ class MapModel:
         except (TypeError, ValueError, KeyError) as exc:
             raise MapError(f"{self.path}: bad manifest parameters ({exc})") from None
         opts = ort.SessionOptions()
-        opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        opts.graph_optimization_level = (
+            ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+            if optimize
+            else ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+        )
         threads = threads if threads is not None else int(os.environ.get("SOAR_ORT_THREADS", "0"))
         if threads > 0:
             opts.intra_op_num_threads = threads
