@@ -33,6 +33,7 @@ class FrameSource(Protocol):
 
     def __len__(self) -> int: ...
     def load(self, i: int) -> tuple[np.ndarray, np.ndarray]: ...
+    def pose(self, i: int) -> np.ndarray: ...
     def key(self, i: int) -> str: ...
 
 
@@ -45,6 +46,9 @@ class MemoryFrames:
 
     def load(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         return self.frames[i]
+
+    def pose(self, i: int) -> np.ndarray:
+        return self.frames[i][1]
 
     def key(self, i: int) -> str:
         return f"{self.name}-{i:06d}"
@@ -69,6 +73,10 @@ class SequenceFrames:
         s, j = self.index[i]
         frame = self.seqs[s][j]
         return np.asarray(frame.points, dtype=np.float32), np.asarray(frame.pose, dtype=np.float64)
+
+    def pose(self, i: int) -> np.ndarray:
+        s, j = self.index[i]
+        return np.asarray(self.seqs[s].poses[j], dtype=np.float64)  # without reading the scan
 
     def key(self, i: int) -> str:
         s, j = self.index[i]
@@ -162,7 +170,7 @@ def scene_statistics(maker: SampleMaker, max_frames: int = 200) -> tuple[np.ndar
     """(scene centre = mean world position of coarse points, target scale = half the extent)."""
     n = len(maker.source)
     idx = np.linspace(0, n - 1, min(n, max_frames)).round().astype(int)
-    world = [world_targets(maker.clean(int(i))[1], maker.source.load(int(i))[1], np.zeros(3)) for i in idx]
+    world = [world_targets(maker.clean(int(i))[1], maker.source.pose(int(i)), np.zeros(3)) for i in idx]
     allw = np.concatenate(world)
     centre = allw.mean(axis=0)
     lo, hi = np.percentile(allw, [1, 99], axis=0)
@@ -263,7 +271,7 @@ def train(
             if not order:
                 order = list(rng.permutation(mine))
             i = int(order.pop())
-            pose = source.load(i)[1]
+            pose = source.pose(i)
             if rng.random() < opts.augment:
                 arrays, coarse, pose = maker.augmented(i, rng, opts.dropout, opts.jitter)
             else:
