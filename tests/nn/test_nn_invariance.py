@@ -16,6 +16,9 @@ from soar.nn.predict import to_tensors
 
 TINY = {"init_dim": 32, "dims": (32, 48, 64), "heads": (2, 2, 4), "blocks": (1, 1, 1)}
 
+# one thread: the machine is shared and two threads oversubscribe it
+torch.set_num_threads(1)
+
 
 def tiny(**switches):
     from dataclasses import replace

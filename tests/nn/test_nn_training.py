@@ -16,6 +16,9 @@ from soar.train import MemoryFrames, TrainOptions, train, world_targets
 
 SMALL = {"init_dim": 32, "dims": (32, 48, 64), "heads": (2, 2, 4), "blocks": (1, 1, 1)}
 
+# one thread: the machine is shared and two threads oversubscribe it
+torch.set_num_threads(1)
+
 
 def small(**switches):
     model, geom = named_config("cpu", **switches)
