@@ -2,7 +2,9 @@
 
     python scripts/bundle_demo_scans.py data/demo/town/03 --count 8
 
-Frames are spread evenly over the sequence; the sensor metadata travels with them.
+Frames are spread evenly over the sequence; the sensor metadata travels with them. With
+``--map`` the scans are localized once with that map and the outcome is recorded in
+``expected.json``, which the bundled-map test holds the map to.
 """
 
 from __future__ import annotations
@@ -24,6 +26,9 @@ def main() -> None:
     ap.add_argument("sequence", type=Path, help="A test sequence the demo map was not trained on.")
     ap.add_argument("--count", type=int, default=8)
     ap.add_argument("--out", type=Path, default=demo_scans_dir())
+    ap.add_argument(
+        "--map", type=Path, default=None, help="Map (version dir or map dir) to record results with."
+    )
     args = ap.parse_args()
     seq = open_sequence(args.sequence)
     picks = np.linspace(0, len(seq) - 1, args.count).round().astype(int)
@@ -37,7 +42,37 @@ def main() -> None:
     (args.out / "SOURCE.txt").write_text(
         f"frames {picks.tolist()} of sequence {args.sequence.parent.name}/{args.sequence.name}\n"
     )
+    if args.map is not None:
+        record_expected(args.out, args.map)
     print(f"wrote {len(picks)} scans to {args.out}")
+
+
+def record_expected(scans_dir: Path, map_dir: Path) -> None:
+    """Localize each bundled scan once and write the outcome to expected.json."""
+    from soar.cli_map import resolve_map_dir
+    from soar.mappkg import load_map
+    from soar.metrics import rotation_error, translation_error
+
+    model = load_map(resolve_map_dir(map_dir))
+    seq = open_sequence(scans_dir)
+    rows = []
+    for i in range(len(seq)):
+        frame = seq[i]
+        res = model.localize(frame.points)
+        t = float(translation_error(frame.pose, res.pose))
+        r = float(rotation_error(frame.pose, res.pose))
+        rows.append(
+            {
+                "index": i,
+                "solved": res.success,
+                "t_err_m": t,
+                "r_err_deg": r,
+                "success": bool(t <= 5.0 and r <= 5.0),
+                "inlier_ratio": res.inlier_ratio,
+            }
+        )
+    out = {"map_id": model.map_id, "map_version": model.version, "scans": rows}
+    (scans_dir / "expected.json").write_text(json.dumps(out, indent=2) + "\n")
 
 
 if __name__ == "__main__":

@@ -1,0 +1,54 @@
+"""The bundled demo map: it validates, and it localizes the bundled held-out scans as recorded
+and consistently with the metrics its manifest claims."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from soar.assets import demo_map_dir, demo_scans_dir, maps_store_dir
+from soar.data.sequence import open_sequence
+from soar.mappkg import list_versions, load_newest
+from soar.metrics import rotation_error, translation_error
+
+
+@pytest.fixture(scope="module")
+def demo_map():
+    return load_newest(maps_store_dir(), demo_map_dir().name)
+
+
+def test_demo_map_is_bundled_and_small(demo_map) -> None:
+    assert list_versions(maps_store_dir(), "demo"), "no bundled demo map"
+    size = sum(p.stat().st_size for p in demo_map.path.iterdir())
+    scans = sum(p.stat().st_size for p in demo_scans_dir().rglob("*") if p.is_file())
+    assert size + scans <= 10 * 1024 * 1024
+    for key in ("sr", "recall_5m", "median_t_m", "median_r_deg", "frames"):
+        assert key in demo_map.metrics, f"manifest metrics lack {key}"
+    assert demo_map.manifest["training"]["sequences"], "the manifest names its training flights"
+
+
+def test_bundled_scans_localize_as_recorded(demo_map) -> None:
+    expected = json.loads((demo_scans_dir() / "expected.json").read_text())
+    assert expected["map_version"] == demo_map.version
+    seq = open_sequence(demo_scans_dir())
+    assert len(seq) == len(expected["scans"]) >= 4
+    successes = []
+    for i, want in enumerate(expected["scans"]):
+        frame = seq[i]
+        res = demo_map.localize(frame.points)
+        t = float(translation_error(frame.pose, res.pose))
+        r = float(rotation_error(frame.pose, res.pose))
+        assert res.success == want["solved"]
+        # Seeded RANSAC on the same predictions gives the same pose; allow float noise only.
+        assert t == pytest.approx(want["t_err_m"], abs=0.05, rel=0.02)
+        assert r == pytest.approx(want["r_err_deg"], abs=0.05, rel=0.02)
+        assert 0.0 <= res.confidence <= 1.0
+        successes.append(t <= 5.0 and r <= 5.0)
+    # The bundled scans are a sample of the test flights the manifest's SR was measured on:
+    # their success rate must fall within a 3-sigma binomial band of it.
+    n, sr = len(successes), demo_map.metrics["sr"]
+    band = 3.0 * math.sqrt(max(sr * (1.0 - sr), 1.0 / n) / n) + 1.0 / n
+    assert abs(float(np.mean(successes)) - sr) <= band
