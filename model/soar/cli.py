@@ -16,6 +16,7 @@ COMMAND_MODULES = (
     "soar.cli_train",  # soar train
     "soar.cli_eval",  # soar eval
     "soar.cli_map",  # soar export | localize | map build
+    "soar.cli_encoder",  # soar encoder train
     "soar_service.cli",  # soar serve
 )
 

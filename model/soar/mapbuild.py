@@ -1,7 +1,10 @@
 """From training flights to an evaluated, servable map package.
 
 Phases (each with its progress bar and elapsed time):
-  1. train     the network on the training sequences, every ``holdout_every``-th frame held out
+  1. train     ``--method full``: the whole network on the training sequences, every
+               ``holdout_every``-th frame held out; ``--method fast``: the shared encoder's
+               features of those frames into a buffer (``features``), then only the regression
+               head on the buffer (``head``), assembled into the same kind of checkpoint
   2. export    ONNX + parity check against torch
   3. calibrate fit the confidence on the held-out training frames, through the exported map
   4. evaluate  the paper's metrics on the test sequences, through the exported map
@@ -70,6 +73,10 @@ class TrainingFrames:
         s, j = self.index[i]
         frame = self.seqs[s][j]
         return np.asarray(frame.points, dtype=np.float32), np.asarray(frame.pose, dtype=np.float64)
+
+    def pose(self, i: int) -> np.ndarray:
+        s, j = self.index[i]
+        return np.asarray(self.seqs[s].poses[j], dtype=np.float64)  # without reading the scan
 
     def key(self, i: int) -> str:
         s, j = self.index[i]
@@ -238,24 +245,26 @@ def _split(text: str) -> list[str]:
 
 
 def build_cmd(
-    scene: Path = typer.Option(
-        ..., "--scene", help="Scene directory (e.g. data/synth/town)."
-    ),
+    scene: Path = typer.Option(..., "--scene", help="Scene directory (e.g. data/synth/town)."),
     out: Path = typer.Option(..., "--out", help="Where the map goes: STORE/MAP_ID."),
     train_seqs: str = typer.Option("01,02", help="Training sequences."),
     test_seqs: str = typer.Option("03,04", help="Test sequences for the metrics in the manifest."),
     config: str = typer.Option("cpu", help="Network configuration: cpu or paper."),
     minutes: float = typer.Option(20.0, help="Training time budget."),
     steps: int = typer.Option(None, help="Training steps (with or instead of --minutes)."),
-    holdout_every: int = typer.Option(
-        10, help="Hold out every k-th training frame for the confidence."
-    ),
+    holdout_every: int = typer.Option(10, help="Hold out every k-th training frame for the confidence."),
     eval_every: int = typer.Option(1, help="Evaluate every n-th test frame."),
-    work: Path = typer.Option(
-        None, help="Checkpoints and reports (default runs/MAP_ID)."
-    ),
+    work: Path = typer.Option(None, help="Checkpoints and reports (default runs/MAP_ID)."),
     resume: bool = typer.Option(False, help="Continue the training in the working directory."),
     seed: int = typer.Option(0),
+    method: str = typer.Option("full", help="full: train the whole network; fast: shared encoder + head."),
+    encoder: str = typer.Option(
+        None, help="fast: encoder file (default: the shipped one), or random / random-xyz (baselines)."
+    ),
+    copies: int = typer.Option(1, help="fast: buffer passes over the frames (clean + augmented)."),
+    head_steps: int = typer.Option(1500, help="fast: head training steps."),
+    head_width: int = typer.Option(256, help="fast: head width."),
+    head_layers: int = typer.Option(3, help="fast: head layers."),
 ) -> None:
     """Train, export, calibrate and evaluate a map from a scene's flights, in one command."""
     from soar.mappkg import validate_map_id
@@ -267,12 +276,20 @@ def build_cmd(
     work = work or Path("runs") / map_id
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    model_cfg, geom_cfg = named_config(config)
-    with Phase(timings, "train"):
-        source = TrainingFrames([scene / s for s in _split(train_seqs)], holdout_every)
-        opts = TrainOptions(steps=steps, minutes=minutes, seed=seed, cache_dir=str(work / "cache"))
-        train(source, model_cfg, geom_cfg, opts, work, resume=resume)
-    ckpt = load_checkpoint(work / "last.pt")
+    if method not in ("full", "fast"):
+        raise typer.BadParameter(f"method must be full or fast, got {method!r}")
+    source = TrainingFrames([scene / s for s in _split(train_seqs)], holdout_every)
+    if method == "fast":
+        ckpt, extra = _fast_checkpoint(
+            source, encoder, copies, head_steps, head_width, head_layers, seed, work, timings
+        )
+        config = "cpu-fast"
+    else:
+        model_cfg, geom_cfg = named_config(config)
+        with Phase(timings, "train"):
+            opts = TrainOptions(steps=steps, minutes=minutes, seed=seed, cache_dir=str(work / "cache"))
+            train(source, model_cfg, geom_cfg, opts, work, resume=resume)
+        ckpt, extra = load_checkpoint(work / "last.pt"), {}
     training = {
         "scene": scene.name,
         "sequences": _split(train_seqs),
@@ -280,6 +297,7 @@ def build_cmd(
         "holdout_every": holdout_every,
         "steps": ckpt.step,
         "config": config,
+        **extra,
     }
     path, summary = package_checkpoint(
         ckpt,
@@ -296,6 +314,33 @@ def build_cmd(
         config_name=config,
     )
     _report(path, summary, timings, time.perf_counter() - t0)
+
+
+def _fast_checkpoint(
+    source: TrainingFrames,
+    encoder: str | None,
+    copies: int,
+    head_steps: int,
+    head_width: int,
+    head_layers: int,
+    seed: int,
+    work: Path,
+    timings: dict[str, float],
+) -> tuple[Any, dict[str, Any]]:
+    """The fast path's checkpoint (also written to ``work/fast.pt`` for ``soar export``)."""
+    from soar.fastmap.build import FastOptions, build_fast_checkpoint
+    from soar.fastmap.head import HeadOptions
+    from soar.nn.checkpoint import save_checkpoint
+
+    try:
+        head = HeadOptions(width=head_width, layers=head_layers, steps=head_steps, seed=seed)
+        opts = FastOptions(encoder=encoder, copies=copies, head=head, seed=seed)
+        ckpt, summary = build_fast_checkpoint(source, opts, work, timings)
+    except (ValueError, FileNotFoundError) as exc:
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(2) from None
+    save_checkpoint(work / "fast.pt", ckpt)
+    return ckpt, summary
 
 
 def export_cmd(

@@ -1,0 +1,157 @@
+"""Encoder pretraining on generated scenes: one shared encoder, one small head per scene (ACE).
+
+Each step draws a scene of the pool and one of its frames, augments it, and regresses the
+coarse points' scene coordinates with that scene's head; only the encoder is kept. The
+scene coordinates of different scenes are unrelated, so the shared part can only learn
+what is common: descriptors of local geometry that a head can map to places.
+Resumable: ``last.pt`` holds encoder, heads, optimizer and step; frames are regenerated
+deterministically from the seeds, so nothing but the checkpoint is stored.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from soar.fastmap.augment import augment, world_targets
+from soar.fastmap.encoder import Encoder, encoder_state, make_head, save_encoder
+from soar.fastmap.synthframes import PRETRAIN_SEED, stream_scene
+
+
+@dataclass
+class PretrainOptions:
+    config: str = "cpu"
+    scenes: int = 8
+    frames_per_scene: int = 120
+    steps: int | None = None
+    minutes: float | None = None
+    lr: float = 1e-3
+    warmup_steps: int = 50
+    batch: int = 2  # frames per optimizer step
+    dropout: float = 0.1
+    jitter: float = 0.01
+    threads: int = 1
+    ckpt_every: int = 25
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.steps is None and self.minutes is None:
+            raise ValueError("give a step count, a time budget in minutes, or both")
+        if self.scenes < 1 or self.frames_per_scene < 1 or self.batch < 1:
+            raise ValueError("scenes, frames_per_scene and batch must be >= 1")
+
+
+def _lr(opts: PretrainOptions, step: int, elapsed: float) -> float:
+    frac = 0.0
+    if opts.steps:
+        frac = max(frac, step / opts.steps)
+    if opts.minutes:
+        frac = max(frac, elapsed / (60.0 * opts.minutes))
+    warm = min(1.0, (step + 1) / max(opts.warmup_steps, 1))
+    return opts.lr * warm * 0.5 * (1.0 + math.cos(math.pi * min(frac, 1.0)))
+
+
+def pretrain(
+    opts: PretrainOptions, out_dir: str | Path, resume: bool = True, progress: bool = True
+) -> dict[str, Any]:
+    """Train (or continue) the shared encoder; writes ``last.pt``, ``log.jsonl`` and ``encoder.pt``."""
+    from tqdm import tqdm
+
+    from soar.geometry import preprocess
+    from soar.nn.config import named_config
+    from soar.nn.model import SoarNet
+    from soar.nn.predict import to_tensors
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(opts.threads)
+    model_cfg, geom_cfg = named_config(opts.config)
+    torch.manual_seed(opts.seed)
+    net = SoarNet(model_cfg, geom_cfg)
+    heads = nn.ModuleList(
+        make_head(model_cfg.dims[-1], model_cfg.head_width, model_cfg.head_layers) for _ in range(opts.scenes)
+    )
+    params = [p for k, p in net.named_parameters() if not k.startswith("head.")] + list(heads.parameters())
+    optim = torch.optim.Adam(params, lr=opts.lr)
+    ckpt_path = out / "last.pt"
+    step, elapsed0 = 0, 0.0
+    if resume and ckpt_path.exists():
+        blob = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        if blob["options"]["config"] != opts.config or blob["options"]["scenes"] != opts.scenes:
+            raise ValueError(f"{ckpt_path} was trained with another config or scene count; use another --out")
+        net.load_state_dict(blob["net"])
+        heads.load_state_dict(blob["heads"])
+        optim.load_state_dict(blob["optimizer"])
+        step, elapsed0 = int(blob["step"]), float(blob["elapsed_s"])
+
+    t_gen = time.perf_counter()
+    pool = [
+        stream_scene(j, opts.frames_per_scene)
+        for j in tqdm(range(opts.scenes), desc="scenes", disable=not progress)
+    ]
+    gen_s = time.perf_counter() - t_gen
+
+    def save() -> None:
+        blob = {
+            "net": net.state_dict(), "heads": heads.state_dict(), "optimizer": optim.state_dict(),
+            "step": step, "elapsed_s": elapsed0 + time.monotonic() - t0, "options": asdict(opts),
+        }  # fmt: skip
+        torch.save(blob, ckpt_path.with_suffix(".tmp"))
+        ckpt_path.with_suffix(".tmp").replace(ckpt_path)
+
+    log = (out / "log.jsonl").open("a")
+    bar = tqdm(total=opts.steps, initial=step, unit="step", disable=not progress, desc="pretrain")
+    t0 = time.monotonic()
+    net.train()
+    heads.train()
+    last = float("nan")
+    while True:
+        elapsed = elapsed0 + time.monotonic() - t0
+        if (opts.steps and step >= opts.steps) or (opts.minutes and elapsed >= 60 * opts.minutes):
+            break
+        lr = _lr(opts, step, elapsed)
+        for g in optim.param_groups:
+            g["lr"] = lr
+        rng = np.random.default_rng([opts.seed, step])  # per step: resumes reproduce the same draws
+        optim.zero_grad(set_to_none=True)
+        total = 0.0
+        for _ in range(opts.batch):
+            s = int(rng.integers(len(pool)))
+            sc = pool[s]
+            i = int(rng.integers(len(sc.points)))
+            pts, pose = augment(sc.points[i], sc.poses[i], rng, opts.dropout, opts.jitter)
+            geo = preprocess(pts, geom_cfg)
+            target = torch.from_numpy(world_targets(geo.coarse_xyz, pose, sc.centre).astype(np.float32))
+            feats = net.encode(to_tensors(geo.as_arrays(), net.input_names))[-1]
+            pred = heads[s](feats) * sc.scale
+            loss = (pred - target).abs().sum(-1).mean() / opts.batch
+            loss.backward()
+            total += float(loss.detach())
+        optim.step()
+        step += 1
+        last = total
+        bar.update(1)
+        bar.set_postfix(loss=f"{total:.1f}m", lr=f"{lr:.1e}")
+        log.write(json.dumps({"step": step, "loss_m": total, "lr": lr, "elapsed_s": elapsed}) + "\n")
+        log.flush()
+        if step % opts.ckpt_every == 0:
+            save()
+    bar.close()
+    save()
+    log.close()
+    elapsed = elapsed0 + time.monotonic() - t0
+    info = {
+        "steps": step, "train_seconds": elapsed, "scene_generation_seconds": gen_s, "last_loss_m": last,
+        "scenes": [sc.name for sc in pool], "scene_seeds_from": PRETRAIN_SEED, "options": asdict(opts),
+    }  # fmt: skip
+    enc = Encoder(model_cfg, geom_cfg, encoder_state(net), info)
+    info["sha256"] = save_encoder(out / "encoder.pt", enc)
+    return info
