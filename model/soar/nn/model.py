@@ -119,6 +119,7 @@ class SoarNet(nn.Module):
             level_scale=geom.level_voxel(0), mean_free=soar, **common,
         )  # fmt: skip
         self.first = FirstLayer(cfg, first)
+        self.reference = False
         self.pools, self.stages, self.block_orders = nn.ModuleList(), nn.ModuleList(), []
         dim_prev = d0
         for s, (dim, heads, nb) in enumerate(zip(cfg.dims, cfg.heads, cfg.blocks, strict=True)):
@@ -141,6 +142,14 @@ class SoarNet(nn.Module):
             width = cfg.head_width
         layers.append(nn.Linear(width, 3))
         self.head = nn.Sequential(*layers)
+
+    def set_reference(self, on: bool = True) -> SoarNet:
+        """Run the straightforward (slow) form of every layer: same function, for checks and benchmarks."""
+        self.reference = on
+        for mod in self.modules():
+            if isinstance(mod, LoSWAtt):
+                mod.reference = on
+        return self
 
     def dynamic_axes(self) -> dict[str, dict[int, str]]:
         """Dynamic dimensions for ``torch.onnx.export``: one point count per level."""
@@ -176,8 +185,13 @@ class SoarNet(nn.Module):
         """Features after the first layer and after each stage (the last one feeds the head)."""
         d = self._inputs(args, kwargs)
         order0 = self._order(d, 0, 0)
-        # CIPCS: the constant 1 for each voxel; the ablation feeds metres scaled to order one
-        raw = d["xyz"] / 20.0 if self.cfg.xyz_input else torch.ones_like(order0[3][:, :1])
+        # CIPCS: the constant 1 for each voxel; the ablation feeds metres scaled to order one.
+        # The constant gives every voxel the same features: one row stands for all of them
+        # (LoSWAtt broadcasts it), which spares the first layer its per-voxel Q, K, V.
+        if self.cfg.xyz_input:
+            raw = d["xyz"] / 20.0
+        else:
+            raw = order0[3].new_ones(1, 1) if not self.reference else torch.ones_like(order0[3][:, :1])
         x0 = self.cipcs(raw)
         n0 = self.cfg.orders_per_level(len(self.geom.orders))[0]
         # each curve puts different neighbours in a window; averaging several curves makes
