@@ -69,15 +69,16 @@ class TokenEncoder(nn.Module):
         self.num_tokens = num_tokens
         self.level_scale = level_scale
         self.mlp = nn.Sequential(nn.Linear(num_tokens, hidden), nn.GELU(), nn.Linear(hidden, out))
+        # per column (r, theta, dz): divisor and whether it is log-compressed; not in state_dict
+        self.register_buffer("scale", torch.tensor([level_scale, 1.0, level_scale][:num_tokens]), False)
+        self.register_buffer("is_log", torch.tensor([True, False, True][:num_tokens]), False)
 
     def features(self, tok: torch.Tensor) -> torch.Tensor:
-        # metres span 0.3 .. 100: compress distances so one MLP serves every level
-        r = torch.log1p(tok[..., 0:1] / self.level_scale)
-        feats = [r, tok[..., 1:2]]
-        if self.num_tokens == 3:
-            dz = tok[..., 2:3] / self.level_scale
-            feats.append(torch.sign(dz) * torch.log1p(dz.abs()))  # signed log: asinh has no ONNX op
-        return torch.cat(feats, dim=-1)
+        # metres span 0.3 .. 100: compress distances so one MLP serves every level; r >= 0,
+        # so its log1p(r/s) is the signed log1p of dz/s (asinh has no ONNX op), and all the
+        # columns go through one set of elementwise ops instead of one set each
+        t = tok[..., : self.num_tokens] / self.scale
+        return torch.where(self.is_log, torch.sign(t) * torch.log1p(t.abs()), t)
 
     def hidden(self, tok: torch.Tensor) -> torch.Tensor:
         """The MLP up to its last (linear) layer: (..., hidden)."""
@@ -142,7 +143,7 @@ class LoSWAtt(nn.Module):
         q, k, v = self.qkv(xs).chunk(3, dim=-1)
         if shared:
             qk = (q * k).view(h, dh).sum(-1) / math.sqrt(dh)  # (H,)
-            valid = window_slices(torch.ones_like(mask[:, :1]), self.k)  # (N, W, 1): slot inside
+            valid = self._inside(n, mask)  # (N, W, 1)
             logits = valid * qk  # (N, W, H)
         else:
             logits = self._band_logits(q, k)
@@ -171,6 +172,13 @@ class LoSWAtt(nn.Module):
             out = out + torch.bmm(g.transpose(0, 1), wv).transpose(0, 1)
             out = out + a.sum(1).unsqueeze(-1) * b_out[hd2:].view(1, h, dh)
         return self.proj(out.reshape(n, self.dim)).index_select(0, inv)
+
+    def _inside(self, n: int, mask: torch.Tensor) -> torch.Tensor:
+        """(N, W, 1): 1 where slot d of item i (item i + d - k) lies inside the sequence."""
+        src = torch.arange(n, device=mask.device).unsqueeze(1) + torch.arange(
+            -self.k, self.k + 1, device=mask.device
+        )
+        return ((src >= 0) & (src < n)).to(mask.dtype).unsqueeze(-1)
 
     def _band_logits(self, q: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """(N, C) queries and keys in curve order -> (N, W, H) logits q_i . k_{i+d-k} / sqrt(Dh)."""
