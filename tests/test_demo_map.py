@@ -25,7 +25,7 @@ def test_demo_map_is_bundled_and_small(demo_map) -> None:
     size = sum(p.stat().st_size for p in demo_map.path.iterdir())
     scans = sum(p.stat().st_size for p in demo_scans_dir().rglob("*") if p.is_file())
     assert size + scans <= 10 * 1024 * 1024
-    for key in ("sr", "recall_5m", "median_t_m", "median_r_deg", "frames"):
+    for key in ("sr", "recall_5m", "frames"):
         assert key in demo_map.metrics, f"manifest metrics lack {key}"
     assert demo_map.manifest["training"]["sequences"], "the manifest names its training flights"
 

@@ -118,8 +118,13 @@ def flat_metrics(summary: dict[str, Any]) -> dict[str, float]:
             v = s.get(key)
             if isinstance(v, int | float) and math.isfinite(v):
                 out[f"{key}_{name}"] = float(v)
-    meds_t = [s["median_t_m"] for s in seqs.values() if s.get("median_t_m") is not None]
-    meds_r = [s["median_r_deg"] for s in seqs.values() if s.get("median_r_deg") is not None]
+    def finite(key: str) -> list[float]:
+        vals = [s.get(key) for s in seqs.values()]
+        return [float(v) for v in vals if isinstance(v, int | float) and math.isfinite(v)]
+
+    # A sequence with no solved frame has no median: it is left out rather than stored as NaN,
+    # which JSON cannot carry.
+    meds_t, meds_r = finite("median_t_m"), finite("median_r_deg")
     if meds_t:
         out["median_t_m"] = float(max(meds_t))  # the worst sequence: what a user can count on
         out["median_r_deg"] = float(max(meds_r))

@@ -141,6 +141,17 @@ def read_manifest(version_dir: Path) -> dict[str, Any]:
 # --- writing ----------------------------------------------------------------------------
 
 
+def _json_safe(obj: Any) -> Any:
+    """NaN and infinity (e.g. the median error of a sequence with no solved frame) -> null."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_safe(v) for v in obj]
+    return obj
+
+
 def write_map_package(
     store: Path, manifest: dict[str, Any], model_path: Path, *, version: str | None = None
 ) -> Path:
@@ -166,7 +177,8 @@ def write_map_package(
         manifest["model"] = dict(manifest["model"], file=MODEL_FILE, sha256=sha256_file(tmp / MODEL_FILE))
         manifest["model"]["bytes"] = (tmp / MODEL_FILE).stat().st_size
         validate_manifest(manifest)
-        (tmp / MANIFEST_FILE).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+        text = json.dumps(_json_safe(manifest), indent=2, sort_keys=True, allow_nan=False)
+        (tmp / MANIFEST_FILE).write_text(text + "\n")
         for name in (MODEL_FILE, MANIFEST_FILE):
             with open(tmp / name, "rb") as f:
                 os.fsync(f.fileno())
