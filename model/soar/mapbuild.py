@@ -23,7 +23,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import typer
 
 # -- frame selection ---------------------------------------------------------------------------
@@ -47,40 +46,15 @@ def is_held_out(index: int, holdout_every: int) -> bool:
     return holdout_every > 0 and index % holdout_every == holdout_every - 1
 
 
-class TrainingFrames:
-    """Training frames of several sequences without the held-out ones (a ``soar.train`` source)."""
+def training_frames(paths: list[Path], holdout_every: int) -> Any:
+    """The training sequences' frames without the held-out ones (a ``soar.train`` frame source)."""
+    from soar.train import SequenceFrames  # torch: imported only when a build runs
 
-    def __init__(self, paths: list[Path], holdout_every: int) -> None:
-        import hashlib
-
-        from soar.data.sequence import open_sequence
-
-        self.seqs = [open_sequence(p) for p in paths]
-        self.index = [
-            (s, i)
-            for s, seq in enumerate(self.seqs)
-            for i in range(len(seq))
-            if not is_held_out(i, holdout_every)
-        ]
-        self.prefix = [hashlib.sha1(str(Path(p).resolve()).encode()).hexdigest()[:10] for p in paths]
-        if not self.index:
-            raise ValueError(f"no training frames in {[str(p) for p in paths]}")
-
-    def __len__(self) -> int:
-        return len(self.index)
-
-    def load(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        s, j = self.index[i]
-        frame = self.seqs[s][j]
-        return np.asarray(frame.points, dtype=np.float32), np.asarray(frame.pose, dtype=np.float64)
-
-    def pose(self, i: int) -> np.ndarray:
-        s, j = self.index[i]
-        return np.asarray(self.seqs[s].poses[j], dtype=np.float64)  # without reading the scan
-
-    def key(self, i: int) -> str:
-        s, j = self.index[i]
-        return f"{self.prefix[s]}-{j:06d}"
+    frames = SequenceFrames(paths)
+    frames.index = [(s, i) for s, i in frames.index if not is_held_out(i, holdout_every)]
+    if not frames.index:
+        raise ValueError(f"no training frames in {[str(p) for p in paths]}")
+    return frames
 
 
 def held_out_subsets(paths: list[Path], holdout_every: int) -> list[FrameSubset]:
@@ -283,7 +257,7 @@ def build_cmd(
     t0 = time.perf_counter()
     if method not in ("full", "fast"):
         raise typer.BadParameter(f"method must be full or fast, got {method!r}")
-    source = TrainingFrames([scene / s for s in _split(train_seqs)], holdout_every)
+    source = training_frames([scene / s for s in _split(train_seqs)], holdout_every)
     if method == "fast":
         ckpt, extra = _fast_checkpoint(
             source, encoder, copies, head_steps, head_width, head_layers, seed, work, timings
@@ -322,7 +296,7 @@ def build_cmd(
 
 
 def _fast_checkpoint(
-    source: TrainingFrames,
+    source: Any,
     encoder: str | None,
     copies: int,
     head_steps: int,
