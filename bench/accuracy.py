@@ -35,6 +35,17 @@ FIELDS = (
 ABLATIONS = {"soar": {}, "xyz": {"xyz_input": True}, "softmax": {"first_softmax": True}}
 
 
+def json_safe(obj):
+    """NaN (a median over no solved frame) -> null, so the file is strict JSON."""
+    if isinstance(obj, float) and obj != obj:
+        return None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [json_safe(v) for v in obj]
+    return obj
+
+
 def run_one(method: str, scene: Path, args: argparse.Namespace, work: Path) -> dict:
     from soar.data.sequence import open_sequence
     from soar.evaluate import evaluate_sequence
@@ -97,7 +108,7 @@ def main() -> None:
         res = run_one(method, args.data / scene, args, args.work / f"{method}-{scene}")
         results.setdefault(method, {})[scene] = res
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(results, indent=2, default=float) + "\n")
+        args.out.write_text(json.dumps(json_safe(results), indent=2, default=float) + "\n")
         print(
             json.dumps({method: {scene: {k: v for k, v in res.items() if k != "_train_summary"}}}, indent=2)
         )
