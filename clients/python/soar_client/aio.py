@@ -69,11 +69,18 @@ class AsyncClient:
         self._health = health_pb2_grpc.HealthStub(self._channel)
         self._maps: dict[str, MapInfo] = {}
 
-    async def _call(self, fn: Callable[..., Awaitable[T]], request: object, timeout: float | None) -> T:
+    def _routed(self, map_id: str) -> tuple[tuple[str, str], ...]:
+        """Call metadata; ``x-soar-map-id`` lets a load balancer route gRPC by map (deploy/nginx.conf)."""
+        return (*self._metadata, ("x-soar-map-id", map_id)) if map_id else self._metadata
+
+    async def _call(
+        self, fn: Callable[..., Awaitable[T]], request: object, timeout: float | None, map_id: str = ""
+    ) -> T:
         deadline = self.timeout if timeout is None else float(timeout)
+        metadata = self._routed(map_id)
         for attempt in range(self.retries + 1):
             try:
-                return await fn(request, timeout=deadline, metadata=self._metadata)
+                return await fn(request, timeout=deadline, metadata=metadata)
             except grpc.RpcError as err:
                 if not is_retryable(err.code()) or attempt == self.retries:
                     raise from_rpc_error(err) from None
@@ -96,7 +103,7 @@ class AsyncClient:
     async def get_map(self, map_id: str, *, refresh: bool = False, timeout: float | None = None) -> MapInfo:
         if map_id in self._maps and not refresh:
             return self._maps[map_id]
-        resp = await self._call(self._stub.GetMap, pb.GetMapRequest(map_id=map_id), timeout)
+        resp = await self._call(self._stub.GetMap, pb.GetMapRequest(map_id=map_id), timeout, map_id)
         self._maps[map_id] = info = map_from_proto(resp.map)
         return info
 
@@ -133,7 +140,7 @@ class AsyncClient:
             map_version=map_version,
         )
         t0 = time.perf_counter()
-        resp = await self._call(self._stub.Localize, req, timeout)
+        resp = await self._call(self._stub.Localize, req, timeout, map_id)
         latency = (time.perf_counter() - t0) * 1000.0
         return result_from_proto(
             resp.result, bytes_sent=req.ByteSize(), encoding=q.encoding, latency_ms=latency
@@ -169,7 +176,7 @@ class AsyncClient:
             return req, req.ByteSize()
 
         stream = _AsyncResumableStream(
-            open_call=lambda: self._stub.LocalizeStream(metadata=self._metadata),
+            open_call=lambda: self._stub.LocalizeStream(metadata=self._routed(map_id)),
             build=build,
             scans=scans,
             window=window,

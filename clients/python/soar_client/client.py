@@ -68,11 +68,16 @@ class Client:
 
     # ------------------------------------------------------------ plumbing
 
-    def _call(self, fn: Callable[..., T], request: object, timeout: float | None) -> T:
+    def _routed(self, map_id: str) -> tuple[tuple[str, str], ...]:
+        """Call metadata; ``x-soar-map-id`` lets a load balancer route gRPC by map (deploy/nginx.conf)."""
+        return (*self._metadata, ("x-soar-map-id", map_id)) if map_id else self._metadata
+
+    def _call(self, fn: Callable[..., T], request: object, timeout: float | None, map_id: str = "") -> T:
         deadline = self.timeout if timeout is None else float(timeout)
+        metadata = self._routed(map_id)
         for attempt in range(self.retries + 1):
             try:
-                return fn(request, timeout=deadline, metadata=self._metadata)
+                return fn(request, timeout=deadline, metadata=metadata)
             except grpc.RpcError as err:
                 if not is_retryable(err.code()) or attempt == self.retries:
                     raise from_rpc_error(err) from None
@@ -100,7 +105,8 @@ class Client:
             cached = self._maps.get(map_id)
         if cached is not None and not refresh:
             return cached
-        info = map_from_proto(self._call(self._stub.GetMap, pb.GetMapRequest(map_id=map_id), timeout).map)
+        resp = self._call(self._stub.GetMap, pb.GetMapRequest(map_id=map_id), timeout, map_id)
+        info = map_from_proto(resp.map)
         with self._maps_lock:
             self._maps[map_id] = info
         return info
@@ -136,7 +142,7 @@ class Client:
             map_version=map_version,
         )
         t0 = time.perf_counter()
-        resp = self._call(self._stub.Localize, req, timeout)
+        resp = self._call(self._stub.Localize, req, timeout, map_id)
         latency = (time.perf_counter() - t0) * 1000.0
         return result_from_proto(
             resp.result, bytes_sent=req.ByteSize(), encoding=q.encoding, latency_ms=latency
@@ -176,7 +182,7 @@ class Client:
             return req, req.ByteSize()
 
         stream = ResumableStream(
-            open_call=lambda requests: self._stub.LocalizeStream(requests, metadata=self._metadata),
+            open_call=lambda requests: self._stub.LocalizeStream(requests, metadata=self._routed(map_id)),
             build=build,
             scans=scans,
             window=window,
