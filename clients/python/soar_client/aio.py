@@ -15,9 +15,10 @@ import grpc
 import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
+from soar_client.base import ClientBase
 from soar_client.codec import CodecError
 from soar_client.errors import BadScanError, SoarError, UnavailableError, from_rpc_error, from_status_number
-from soar_client.link import Backoff, channel_options, is_retryable, make_credentials
+from soar_client.link import Backoff, is_retryable
 from soar_client.prepare import prepare_query
 from soar_client.proto import localization_pb2 as pb
 from soar_client.proto import localization_pb2_grpc as pb_grpc
@@ -27,7 +28,7 @@ from soar_client.stream import ScanInput, split_scan
 T = TypeVar("T")
 
 
-class AsyncClient:
+class AsyncClient(ClientBase):
     """``async with AsyncClient(target) as c: await c.localize(map_id, points)``.
 
     Same deadlines, retries (UNAVAILABLE only, exponential backoff with full jitter),
@@ -49,29 +50,24 @@ class AsyncClient:
         step: float = 0.01,
         options: dict[str, object] | None = None,
     ) -> None:
-        if timeout <= 0:
-            raise ValueError("timeout must be positive")
-        if retries < 0:
-            raise ValueError("retries must be >= 0")
-        self.target = target
-        self.timeout = float(timeout)
-        self.retries = int(retries)
-        self.backoff = backoff or Backoff()
-        self.step = step
-        self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
-        opts = channel_options(keepalive_time_ms, keepalive_timeout_ms, options)
-        creds = make_credentials(tls, root_certificates)
-        if creds is None:
-            self._channel = grpc.aio.insecure_channel(target, options=opts)
-        else:
-            self._channel = grpc.aio.secure_channel(target, creds, options=opts)
+        self._channel = self._setup(
+            target,
+            timeout=timeout,
+            retries=retries,
+            token=token,
+            tls=tls,
+            root_certificates=root_certificates,
+            keepalive_time_ms=keepalive_time_ms,
+            keepalive_timeout_ms=keepalive_timeout_ms,
+            backoff=backoff,
+            step=step,
+            options=options,
+            insecure_channel=grpc.aio.insecure_channel,
+            secure_channel=grpc.aio.secure_channel,
+        )
         self._stub = pb_grpc.LocalizationServiceStub(self._channel)
         self._health = health_pb2_grpc.HealthStub(self._channel)
         self._maps: dict[str, MapInfo] = {}
-
-    def _routed(self, map_id: str) -> tuple[tuple[str, str], ...]:
-        """Call metadata; ``x-soar-map-id`` lets a load balancer route gRPC by map (deploy/nginx.conf)."""
-        return (*self._metadata, ("x-soar-map-id", map_id)) if map_id else self._metadata
 
     async def _call(
         self, fn: Callable[..., Awaitable[T]], request: object, timeout: float | None, map_id: str = ""

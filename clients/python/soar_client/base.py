@@ -1,0 +1,50 @@
+"""What the blocking and the asyncio client share: settings, call metadata, the channel."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from soar_client.link import Backoff, channel_options, make_credentials
+
+
+class ClientBase:
+    """Validated settings and the gRPC channel; ``Client`` and ``AsyncClient`` add the calls."""
+
+    def _setup(
+        self,
+        target: str,
+        *,
+        timeout: float,
+        retries: int,
+        token: str | None,
+        tls: bool,
+        root_certificates: bytes | None,
+        keepalive_time_ms: int,
+        keepalive_timeout_ms: int,
+        backoff: Backoff | None,
+        step: float,
+        options: dict[str, object] | None,
+        insecure_channel: Callable[..., Any],
+        secure_channel: Callable[..., Any],
+    ) -> Any:
+        """Store the settings and open the channel with the given (sync or aio) factories."""
+        if timeout <= 0:
+            raise ValueError("timeout must be positive")
+        if retries < 0:
+            raise ValueError("retries must be >= 0")
+        self.target = target
+        self.timeout = float(timeout)
+        self.retries = int(retries)
+        self.backoff = backoff or Backoff()
+        self.step = step
+        self._metadata: tuple[tuple[str, str], ...] = (("authorization", f"Bearer {token}"),) if token else ()
+        opts = channel_options(keepalive_time_ms, keepalive_timeout_ms, options)
+        creds = make_credentials(tls, root_certificates)
+        if creds is None:
+            return insecure_channel(target, options=opts)
+        return secure_channel(target, creds, options=opts)
+
+    def _routed(self, map_id: str) -> tuple[tuple[str, str], ...]:
+        """Call metadata; ``x-soar-map-id`` lets a load balancer route gRPC by map (deploy/nginx.conf)."""
+        return (*self._metadata, ("x-soar-map-id", map_id)) if map_id else self._metadata
