@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from soar_client.pointfiles import PointFileError, read_points, write_pcd, write_ply
 
 

@@ -24,9 +24,7 @@ def resolve_map_dir(path: Path) -> Path:
 
 
 def localize_cmd(
-    scan: Path = typer.Argument(
-        ..., help="Scan: .pcd, .ply, KITTI .bin, .npy or a codec payload (.soar)."
-    ),
+    scan: Path = typer.Argument(..., help="Scan: .pcd, .ply, KITTI .bin, .npy or a codec payload (.soar)."),
     map_dir: Path = typer.Option(None, "--map", help="Map version or map directory (default: the demo map)."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
 ) -> None:

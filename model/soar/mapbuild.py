@@ -92,6 +92,7 @@ def flat_metrics(summary: dict[str, Any]) -> dict[str, float]:
             v = s.get(key)
             if isinstance(v, int | float) and math.isfinite(v):
                 out[f"{key}_{name}"] = float(v)
+
     def finite(key: str) -> list[float]:
         vals = [s.get(key) for s in seqs.values()]
         return [float(v) for v in vals if isinstance(v, int | float) and math.isfinite(v)]
