@@ -182,7 +182,16 @@ def l1_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return (pred - target).abs().sum(dim=-1).mean()
 
 
-def lr_at(opts: TrainOptions, step: int, elapsed_s: float) -> float:
+class Schedule(Protocol):
+    """What the learning-rate schedule reads from a training run's options."""
+
+    lr: float
+    warmup_steps: int
+    steps: int | None
+    minutes: float | None
+
+
+def lr_at(opts: Schedule, step: int, elapsed_s: float) -> float:
     """Linear warm-up, then cosine decay over whichever budget (steps or minutes) runs out first."""
     frac = 0.0
     if opts.steps:

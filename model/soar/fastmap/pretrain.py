@@ -11,7 +11,6 @@ deterministically from the seeds, so nothing but the checkpoint is stored.
 from __future__ import annotations
 
 import json
-import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -24,6 +23,7 @@ from torch import nn
 from soar.fastmap.augment import augment, world_targets
 from soar.fastmap.encoder import Encoder, encoder_state, make_head, save_encoder
 from soar.fastmap.synthframes import PRETRAIN_SEED, stream_scene
+from soar.train import lr_at
 
 
 @dataclass
@@ -47,16 +47,6 @@ class PretrainOptions:
             raise ValueError("give a step count, a time budget in minutes, or both")
         if self.scenes < 1 or self.frames_per_scene < 1 or self.batch < 1:
             raise ValueError("scenes, frames_per_scene and batch must be >= 1")
-
-
-def _lr(opts: PretrainOptions, step: int, elapsed: float) -> float:
-    frac = 0.0
-    if opts.steps:
-        frac = max(frac, step / opts.steps)
-    if opts.minutes:
-        frac = max(frac, elapsed / (60.0 * opts.minutes))
-    warm = min(1.0, (step + 1) / max(opts.warmup_steps, 1))
-    return opts.lr * warm * 0.5 * (1.0 + math.cos(math.pi * min(frac, 1.0)))
 
 
 def pretrain(
@@ -117,7 +107,7 @@ def pretrain(
         elapsed = elapsed0 + time.monotonic() - t0
         if (opts.steps and step >= opts.steps) or (opts.minutes and elapsed >= 60 * opts.minutes):
             break
-        lr = _lr(opts, step, elapsed)
+        lr = lr_at(opts, step, elapsed)
         for g in optim.param_groups:
             g["lr"] = lr
         rng = np.random.default_rng([opts.seed, step])  # per step: resumes reproduce the same draws
