@@ -368,11 +368,9 @@ class MapModel:
 
     def warmup(self) -> None:
         """One full query on a synthetic scan, so the first real request pays no start-up cost."""
-        rng = np.random.default_rng(0)
-        n = max(self.limits["min_points"], 4000)
-        xy = rng.uniform(-40.0, 40.0, size=(n, 2))
-        z = -50.0 + 2.0 * np.sin(xy[:, :1] / 7.0) + rng.normal(0, 0.05, size=(n, 1))
-        self.localize(np.hstack([xy, z]).astype(np.float32))
+        from soar.data.samples import synthetic_scan
+
+        self.localize(synthetic_scan(max(self.limits["min_points"], 4000), seed=0))
 
 
 def load_map(version_dir: Path, **kwargs: Any) -> MapModel:
