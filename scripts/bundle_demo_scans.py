@@ -49,11 +49,10 @@ def main() -> None:
 
 def record_expected(scans_dir: Path, map_dir: Path) -> None:
     """Localize each bundled scan once and write the outcome to expected.json."""
-    from soar.cli_map import resolve_map_dir
-    from soar.mappkg import load_map
+    from soar.mappkg import open_map
     from soar.metrics import rotation_error, translation_error
 
-    model = load_map(resolve_map_dir(map_dir))
+    model = open_map(map_dir)
     seq = open_sequence(scans_dir)
     rows = []
     for i in range(len(seq)):

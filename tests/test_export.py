@@ -13,7 +13,7 @@ from soar.assets import demo_scans_dir
 from soar.data.sequence import open_sequence
 from soar.export import export_onnx, onnx_parity, synthetic_scan
 from soar.geometry import preprocess
-from soar.mappkg import MapError, load_map, load_newest
+from soar.mappkg import MapError, load_map, load_newest, open_map
 from soar.nn.checkpoint import load_checkpoint
 from soar.nn.config import named_config
 from soar.nn.model import SoarNet
@@ -100,3 +100,29 @@ def test_bad_scans_raise_value_errors(tmp_path: Path, points: np.ndarray, messag
     model = load_map(make_tiny_map(tmp_path, "tiny", version="v1"))
     with pytest.raises(ValueError, match=message):
         model.localize(points)
+
+
+def test_open_map_takes_a_version_or_the_newest_valid_one(tmp_path: Path) -> None:
+    first = make_tiny_map(tmp_path, "tiny", version="v1")
+    broken = make_tiny_map(tmp_path, "tiny", version="v2")
+    (broken / "model.onnx").write_bytes(b"not a model")
+    assert open_map(tmp_path / "tiny").version == "v1"
+    assert open_map(first).version == "v1"
+    with pytest.raises(MapError):
+        open_map(tmp_path / "none")
+
+
+def test_localize_cli_prints_the_pose_as_json(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from soar.cli import build_app
+
+    scan = tmp_path / "scan.npy"
+    np.save(scan, open_sequence(demo_scans_dir())[0].points)
+    result = CliRunner().invoke(build_app(), ["localize", str(scan), "--json"])
+    assert result.exit_code == 0, result.output
+    out = json.loads(result.stdout)
+    assert out["map_id"] == "demo" and len(out["translation"]) == 3
+    assert {"inlier_ratio", "confidence", "timings_ms"} <= set(out)
+    bad = CliRunner().invoke(build_app(), ["localize", str(scan), "--map", str(tmp_path / "none")])
+    assert bad.exit_code == 2

@@ -10,19 +10,6 @@ import typer
 map_app = typer.Typer(help="Build maps from training flights.", no_args_is_help=True)
 
 
-def resolve_map_dir(path: Path) -> Path:
-    """Accept a version directory, or a map directory (its newest valid version)."""
-    from soar.mappkg import MANIFEST_FILE, MapError, list_versions
-
-    path = Path(path)
-    if (path / MANIFEST_FILE).is_file():
-        return path
-    versions = list_versions(path.parent, path.name) if path.is_dir() else []
-    if not versions:
-        raise MapError(f"{path}: neither a map version (no {MANIFEST_FILE}) nor a map with versions")
-    return path / versions[-1]
-
-
 def localize_cmd(
     scan: Path = typer.Argument(..., help="Scan: .pcd, .ply, KITTI .bin, .npy or a codec payload (.soar)."),
     map_dir: Path = typer.Option(None, "--map", help="Map version or map directory (default: the demo map)."),
@@ -30,12 +17,12 @@ def localize_cmd(
 ) -> None:
     """Localize one scan against a map package, in process (no server)."""
     from soar.assets import demo_map_dir
-    from soar.mappkg import MapError, load_map
+    from soar.mappkg import MapError, open_map
     from soar_client.codec import CodecError, decode
     from soar_client.pointfiles import PointFileError, read_points
 
     try:
-        model = load_map(resolve_map_dir(map_dir or demo_map_dir()))
+        model = open_map(map_dir or demo_map_dir())
         points = decode(scan.read_bytes()) if scan.suffix == ".soar" else read_points(scan)
         result = model.localize(points)
     except (MapError, CodecError, PointFileError, ValueError, OSError) as exc:

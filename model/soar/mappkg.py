@@ -392,3 +392,14 @@ def load_newest(store: Path, map_id: str, **kwargs: Any) -> MapModel:
     if not errors:
         raise MapError(f"map {map_id!r} has no versions in {store}")
     raise MapError(f"no valid version of map {map_id!r}: " + "; ".join(errors))
+
+
+def open_map(path: Path, **kwargs: Any) -> MapModel:
+    """A map version directory, or a map directory (its newest valid version, as the service picks)."""
+    path = Path(path)
+    if (path / MANIFEST_FILE).is_file():
+        return load_map(path, **kwargs)
+    try:
+        return load_newest(path.parent, path.name, **kwargs)
+    except ValueError as exc:  # a directory name that is no map id
+        raise MapError(f"{path}: neither a map version (no {MANIFEST_FILE}) nor a map ({exc})") from None
