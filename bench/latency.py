@@ -28,8 +28,10 @@ import numpy as np
 RESULTS = Path(__file__).resolve().parent / "results" / "latency.json"
 
 
-def random_map(config: str, store: Path) -> Path:
+def random_map(config: str, store: Path, voxel_size: float | None = None) -> Path:
     """Export a randomly initialised network of a named configuration as a map package."""
+    from dataclasses import replace
+
     import torch
 
     from soar.export import export_map
@@ -37,9 +39,12 @@ def random_map(config: str, store: Path) -> Path:
     from soar.nn.model import SoarNet
 
     model_cfg, geom = named_config(config)
+    if voxel_size is not None:
+        geom = replace(geom, voxel_size=voxel_size)
     torch.manual_seed(0)
     net = SoarNet(model_cfg, geom, target_scale=150.0).eval()
-    path, _ = export_map(net, geom, np.zeros(3), store, f"random-{config}", config_name=config)
+    map_id = f"random-{config}" + (f"-v{round(voxel_size * 100)}" if voxel_size is not None else "")
+    path, _ = export_map(net, geom, np.zeros(3), store, map_id, config_name=config)
     return path
 
 

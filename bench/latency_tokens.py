@@ -16,7 +16,6 @@ import json
 import subprocess
 import sys
 import tempfile
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -32,37 +31,22 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args()
 
-    import torch
+    from latency import random_map, stage_stats  # the sibling benchmark: same map and timing code
 
     from soar.data.samples import simulate_scans
-    from soar.export import export_map
     from soar.geometry import preprocess
     from soar.mappkg import load_map
-    from soar.nn.config import named_config
-    from soar.nn.model import SoarNet
 
     scans, _ = simulate_scans(args.scans, sensor_preset="os1-128", seed=3)
     rows = {}
     with tempfile.TemporaryDirectory() as tmp:
         for voxel in (float(v) for v in args.voxels.split(",")):
-            model_cfg, geom = named_config("cpu")
-            geom = replace(geom, voxel_size=voxel)
-            torch.manual_seed(0)
-            net = SoarNet(model_cfg, geom, target_scale=150.0).eval()
-            path, _ = export_map(net, geom, np.zeros(3), Path(tmp), f"v{int(voxel * 100)}", config_name="cpu")
-            model = load_map(path, threads=args.threads)
-            model.localize(scans[0])  # warm-up
-            timings = [model.localize(s).timings for s in scans]
-            tokens = [preprocess(s, geom).tokens_per_level for s in scans[:2]]
+            model = load_map(random_map("cpu", Path(tmp), voxel_size=voxel), threads=args.threads)
+            stages = stage_stats(model, scans)
+            tokens = [preprocess(s, model.geometry).tokens_per_level for s in scans[:2]]
             rows[str(voxel)] = {
                 "tokens_per_level": np.mean(tokens, axis=0).round().astype(int).tolist(),
-                **{
-                    k.removesuffix("_ms"): {
-                        "p50_ms": float(np.median([t[k] for t in timings])),
-                        "p99_ms": float(np.percentile([t[k] for t in timings], 99)),
-                    }
-                    for k in ("preprocess_ms", "inference_ms", "solver_ms")
-                },
+                **{k: stages[k] for k in ("preprocess", "inference", "solver")},
             }
             print(voxel, json.dumps(rows[str(voxel)]), file=sys.stderr)
     out = {

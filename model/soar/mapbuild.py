@@ -81,10 +81,10 @@ def flat_metrics(summary: dict[str, Any]) -> dict[str, float]:
     total = sum(s["frames"] for s in seqs.values())
     out["frames"] = float(total)
     for key in SUMMARY_KEYS:
-        vals = [(s[key], s["frames"]) for s in seqs.values() if s.get(key) is not None]
-        vals = [(v, n) for v, n in vals if isinstance(v, int | float) and math.isfinite(v)]
         if key.startswith("median"):
             continue  # medians do not average; per-sequence medians below
+        vals = [(s[key], s["frames"]) for s in seqs.values() if s.get(key) is not None]
+        vals = [(v, n) for v, n in vals if isinstance(v, int | float) and math.isfinite(v)]
         if vals and total:
             out[key] = float(sum(v * n for v, n in vals) / sum(n for _, n in vals))
     for name, s in seqs.items():
