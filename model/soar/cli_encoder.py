@@ -16,10 +16,14 @@ def train_cmd(
     steps: int = typer.Option(None, help="Step budget (with or instead of --minutes)."),
     scenes: int = typer.Option(8, help="Generated scenes in the pool (seeds from 1000)."),
     frames: int = typer.Option(120, help="Simulated frames per scene."),
-    batch: int = typer.Option(2, help="Frames per optimizer step."),
+    batch: int = typer.Option(1, help="Frame pairs (contrastive) or frames (regression) per step."),
     lr: float = typer.Option(1e-3),
     threads: int = typer.Option(1, help="Torch threads."),
     config: str = typer.Option("cpu", help="Network configuration of the encoder."),
+    objective: str = typer.Option(
+        "contrastive", help="contrastive (match places across scan pairs) or regression (per-scene heads)."
+    ),
+    warmup: int = typer.Option(50, help="Warm-up steps of the learning rate."),
     fresh: bool = typer.Option(False, help="Start over instead of resuming."),
     install: bool = typer.Option(
         False, help="Copy the result into the package's assets as the shipped encoder."
@@ -34,7 +38,7 @@ def train_cmd(
     try:
         opts = PretrainOptions(
             config=config, scenes=scenes, frames_per_scene=frames, steps=steps, minutes=minutes,
-            lr=lr, batch=batch, threads=threads,
+            lr=lr, batch=batch, threads=threads, objective=objective, warmup_steps=warmup,
         )  # fmt: skip
         info = pretrain(opts, out, resume=not fresh)
     except ValueError as exc:

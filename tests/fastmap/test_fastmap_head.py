@@ -111,6 +111,27 @@ def test_assembled_checkpoint_reproduces_the_head(setup) -> None:
     np.testing.assert_allclose(corr.dst, expect, atol=0.1)  # float16 buffer rounding
 
 
+def test_normalised_head_features_survive_assembly_and_export(setup, tmp_path) -> None:
+    """A head trained on normalised features is assembled with the same normalisation, so
+    the checkpoint and its ONNX export predict what the head predicted on the buffer."""
+    from soar.export import export_onnx
+
+    enc, src, centre, scale, _ = setup
+    buf = extract_buffer(enc.build(head_norm=True), src, centre, progress=False)
+    norms = buf.features.float().norm(dim=-1)
+    assert torch.allclose(norms, torch.full_like(norms, enc.feature_dim**0.5), rtol=1e-2)
+    head, _ = train_head(buf, scale, HeadOptions(width=32, layers=2, steps=50, batch=512, threads=1), False)
+    ckpt = assemble(enc, head, centre, scale, head_norm=True)
+    assert ckpt.model_config.head_norm
+    pts, _ = src.load(0)
+    corr = TorchPredictor(ckpt).predict(pts)
+    first = torch.nonzero(buf.frames == 0).flatten()[: len(corr.dst)]
+    with torch.no_grad():
+        expect = (head(buf.features[first].float()) * scale).double().numpy() + centre
+    np.testing.assert_allclose(corr.dst, expect, atol=0.1)
+    assert export_onnx(ckpt.build_model(), ckpt.geometry_config, tmp_path / "m.onnx").parity_max_abs_m < 1e-2
+
+
 def test_bad_inputs_give_clear_errors() -> None:
     with pytest.raises(ValueError):
         HeadOptions(steps=0)

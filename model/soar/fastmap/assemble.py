@@ -14,10 +14,18 @@ from soar.nn.checkpoint import Checkpoint
 
 
 def assemble(
-    enc: Encoder, head: nn.Sequential, centre: np.ndarray, scale: float, extra: dict[str, Any] | None = None
+    enc: Encoder,
+    head: nn.Sequential,
+    centre: np.ndarray,
+    scale: float,
+    extra: dict[str, Any] | None = None,
+    head_norm: bool = False,
 ) -> Checkpoint:
+    """``head_norm`` must be what the buffer the head was trained on was extracted with."""
     linears = [m for m in head if isinstance(m, nn.Linear)]
-    cfg = replace(enc.model_config, head_width=linears[0].out_features, head_layers=len(linears))
+    cfg = replace(
+        enc.model_config, head_width=linears[0].out_features, head_layers=len(linears), head_norm=head_norm
+    )
     if len(linears) == 1:
         cfg = replace(cfg, head_width=enc.model_config.head_width)
     state = dict(enc.state_dict)

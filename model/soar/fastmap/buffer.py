@@ -82,7 +82,7 @@ def extract_buffer(
             if c > 0:
                 pts, pose = augment(pts, pose, np.random.default_rng([seed, c, i]), dropout, jitter)
             geo = preprocess(pts, geom)
-            f = net.encode(to_tensors(geo.as_arrays(), net.input_names))[-1]
+            f = net.head_features(to_tensors(geo.as_arrays(), net.input_names))
             feats.append(f.to(torch.float16))
             targets.append(torch.from_numpy(world_targets(geo.coarse_xyz, pose, centre).astype(np.float32)))
             frames.append(torch.full((len(f),), i, dtype=torch.int32))

@@ -20,6 +20,7 @@ class FastOptions:
     head: HeadOptions = field(default_factory=HeadOptions)
     threads: int = 2
     seed: int = 0
+    head_norm: bool = True  # the head reads normalised features (SoarNet.head_features)
 
 
 RANDOM_ENCODERS = {"random": {}, "random-xyz": {"xyz_input": True}}
@@ -50,7 +51,7 @@ def build_fast_checkpoint(
     torch.set_num_threads(opts.threads)
     work.mkdir(parents=True, exist_ok=True)
     enc = resolve_encoder(opts.encoder, opts.seed)
-    net = enc.build()
+    net = enc.build(head_norm=opts.head_norm)
     with Phase(timings, "features"):
         centre, scale = scene_centre(source, enc.geometry_config)
         buf = extract_buffer(net, source, centre, copies=opts.copies, seed=opts.seed)
@@ -63,8 +64,9 @@ def build_fast_checkpoint(
         "encoder_sha256": enc.sha256,
         "encoder_steps": enc.extra.get("steps"),
         "copies": opts.copies,
+        "head_norm": opts.head_norm,
         "head": asdict(opts.head),
         "head_fit": info,
     }
-    ckpt = assemble(enc, head, centre, scale, {"training": summary})
+    ckpt = assemble(enc, head, centre, scale, {"training": summary}, head_norm=opts.head_norm)
     return ckpt, summary

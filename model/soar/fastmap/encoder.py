@@ -69,12 +69,15 @@ class Encoder:
     def feature_dim(self) -> int:
         return self.model_config.dims[-1]
 
-    def build(self, head_width: int | None = None, head_layers: int | None = None) -> SoarNet:
+    def build(
+        self, head_width: int | None = None, head_layers: int | None = None, head_norm: bool | None = None
+    ) -> SoarNet:
         """A SoarNet with these encoder weights and a fresh head of the given size."""
         cfg = replace(
             self.model_config,
             head_width=head_width or self.model_config.head_width,
             head_layers=head_layers or self.model_config.head_layers,
+            head_norm=self.model_config.head_norm if head_norm is None else head_norm,
         )
         net = SoarNet(cfg, self.geometry_config)
         missing, unexpected = net.load_state_dict(self.state_dict, strict=False)

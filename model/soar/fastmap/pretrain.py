@@ -1,9 +1,12 @@
-"""Encoder pretraining on generated scenes: one shared encoder, one small head per scene (ACE).
+"""Encoder pretraining on generated scenes, by one of two objectives.
 
-Each step draws a scene of the pool and one of its frames, augments it, and regresses the
-coarse points' scene coordinates with that scene's head; only the encoder is kept. The
-scene coordinates of different scenes are unrelated, so the shared part can only learn
-what is common: descriptors of local geometry that a head can map to places.
+contrastive (the default, ``soar.fastmap.contrastive``): each step draws a scene of the pool
+and a pair of its frames whose sensors lie close, augments both, and asks the features of
+the same world place to match across the two scans (InfoNCE).
+regression (ACE's protocol): each step draws one frame and regresses the coarse points'
+scene coordinates with that scene's own head; only the encoder is kept. The scene
+coordinates of different scenes are unrelated, so the shared part can only learn what is
+common. In a CPU budget it did not move the encoder (docs/mapping.md).
 Resumable: ``last.pt`` holds encoder, heads, optimizer and step; frames are regenerated
 deterministically from the seeds, so nothing but the checkpoint is stored.
 """
@@ -12,7 +15,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -21,28 +24,35 @@ import torch
 from torch import nn
 
 from soar.fastmap.augment import augment, world_targets
+from soar.fastmap.contrastive import PairOptions, info_nce, pair_table
 from soar.fastmap.encoder import Encoder, encoder_state, make_head, save_encoder
 from soar.fastmap.synthframes import PRETRAIN_SEED, stream_scene
 from soar.train import lr_at
+
+OBJECTIVES = ("contrastive", "regression")
 
 
 @dataclass
 class PretrainOptions:
     config: str = "cpu"
+    objective: str = "contrastive"
     scenes: int = 8
     frames_per_scene: int = 120
     steps: int | None = None
     minutes: float | None = None
     lr: float = 1e-3
     warmup_steps: int = 50
-    batch: int = 2  # frames per optimizer step
+    batch: int = 2  # frames (regression) or frame pairs (contrastive) per optimizer step
     dropout: float = 0.1
     jitter: float = 0.01
     threads: int = 1
     ckpt_every: int = 25
     seed: int = 0
+    pairs: PairOptions = field(default_factory=PairOptions)
 
     def __post_init__(self) -> None:
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
         if self.steps is None and self.minutes is None:
             raise ValueError("give a step count, a time budget in minutes, or both")
         if self.scenes < 1 or self.frames_per_scene < 1 or self.batch < 1:
@@ -75,8 +85,15 @@ def pretrain(
     step, elapsed0 = 0, 0.0
     if resume and ckpt_path.exists():
         blob = torch.load(ckpt_path, map_location="cpu", weights_only=False)
-        if blob["options"]["config"] != opts.config or blob["options"]["scenes"] != opts.scenes:
-            raise ValueError(f"{ckpt_path} was trained with another config or scene count; use another --out")
+        old = blob["options"]
+        if (old["config"], old["scenes"], old.get("objective", "regression")) != (
+            opts.config,
+            opts.scenes,
+            opts.objective,
+        ):
+            raise ValueError(
+                f"{ckpt_path} was trained with another config, scene count or objective; use another --out"
+            )
         net.load_state_dict(blob["net"])
         heads.load_state_dict(blob["heads"])
         optim.load_state_dict(blob["optimizer"])
@@ -88,6 +105,7 @@ def pretrain(
         for j in tqdm(range(opts.scenes), desc="scenes", disable=not progress)
     ]
     gen_s = time.perf_counter() - t_gen
+    partners = [pair_table(sc.poses, opts.pairs.max_pair_distance) for sc in pool]
 
     def save() -> None:
         blob = {
@@ -112,25 +130,43 @@ def pretrain(
             g["lr"] = lr
         rng = np.random.default_rng([opts.seed, step])  # per step: resumes reproduce the same draws
         optim.zero_grad(set_to_none=True)
-        total = 0.0
+        total, stats = 0.0, []
         for _ in range(opts.batch):
             s = int(rng.integers(len(pool)))
             sc = pool[s]
             i = int(rng.integers(len(sc.points)))
-            pts, pose = augment(sc.points[i], sc.poses[i], rng, opts.dropout, opts.jitter)
-            geo = preprocess(pts, geom_cfg)
-            target = torch.from_numpy(world_targets(geo.coarse_xyz, pose, sc.centre).astype(np.float32))
-            feats = net.encode(to_tensors(geo.as_arrays(), net.input_names))[-1]
-            pred = heads[s](feats) * sc.scale
-            loss = (pred - target).abs().sum(-1).mean() / opts.batch
+            if opts.objective == "regression":
+                pts, pose = augment(sc.points[i], sc.poses[i], rng, opts.dropout, opts.jitter)
+                geo = preprocess(pts, geom_cfg)
+                target = torch.from_numpy(world_targets(geo.coarse_xyz, pose, sc.centre).astype(np.float32))
+                feats = net.encode(to_tensors(geo.as_arrays(), net.input_names))[-1]
+                loss = (heads[s](feats) * sc.scale - target).abs().sum(-1).mean() / opts.batch
+            else:
+                near = partners[s][i]
+                j = int(near[rng.integers(len(near))]) if len(near) else i
+                feats, world = [], []
+                for k in (i, j):
+                    pts, pose = augment(sc.points[k], sc.poses[k], rng, opts.dropout, opts.jitter)
+                    geo = preprocess(pts, geom_cfg)
+                    world.append(world_targets(geo.coarse_xyz, pose, sc.centre))
+                    feats.append(net.encode(to_tensors(geo.as_arrays(), net.input_names))[-1])
+                loss, st = info_nce(feats[0], feats[1], world[0], world[1], opts.pairs, rng)
+                loss = loss / opts.batch
+                stats.append(st)
             loss.backward()
             total += float(loss.detach())
         optim.step()
         step += 1
         last = total
         bar.update(1)
-        bar.set_postfix(loss=f"{total:.1f}m", lr=f"{lr:.1e}")
-        log.write(json.dumps({"step": step, "loss_m": total, "lr": lr, "elapsed_s": elapsed}) + "\n")
+        record = {"step": step, "loss": total, "lr": lr, "elapsed_s": elapsed}
+        if stats:
+            record["top1"] = float(np.nanmean([st["top1"] for st in stats]))
+            record["matches"] = float(np.mean([st["matches"] for st in stats]))
+            bar.set_postfix(loss=f"{total:.2f}", top1=f"{record['top1']:.2f}", lr=f"{lr:.1e}")
+        else:
+            bar.set_postfix(loss=f"{total:.1f}m", lr=f"{lr:.1e}")
+        log.write(json.dumps(record) + "\n")
         log.flush()
         if step % opts.ckpt_every == 0:
             save()
@@ -139,7 +175,8 @@ def pretrain(
     log.close()
     elapsed = elapsed0 + time.monotonic() - t0
     info = {
-        "steps": step, "train_seconds": elapsed, "scene_generation_seconds": gen_s, "last_loss_m": last,
+        "steps": step, "train_seconds": elapsed, "scene_generation_seconds": gen_s, "last_loss": last,
+        "objective": opts.objective,
         "scenes": [sc.name for sc in pool], "scene_seeds_from": PRETRAIN_SEED, "options": asdict(opts),
     }  # fmt: skip
     enc = Encoder(model_cfg, geom_cfg, encoder_state(net), info)

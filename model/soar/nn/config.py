@@ -35,6 +35,9 @@ class ModelConfig:
     first_softmax: bool = False
     no_pos: bool = False
     first_orders: int = 1  # orders the first layer averages over (less dependence on one curve)
+    # the head reads the direction of the feature only (L2-normalised, times sqrt(C)): what
+    # a contrastively pretrained encoder makes distinct (soar.fastmap.contrastive)
+    head_norm: bool = False
 
     def __post_init__(self) -> None:
         if self.form not in FORMS:
@@ -79,7 +82,17 @@ CPU = ModelConfig(
     head_width=256,
     head_layers=3,
 )
-NAMED = {"paper": (PAPER, (8, 8, 8, 16)), "cpu": (CPU, (4, 4, 4, 8))}
+# The shared encoder of fast map building: the cpu sizes with a wide context at the coarse
+# levels. A 32-beam scan from 40-85 m leaves about one point per 2.4 m voxel, so a 17-token
+# window sees only a stretch of one scan line; places become distinct only over tens of
+# metres (docs/mapping.md). The coarse level is small (about 2,500 tokens), so 97-token
+# windows and a third block there cost less than the finest level.
+CPU_CTX = replace(CPU, blocks=(1, 1, 3))
+NAMED = {
+    "paper": (PAPER, (8, 8, 8, 16)),
+    "cpu": (CPU, (4, 4, 4, 8)),
+    "cpu-ctx": (CPU_CTX, (4, 4, 8, 48)),
+}
 
 
 def named_config(

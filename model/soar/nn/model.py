@@ -208,6 +208,14 @@ class SoarNet(nn.Module):
             feats.append(x)
         return feats
 
+    def head_features(self, *args: object, **kwargs: object) -> torch.Tensor:
+        """(M, C) what the regression head reads: the last stage's features, normalised if
+        the config says so."""
+        f = self.encode(*args, **kwargs)[-1]
+        if self.cfg.head_norm:
+            f = nn.functional.normalize(f, dim=-1) * f.shape[-1] ** 0.5
+        return f
+
     def forward(self, *args: object, **kwargs: object) -> torch.Tensor:
         """(M, 3) offsets in metres of the coarse points from the scene centre."""
-        return self.head(self.encode(*args, **kwargs)[-1]) * self.target_scale
+        return self.head(self.head_features(*args, **kwargs)) * self.target_scale
