@@ -24,6 +24,9 @@ def train_cmd(
         "contrastive", help="contrastive (match places across scan pairs) or regression (per-scene heads)."
     ),
     warmup: int = typer.Option(50, help="Warm-up steps of the learning rate."),
+    match_radius: float = typer.Option(
+        2.0, help="contrastive: coarse points of two scans this close in the world are the same place (m)."
+    ),
     fresh: bool = typer.Option(False, help="Start over instead of resuming."),
     install: bool = typer.Option(
         False, help="Copy the result into the package's assets as the shipped encoder."
@@ -32,6 +35,7 @@ def train_cmd(
     """Pretrain (or resume) the encoder; with --install it becomes the one `soar map build` uses."""
     import shutil
 
+    from soar.fastmap.contrastive import PairOptions
     from soar.fastmap.encoder import ASSET_DIR, ENCODER_FILE
     from soar.fastmap.pretrain import PretrainOptions, pretrain
 
@@ -39,6 +43,7 @@ def train_cmd(
         opts = PretrainOptions(
             config=config, scenes=scenes, frames_per_scene=frames, steps=steps, minutes=minutes,
             lr=lr, batch=batch, threads=threads, objective=objective, warmup_steps=warmup,
+            pairs=PairOptions(match_radius=match_radius, exclusion_radius=3.0 * match_radius),
         )  # fmt: skip
         info = pretrain(opts, out, resume=not fresh)
     except ValueError as exc:

@@ -15,7 +15,7 @@ def register(app: typer.Typer) -> None:
     def train(
         data: Path = typer.Option(..., help="Scene folder, e.g. data/synth/town"),
         train_seqs: str = typer.Option("01,02", help="Comma-separated training sequences"),
-        config: str = typer.Option("cpu", help="Named network configuration: cpu | paper"),
+        config: str = typer.Option("cpu", help="Named network configuration: cpu | cpu-ctx | paper"),
         out: Path = typer.Option(..., help="Run folder (checkpoint last.pt, log.jsonl)"),
         minutes: float | None = typer.Option(None, help="Time budget"),
         steps: int | None = typer.Option(None, help="Optimizer steps"),

@@ -229,7 +229,7 @@ def build_cmd(
     out: Path = typer.Option(..., "--out", help="Where the map goes: STORE/MAP_ID."),
     train_seqs: str = typer.Option("01,02", help="Training sequences."),
     test_seqs: str = typer.Option("03,04", help="Test sequences for the metrics in the manifest."),
-    config: str = typer.Option("cpu", help="Network configuration: cpu or paper."),
+    config: str = typer.Option("cpu", help="Network configuration: cpu, cpu-ctx or paper."),
     minutes: float = typer.Option(20.0, help="Training time budget."),
     steps: int = typer.Option(None, help="Training steps (with or instead of --minutes)."),
     holdout_every: int = typer.Option(10, help="Hold out every k-th training frame for the confidence."),

@@ -27,13 +27,16 @@ RANDOM_ENCODERS = {"random": {}, "random-xyz": {"xyz_input": True}}
 
 
 def resolve_encoder(spec: str | None, seed: int = 0) -> Any:
-    """An encoder file, the shipped one (None), or an untrained baseline: ``random`` /
-    ``random-xyz`` (the xyz-input ablation) of the cpu configuration."""
+    """An encoder file, the shipped one (None), or an untrained baseline of the shipped
+    encoder's configuration: ``random``, or ``random-xyz`` (the xyz-input ablation)."""
+    from dataclasses import replace
+
     from soar.fastmap.encoder import load_encoder, random_encoder
-    from soar.nn.config import named_config
 
     if spec in RANDOM_ENCODERS:
-        return random_encoder(*named_config("cpu", **RANDOM_ENCODERS[spec]), seed=seed)
+        shipped = load_encoder()
+        model = replace(shipped.model_config, **RANDOM_ENCODERS[spec])
+        return random_encoder(model, shipped.geometry_config, seed=seed)
     return load_encoder(spec)
 
 

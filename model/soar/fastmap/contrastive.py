@@ -22,8 +22,10 @@ import torch.nn.functional as F
 @dataclass(frozen=True)
 class PairOptions:
     max_pair_distance: float = 25.0  # sensor positions of a pair at most this far apart (m)
-    match_radius: float = 1.0  # a positive: coarse points whose world positions lie this close (m)
-    exclusion_radius: float = 4.0  # points this close to the anchor but not its match are no negatives
+    # a positive: coarse points whose world positions lie this close (m). Coarse points are
+    # voxel means, which two scans of one voxel sample differently: a fraction of the voxel
+    match_radius: float = 2.0
+    exclusion_radius: float = 6.0  # points this close to the anchor but not its match are no negatives
     anchors: int = 1024  # positives sampled per pair
     temperature: float = 0.07
 

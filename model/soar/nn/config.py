@@ -82,26 +82,29 @@ CPU = ModelConfig(
     head_width=256,
     head_layers=3,
 )
-# The shared encoder of fast map building: the cpu sizes with a wide context at the coarse
-# levels. A 32-beam scan from 40-85 m leaves about one point per 2.4 m voxel, so a 17-token
-# window sees only a stretch of one scan line; places become distinct only over tens of
-# metres (docs/mapping.md). The coarse level is small (about 2,500 tokens), so 97-token
-# windows and a third block there cost less than the finest level.
+# The shared encoder of fast map building: the cpu sizes with a far wider context. A 32-beam
+# scan from 40-85 m leaves about one point per fine voxel (0.3 m and 0.6 m levels hold
+# nearly the same tokens), so a 9- or 17-token window sees a stretch of one scan line, while
+# places become distinct only over tens of metres (docs/mapping.md). A 0.6 m first level
+# gives a 4.8 m coarse level of about 900 tokens, where 257-token windows see a quarter of
+# the scan, for the cost of the cpu config at 0.3 m.
 CPU_CTX = replace(CPU, blocks=(1, 1, 3))
 NAMED = {
-    "paper": (PAPER, (8, 8, 8, 16)),
-    "cpu": (CPU, (4, 4, 4, 8)),
-    "cpu-ctx": (CPU_CTX, (4, 4, 8, 48)),
+    "paper": (PAPER, (8, 8, 8, 16), 0.3),
+    "cpu": (CPU, (4, 4, 4, 8), 0.3),
+    "cpu-ctx": (CPU_CTX, (4, 4, 16, 128), 0.6),
 }
 
 
 def named_config(
-    name: str, form: str | None = None, voxel_size: float = 0.3, **switches: bool
+    name: str, form: str | None = None, voxel_size: float | None = None, **switches: bool
 ) -> tuple[ModelConfig, GeometryConfig]:
-    """(model config, matching geometry config) of a named configuration."""
+    """(model config, matching geometry config) of a named configuration; ``voxel_size``
+    overrides the configuration's first voxel."""
     if name not in NAMED:
         raise ValueError(f"unknown config {name!r}; choose from {sorted(NAMED)}")
-    model, half_windows = NAMED[name]
+    model, half_windows, default_voxel = NAMED[name]
+    voxel_size = default_voxel if voxel_size is None else voxel_size
     model = replace(model, **({"form": form} if form else {}))
     # the soar form averages its first layer over all four curves (see docs/model.md)
     model = replace(model, first_orders=4 if model.form == "soar" else 1, **switches)
