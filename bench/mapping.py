@@ -84,7 +84,7 @@ def main() -> None:
     ap.add_argument("--xyz-scene", default="gen", help="The one scene of the xyz ablation.")
     ap.add_argument("--eval-every", type=int, default=4)
     ap.add_argument("--copies", type=int, default=1)
-    ap.add_argument("--head-steps", type=int, default=1500)
+    ap.add_argument("--head-steps", type=int, default=3000)
     ap.add_argument("--store", default="/tmp/soar-bench-maps")
     ap.add_argument("--work", default="/tmp/soar-bench-runs")
     args = ap.parse_args()
