@@ -21,11 +21,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from soar.fastmap.augment import world_targets
 from soar.fastmap.encoder import load_encoder, random_encoder
 from soar.geometry import preprocess
 from soar.nn.predict import to_tensors
-from soar.train import SequenceFrames
+from soar.train import SequenceFrames, world_targets
 
 RESULTS = Path(__file__).resolve().parent / "results" / "encoder_match.json"
 RADII = (1.0, 2.0, 5.0)

@@ -122,6 +122,27 @@ def world_targets(coarse_xyz: np.ndarray, pose: np.ndarray, centre: np.ndarray) 
     return coarse_xyz @ pose[:3, :3].T + pose[:3, 3] - centre
 
 
+def augment(
+    points: np.ndarray,
+    pose: np.ndarray,
+    rng: np.random.Generator,
+    dropout: float,
+    jitter: float,
+    min_points: int = 16,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A random yaw about the sensor's vertical axis folded into the pose, point dropout and
+    jitter: (float32 points, new pose) of the same world points, so targets computed from the
+    new pose stay exact. Shared by full training, encoder pretraining and the feature buffer."""
+    rot = yaw_matrix(rng.uniform(-math.pi, math.pi))
+    keep = rng.random(len(points)) >= dropout
+    if keep.sum() < min_points:
+        keep[:] = True
+    pts = points[keep].astype(np.float64) @ rot.T + rng.normal(0.0, jitter, (int(keep.sum()), 3))
+    new_pose = pose.copy()
+    new_pose[:3, :3] = pose[:3, :3] @ rot.T  # R p = (R rot^T)(rot p): same world points
+    return pts.astype(np.float32), new_pose
+
+
 class SampleMaker:
     """Frame i -> (network inputs, target offsets); clean frames come from the per-frame cache."""
 
@@ -152,17 +173,11 @@ class SampleMaker:
     def augmented(
         self, i: int, rng: np.random.Generator, dropout: float, jitter: float
     ) -> tuple[dict, np.ndarray, np.ndarray]:
-        """A random yaw about the sensor's vertical axis folded into the pose, point dropout and
-        jitter; the geometry is recomputed, so targets stay exact for the new coarse points."""
+        """``augment`` of frame i; the geometry is recomputed, so targets stay exact for the new
+        coarse points."""
         points, pose = self.source.load(i)
-        rot = yaw_matrix(rng.uniform(-math.pi, math.pi))
-        keep = rng.random(len(points)) >= dropout
-        if keep.sum() < self.geom.min_points:
-            keep[:] = True
-        pts = points[keep].astype(np.float64) @ rot.T + rng.normal(0.0, jitter, (int(keep.sum()), 3))
-        new_pose = pose.copy()
-        new_pose[:3, :3] = pose[:3, :3] @ rot.T  # R p = (R rot^T)(rot p): same world points
-        geo = preprocess(pts.astype(np.float32), self.geom)
+        pts, new_pose = augment(points, pose, rng, dropout, jitter, self.geom.min_points)
+        geo = preprocess(pts, self.geom)
         return geo.as_arrays(), geo.coarse_xyz, new_pose
 
 

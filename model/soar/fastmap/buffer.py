@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from soar.fastmap.augment import augment, world_targets
 from soar.geometry import GeometryConfig, preprocess
+from soar.train import augment, world_targets
 
 
 @dataclass

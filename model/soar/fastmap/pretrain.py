@@ -23,11 +23,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from soar.fastmap.augment import augment, world_targets
 from soar.fastmap.contrastive import PairOptions, info_nce, pair_table
 from soar.fastmap.encoder import Encoder, encoder_state, make_head, save_encoder
 from soar.fastmap.synthframes import PRETRAIN_SEED, stream_scene
-from soar.train import lr_at
+from soar.train import augment, lr_at, world_targets
 
 OBJECTIVES = ("contrastive", "regression")
 
