@@ -6,7 +6,6 @@ thousands of times less than a step of the whole network on one frame.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 
@@ -15,6 +14,7 @@ from torch import nn
 
 from soar.fastmap.buffer import FeatureBuffer
 from soar.fastmap.encoder import make_head
+from soar.train import lr_at
 
 
 @dataclass
@@ -32,14 +32,6 @@ class HeadOptions:
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch < 1 or self.layers < 1 or self.width < 1:
             raise ValueError("steps, batch, layers and width must be >= 1")
-
-
-def _lr(opts: HeadOptions, step: int, elapsed: float) -> float:
-    frac = step / opts.steps
-    if opts.minutes:
-        frac = max(frac, elapsed / (60 * opts.minutes))
-    warm = min(1.0, (step + 1) / max(opts.warmup_steps, 1))
-    return opts.lr * warm * 0.5 * (1.0 + math.cos(math.pi * min(frac, 1.0)))
 
 
 def train_head(
@@ -64,7 +56,7 @@ def train_head(
         if opts.minutes and elapsed >= 60 * opts.minutes:
             break
         for g in optim.param_groups:
-            g["lr"] = _lr(opts, step, elapsed)
+            g["lr"] = lr_at(opts, step, elapsed)
         idx = torch.randint(n, (min(opts.batch, n),), generator=gen)
         pred = head(buffer.features[idx].float()) * scale
         loss = (pred - buffer.targets[idx]).abs().sum(-1).mean()
