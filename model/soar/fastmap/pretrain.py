@@ -114,6 +114,13 @@ def pretrain(
         torch.save(blob, ckpt_path.with_suffix(".tmp"))
         ckpt_path.with_suffix(".tmp").replace(ckpt_path)
 
+    def encode_augmented(sc: Any, k: int, rng: np.random.Generator) -> tuple[torch.Tensor, np.ndarray]:
+        """(last-stage features, float64 world offsets from the scene centre) of an augmented frame k."""
+        pts, pose = augment(sc.points[k], sc.poses[k], rng, opts.dropout, opts.jitter)
+        geo = preprocess(pts, geom_cfg)
+        feats = net.encode(to_tensors(geo.as_arrays(), net.input_names))[-1]
+        return feats, world_targets(geo.coarse_xyz, pose, sc.centre)
+
     log = (out / "log.jsonl").open("a")
     bar = tqdm(total=opts.steps, initial=step, unit="step", disable=not progress, desc="pretrain")
     t0 = time.monotonic()
@@ -135,21 +142,14 @@ def pretrain(
             sc = pool[s]
             i = int(rng.integers(len(sc.points)))
             if opts.objective == "regression":
-                pts, pose = augment(sc.points[i], sc.poses[i], rng, opts.dropout, opts.jitter)
-                geo = preprocess(pts, geom_cfg)
-                target = torch.from_numpy(world_targets(geo.coarse_xyz, pose, sc.centre).astype(np.float32))
-                feats = net.encode(to_tensors(geo.as_arrays(), net.input_names))[-1]
+                feats, world = encode_augmented(sc, i, rng)
+                target = torch.from_numpy(world.astype(np.float32))
                 loss = (heads[s](feats) * sc.scale - target).abs().sum(-1).mean() / opts.batch
             else:
                 near = partners[s][i]
                 j = int(near[rng.integers(len(near))]) if len(near) else i
-                feats, world = [], []
-                for k in (i, j):
-                    pts, pose = augment(sc.points[k], sc.poses[k], rng, opts.dropout, opts.jitter)
-                    geo = preprocess(pts, geom_cfg)
-                    world.append(world_targets(geo.coarse_xyz, pose, sc.centre))
-                    feats.append(net.encode(to_tensors(geo.as_arrays(), net.input_names))[-1])
-                loss, st = info_nce(feats[0], feats[1], world[0], world[1], opts.pairs, rng)
+                (fa, wa), (fb, wb) = encode_augmented(sc, i, rng), encode_augmented(sc, j, rng)
+                loss, st = info_nce(fa, fb, wa, wb, opts.pairs, rng)
                 loss = loss / opts.batch
                 stats.append(st)
             loss.backward()
