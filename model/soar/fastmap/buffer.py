@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from soar.geometry import GeometryConfig, preprocess
+from soar.nn.checkpoint import save_atomic
 from soar.train import augment, world_targets
 
 
@@ -28,9 +29,7 @@ class FeatureBuffer:
         return len(self.features)
 
     def save(self, path: str | Path) -> None:
-        tmp = Path(path).with_suffix(".tmp")
-        torch.save({"features": self.features, "targets": self.targets, "frames": self.frames}, tmp)
-        tmp.replace(path)
+        save_atomic({"features": self.features, "targets": self.targets, "frames": self.frames}, path)
 
     @classmethod
     def load(cls, path: str | Path) -> FeatureBuffer:

@@ -8,7 +8,6 @@ a map is never built on a corrupted or silently swapped encoder.
 from __future__ import annotations
 
 import hashlib
-import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -17,6 +16,7 @@ import torch
 from torch import nn
 
 from soar.geometry import GeometryConfig
+from soar.nn.checkpoint import save_atomic
 from soar.nn.config import ModelConfig
 from soar.nn.model import SoarNet
 
@@ -106,9 +106,7 @@ def save_encoder(path: str | Path, enc: Encoder) -> str:
         "state_dict": {k: v.contiguous() for k, v in enc.state_dict.items()},
         "extra": enc.extra,
     }
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(blob, tmp)
-    os.replace(tmp, path)
+    save_atomic(blob, path)
     digest = sha256_of(path)
     path.with_name(path.name + ".sha256").write_text(f"{digest}  {path.name}\n")
     return digest

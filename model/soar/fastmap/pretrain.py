@@ -26,6 +26,7 @@ from torch import nn
 from soar.fastmap.contrastive import PairOptions, info_nce, pair_table
 from soar.fastmap.encoder import Encoder, encoder_state, make_head, save_encoder
 from soar.fastmap.synthframes import PRETRAIN_SEED, stream_scene
+from soar.nn.checkpoint import save_atomic
 from soar.train import augment, lr_at, world_targets
 
 OBJECTIVES = ("contrastive", "regression")
@@ -111,8 +112,7 @@ def pretrain(
             "net": net.state_dict(), "heads": heads.state_dict(), "optimizer": optim.state_dict(),
             "step": step, "elapsed_s": elapsed0 + time.monotonic() - t0, "options": asdict(opts),
         }  # fmt: skip
-        torch.save(blob, ckpt_path.with_suffix(".tmp"))
-        ckpt_path.with_suffix(".tmp").replace(ckpt_path)
+        save_atomic(blob, ckpt_path)
 
     def encode_augmented(sc: Any, k: int, rng: np.random.Generator) -> tuple[torch.Tensor, np.ndarray]:
         """(last-stage features, float64 world offsets from the scene centre) of an augmented frame k."""
