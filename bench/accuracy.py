@@ -20,6 +20,8 @@ import sys
 import time
 from pathlib import Path
 
+from soar.mappkg import json_safe
+
 RESULTS = Path(__file__).resolve().parent / "results" / "accuracy.json"
 FIELDS = (
     "sr",
@@ -33,17 +35,6 @@ FIELDS = (
     "frames",
 )
 ABLATIONS = {"soar": {}, "xyz": {"xyz_input": True}, "softmax": {"first_softmax": True}}
-
-
-def json_safe(obj):
-    """NaN (a median over no solved frame) -> null, so the file is strict JSON."""
-    if isinstance(obj, float) and obj != obj:
-        return None
-    if isinstance(obj, dict):
-        return {k: json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [json_safe(v) for v in obj]
-    return obj
 
 
 def run_one(method: str, scene: Path, args: argparse.Namespace, work: Path) -> dict:

@@ -22,6 +22,8 @@ import sys
 import time
 from pathlib import Path
 
+from soar.mappkg import json_safe
+
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "bench" / "results" / "mapping.json"
 SOAR = [sys.executable, "-m", "soar.cli"]
@@ -66,17 +68,6 @@ def run_build(scene: str, run: str, args: argparse.Namespace, budget_min: float 
     }
 
 
-def clean(o: object) -> object:
-    """NaN (a median over no solved frame) -> null, so the file is strict JSON."""
-    if isinstance(o, float) and o != o:
-        return None
-    if isinstance(o, dict):
-        return {k: clean(v) for k, v in o.items()}
-    if isinstance(o, list):
-        return [clean(v) for v in o]
-    return o
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", default="town,lab,campus,road,gen")
@@ -104,7 +95,7 @@ def main() -> None:
             print(f"== {scene} {run}", flush=True)
             done[run] = run_build(scene, run, args, budget)
             RESULTS.parent.mkdir(parents=True, exist_ok=True)
-            RESULTS.write_text(json.dumps(clean(results), indent=2) + "\n")
+            RESULTS.write_text(json.dumps(json_safe(results), indent=2) + "\n")
             acc = done[run]["accuracy"]
             print(
                 json.dumps(

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from soar import metrics
+from soar.mappkg import json_safe
 from soar.pose import Confidence, PoseResult, RansacParams, solve_pose
 
 SOLVERS = ("own", "open3d")
@@ -291,21 +292,10 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
 
 
-def _clean(o: Any) -> Any:
-    """NaN/inf -> None recursively, so the JSON is strict."""
-    if isinstance(o, float):
-        return o if math.isfinite(o) else None
-    if isinstance(o, dict):
-        return {k: _clean(v) for k, v in o.items()}
-    if isinstance(o, list | tuple):
-        return [_clean(v) for v in o]
-    return o
-
-
 def write_json(obj: Any, path: Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(_clean(obj), indent=1, default=_json_default, allow_nan=False))
+    path.write_text(json.dumps(json_safe(obj), indent=1, default=_json_default, allow_nan=False))
     return path
 
 

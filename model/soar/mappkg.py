@@ -141,14 +141,15 @@ def read_manifest(version_dir: Path) -> dict[str, Any]:
 # --- writing ----------------------------------------------------------------------------
 
 
-def _json_safe(obj: Any) -> Any:
-    """NaN and infinity (e.g. the median error of a sequence with no solved frame) -> null."""
+def json_safe(obj: Any) -> Any:
+    """NaN and infinity (e.g. the median error of a sequence with no solved frame) -> null,
+    recursively, so the JSON is strict. Used for manifests, evaluation reports and benchmarks."""
     if isinstance(obj, float) and not math.isfinite(obj):
         return None
     if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
+        return {k: json_safe(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
-        return [_json_safe(v) for v in obj]
+        return [json_safe(v) for v in obj]
     return obj
 
 
@@ -177,7 +178,7 @@ def write_map_package(
         manifest["model"] = dict(manifest["model"], file=MODEL_FILE, sha256=sha256_file(tmp / MODEL_FILE))
         manifest["model"]["bytes"] = (tmp / MODEL_FILE).stat().st_size
         validate_manifest(manifest)
-        text = json.dumps(_json_safe(manifest), indent=2, sort_keys=True, allow_nan=False)
+        text = json.dumps(json_safe(manifest), indent=2, sort_keys=True, allow_nan=False)
         (tmp / MANIFEST_FILE).write_text(text + "\n")
         for name in (MODEL_FILE, MANIFEST_FILE):
             with open(tmp / name, "rb") as f:
