@@ -206,6 +206,11 @@ class Schedule(Protocol):
     minutes: float | None
 
 
+def budget_spent(opts: Schedule, step: int, elapsed_s: float) -> bool:
+    """Whether a run has used up its step or time budget (whichever is given)."""
+    return bool((opts.steps and step >= opts.steps) or (opts.minutes and elapsed_s >= 60.0 * opts.minutes))
+
+
 def lr_at(opts: Schedule, step: int, elapsed_s: float) -> float:
     """Linear warm-up, then cosine decay over whichever budget (steps or minutes) runs out first."""
     frac = 0.0
@@ -284,7 +289,7 @@ def train(
     model.train()
     while True:
         elapsed = elapsed0 + time.monotonic() - t0
-        if (opts.steps and step >= opts.steps) or (opts.minutes and elapsed >= 60 * opts.minutes):
+        if budget_spent(opts, step, elapsed):
             break
         lr = lr_at(opts, step, elapsed)
         for g in optim.param_groups:

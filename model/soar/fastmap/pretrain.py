@@ -27,7 +27,7 @@ from soar.fastmap.contrastive import PairOptions, info_nce, pair_table
 from soar.fastmap.encoder import Encoder, encoder_state, make_head, save_encoder
 from soar.fastmap.synthframes import PRETRAIN_SEED, stream_scene
 from soar.nn.checkpoint import save_atomic
-from soar.train import augment, lr_at, world_targets
+from soar.train import augment, budget_spent, lr_at, world_targets
 
 OBJECTIVES = ("contrastive", "regression")
 
@@ -129,7 +129,7 @@ def pretrain(
     last = float("nan")
     while True:
         elapsed = elapsed0 + time.monotonic() - t0
-        if (opts.steps and step >= opts.steps) or (opts.minutes and elapsed >= 60 * opts.minutes):
+        if budget_spent(opts, step, elapsed):
             break
         lr = lr_at(opts, step, elapsed)
         for g in optim.param_groups:
