@@ -41,10 +41,10 @@ def pair_table(poses: np.ndarray, max_distance: float) -> list[np.ndarray]:
 def match_points(wa: np.ndarray, wb: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
     """(indices in a, indices in b) of mutual nearest neighbours in world space within ``radius``."""
     d = torch.cdist(torch.from_numpy(wa), torch.from_numpy(wb))  # a few thousand squared: cheap
-    ib = d.argmin(1).numpy()
+    nearest_b, ib = d.min(1)
     ia = d.argmin(0).numpy()
-    a = np.flatnonzero(d.min(1).values.numpy() <= radius)
-    b = ib[a]
+    a = np.flatnonzero(nearest_b.numpy() <= radius)
+    b = ib.numpy()[a]
     mutual = ia[b] == a
     return a[mutual], b[mutual]
 
