@@ -19,9 +19,12 @@ import time
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from soar.geometry.gravity import GravityPrior
 
 SCHEMA_VERSION = 1
 MODEL_FILE = "model.onnx"
@@ -207,6 +210,9 @@ class Localization:
     confidence: float
     timings: dict[str, float] = field(default_factory=dict)
     stats: dict[str, float] = field(default_factory=dict)
+    # Where the levelling gravity came from: "request" (the client's IMU), "scan" (estimated
+    # from the points) or "none" (a 6-DoF solve without levelling).
+    gravity_source: str = "none"
 
 
 def check_points(points: Any, limits: dict[str, int]) -> np.ndarray:
@@ -334,7 +340,14 @@ class MapModel:
         dst = offsets.astype(np.float64) + self.centre
         return Correspondences(src=np.asarray(geo.coarse_xyz, dtype=np.float64), dst=dst)
 
-    def localize(self, points: np.ndarray, *, deadline: float | None = None, seed: int = 0) -> Localization:
+    def localize(
+        self,
+        points: np.ndarray,
+        *,
+        deadline: float | None = None,
+        seed: int = 0,
+        gravity: GravityPrior | None = None,
+    ) -> Localization:
         """Scan (sensor frame) -> pose in the map, with inlier ratio, confidence and timings."""
         from soar.geometry import preprocess
         from soar.pose import solve_pose
