@@ -10,6 +10,8 @@ need_apt=()
 # open3d's Linux wheels link libusb; without it `import open3d` fails.
 dpkg -s libusb-1.0-0 >/dev/null 2>&1 || need_apt+=(libusb-1.0-0)
 command -v npm >/dev/null 2>&1 || need_apt+=(nodejs npm)
+# The map-id router; deploy/smoke.sh runs it in front of three replicas.
+command -v haproxy >/dev/null 2>&1 || need_apt+=(haproxy)
 if [ ${#need_apt[@]} -gt 0 ]; then
   SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO=sudo
   $SUDO apt-get update -qq

@@ -4,7 +4,8 @@ Checks, in order (bounded: about 150 requests in all):
   1. 30 map ids: each lands on one replica over REST and gRPC alike.
   2. Localize on two ids per replica: the replicas' own /metrics agree with the router.
   3. The router passes the client's request id and deadline on (REST header, gRPC timeout).
-  4. A replica that answers 503 for a map (its copy is corrupt) is skipped: the client gets 200.
+  4. A replica that answers 503 for a map (its copy is corrupt) is skipped: the client gets 200;
+     so is one that answers 429 (busy) to a burst of scans for one map.
   5. A killed replica: requests for its ids are served at once by another replica; once
      the router marks it down, its ids have moved and no other id has.
 """
@@ -17,6 +18,7 @@ import signal
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import grpc
@@ -103,6 +105,24 @@ def check_broken_replica_skipped(fleet: Fleet, probe: Probe) -> None:
         check(r.status_code == 200 and got[1] != "r2", f"{m}: 503 on r2 skipped, served by {got}")
 
 
+def check_busy_replica_skipped(fleet: Fleet, probe: Probe, owner: dict[str, str]) -> None:
+    # 8 scans at once for one map; its replica takes 1 + 4 queued and refuses the rest (429).
+    m = MAP_IDS[1]
+    target = fleet.replica(owner[m])
+    before = request_count(target.metrics(), m, "rest", "RESOURCE_EXHAUSTED")
+    with ThreadPoolExecutor(8) as pool:
+        answers = list(pool.map(lambda _: probe.rest_localize(m), range(8)))
+    refused = request_count(target.metrics(), m, "rest", "RESOURCE_EXHAUSTED") - before
+    elsewhere = [
+        r.headers.get("x-soar-replica") for r in answers if r.headers.get("x-soar-replica") != target.name
+    ]
+    codes = collections.Counter(r.status_code for r in answers)
+    check(refused > 0, f"{target.name} answered 429 to {refused:.0f} of 8 concurrent scans for {m}")
+    check(
+        codes == {200: 8} and len(elsewhere) == refused, f"429 skipped: {codes}, served elsewhere {elsewhere}"
+    )
+
+
 def check_kill(fleet: Fleet, probe: Probe, owner: dict[str, str]) -> None:
     victim = collections.Counter(owner.values()).most_common(1)[0][0]
     mine = [m for m in MAP_IDS if owner[m] == victim]
@@ -136,6 +156,7 @@ def main() -> int:
         check_metrics_agree(fleet, probe, owner)
         check_request_id_and_deadline(fleet, probe, owner)
         check_broken_replica_skipped(fleet, probe)
+        check_busy_replica_skipped(fleet, probe, owner)
         check_kill(fleet, probe, owner)
     except BaseException:
         fleet.dump_logs()
