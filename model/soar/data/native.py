@@ -4,6 +4,7 @@
 <seq>/sensor.json   sensor preset and mount
 <seq>/poses.txt     timestamp_s + 12 values of the 3x4 sensor->world matrix per line
 <seq>/scans/NNNNNN.bin   float32 little-endian x, y, z
+<seq>/imu.txt       optional: timestamp_s, gravity gx gy gz (unit, down, sensor frame), sigma_deg
 ```
 """
 
@@ -50,6 +51,23 @@ def parse_poses(text: str, source: str) -> tuple[np.ndarray, np.ndarray]:
     return stamps, poses
 
 
+def read_imu(path: Path, frames: int) -> tuple[np.ndarray | None, float]:
+    """(gravity (F, 3) unit vectors, median sigma in degrees) from imu.txt; (None, 1.0) if absent."""
+    if not path.is_file():
+        return None, 1.0
+    try:
+        table = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except ValueError as exc:
+        raise DatasetError(f"{path}: {exc}") from exc
+    if table.shape != (frames, 5) or not np.isfinite(table).all():
+        raise DatasetError(f"{path}: expected {frames} rows of 5 finite values, got {table.shape}")
+    g = table[:, 1:4]
+    norm = np.linalg.norm(g, axis=1, keepdims=True)
+    if (norm < 1e-6).any():
+        raise DatasetError(f"{path}: a zero gravity vector")
+    return g / norm, float(np.median(table[:, 4]))
+
+
 class SequenceWriter:
     """Writes one native sequence frame by frame."""
 
@@ -59,18 +77,36 @@ class SequenceWriter:
         (self.path / "sensor.json").write_text(json.dumps(sensor, indent=2, sort_keys=True) + "\n")
         self._poses: list[np.ndarray] = []
         self._stamps: list[float] = []
+        self._gravity: list[tuple[np.ndarray, float]] = []
 
-    def add(self, points: np.ndarray, pose: np.ndarray, timestamp: float) -> None:
+    def add(
+        self,
+        points: np.ndarray,
+        pose: np.ndarray,
+        timestamp: float,
+        gravity: tuple[np.ndarray, float] | None = None,
+    ) -> None:
+        """One frame; ``gravity`` = (IMU gravity direction in the sensor frame, its 1-sigma in degrees)."""
         pts = np.asarray(points, dtype="<f4")
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise ValueError(f"points must be (N, 3), got {pts.shape}")
         (self.path / "scans" / f"{len(self._poses):06d}.bin").write_bytes(pts.tobytes())
         self._poses.append(np.asarray(pose, dtype=np.float64))
         self._stamps.append(float(timestamp))
+        if gravity is not None:
+            self._gravity.append((np.asarray(gravity[0], dtype=np.float64), float(gravity[1])))
 
     def close(self) -> None:
         text = format_poses(np.array(self._poses).reshape(-1, 4, 4), np.array(self._stamps))
         (self.path / "poses.txt").write_text(text)
+        if self._gravity:
+            if len(self._gravity) != len(self._poses):
+                raise ValueError("gravity must be given for every frame or for none")
+            rows = [
+                f"{t:.9f} {g[0]:.9f} {g[1]:.9f} {g[2]:.9f} {s:.4f}\n"
+                for t, (g, s) in zip(self._stamps, self._gravity, strict=True)
+            ]
+            (self.path / "imu.txt").write_text("".join(rows))
 
     def __enter__(self) -> SequenceWriter:
         return self
@@ -92,6 +128,7 @@ class NativeSequence(Sequence):
         self._files = sorted((self.path / "scans").glob("*.bin"))
         if len(self._files) != len(self.poses):
             raise DatasetError(f"{self.path}: {len(self._files)} scans but {len(self.poses)} poses")
+        self.gravity, self.gravity_sigma_deg = read_imu(self.path / "imu.txt", len(self.poses))
         sensor_file = self.path / "sensor.json"
         try:
             self.sensor = json.loads(sensor_file.read_text()) if sensor_file.exists() else {}

@@ -25,15 +25,24 @@ class Frame:
     pose: np.ndarray  # (4, 4) float64, sensor -> world
     timestamp: float
     index: int
+    # The IMU's gravity direction (unit, pointing down, sensor frame) and its 1-sigma in
+    # degrees, where the data set records an attitude; None where it does not.
+    gravity: np.ndarray | None = None
+    gravity_sigma_deg: float = 1.0
 
 
 class Sequence:
-    """Base: subclasses fill `name`, `poses`, `timestamps`, `sensor` and implement `load_points`."""
+    """Base: subclasses fill `name`, `poses`, `timestamps`, `sensor` and implement `load_points`.
+
+    `gravity` (F, 3) is the IMU's gravity direction per frame where the data set has one.
+    """
 
     name: str
     poses: np.ndarray
     timestamps: np.ndarray
     sensor: dict
+    gravity: np.ndarray | None = None
+    gravity_sigma_deg: float = 1.0
 
     def __len__(self) -> int:
         return len(self.poses)
@@ -45,7 +54,8 @@ class Sequence:
         if not -len(self) <= i < len(self):
             raise IndexError(f"frame {i} out of range for {len(self)} frames")
         i %= len(self)
-        return Frame(self.load_points(i), self.poses[i], float(self.timestamps[i]), i)
+        g = None if self.gravity is None else self.gravity[i]
+        return Frame(self.load_points(i), self.poses[i], float(self.timestamps[i]), i, g, self.gravity_sigma_deg)
 
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self)):

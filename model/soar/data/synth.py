@@ -36,6 +36,25 @@ class SynthConfig:
             raise ValueError("frames must be >= 1 and rate_hz > 0")
 
 
+IMU_SIGMA_DEG = 0.3  # the 1-sigma a flight controller's attitude filter reports for roll/pitch
+IMU_BIAS_DEG = 0.2  # a per-flight tilt bias (mounting and accelerometer calibration)
+IMU_NOISE_DEG = 0.1  # frame-to-frame noise
+
+
+def imu_gravity(poses: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The IMU's gravity direction per frame (sensor frame, down): truth tilted by a per-flight bias
+    and per-frame noise, as an attitude filter reports it."""
+    down = np.einsum("nji,j->ni", np.asarray(poses)[:, :3, :3], np.array([0.0, 0.0, -1.0]))
+    bias = np.radians(IMU_BIAS_DEG) * rng.standard_normal(2)
+    noise = np.radians(IMU_NOISE_DEG) * rng.standard_normal((len(down), 2))
+    tilt = bias + noise  # small rotations about the sensor's x and y axes
+    out = down.copy()
+    out[:, 0] += tilt[:, 1] * down[:, 2]
+    out[:, 1] -= tilt[:, 0] * down[:, 2]
+    out[:, 2] += tilt[:, 0] * down[:, 1] - tilt[:, 1] * down[:, 0]
+    return out / np.linalg.norm(out, axis=1, keepdims=True)
+
+
 def ground_datum(scene: Scene) -> float:
     """The altitude datum: the median terrain height of the flyable area (like a take-off altitude)."""
     h = scene.extent / 2
@@ -59,6 +78,7 @@ def synth_sequence(
     rng = np.random.default_rng([cfg.seed, kind_id, 2, int(seq)])
     body, stamps = fly(plan, rng, scene.extent / 2, ground_datum(scene), cfg.frames, cfg.rate_hz)
     poses = body @ sensor.mount_transform
+    gravity = imu_gravity(poses, np.random.default_rng([cfg.seed, kind_id, 4, int(seq)]))
     sensor_meta = sensor.to_dict() | {"plan": plan.__dict__, "stored_rate_hz": cfg.rate_hz}
     total = 0
     with SequenceWriter(out / seq, sensor_meta) as writer:
@@ -68,7 +88,7 @@ def synth_sequence(
                 np.random.default_rng([cfg.seed, kind_id, 3, int(seq), start + k]) for k in range(len(chunk))
             ]
             for k, pts in enumerate(sim.scan_batch(chunk, rngs)):
-                writer.add(pts, chunk[k], stamps[start + k])
+                writer.add(pts, chunk[k], stamps[start + k], (gravity[start + k], IMU_SIGMA_DEG))
                 total += len(pts)
                 if on_frame:
                     on_frame()

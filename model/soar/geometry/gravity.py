@@ -82,7 +82,7 @@ def angle_deg(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def estimate_gravity(
-    points: np.ndarray, *, cell: float = 2.0, max_tilt_deg: float = 35.0, iterations: int = 3
+    points: np.ndarray, *, cell: float = 6.0, max_tilt_deg: float = 35.0, iterations: int = 3
 ) -> GravityPrior:
     """Gravity from the scan: the dominant direction of flat-patch normals below the sensor.
 
@@ -107,7 +107,7 @@ def estimate_gravity(
     outer = d[:, :, None] * d[:, None, :]
     cov = np.zeros((m, 3, 3))
     np.add.at(cov, inv, outer)
-    ok = counts >= 5
+    ok = counts >= 8
     if ok.sum() < 3:
         raise ValueError("the scan has too few dense patches to estimate gravity")
     cov, mean, counts = cov[ok] / counts[ok, None, None], mean[ok], counts[ok]

@@ -1,0 +1,247 @@
+"""4-DoF RANSAC (yaw + translation) for levelled scans with several hypotheses per point.
+
+Once gravity is known the pose has four degrees of freedom, so two correspondences fix
+it. Each anchor of a scan brings ``K`` candidate world positions (the head's top-k
+cells); a sample draws two candidates of two different anchors, weighted by the head's
+probabilities. Two cheap checks run before any scoring: the height difference of the two
+points and their horizontal distance must agree between scan and map (a levelled scan
+keeps both). Hypotheses are scored preemptively (first on a fixed subset of anchors, the
+best few on all), an anchor counts once with its best candidate, and the winner is refitted
+by least squares on its inliers (2-D Procrustes for yaw, the mean for translation).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from soar.pose.params import PoseResult, failure
+from soar.pose.support import runner_up_ratio, spread
+
+
+@dataclass(frozen=True)
+class Ransac4Params:
+    """Settings of the 4-DoF solver (the keys of ``manifest["ransac4"]``)."""
+
+    inlier_threshold: float = 2.0  # metres: the cell offsets are coarse, a wider threshold suits them
+    pairs_per_round: int = 2048  # sampled candidate pairs per round
+    max_rounds: int = 8
+    preemptive_subset: int = 128  # anchors every hypothesis is first scored on
+    full_scored: int = 32  # hypotheses scored on every anchor per round
+    min_separation: float = 4.0  # metres between the two sampled scan points (conditions the yaw)
+    confidence: float = 0.999
+    min_inliers: int = 8
+    refit_rounds: int = 3
+    final_threshold: float = 1.0  # a last least-squares round on the inliers within this distance
+
+    def __post_init__(self) -> None:
+        for name in ("inlier_threshold", "min_separation", "final_threshold"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, got {v}")
+        for name in ("pairs_per_round", "max_rounds", "preemptive_subset", "full_scored", "min_inliers"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1")
+        if not 0.0 < self.confidence < 1.0:
+            raise ValueError(f"confidence must be in (0, 1), got {self.confidence}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Ransac4Params:
+        unknown = set(data) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown 4-DoF RANSAC parameters: {sorted(unknown)}")
+        return cls(**data)
+
+
+def yaw_matrix(yaw: np.ndarray) -> np.ndarray:
+    """Rotations about z, (..., 3, 3)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    out = np.zeros((*np.shape(yaw), 3, 3))
+    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1] = c, -s, s, c
+    out[..., 2, 2] = 1.0
+    return out
+
+
+def fit_4dof(src: np.ndarray, dst: np.ndarray, w: np.ndarray | None = None) -> tuple[float, np.ndarray]:
+    """Least-squares yaw and translation with dst = Rz(yaw) src + t (weighted 2-D Procrustes)."""
+    w = np.ones(len(src)) if w is None else np.asarray(w, dtype=np.float64)
+    ws = w.sum()
+    ms, md = (w[:, None] * src).sum(0) / ws, (w[:, None] * dst).sum(0) / ws
+    a, b = src[:, :2] - ms[:2], dst[:, :2] - md[:2]
+    dot = (w * (a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1])).sum()
+    cross = (w * (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])).sum()
+    yaw = math.atan2(cross, dot)
+    t = md - yaw_matrix(np.array(yaw)) @ ms
+    return yaw, t
+
+
+def _best_residual2(yaw: np.ndarray, t: np.ndarray, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """(H, M) squared residual of each anchor's best candidate under each hypothesis.
+
+    src (M, 3), dst (M, K, 3), float32; yaw (H,), t (H, 3).
+    """
+    c, s = np.cos(yaw).astype(np.float32), np.sin(yaw).astype(np.float32)
+    t = t.astype(np.float32)
+    px = c[:, None] * src[None, :, 0] - s[:, None] * src[None, :, 1] + t[:, 0:1]
+    py = s[:, None] * src[None, :, 0] + c[:, None] * src[None, :, 1] + t[:, 1:2]
+    pz = src[None, :, 2] + t[:, 2:3]
+    dx = px[:, :, None] - dst[None, :, :, 0]
+    d2 = dx * dx
+    dy = py[:, :, None] - dst[None, :, :, 1]
+    d2 += dy * dy
+    dz = pz[:, :, None] - dst[None, :, :, 2]
+    d2 += dz * dz
+    return d2.min(axis=2)
+
+
+def _sample(
+    rng: np.random.Generator, cum: np.ndarray, n: int, k: int, src: np.ndarray, dst: np.ndarray, p: Ransac4Params
+) -> tuple[np.ndarray, np.ndarray]:
+    """Hypotheses (yaw (H,), t (H, 3)) from ``n`` candidate pairs that pass the checks."""
+    c = np.searchsorted(cum, rng.random((n, 2)) * cum[-1], side="right")
+    c = np.minimum(c, len(cum) - 1)
+    a = c // k
+    ok = a[:, 0] != a[:, 1]
+    c, a = c[ok], a[ok]
+    flat = dst.reshape(-1, 3)
+    s1, s2, d1, d2 = src[a[:, 0]], src[a[:, 1]], flat[c[:, 0]], flat[c[:, 1]]
+    vs, vd = s2 - s1, d2 - d1
+    ls = np.hypot(vs[:, 0], vs[:, 1])
+    ld = np.hypot(vd[:, 0], vd[:, 1])
+    thr = p.inlier_threshold
+    ok = (ls > p.min_separation) & (np.abs(ls - ld) < thr) & (np.abs(vs[:, 2] - vd[:, 2]) < thr)
+    vs, vd, s1, s2, d1, d2 = vs[ok], vd[ok], s1[ok], s2[ok], d1[ok], d2[ok]
+    yaw = np.arctan2(vd[:, 1], vd[:, 0]) - np.arctan2(vs[:, 1], vs[:, 0])
+    rz = yaw_matrix(yaw)
+    t = (d1 + d2) / 2 - np.einsum("hij,hj->hi", rz, (s1 + s2) / 2)
+    return yaw, t
+
+
+def solve_pose_4dof(
+    src: np.ndarray,
+    dst: np.ndarray,
+    weights: np.ndarray | None = None,
+    params: Ransac4Params = Ransac4Params(),
+    seed: int = 0,
+) -> PoseResult:
+    """Levelled scan points src (M, 3) -> candidates dst (M, K, 3) in the world: yaw + translation.
+
+    ``weights`` (M, K) are the candidates' sampling weights (the head's probabilities). The pose is
+    levelled frame -> world. Never raises on degenerate input: ``success`` False with a reason.
+    """
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    if dst.ndim == 2:
+        dst = dst[:, None, :]
+    if src.ndim != 2 or src.shape[1] != 3 or dst.shape[0] != len(src) or dst.shape[2] != 3:
+        raise ValueError(f"src must be (M, 3) and dst (M, K, 3); got {src.shape} and {dst.shape}")
+    m, k = dst.shape[:2]
+    if m < 2:
+        return failure(m, f"fewer than 2 correspondences ({m})")
+    if not (np.isfinite(src).all() and np.isfinite(dst).all()):
+        return failure(m, "correspondences have NaN or infinite coordinates")
+    w = np.ones((m, k)) if weights is None else np.clip(np.asarray(weights, dtype=np.float64), 0, None)
+    if w.shape != (m, k) or not np.isfinite(w).all() or w.sum() <= 0:
+        raise ValueError(f"weights must be ({m}, {k}) finite and not all zero")
+    # Centre in float64 (world coordinates may be large); score in float32 on centred values.
+    mu_s, mu_d = src.mean(0), dst.reshape(-1, 3).mean(0)
+    sc, dc = src - mu_s, dst - mu_d
+    sc32, dc32 = sc.astype(np.float32), dc.astype(np.float32)
+    rng = np.random.default_rng(seed)
+    cum = np.cumsum(w.reshape(-1))
+    subset = rng.permutation(m)[: min(m, params.preemptive_subset)]
+    thr2 = params.inlier_threshold**2
+    best_n, best = 0, None
+    pool_yaw, pool_t, pool_n = [], [], []
+    rounds = 0
+    for rounds in range(1, params.max_rounds + 1):  # noqa: B007 - the count goes into the stats
+        yaw, t = _sample(rng, cum, params.pairs_per_round, k, sc, dc, params)
+        if len(yaw) == 0:
+            continue
+        pre = (_best_residual2(yaw, t, sc32[subset], dc32[subset]) < thr2).sum(axis=1)
+        top = np.argsort(-pre, kind="stable")[: params.full_scored]
+        yaw, t = yaw[top], t[top]
+        counts = (_best_residual2(yaw, t, sc32, dc32) < thr2).sum(axis=1)
+        pool_yaw.append(yaw)
+        pool_t.append(t)
+        pool_n.append(counts)
+        i = int(np.argmax(counts))
+        if counts[i] > best_n:
+            best_n, best = int(counts[i]), (float(yaw[i]), t[i].copy())
+        # Stop once a 2-anchor all-inlier sample has been drawn with the wanted confidence.
+        ratio = best_n / m
+        drawn = rounds * params.pairs_per_round
+        if ratio > 0 and drawn * ratio**2 > -math.log(1 - params.confidence):
+            break
+    stats: dict[str, Any] = {"rounds": float(rounds), "hypotheses_scored": float(sum(len(n) for n in pool_n))}
+    if best is None:
+        return failure(m, "no sample passed the height and distance checks", stats)
+    yaw_b, t_b = best
+    ys, ts, ns = np.concatenate(pool_yaw), np.concatenate(pool_t), np.concatenate(pool_n)
+    rots = yaw_matrix(ys)
+    positions = ts + mu_d - np.einsum("hij,j->hi", rots, mu_s)
+    ib = int(np.argmax(ns))
+    stats["runner_up_ratio"] = runner_up_ratio(ns, rots, positions, ib)
+    stats["hypothesis_inliers"] = float(best_n)
+
+    def assign(yaw_v: float, t_v: np.ndarray, thr: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(inlier mask, chosen candidate per anchor, its residual) under one pose."""
+        moved = sc @ yaw_matrix(np.array(yaw_v)).T + t_v
+        d2 = ((moved[:, None, :] - dc) ** 2).sum(axis=2)
+        pick = d2.argmin(axis=1)
+        r2 = d2[np.arange(m), pick]
+        return r2 < thr * thr, pick, np.sqrt(r2)
+
+    mask, pick, res = assign(yaw_b, t_b, params.inlier_threshold)
+    for _ in range(params.refit_rounds):
+        if mask.sum() < 3:
+            break
+        yaw_n, t_n = fit_4dof(sc[mask], dc[mask, pick[mask]])
+        mask_n, pick_n, res_n = assign(yaw_n, t_n, params.inlier_threshold)
+        if mask_n.sum() < 0.98 * mask.sum():
+            break
+        same = np.array_equal(mask_n, mask)
+        yaw_b, t_b, mask, pick, res = yaw_n, t_n, mask_n, pick_n, res_n
+        if same:
+            break
+    tight = mask & (res < params.final_threshold)
+    if tight.sum() >= max(3, params.min_inliers // 2):
+        yaw_b, t_b = fit_4dof(sc[tight], dc[tight, pick[tight]])
+        mask, pick, res = assign(yaw_b, t_b, params.inlier_threshold)
+    n_in = int(mask.sum())
+    sp = spread(src[mask]) if n_in >= 2 else np.zeros(3)
+    stats.update(
+        {
+            "num_inliers": float(n_in),
+            "num_correspondences": float(m),
+            "inlier_ratio": n_in / m,
+            "residual_mean": float(res[mask].mean()) if n_in else float("nan"),
+            "residual_median": float(np.median(res[mask])) if n_in else float("nan"),
+            "spread_min": float(sp[0]),
+            "spread_mid": float(sp[1]),
+            "spread_max": float(sp[2]),
+            "yaw_deg": math.degrees(yaw_b),
+        }
+    )
+    pose = np.eye(4)
+    pose[:3, :3] = yaw_matrix(np.array(yaw_b))
+    pose[:3, 3] = t_b + mu_d - pose[:3, :3] @ mu_s
+    if n_in < params.min_inliers:
+        return failure(m, f"too few inliers ({n_in} < {params.min_inliers})", stats)
+    if sp[1] < params.inlier_threshold:
+        return failure(m, "the inliers lie along one line: the yaw is undetermined", stats)
+    return PoseResult(
+        success=True,
+        pose=pose,
+        inlier_mask=mask,
+        num_inliers=n_in,
+        num_correspondences=m,
+        inlier_ratio=n_in / m,
+        stats={"reason": "", **stats},
+    )
