@@ -1,10 +1,22 @@
 from google.protobuf.internal import containers as _containers
+from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
 from google.protobuf import descriptor as _descriptor
 from google.protobuf import message as _message
 from collections.abc import Iterable as _Iterable, Mapping as _Mapping
 from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 
 DESCRIPTOR: _descriptor.FileDescriptor
+
+class GravitySource(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    GRAVITY_SOURCE_UNSPECIFIED: _ClassVar[GravitySource]
+    GRAVITY_SOURCE_REQUEST: _ClassVar[GravitySource]
+    GRAVITY_SOURCE_SCAN: _ClassVar[GravitySource]
+    GRAVITY_SOURCE_NONE: _ClassVar[GravitySource]
+GRAVITY_SOURCE_UNSPECIFIED: GravitySource
+GRAVITY_SOURCE_REQUEST: GravitySource
+GRAVITY_SOURCE_SCAN: GravitySource
+GRAVITY_SOURCE_NONE: GravitySource
 
 class Scan(_message.Message):
     __slots__ = ("payload",)
@@ -13,16 +25,30 @@ class Scan(_message.Message):
     def __init__(self, payload: _Optional[bytes] = ...) -> None: ...
 
 class LocalizeRequest(_message.Message):
-    __slots__ = ("map_id", "request_id", "scan", "map_version")
+    __slots__ = ("map_id", "request_id", "scan", "map_version", "gravity")
     MAP_ID_FIELD_NUMBER: _ClassVar[int]
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     SCAN_FIELD_NUMBER: _ClassVar[int]
     MAP_VERSION_FIELD_NUMBER: _ClassVar[int]
+    GRAVITY_FIELD_NUMBER: _ClassVar[int]
     map_id: str
     request_id: str
     scan: Scan
     map_version: str
-    def __init__(self, map_id: _Optional[str] = ..., request_id: _Optional[str] = ..., scan: _Optional[_Union[Scan, _Mapping]] = ..., map_version: _Optional[str] = ...) -> None: ...
+    gravity: Gravity
+    def __init__(self, map_id: _Optional[str] = ..., request_id: _Optional[str] = ..., scan: _Optional[_Union[Scan, _Mapping]] = ..., map_version: _Optional[str] = ..., gravity: _Optional[_Union[Gravity, _Mapping]] = ...) -> None: ...
+
+class Gravity(_message.Message):
+    __slots__ = ("down_x", "down_y", "down_z", "sigma_deg")
+    DOWN_X_FIELD_NUMBER: _ClassVar[int]
+    DOWN_Y_FIELD_NUMBER: _ClassVar[int]
+    DOWN_Z_FIELD_NUMBER: _ClassVar[int]
+    SIGMA_DEG_FIELD_NUMBER: _ClassVar[int]
+    down_x: float
+    down_y: float
+    down_z: float
+    sigma_deg: float
+    def __init__(self, down_x: _Optional[float] = ..., down_y: _Optional[float] = ..., down_z: _Optional[float] = ..., sigma_deg: _Optional[float] = ...) -> None: ...
 
 class LocalizeResponse(_message.Message):
     __slots__ = ("result",)
@@ -31,16 +57,18 @@ class LocalizeResponse(_message.Message):
     def __init__(self, result: _Optional[_Union[LocalizeResult, _Mapping]] = ...) -> None: ...
 
 class LocalizeStreamRequest(_message.Message):
-    __slots__ = ("map_id", "request_id", "scan", "map_version")
+    __slots__ = ("map_id", "request_id", "scan", "map_version", "gravity")
     MAP_ID_FIELD_NUMBER: _ClassVar[int]
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     SCAN_FIELD_NUMBER: _ClassVar[int]
     MAP_VERSION_FIELD_NUMBER: _ClassVar[int]
+    GRAVITY_FIELD_NUMBER: _ClassVar[int]
     map_id: str
     request_id: str
     scan: Scan
     map_version: str
-    def __init__(self, map_id: _Optional[str] = ..., request_id: _Optional[str] = ..., scan: _Optional[_Union[Scan, _Mapping]] = ..., map_version: _Optional[str] = ...) -> None: ...
+    gravity: Gravity
+    def __init__(self, map_id: _Optional[str] = ..., request_id: _Optional[str] = ..., scan: _Optional[_Union[Scan, _Mapping]] = ..., map_version: _Optional[str] = ..., gravity: _Optional[_Union[Gravity, _Mapping]] = ...) -> None: ...
 
 class LocalizeStreamResponse(_message.Message):
     __slots__ = ("request_id", "result", "error")
@@ -97,7 +125,7 @@ class Timings(_message.Message):
     def __init__(self, decode_ms: _Optional[float] = ..., preprocess_ms: _Optional[float] = ..., inference_ms: _Optional[float] = ..., solver_ms: _Optional[float] = ..., queue_ms: _Optional[float] = ..., total_ms: _Optional[float] = ...) -> None: ...
 
 class LocalizeResult(_message.Message):
-    __slots__ = ("request_id", "map_id", "map_version", "success", "pose", "num_points", "num_correspondences", "num_inliers", "inlier_ratio", "confidence", "timings")
+    __slots__ = ("request_id", "map_id", "map_version", "success", "pose", "num_points", "num_correspondences", "num_inliers", "inlier_ratio", "confidence", "timings", "gravity_source")
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     MAP_ID_FIELD_NUMBER: _ClassVar[int]
     MAP_VERSION_FIELD_NUMBER: _ClassVar[int]
@@ -109,6 +137,7 @@ class LocalizeResult(_message.Message):
     INLIER_RATIO_FIELD_NUMBER: _ClassVar[int]
     CONFIDENCE_FIELD_NUMBER: _ClassVar[int]
     TIMINGS_FIELD_NUMBER: _ClassVar[int]
+    GRAVITY_SOURCE_FIELD_NUMBER: _ClassVar[int]
     request_id: str
     map_id: str
     map_version: str
@@ -120,7 +149,8 @@ class LocalizeResult(_message.Message):
     inlier_ratio: float
     confidence: float
     timings: Timings
-    def __init__(self, request_id: _Optional[str] = ..., map_id: _Optional[str] = ..., map_version: _Optional[str] = ..., success: _Optional[bool] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., num_points: _Optional[int] = ..., num_correspondences: _Optional[int] = ..., num_inliers: _Optional[int] = ..., inlier_ratio: _Optional[float] = ..., confidence: _Optional[float] = ..., timings: _Optional[_Union[Timings, _Mapping]] = ...) -> None: ...
+    gravity_source: GravitySource
+    def __init__(self, request_id: _Optional[str] = ..., map_id: _Optional[str] = ..., map_version: _Optional[str] = ..., success: _Optional[bool] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., num_points: _Optional[int] = ..., num_correspondences: _Optional[int] = ..., num_inliers: _Optional[int] = ..., inlier_ratio: _Optional[float] = ..., confidence: _Optional[float] = ..., timings: _Optional[_Union[Timings, _Mapping]] = ..., gravity_source: _Optional[_Union[GravitySource, str]] = ...) -> None: ...
 
 class ListMapsRequest(_message.Message):
     __slots__ = ()
