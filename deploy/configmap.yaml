@@ -10,11 +10,14 @@ data:
   SOAR_HTTP_PORT: "8080"
   SOAR_MAP_STORE: "/maps"
   SOAR_PRELOAD: ""            # e.g. "demo,campus"; lazy loading serves the rest on first use
-  SOAR_MEMORY_BUDGET_MB: "3072"
+  # Counted in the registry's estimate per map (75.6 MB for the demo map, 90 MB of RSS
+  # measured): about 20 maps. The pod's memory limit in statefulset.yaml is sized from it.
+  SOAR_MEMORY_BUDGET_MB: "1536"
   SOAR_POOL_SIZE: "2"
   SOAR_QUEUE_SIZE: "8"
   SOAR_DEFAULT_DEADLINE_S: "10"
   SOAR_MAX_MESSAGE_MB: "4"
+  # New versions written by map-build Jobs are picked up within this many seconds.
   SOAR_RELOAD_INTERVAL_S: "30"
   SOAR_LOG_FORMAT: "json"
   SOAR_SHUTDOWN_GRACE_S: "20"

@@ -1,10 +1,22 @@
+# The serving stack: `kubectl apply -k deploy/`. Map builds are separate Jobs, created on
+# demand: `kubectl create -f deploy/mapbuild-job.yaml` (docs/deploy.md).
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
 resources:
   - configmap.yaml
   - pvc.yaml
-  - deployment.yaml
+  - statefulset.yaml
   - service.yaml
+  - router.yaml
+  - pdb.yaml
+  - hpa.yaml
 configMapGenerator:
   - name: soar-router
-    files: [nginx.conf]
+    files: [haproxy.cfg]
+# Pinned versions; a release bumps them here.
+images:
+  - name: soar
+    newTag: 0.1.0
+  - name: haproxy
+    newName: docker.io/library/haproxy
+    newTag: 2.6.12

@@ -55,6 +55,8 @@ class Replica:
         self.http_port, self.grpc_port = free_port(), free_port()
         self.log = logs / f"{name}.log"
         self.proc: subprocess.Popen[bytes] | None = None
+        # One worker each and a small budget: three replicas share two cores with the tests.
+        self.pool_size, self.queue_size, self.memory_budget_mb = 1, 4, 64
 
     @property
     def http(self) -> str:
@@ -68,8 +70,8 @@ class Replica:
         soar = Path(sys.executable).with_name("soar")
         cmd = [str(soar), "serve", "--host", LOOPBACK, "--map-store", str(self.store)]
         cmd += ["--grpc-port", str(self.grpc_port), "--http-port", str(self.http_port)]
-        # One worker each and a small budget: three replicas share two cores with the tests.
-        cmd += ["--pool-size", "1", "--queue-size", "4", "--memory-budget-mb", "64", "--log-format", "text"]
+        cmd += ["--pool-size", str(self.pool_size), "--queue-size", str(self.queue_size)]
+        cmd += ["--memory-budget-mb", str(self.memory_budget_mb), "--log-format", "text"]
         env = dict(os.environ, SOAR_RELOAD_INTERVAL_S="0", SOAR_ORT_THREADS="1", SOAR_SHUTDOWN_GRACE_S="2")
         with self.log.open("wb") as out:
             self.proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env)
@@ -107,13 +109,14 @@ class Replica:
 
 class Router:
     def __init__(self, replicas: list[Replica], work: Path) -> None:
-        self.http_port, self.grpc_port = free_port(), free_port()
+        self.http_port, self.grpc_port, self.health_port = free_port(), free_port(), free_port()
         self.sock = work / "haproxy.sock"
         self.log = work / "haproxy.log"
         self.env = dict(
             os.environ,
             SOAR_ROUTER_HTTP_BIND=f"{LOOPBACK}:{self.http_port}",
             SOAR_ROUTER_GRPC_BIND=f"{LOOPBACK}:{self.grpc_port}",
+            SOAR_ROUTER_HEALTH_BIND=f"{LOOPBACK}:{self.health_port}",
             SOAR_ROUTER_STATS_SOCKET=str(self.sock),
             SOAR_ROUTER_PIDFILE=str(work / "haproxy.pid"),
         )
@@ -132,6 +135,10 @@ class Router:
     @property
     def grpc(self) -> str:
         return f"{LOOPBACK}:{self.grpc_port}"
+
+    @property
+    def health(self) -> str:
+        return f"http://{LOOPBACK}:{self.health_port}/healthz"
 
     def start(self) -> None:
         cmd = ["haproxy", "-db", "-f", str(DEPLOY / "haproxy.cfg")]

@@ -22,6 +22,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import grpc
+import httpx
 from fleet import Fleet
 from probe import Probe, request_count
 
@@ -38,6 +39,11 @@ def check(ok: bool, what: str) -> None:
 
 def owners(probe: Probe, ids: list[str]) -> tuple[dict[str, str], dict[str, str]]:
     return {m: probe.rest_owner(m) for m in ids}, {m: probe.grpc_owner(m) for m in ids}
+
+
+def check_router_health(fleet: Fleet) -> None:
+    code = httpx.get(fleet.router.health, timeout=5).status_code
+    check(code == 200, f"router /healthz {code} with replicas in the ring")
 
 
 def check_routing(probe: Probe) -> dict[str, str]:
@@ -152,6 +158,7 @@ def main() -> int:
     try:
         fleet.start()
         probe = Probe(fleet.router.http, fleet.router.grpc)
+        check_router_health(fleet)
         owner = check_routing(probe)
         check_metrics_agree(fleet, probe, owner)
         check_request_id_and_deadline(fleet, probe, owner)

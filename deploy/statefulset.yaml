@@ -1,0 +1,103 @@
+# The SOAR replicas. A StatefulSet rather than a Deployment: every pod keeps a stable name
+# (soar-0, soar-1, ...) that the router lists as a fixed slot of its hash ring, so a
+# restarted or rescheduled pod gets its own map ids back instead of reshuffling everyone's.
+# The pods hold no state of their own; maps come read-only from the shared store.
+apiVersion: apps/v1
+kind: StatefulSet
+metadata:
+  name: soar
+  labels: {app: soar}
+spec:
+  serviceName: soar            # the headless Service that gives each pod its DNS name
+  replicas: 3                  # the HPA (hpa.yaml) moves this between 3 and 6
+  podManagementPolicy: Parallel  # pods are interchangeable: start and stop them all at once
+  selector:
+    matchLabels: {app: soar}
+  template:
+    metadata:
+      labels: {app: soar}
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "8080"
+        prometheus.io/path: /metrics
+    spec:
+      # preStop (10 s) + SOAR_SHUTDOWN_GRACE_S (20 s) + slack: SIGKILL never cuts a drain short.
+      terminationGracePeriodSeconds: 40
+      automountServiceAccountToken: false
+      enableServiceLinks: false
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        fsGroup: 10001
+        seccompProfile: {type: RuntimeDefault}
+      topologySpreadConstraints:
+        # One node or zone going away takes as few replicas (and their warm maps) as possible.
+        - maxSkew: 1
+          topologyKey: kubernetes.io/hostname
+          whenUnsatisfiable: DoNotSchedule
+          labelSelector:
+            matchLabels: {app: soar}
+        - maxSkew: 1
+          topologyKey: topology.kubernetes.io/zone
+          whenUnsatisfiable: ScheduleAnyway
+          labelSelector:
+            matchLabels: {app: soar}
+      containers:
+        - name: soar
+          image: soar:0.1.0
+          imagePullPolicy: IfNotPresent
+          envFrom:
+            - configMapRef: {name: soar-config}
+          env:
+            - name: SOAR_ADMIN_TOKEN
+              valueFrom:
+                secretKeyRef: {name: soar-admin, key: token, optional: true}
+          ports:
+            - {name: grpc, containerPort: 50051}
+            - {name: http, containerPort: 8080}
+          # grpc.health.v1 on "": SERVING once the preloaded maps are loaded and warmed.
+          startupProbe:
+            grpc: {port: 50051}
+            periodSeconds: 2
+            failureThreshold: 90   # preloading large maps may take a while
+          # A gRPC server that stopped answering restarts the pod.
+          livenessProbe:
+            grpc: {port: 50051}
+            periodSeconds: 10
+            timeoutSeconds: 2
+            failureThreshold: 3
+          # /readyz (HTTP) is 503 while loading and while draining; the router checks it too.
+          readinessProbe:
+            httpGet: {path: /readyz, port: http}
+            periodSeconds: 5
+            timeoutSeconds: 2
+            failureThreshold: 2
+          lifecycle:
+            # Keep serving while the pod leaves the endpoints and the router's DNS answer
+            # (its resolver holds names for 10 s); SIGTERM and the drain come after.
+            preStop:
+              exec:
+                command: ["sleep", "10"]
+          # Measured with deploy/measure_memory.py (docs/deploy.md): 80 MiB for the process,
+          # 90 MiB per loaded demo map, up to 1050 MiB per request in flight (a scan at the
+          # 60,000-voxel limit). 80 + 20 maps x 90 + 2 workers x 1050 = 3,980 MiB, +15 %.
+          # Memory request = limit: the pod is never the first one evicted under pressure.
+          # No CPU limit: throttling would only add latency; SOAR_POOL_SIZE bounds the work.
+          resources:
+            requests: {cpu: "2", memory: 4608Mi}
+            limits: {memory: 4608Mi}
+          volumeMounts:
+            - {name: maps, mountPath: /maps, readOnly: true}
+            - {name: tmp, mountPath: /tmp}
+          securityContext:
+            runAsNonRoot: true
+            readOnlyRootFilesystem: true
+            allowPrivilegeEscalation: false
+            capabilities: {drop: [ALL]}
+            seccompProfile: {type: RuntimeDefault}
+      volumes:
+        - name: maps
+          persistentVolumeClaim: {claimName: soar-maps, readOnly: true}
+        - name: tmp
+          emptyDir: {sizeLimit: 256Mi}
