@@ -1,21 +1,47 @@
-# The SOAR localization service: the light runtime only (numpy, onnxruntime, gRPC, FastAPI);
-# no torch, no open3d. Build from the repository root: docker build -t soar .
-FROM python:3.11-slim
+# Two images from one file, built from the repository root:
+#   docker build --target runtime  -t soar:0.1.0 .           the service (deploy/statefulset.yaml)
+#   docker build --target mapbuild -t soar-mapbuild:0.1.0 .  map builds (deploy/mapbuild-job.yaml)
+# The runtime image is the light stack only (numpy, onnxruntime, gRPC, FastAPI): no torch,
+# no open3d, no training checkpoints. Map building needs torch (CPU wheels) and open3d.
+ARG PYTHON_IMAGE=python:3.11.11-slim-bookworm
 
-ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 \
+# ---- wheels of the two local packages; the sources and build tools stay in this stage ----
+FROM ${PYTHON_IMAGE} AS wheels
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+WORKDIR /src
+COPY clients/python /src/clients/python
+COPY pyproject.toml README.md /src/
+COPY model /src/model
+COPY service /src/service
+RUN pip wheel --no-deps --wheel-dir /wheels ./clients/python .
+
+# ---- the service ------------------------------------------------------------------------
+FROM ${PYTHON_IMAGE} AS runtime
+ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 \
     SOAR_HOST=0.0.0.0 SOAR_LOG_FORMAT=json
-
-WORKDIR /app
-# The client package first (codec, generated gRPC code), then the root package without extras.
-COPY clients/python /app/clients/python
-RUN pip install /app/clients/python
-COPY pyproject.toml README.md /app/
-COPY model /app/model
-COPY service /app/service
-RUN pip install /app && rm -rf /app/model /app/service /app/clients
-
-RUN useradd --uid 10001 --no-create-home soar
+# tini as PID 1: it forwards SIGTERM to the service (which drains) and reaps zombies.
+RUN apt-get update && apt-get install -y --no-install-recommends tini \
+    && rm -rf /var/lib/apt/lists/*
+RUN --mount=type=bind,from=wheels,source=/wheels,target=/wheels \
+    pip install /wheels/*.whl \
+    # The shared encoder checkpoint (torch) is for map building; serving reads ONNX only.
+    && rm -rf "$(python -c 'import soar, os; print(os.path.dirname(soar.__file__))')/assets/encoder"
+RUN useradd --uid 10001 --no-create-home --shell /usr/sbin/nologin soar
 USER 10001
 EXPOSE 50051 8080
-# exec form: SIGTERM reaches the service, which drains requests in flight before it exits.
-ENTRYPOINT ["soar", "serve"]
+ENTRYPOINT ["tini", "--", "soar", "serve"]
+
+# ---- map builds: the same packages with the training and data extras --------------------
+FROM ${PYTHON_IMAGE} AS mapbuild
+ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    HOME=/tmp MPLCONFIGDIR=/tmp/matplotlib
+# libusb: open3d's wheels link it. tini: as above.
+RUN apt-get update && apt-get install -y --no-install-recommends tini libusb-1.0-0 \
+    && rm -rf /var/lib/apt/lists/*
+# torch from the CPU index: the default index would pull a multi-GB CUDA build.
+RUN --mount=type=bind,from=wheels,source=/wheels,target=/wheels \
+    pip install --extra-index-url https://download.pytorch.org/whl/cpu \
+        /wheels/soar_client-*.whl "$(ls /wheels/soar-*.whl)[train,data]"
+RUN useradd --uid 10001 --no-create-home --shell /usr/sbin/nologin soar
+USER 10001
+ENTRYPOINT ["tini", "--", "soar", "map", "build"]
