@@ -22,9 +22,9 @@ ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_
 # tini as PID 1: it forwards SIGTERM to the service (which drains) and reaps zombies.
 RUN apt-get update && apt-get install -y --no-install-recommends tini \
     && rm -rf /var/lib/apt/lists/*
+# The shared encoder checkpoint (torch) is for map building; serving reads ONNX only.
 RUN --mount=type=bind,from=wheels,source=/wheels,target=/wheels \
     pip install /wheels/*.whl \
-    # The shared encoder checkpoint (torch) is for map building; serving reads ONNX only.
     && rm -rf "$(python -c 'import soar, os; print(os.path.dirname(soar.__file__))')/assets/encoder"
 RUN useradd --uid 10001 --no-create-home --shell /usr/sbin/nologin soar
 USER 10001
