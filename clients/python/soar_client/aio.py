@@ -8,7 +8,7 @@ import itertools
 import time
 import uuid
 from collections import OrderedDict, deque
-from collections.abc import AsyncIterable, AsyncIterator, Awaitable, Callable, Iterable
+from collections.abc import AsyncIterable, AsyncIterator, Awaitable, Callable, Iterable, Sequence
 from typing import Any, TypeVar
 
 import grpc
@@ -18,7 +18,8 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from soar_client.base import ClientBase
 from soar_client.codec import CodecError
 from soar_client.errors import BadScanError, SoarError, UnavailableError, from_rpc_error, from_status_number
-from soar_client.link import Backoff, is_retryable
+from soar_client.gravity import gravity_message
+from soar_client.link import RETRY_BUDGET_S, Backoff, is_retryable, retry_delay
 from soar_client.prepare import prepare_query
 from soar_client.proto import localization_pb2 as pb
 from soar_client.proto import localization_pb2_grpc as pb_grpc
@@ -40,7 +41,8 @@ class AsyncClient(ClientBase):
         target: str,
         *,
         timeout: float = 5.0,
-        retries: int = 3,
+        retries: int | None = None,
+        retry_budget_s: float = RETRY_BUDGET_S,
         token: str | None = None,
         tls: bool = False,
         root_certificates: bytes | None = None,
@@ -54,6 +56,7 @@ class AsyncClient(ClientBase):
             target,
             timeout=timeout,
             retries=retries,
+            retry_budget_s=retry_budget_s,
             token=token,
             tls=tls,
             root_certificates=root_certificates,
@@ -74,14 +77,25 @@ class AsyncClient(ClientBase):
     ) -> T:
         deadline = self.timeout if timeout is None else float(timeout)
         metadata = self._routed(map_id)
-        for attempt in range(self.retries + 1):
+        started = time.monotonic()
+        attempt = 0
+        while True:
             try:
                 return await fn(request, timeout=deadline, metadata=metadata)
             except grpc.RpcError as err:
-                if not is_retryable(err.code()) or attempt == self.retries:
+                wait = None
+                if is_retryable(err.code()):
+                    wait = retry_delay(
+                        attempt,
+                        time.monotonic() - started,
+                        retries=self.retries,
+                        budget_s=self.retry_budget_s,
+                        backoff=self.backoff,
+                    )
+                if wait is None:
                     raise from_rpc_error(err) from None
-                await asyncio.sleep(self.backoff.delay(attempt))
-        raise AssertionError("unreachable")
+                await asyncio.sleep(wait)
+                attempt += 1
 
     async def close(self) -> None:
         await self._channel.close()
@@ -118,7 +132,11 @@ class AsyncClient(ClientBase):
         request_id: str | None = None,
         timeout: float | None = None,
         map_version: str = "",
+        gravity: Sequence[float] | None = None,
+        roll_pitch_deg: Sequence[float] | None = None,
+        gravity_sigma_deg: float = 1.0,
     ) -> LocalizeResult:
+        prior = gravity_message(gravity, roll_pitch_deg, gravity_sigma_deg)  # bad input fails here
         info = await self.get_map(map_id, timeout=timeout) if prepare else None
         q = await asyncio.to_thread(
             prepare_query,
@@ -134,6 +152,7 @@ class AsyncClient(ClientBase):
             request_id=request_id or uuid.uuid4().hex,
             scan=pb.Scan(payload=q.payload),
             map_version=map_version,
+            gravity=prior,
         )
         t0 = time.perf_counter()
         resp = await self._call(self._stub.Localize, req, timeout, map_id)
@@ -153,8 +172,12 @@ class AsyncClient(ClientBase):
         window: int = 8,
         timeout: float | None = None,
         map_version: str = "",
+        gravity: Sequence[float] | None = None,
+        roll_pitch_deg: Sequence[float] | None = None,
+        gravity_sigma_deg: float = 1.0,
     ) -> AsyncIterator[StreamItem]:
         """As ``Client.localize_stream``: one answer per scan, resumed across link drops."""
+        prior = gravity_message(gravity, roll_pitch_deg, gravity_sigma_deg)  # one prior for every scan
         info = await self.get_map(map_id, timeout=timeout) if prepare else None
 
         def build(rid: str, points: np.ndarray) -> tuple[pb.LocalizeStreamRequest, int]:
@@ -167,7 +190,11 @@ class AsyncClient(ClientBase):
                 step=self.step,
             )
             req = pb.LocalizeStreamRequest(
-                map_id=map_id, request_id=rid, scan=pb.Scan(payload=q.payload), map_version=map_version
+                map_id=map_id,
+                request_id=rid,
+                scan=pb.Scan(payload=q.payload),
+                map_version=map_version,
+                gravity=prior,
             )
             return req, req.ByteSize()
 
@@ -177,7 +204,7 @@ class AsyncClient(ClientBase):
             scans=scans,
             window=window,
             answer_timeout=self.timeout if timeout is None else float(timeout),
-            retries=self.retries,
+            retries=self.stream_retries,
             backoff=self.backoff,
         )
         async for item in stream.run():

@@ -21,6 +21,7 @@ import numpy as np
 from soar_client.client import Client
 from soar_client.codec import ENCODINGS, CodecError
 from soar_client.errors import SoarError
+from soar_client.gravity import parse_numbers
 from soar_client.results import LocalizeResult, MapInfo, StreamItem
 
 SCAN_SUFFIXES = (".pcd", ".ply", ".bin", ".npy")
@@ -32,10 +33,20 @@ def _client(args: argparse.Namespace) -> Client:
         args.target,
         timeout=args.timeout,
         retries=args.retries,
+        retry_budget_s=args.retry_budget_s,
         token=args.token,
         tls=args.tls,
         root_certificates=root,
     )
+
+
+def _gravity_args(args: argparse.Namespace) -> dict[str, object]:
+    """--gravity x,y,z | --roll-pitch r,p [--gravity-sigma-deg s] -> the client's keywords."""
+    return {
+        "gravity": parse_numbers(args.gravity, 3, "--gravity") if args.gravity else None,
+        "roll_pitch_deg": parse_numbers(args.roll_pitch, 2, "--roll-pitch") if args.roll_pitch else None,
+        "gravity_sigma_deg": args.gravity_sigma_deg,
+    }
 
 
 def _read_scan(path: Path) -> np.ndarray:
@@ -86,6 +97,7 @@ def _print_result(res: LocalizeResult, out: TextIO) -> None:
         ["quaternion (w x y z)", f"{q[0]:.5f} {q[1]:.5f} {q[2]:.5f} {q[3]:.5f}"],
         ["confidence", f"{res.confidence:.3f}"],
         ["inliers", f"{res.num_inliers} / {res.num_correspondences} ({res.inlier_ratio:.3f})"],
+        ["gravity from", res.gravity_source or "-"],
         ["points sent", str(res.num_points)],
         ["bytes sent", f"{res.bytes_sent} ({res.encoding})"],
         ["latency (ms)", f"{res.latency_ms:.1f} (server {res.timings.total_ms:.1f})"],
@@ -164,6 +176,7 @@ def cmd_health(args: argparse.Namespace) -> int:
 
 
 def cmd_localize(args: argparse.Namespace) -> int:
+    prior = _gravity_args(args)
     points = _read_scan(Path(args.scan))
     with _client(args) as c:
         res = c.localize(
@@ -172,6 +185,7 @@ def cmd_localize(args: argparse.Namespace) -> int:
             encoding=args.encoding,
             bandwidth_kbps=args.bandwidth_kbps,
             prepare=not args.no_prepare,
+            **prior,  # type: ignore[arg-type]
         )
     if args.json:
         print(json.dumps(res.to_dict(), indent=2))
@@ -190,6 +204,7 @@ def _scan_files(folder: Path) -> list[Path]:
 
 
 def cmd_stream(args: argparse.Namespace) -> int:
+    prior = _gravity_args(args)
     files = _scan_files(Path(args.dir))
     period = 1.0 / args.rate if args.rate > 0 else 0.0
 
@@ -213,6 +228,7 @@ def cmd_stream(args: argparse.Namespace) -> int:
             bandwidth_kbps=args.bandwidth_kbps,
             prepare=not args.no_prepare,
             window=args.window,
+            **prior,  # type: ignore[arg-type]
         )
         try:
             for it in stream:
@@ -245,7 +261,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--token", default=os.environ.get("SOAR_TOKEN"), help="bearer token (env SOAR_TOKEN)")
     p.add_argument("--timeout", type=float, default=10.0, help="deadline of each call, seconds")
-    p.add_argument("--retries", type=int, default=3, help="retries on UNAVAILABLE")
+    p.add_argument(
+        "--retries", type=int, default=None, help="most retries on UNAVAILABLE (default: the budget decides)"
+    )
+    p.add_argument(
+        "--retry-budget-s", type=float, default=10.0, help="seconds a call keeps retrying UNAVAILABLE"
+    )
     p.add_argument("--tls", action="store_true", help="use TLS")
     p.add_argument("--root-cert", help="PEM root certificates for TLS")
     sub = p.add_subparsers(dest="command", required=True)
@@ -263,6 +284,12 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--encoding", choices=ENCODINGS, help="force an encoding (default: by bandwidth)")
         q.add_argument("--bandwidth-kbps", type=float, help="link speed hint that picks the encoding")
         q.add_argument("--no-prepare", action="store_true", help="send every point (no crop, no voxel mean)")
+        g = q.add_mutually_exclusive_group()
+        g.add_argument("--gravity", metavar="X,Y,Z", help="IMU gravity prior: down vector, sensor frame")
+        g.add_argument(
+            "--roll-pitch", metavar="R,P", help="IMU gravity prior as roll,pitch in degrees (Z-Y-X attitude)"
+        )
+        q.add_argument("--gravity-sigma-deg", type=float, default=1.0, help="1-sigma of the prior, degrees")
         q.add_argument("--json", action="store_true")
 
     lo = sub.add_parser("localize", help="localize one scan file (.pcd, .ply, KITTI .bin, .npy)")

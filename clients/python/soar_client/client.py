@@ -5,7 +5,7 @@ from __future__ import annotations
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import TypeVar
 
 import grpc
@@ -14,7 +14,8 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from soar_client.base import ClientBase
 from soar_client.errors import from_rpc_error
-from soar_client.link import Backoff, is_retryable
+from soar_client.gravity import gravity_message
+from soar_client.link import RETRY_BUDGET_S, Backoff, is_retryable, retry_delay
 from soar_client.prepare import prepare_query
 from soar_client.proto import localization_pb2 as pb
 from soar_client.proto import localization_pb2_grpc as pb_grpc
@@ -28,15 +29,18 @@ class Client(ClientBase):
     """A SOAR client over one gRPC channel; thread-safe, reuse it for every call.
 
     Every call has a deadline (``timeout`` seconds unless given per call); calls that fail
-    with UNAVAILABLE are retried up to ``retries`` times with exponential backoff and full
-    jitter (localization is idempotent); nothing else is retried."""
+    with UNAVAILABLE are retried with exponential backoff and full jitter for up to
+    ``retry_budget_s`` seconds in all (and at most ``retries`` times when given), long
+    enough to ride out a replica restart; localization is idempotent; nothing else is
+    retried."""
 
     def __init__(
         self,
         target: str,
         *,
         timeout: float = 5.0,
-        retries: int = 3,
+        retries: int | None = None,
+        retry_budget_s: float = RETRY_BUDGET_S,
         token: str | None = None,
         tls: bool = False,
         root_certificates: bytes | None = None,
@@ -50,6 +54,7 @@ class Client(ClientBase):
             target,
             timeout=timeout,
             retries=retries,
+            retry_budget_s=retry_budget_s,
             token=token,
             tls=tls,
             root_certificates=root_certificates,
@@ -71,14 +76,25 @@ class Client(ClientBase):
     def _call(self, fn: Callable[..., T], request: object, timeout: float | None, map_id: str = "") -> T:
         deadline = self.timeout if timeout is None else float(timeout)
         metadata = self._routed(map_id)
-        for attempt in range(self.retries + 1):
+        started = time.monotonic()
+        attempt = 0
+        while True:
             try:
                 return fn(request, timeout=deadline, metadata=metadata)
             except grpc.RpcError as err:
-                if not is_retryable(err.code()) or attempt == self.retries:
+                wait = None
+                if is_retryable(err.code()):
+                    wait = retry_delay(
+                        attempt,
+                        time.monotonic() - started,
+                        retries=self.retries,
+                        budget_s=self.retry_budget_s,
+                        backoff=self.backoff,
+                    )
+                if wait is None:
                     raise from_rpc_error(err) from None
-                time.sleep(self.backoff.delay(attempt))
-        raise AssertionError("unreachable")
+                time.sleep(wait)
+                attempt += 1
 
     def close(self) -> None:
         self._channel.close()
@@ -125,8 +141,16 @@ class Client(ClientBase):
         request_id: str | None = None,
         timeout: float | None = None,
         map_version: str = "",
+        gravity: Sequence[float] | None = None,
+        roll_pitch_deg: Sequence[float] | None = None,
+        gravity_sigma_deg: float = 1.0,
     ) -> LocalizeResult:
-        """Localize one scan ((N, 3) or organized (B, C, 3) float metres, sensor frame)."""
+        """Localize one scan ((N, 3) or organized (B, C, 3) float metres, sensor frame).
+
+        ``gravity`` is the IMU's down vector in the sensor frame, or give ``roll_pitch_deg``
+        (roll, pitch of a Z-Y-X attitude) instead; ``gravity_sigma_deg`` is its 1-sigma.
+        Without either the server estimates gravity from the scan (``gravity_source``)."""
+        prior = gravity_message(gravity, roll_pitch_deg, gravity_sigma_deg)  # bad input fails here
         info = self.get_map(map_id, timeout=timeout) if prepare else None
         q = prepare_query(
             points, info, encoding=encoding, bandwidth_kbps=bandwidth_kbps, prepare=prepare, step=self.step
@@ -136,6 +160,7 @@ class Client(ClientBase):
             request_id=request_id or uuid.uuid4().hex,
             scan=pb.Scan(payload=q.payload),
             map_version=map_version,
+            gravity=prior,
         )
         t0 = time.perf_counter()
         resp = self._call(self._stub.Localize, req, timeout, map_id)
@@ -155,12 +180,16 @@ class Client(ClientBase):
         window: int = 8,
         timeout: float | None = None,
         map_version: str = "",
+        gravity: Sequence[float] | None = None,
+        roll_pitch_deg: Sequence[float] | None = None,
+        gravity_sigma_deg: float = 1.0,
     ) -> Iterator[StreamItem]:
         """Stream scans (arrays, or ``(request_id, points)`` pairs) and yield one answer per scan,
         in the order the answers arrive. When the link drops mid-stream, a new stream is opened
         and only the scans without an answer are sent again: every scan gets exactly one
         answer. ``window`` bounds the scans in flight; ``timeout`` is how long a sent scan
         may wait for its answer before the stream counts as stalled and reconnects."""
+        prior = gravity_message(gravity, roll_pitch_deg, gravity_sigma_deg)  # one prior for every scan
         info = self.get_map(map_id, timeout=timeout) if prepare else None
 
         def build(rid: str, points: np.ndarray) -> tuple[pb.LocalizeStreamRequest, int]:
@@ -173,7 +202,11 @@ class Client(ClientBase):
                 step=self.step,
             )
             req = pb.LocalizeStreamRequest(
-                map_id=map_id, request_id=rid, scan=pb.Scan(payload=q.payload), map_version=map_version
+                map_id=map_id,
+                request_id=rid,
+                scan=pb.Scan(payload=q.payload),
+                map_version=map_version,
+                gravity=prior,
             )
             return req, req.ByteSize()
 
@@ -183,7 +216,7 @@ class Client(ClientBase):
             scans=scans,
             window=window,
             answer_timeout=self.timeout if timeout is None else float(timeout),
-            retries=self.retries,
+            retries=self.stream_retries,
             backoff=self.backoff,
         )
         yield from stream.run()

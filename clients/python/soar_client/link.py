@@ -17,6 +17,11 @@ KEEPALIVE_TIMEOUT_MS = 10_000
 INITIAL_RECONNECT_BACKOFF_MS = 100
 MAX_RECONNECT_BACKOFF_MS = 2_000
 MAX_MESSAGE_BYTES = 32 * 1024 * 1024
+# Total time a unary call keeps retrying UNAVAILABLE: a replica restart takes about 4.4 s
+# to answer again (measured), so 10 s rides one out with room for a slow one.
+RETRY_BUDGET_S = 10.0
+# Consecutive reconnects of a stream without an answer in between, when `retries` is None.
+STREAM_RETRIES = 3
 
 
 def channel_options(
@@ -66,3 +71,18 @@ def is_retryable(code: grpc.StatusCode | None) -> bool:
     """Only UNAVAILABLE: the request did not reach a server able to answer it, and
     localization is idempotent, so sending it again is safe."""
     return code == grpc.StatusCode.UNAVAILABLE
+
+
+def retry_delay(
+    attempt: int, elapsed_s: float, *, retries: int | None, budget_s: float, backoff: Backoff
+) -> float | None:
+    """Seconds to wait before retry number `attempt` (0-based), or None to give up: after
+    `retries` retries (None: no count limit), or when the wait would end past `budget_s`
+    seconds since the first try. The budget, not the count, is what spans an outage."""
+    if retries is not None and attempt >= retries:
+        return None
+    remaining = budget_s - elapsed_s
+    if remaining <= 0:
+        return None
+    # Never sleep past the budget, but do make the last try inside it.
+    return min(backoff.delay(attempt), remaining)

@@ -42,6 +42,9 @@ class LocalizeResult:
     bytes_sent: int = 0
     encoding: str = ""
     latency_ms: float = 0.0
+    # What levelled the scan: "request" (the prior sent), "scan" (estimated from the points),
+    # "none" (not levelled); "" from a server that does not say.
+    gravity_source: str = ""
 
     def to_dict(self) -> dict:
         return {
@@ -61,6 +64,7 @@ class LocalizeResult:
             "bytes_sent": self.bytes_sent,
             "encoding": self.encoding,
             "latency_ms": self.latency_ms,
+            "gravity_source": self.gravity_source,
         }
 
 
@@ -113,6 +117,13 @@ def quaternion_to_matrix(w: float, x: float, y: float, z: float) -> np.ndarray:
     )
 
 
+GRAVITY_SOURCES = {
+    pb.GRAVITY_SOURCE_REQUEST: "request",
+    pb.GRAVITY_SOURCE_SCAN: "scan",
+    pb.GRAVITY_SOURCE_NONE: "none",
+}
+
+
 def result_from_proto(
     msg: pb.LocalizeResult, *, bytes_sent: int = 0, encoding: str = "", latency_ms: float = 0.0
 ) -> LocalizeResult:
@@ -145,6 +156,7 @@ def result_from_proto(
         bytes_sent=bytes_sent,
         encoding=encoding,
         latency_ms=latency_ms,
+        gravity_source=GRAVITY_SOURCES.get(msg.gravity_source, ""),
     )
 
 
