@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 
 import grpc
@@ -9,12 +10,14 @@ import grpc
 # gRPC status name -> HTTP status; one table so both front ends always agree.
 HTTP_STATUS: dict[str, int] = {
     "OK": 200,
+    "CANCELLED": 499,  # the client went away (nginx's convention)
     "INVALID_ARGUMENT": 400,
     "UNAUTHENTICATED": 401,
     "NOT_FOUND": 404,
     "FAILED_PRECONDITION": 409,
     "PAYLOAD_TOO_LARGE": 413,  # REST only; gRPC refuses big messages itself (RESOURCE_EXHAUSTED)
     "RESOURCE_EXHAUSTED": 429,
+    "UNIMPLEMENTED": 501,
     "INTERNAL": 500,
     "UNAVAILABLE": 503,
     "DEADLINE_EXCEEDED": 504,
@@ -26,13 +29,15 @@ class ServiceError(Exception):
     code: str  # a grpc.StatusCode name
     message: str
     retry_after_ms: int | None = None
+    # An HTTP status more precise than the code's (405, 408, 431); REST only.
+    status: int | None = None
 
     def __str__(self) -> str:
         return f"{self.code}: {self.message}"
 
     @property
     def http_status(self) -> int:
-        return HTTP_STATUS.get(self.code, 500)
+        return self.status if self.status is not None else HTTP_STATUS.get(self.code, 500)
 
     @property
     def grpc_code(self) -> grpc.StatusCode:
@@ -59,3 +64,12 @@ def deadline(message: str = "deadline exceeded") -> ServiceError:
 
 def exhausted(message: str, retry_after_ms: int) -> ServiceError:
     return ServiceError("RESOURCE_EXHAUSTED", message, retry_after_ms=retry_after_ms)
+
+
+def error_json(code: str, http_status: int, message: str, request_id: str) -> dict[str, object]:
+    """The one REST error body: {"error": {"code", "http_status", "message", "request_id"}}."""
+    return {"error": {"code": code, "http_status": http_status, "message": message, "request_id": request_id}}
+
+
+def error_bytes(err: ServiceError, request_id: str) -> bytes:
+    return json.dumps(error_json(err.code, err.http_status, err.message, request_id)).encode()

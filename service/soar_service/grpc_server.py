@@ -15,7 +15,6 @@ from typing import Any
 
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
-from grpc_reflection.v1alpha import reflection
 
 from soar_client.proto import admin_pb2, admin_pb2_grpc
 from soar_client.proto import localization_pb2 as pb
@@ -23,6 +22,8 @@ from soar_client.proto import localization_pb2_grpc as pb_grpc
 from soar_service.auth import check_bearer
 from soar_service.errors import ServiceError
 from soar_service.executor import AdmissionExecutor
+from soar_service.gravity import from_proto as gravity_from_proto
+from soar_service.grpc_extras import DecodeAsInvalidArgument, enable_reflection
 from soar_service.localizer import Localizer, new_request_id
 from soar_service.metrics import ServiceMetrics
 from soar_service.registry import MapRegistry, check_map_id
@@ -62,6 +63,7 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
         deadline_at = self.localizer.deadline_at(remaining_s)
         check_map_id(req.map_id)
         self.registry.require(req.map_id)
+        gravity = gravity_from_proto(req)
         t0 = time.monotonic()
         points = self.localizer.decode_payload(req.scan.payload)
         decode_ms = 1000.0 * (time.monotonic() - t0)
@@ -73,6 +75,7 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
             version=req.map_version or None,
             decode_ms=decode_ms,
             received_at=received,
+            gravity=gravity,
         )
         return fut, deadline_at
 
@@ -276,6 +279,7 @@ def create_grpc_server(
     server = grpc.server(
         ThreadPoolExecutor(max_workers=handlers, thread_name_prefix="soar-grpc"),
         options=grpc_options(settings),
+        interceptors=[DecodeAsInvalidArgument()],
     )
     localizer = Localizer(settings, registry, executor)
     pb_grpc.add_LocalizationServiceServicer_to_server(
@@ -284,8 +288,7 @@ def create_grpc_server(
     admin_pb2_grpc.add_AdminServiceServicer_to_server(AdminServicer(settings, registry), server)
     reporter = HealthReporter(registry)
     health_pb2_grpc.add_HealthServicer_to_server(reporter.servicer, server)
-    names = (LOCALIZATION_SERVICE, ADMIN_SERVICE, health.SERVICE_NAME, reflection.SERVICE_NAME)
-    reflection.enable_server_reflection(names, server)
+    enable_reflection((LOCALIZATION_SERVICE, ADMIN_SERVICE, health.SERVICE_NAME), server)
     port = server.add_insecure_port(f"{settings.host}:{settings.grpc_port}")
     if port == 0:
         raise OSError(f"cannot bind gRPC on {settings.host}:{settings.grpc_port}")

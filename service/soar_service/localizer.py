@@ -1,20 +1,27 @@
 """One localization request, shared by the gRPC and REST front ends:
-scan bytes -> points -> admitted job (lease the map, m.localize with the deadline) -> outcome.
+scan bytes -> points -> admitted job (lease the map, bound the scan, m.localize with the
+deadline and the gravity prior) -> outcome.
 
 Decoding and validation run on the caller's thread and are not counted by admission
 (bad input is answered without taking a worker); the map's work runs in the bounded pool.
+Inside the job the scan is first reduced to one point per voxel of the map's size
+(`scan_budget`), so a request's memory and time follow what the map can use, not how many
+points were sent.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import time
 import uuid
 from concurrent.futures import Future
 
 import numpy as np
 
+from soar.geometry.gravity import GravityPrior
 from soar.mappkg import DeadlineExceeded, MapError
+from soar_service import memory, scan_budget
 from soar_service.errors import ServiceError, deadline, invalid, unavailable
 from soar_service.executor import AdmissionExecutor
 from soar_service.registry import MapRegistry, check_map_id
@@ -22,6 +29,10 @@ from soar_service.results import LocalizeOutcome
 from soar_service.settings import Settings
 
 log = logging.getLogger("soar_service.localizer")
+
+# grpcio reports about 1e9 s remaining for a call without a deadline: anything past a day
+# is no deadline at all.
+NO_DEADLINE_S = 86_400.0
 
 # REST content types of plain point files (debugging uploads) -> soar_client.pointfiles format.
 FILE_CONTENT_TYPES = {
@@ -89,10 +100,15 @@ class Localizer:
 
     # ---- execution -------------------------------------------------------------------------
     def deadline_at(self, remaining_s: float | None) -> float:
-        """Absolute time.monotonic() deadline from the caller's remaining time (or the default)."""
-        if remaining_s is None:
-            remaining_s = self.settings.default_deadline_s
-        return time.monotonic() + max(0.0, remaining_s)
+        """Absolute time.monotonic() deadline from the caller's remaining time.
+
+        No deadline (None, or the near-infinite time_remaining() grpcio reports for a call
+        without one) gets the default; any deadline is capped at `max_deadline_s`, so no
+        request holds a worker longer and no timeout overflows a wait."""
+        s = self.settings
+        if remaining_s is None or not math.isfinite(remaining_s) or remaining_s > NO_DEADLINE_S:
+            remaining_s = s.default_deadline_s
+        return time.monotonic() + min(max(0.0, remaining_s), s.max_deadline_s)
 
     def submit(
         self,
@@ -104,6 +120,7 @@ class Localizer:
         version: str | None = None,
         decode_ms: float = 0.0,
         received_at: float | None = None,
+        gravity: GravityPrior | None = None,
     ) -> Future[LocalizeOutcome]:
         """Admit the work for one scan (RESOURCE_EXHAUSTED now when full)."""
         check_map_id(map_id)
@@ -115,7 +132,10 @@ class Localizer:
             started = time.monotonic()
             try:
                 with self.registry.lease(map_id, version or None) as model:
-                    loc = model.localize(points, deadline=deadline_at)
+                    t_red = time.perf_counter()
+                    scan = scan_budget.bound(points, scan_budget.voxel_size_of(model), self.settings)
+                    reduce_ms = 1000.0 * (time.perf_counter() - t_red)
+                    loc = model.localize(scan, deadline=deadline_at, gravity=gravity)
             except ServiceError:
                 raise
             except DeadlineExceeded as exc:
@@ -124,7 +144,12 @@ class Localizer:
                 raise unavailable(str(exc)) from exc
             except ValueError as exc:  # unusable points, e.g. too few after voxelization
                 raise invalid(str(exc)) from exc
+            finally:
+                if len(points) >= memory.TRIM_AFTER_POINTS:
+                    memory.trim()  # hand a big scan's freed pages back to the system now
             timings = {k: float(v) for k, v in dict(loc.timings).items()}
+            # The voxel reduction is preprocessing the service does on the map's behalf.
+            timings["preprocess_ms"] = timings.get("preprocess_ms", 0.0) + reduce_ms
             timings["decode_ms"] = decode_ms
             timings["queue_ms"] = 1000.0 * (started - queued_at)
             timings["total_ms"] = 1000.0 * (time.monotonic() - received_at)
@@ -134,12 +159,13 @@ class Localizer:
                 map_version=model.version,
                 success=bool(loc.success),
                 pose=np.asarray(loc.pose, dtype=np.float64).reshape(4, 4),
-                num_points=int(loc.num_points),
+                num_points=len(points),  # as received; the map saw `scan`
                 num_correspondences=int(loc.num_correspondences),
                 num_inliers=int(loc.num_inliers),
                 inlier_ratio=float(loc.inlier_ratio),
                 confidence=float(loc.confidence),
                 timings=timings,
+                gravity_source=str(getattr(loc, "gravity_source", "none")),
             )
 
         return self.executor.submit(job, deadline_at)

@@ -8,6 +8,10 @@
 - Hot reload (polling thread or admin call) loads the new version beside the old one and
   swaps atomically; a version that fails validation is remembered (until its files change)
   and the old one keeps serving. A map with no valid version is UNAVAILABLE on its own.
+- A version directory must hold the version its manifest names: a copy under another name
+  would serve as the old version and look "newer" on every poll, forever.
+- Maps are validated when they are discovered (manifest, checksum), so per-map health is
+  NOT_SERVING for a corrupt map before any request fails on it.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from soar.mappkg import MapError, MapModel, list_versions, load_map
+from soar.mappkg import MapError, MapModel, list_versions, load_map, read_manifest, sha256_file
 from soar_service.errors import ServiceError, invalid, not_found, unavailable
 
 log = logging.getLogger("soar_service.registry")
@@ -201,6 +205,7 @@ class MapRegistry:
             try:
                 started = time.monotonic()
                 model = load_map(path)
+                check_version_name(model.manifest, version)
                 model.warmup()
             except Exception as exc:  # any broken package must fail this map only
                 reason = str(exc) or type(exc).__name__
@@ -229,6 +234,42 @@ class MapRegistry:
         if entry.model is None:
             self._notify(entry.map_id, "not_serving")
         return unavailable(message)
+
+    # ---- validation at discovery ---------------------------------------------------------
+    def validate(self, map_id: str) -> bool:
+        """Check the version that would serve (manifest, names, checksum) without loading it.
+
+        Versions that fail are remembered as bad (until their files change), so health is
+        NOT_SERVING before traffic arrives when no version is valid. True: one is valid."""
+        try:
+            entry = self._entry(map_id)
+        except ServiceError:
+            return False
+        if entry.model is not None:
+            return True
+        pin = self.pinned_version(map_id)
+        versions = self._versions(map_id)
+        candidates = [pin] if pin is not None else list(reversed(versions))
+        reasons = []
+        for version in candidates:
+            path = self.store / map_id / version
+            sig = _version_signature(path)
+            known = entry.bad_versions.get(version)
+            if known is not None and known[0] == sig:
+                reasons.append(f"{version}: {known[1]}")
+                continue
+            reason = _package_problem(path, map_id, version)
+            if reason is None:
+                entry.error = None
+                return True
+            entry.bad_versions[version] = (sig, reason)
+            reasons.append(f"{version}: {reason}")
+            log.warning("map %s version %s failed validation, skipped: %s", map_id, version, reason)
+        entry.error = f"map {map_id!r} has no valid version: " + ("; ".join(reasons) or "none in the store")
+        return False
+
+    def _discover(self, map_id: str) -> None:
+        self._notify(map_id, "serving" if self.validate(map_id) else "not_serving")
 
     # ---- memory budget ---------------------------------------------------------------------
     def memory_bytes(self) -> int:
@@ -383,7 +424,7 @@ class MapRegistry:
         self._preload_ids = list(preload)
         self._started = True
         for map_id in self.map_ids():
-            self._notify(map_id, "serving")  # loadable on demand
+            self._discover(map_id)  # serving: loadable on demand
         threading.Thread(target=self._preload, name="soar-preload", daemon=True).start()
         if self.reload_interval_s > 0:
             self._poller = threading.Thread(target=self._poll, name="soar-reload", daemon=True)
@@ -422,7 +463,7 @@ class MapRegistry:
         ids = set(self.map_ids())
         if known is not None:
             for map_id in ids - known:
-                self._notify(map_id, "serving")
+                self._discover(map_id)
             for map_id in known - ids:
                 self._notify(map_id, "removed")
             known.clear()
@@ -444,6 +485,33 @@ class MapRegistry:
         self._stop.set()
         if self._poller is not None:
             self._poller.join(timeout=5)
+
+
+def check_version_name(manifest: dict[str, Any], version: str) -> None:
+    named = manifest.get("version")
+    if named != version:
+        raise MapError(
+            f"manifest names version {named!r} but its directory is {version!r}: "
+            "refused (rename the directory or rewrite the manifest)"
+        )
+
+
+def _package_problem(path: Path, map_id: str, version: str) -> str | None:
+    """Why a version directory cannot serve (manifest, names, model checksum), or None."""
+    try:
+        manifest = read_manifest(path)
+        if manifest["map_id"] != map_id:
+            raise MapError(f"manifest names map {manifest['map_id']!r} but it is stored as {map_id!r}")
+        check_version_name(manifest, version)
+        model = path / str(manifest["model"]["file"])
+        if not model.is_file():
+            raise MapError(f"model file {model.name} is missing")
+        digest = sha256_file(model)
+        if digest != manifest["model"]["sha256"]:
+            raise MapError(f"{model}: checksum mismatch (sha256 {digest[:12]}...): the model file is corrupt")
+    except (MapError, OSError, KeyError, TypeError) as exc:
+        return str(exc) or type(exc).__name__
+    return None
 
 
 def _read_manifest(path: Path) -> dict[str, Any]:

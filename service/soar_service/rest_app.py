@@ -18,7 +18,7 @@ from prometheus_client import CONTENT_TYPE_LATEST
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from soar_service.auth import check_bearer
-from soar_service.errors import ServiceError, invalid
+from soar_service.errors import ServiceError, error_json, invalid
 from soar_service.executor import AdmissionExecutor
 from soar_service.localizer import Localizer, new_request_id
 from soar_service.metrics import ServiceMetrics
@@ -31,7 +31,7 @@ from soar_service.rest_models import (
     ReloadResponseModel,
     UnloadResponseModel,
 )
-from soar_service.rest_scans import SCAN_CONTENT_TYPE, points_from_request, read_body
+from soar_service.rest_scans import SCAN_CONTENT_TYPE, read_body, scan_from_request
 from soar_service.settings import Settings
 
 log = logging.getLogger("soar_service.rest")
@@ -63,13 +63,33 @@ LOCALIZE_BODY = {
                 "schema": {"type": "object", "properties": {"scan": {"type": "string", "format": "binary"}}}
             },
             "application/json": {
-                "schema": {"type": "object", "properties": {"points": {"type": "array"}}},
-                "example": {"points": [[1.0, 2.0, 0.5], [3.5, -1.0, 0.2], [10.0, 4.0, -2.0]]},
+                "schema": {
+                    "type": "object",
+                    "properties": {
+                        "points": {"type": "array"},
+                        "gravity": {
+                            "type": "object",
+                            "properties": {"down": {"type": "array"}, "sigma_deg": {"type": "number"}},
+                        },
+                    },
+                },
+                "example": {
+                    "points": [[1.0, 2.0, 0.5], [3.5, -1.0, 0.2], [10.0, 4.0, -2.0]],
+                    "gravity": {"down": [0.0, 0.0, -1.0], "sigma_deg": 1.0},
+                },
             },
         },
     }
 }
 
+
+# HTTP status of a routing error -> the code in the error body (its http_status stays exact).
+HTTP_CODES = {
+    401: "UNAUTHENTICATED",
+    404: "NOT_FOUND",
+    405: "UNIMPLEMENTED",
+    413: "PAYLOAD_TOO_LARGE",
+}
 
 # Module level: FastAPI resolves the string annotations of the endpoints here.
 Auth = Annotated[str | None, Header(description="Bearer <admin token>")]
@@ -86,9 +106,7 @@ def _request_id(request: Request) -> str:
 
 def error_response(request: Request, err: ServiceError) -> JSONResponse:
     rid = _request_id(request)
-    body = {
-        "error": {"code": err.code, "http_status": err.http_status, "message": err.message, "request_id": rid}
-    }
+    body = error_json(err.code, err.http_status, err.message, rid)
     headers = {"X-Request-Id": rid}
     if err.retry_after_ms is not None:
         headers["Retry-After"] = str(max(1, math.ceil(err.retry_after_ms / 1000)))  # HTTP wants seconds
@@ -123,12 +141,17 @@ def create_app(
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, err: StarletteHTTPException) -> JSONResponse:
-        code = {404: "NOT_FOUND", 405: "INVALID_ARGUMENT", 401: "UNAUTHENTICATED"}.get(
-            err.status_code, "INTERNAL"
-        )
-        resp = error_response(request, ServiceError(code, str(err.detail)))
-        resp.status_code = err.status_code
+        code = HTTP_CODES.get(err.status_code, "INTERNAL" if err.status_code >= 500 else "INVALID_ARGUMENT")
+        resp = error_response(request, ServiceError(code, str(err.detail), status=err.status_code))
+        for name, value in (err.headers or {}).items():  # e.g. Allow on a 405
+            resp.headers[name] = value
         return resp
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, err: Exception) -> JSONResponse:
+        # The catch-all: a bug answers the same JSON body as every other error, never text.
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        return error_response(request, ServiceError("INTERNAL", f"internal error: {type(err).__name__}"))
 
     @app.middleware("http")
     async def _echo_request_id(request: Request, call_next: Any) -> Response:
@@ -151,6 +174,16 @@ def create_app(
             str | None, Query(description="bin | pcd | ply | npy for octet-stream bodies")
         ] = None,
         version: Annotated[str | None, Query(description="require this map version")] = None,
+        gravity: Annotated[
+            str | None,
+            Query(description="gravity prior for binary bodies: down vector x,y,z in the sensor frame"),
+        ] = None,
+        gravity_sigma_deg: Annotated[
+            float | None, Query(description="1-sigma of the gravity prior, degrees (default 1)")
+        ] = None,
+        x_gravity: Annotated[
+            str | None, Header(description="gravity prior as a header: x,y,z or x,y,z;sigma_deg")
+        ] = None,
         x_request_timeout_ms: Annotated[int | None, Header(description="deadline in milliseconds")] = None,
     ) -> JSONResponse:
         t0 = time.monotonic()
@@ -165,7 +198,8 @@ def create_app(
             registry.require(map_id)
             body = await read_body(request, settings.max_message_bytes)
             t_dec = time.monotonic()
-            points = await points_from_request(request, body, localizer, format)
+            # gravity, gravity_sigma_deg and x_gravity are read there, beside the body's own.
+            points, prior = await scan_from_request(request, body, localizer, format)
             decode_ms = 1000.0 * (time.monotonic() - t_dec)
             fut = localizer.submit(
                 map_id,
@@ -175,6 +209,7 @@ def create_app(
                 version=version,
                 decode_ms=decode_ms,
                 received_at=t0,
+                gravity=prior,
             )
             wrapped = asyncio.wrap_future(fut)
             # asyncio.wait never cancels what it waits on; the job stops by its own deadline.

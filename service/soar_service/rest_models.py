@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import BaseModel, ConfigDict, Field
 
 
@@ -54,6 +56,7 @@ class LocalizeResponseModel(BaseModel):
                         "queue_ms": 0.1,
                         "total_ms": 90.0,
                     },
+                    "gravity_source": "request",
                 }
             ]
         }
@@ -70,6 +73,9 @@ class LocalizeResponseModel(BaseModel):
     inlier_ratio: float
     confidence: float = Field(description="calibrated probability that the pose is within 5 m and 5 degrees")
     timings: TimingsModel
+    gravity_source: Literal["request", "scan", "none"] = Field(
+        description="what levelled the scan: the request's prior, an estimate from the scan, or nothing"
+    )
 
 
 class MapInfoModel(BaseModel):

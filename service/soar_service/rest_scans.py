@@ -4,7 +4,11 @@ Accepted: the codec payload (application/x-soar-scan, or application/octet-strea
 `?format=`), a plain file (application/octet-stream + `?format=bin|pcd|ply|npy`, or
 application/x-pcd | x-ply | x-kitti-bin | x-npy), multipart upload (field `scan`, the format
 from the file name's suffix; no known suffix means a codec payload) and JSON
-`{"points": [[x, y, z], ...]}`.
+`{"points": [[x, y, z], ...], "gravity": {"down": [x, y, z], "sigma_deg": 1.0}}`.
+
+JSON is read strictly: every coordinate a JSON number (not a boolean or a string), each
+point exactly three of them, and any input that breaks the parser (nesting too deep, a
+number too large) an INVALID_ARGUMENT, never a 500.
 """
 
 from __future__ import annotations
@@ -17,8 +21,10 @@ import numpy as np
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 from starlette.formparsers import MultiPartException, MultiPartParser
-from starlette.requests import Request
+from starlette.requests import ClientDisconnect, Request
 
+from soar.geometry.gravity import GravityPrior
+from soar_service import gravity as wire_gravity
 from soar_service.errors import ServiceError, invalid
 from soar_service.localizer import FILE_CONTENT_TYPES, FILE_FORMATS, Localizer
 
@@ -38,32 +44,78 @@ async def read_body(request: Request, limit: int) -> bytes:
                 "PAYLOAD_TOO_LARGE", f"body of {size} bytes is over the limit of {limit} bytes"
             )
     chunks, total = [], 0
-    async for chunk in request.stream():  # chunked uploads have no Content-Length: count them
-        total += len(chunk)
-        if total > limit:
-            raise ServiceError("PAYLOAD_TOO_LARGE", f"body is over the limit of {limit} bytes")
-        chunks.append(chunk)
+    try:
+        async for chunk in request.stream():  # chunked uploads have no Content-Length: count them
+            total += len(chunk)
+            if total > limit:
+                raise ServiceError("PAYLOAD_TOO_LARGE", f"body is over the limit of {limit} bytes")
+            chunks.append(chunk)
+    except ClientDisconnect as exc:  # gone, or cut off by the body timeout: nobody to answer
+        raise ServiceError("CANCELLED", "the client disconnected before the body was complete") from exc
     return b"".join(chunks)
 
 
-def _json_points(body: bytes) -> object:
+def _no_constants(name: str) -> float:
+    raise invalid(f"bad JSON: {name} is not a number JSON allows")
+
+
+def _json_doc(body: bytes) -> dict:
     try:
-        doc = json.loads(body)
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise invalid(f"bad JSON: {exc}") from exc
+        doc = json.loads(body, parse_constant=_no_constants)
+    except RecursionError:
+        raise invalid("bad JSON: nested too deeply") from None
+    except (ValueError, UnicodeDecodeError) as exc:  # ServiceError is no ValueError: it passes
+        raise invalid(f"bad JSON: {exc}") from None
     if not isinstance(doc, dict) or "points" not in doc:
         raise invalid('JSON body must be an object {"points": [[x, y, z], ...]}')
+    return doc
+
+
+def _json_points(doc: dict) -> np.ndarray:
     pts = doc["points"]
     if not isinstance(pts, list):
         raise invalid('"points" must be a list of [x, y, z]')
-    if pts and not all(isinstance(p, list) and len(p) == 3 for p in pts):
-        raise invalid('"points" must be a list of [x, y, z] triples')
-    return np.asarray(pts, dtype=np.float64).reshape(-1, 3) if pts else np.zeros((0, 3))
+    for i, p in enumerate(pts):
+        # type() not isinstance(): True is an int to isinstance, and no coordinate.
+        if type(p) is not list or len(p) != 3 or not all(type(v) in (int, float) for v in p):
+            raise invalid(f'"points"[{i}] is not [x, y, z] with three numbers: {json.dumps(p)[:80]}')
+    try:
+        return np.asarray(pts, dtype=np.float64).reshape(-1, 3) if pts else np.zeros((0, 3))
+    except OverflowError:  # an integer with hundreds of digits
+        raise invalid('"points" has a coordinate out of range') from None
+
+
+def _json_scan(body: bytes) -> tuple[np.ndarray, GravityPrior | None]:
+    doc = _json_doc(body)
+    return _json_points(doc), wire_gravity.from_json(doc.get("gravity"))
 
 
 def format_from_filename(name: str | None) -> str | None:
     suffix = PurePath(name or "").suffix.lower().lstrip(".")
     return suffix if suffix in FILE_FORMATS else None
+
+
+async def scan_from_request(
+    request: Request, body: bytes, localizer: Localizer, fmt: str | None
+) -> tuple[np.ndarray, GravityPrior | None]:
+    """Points and the gravity prior the request carries (JSON body, or query and header)."""
+    ctype = (request.headers.get("content-type") or "").split(";")[0].strip().lower()
+    outside = _gravity_beside_body(request)
+    if ctype == "application/json":
+        pts, inside = await run_in_threadpool(_json_scan, body)
+        if inside is not None and outside is not None:
+            raise invalid("gravity is given twice: in the JSON body and as a query parameter or X-Gravity")
+        return await run_in_threadpool(localizer.check_points, pts), inside or outside
+    return await points_from_request(request, body, localizer, fmt), outside
+
+
+def _gravity_beside_body(request: Request) -> GravityPrior | None:
+    q = request.query_params
+    query = wire_gravity.from_text(q.get("gravity"), q.get("gravity_sigma_deg"))
+    header = wire_gravity.from_header(request.headers.get("x-gravity"))
+    if query is not None and header is not None:
+        raise invalid("gravity is given twice: as the gravity query parameter and as X-Gravity")
+    return query or header
 
 
 async def points_from_request(
@@ -80,7 +132,7 @@ async def points_from_request(
     if ctype in FILE_CONTENT_TYPES:
         return await run_in_threadpool(localizer.decode_file, body, FILE_CONTENT_TYPES[ctype])
     if ctype == "application/json":
-        pts = await run_in_threadpool(_json_points, body)
+        pts, _ = await run_in_threadpool(_json_scan, body)
         return await run_in_threadpool(localizer.check_points, pts)
     if ctype == "multipart/form-data":
         return await _multipart_points(request, body, localizer, fmt)

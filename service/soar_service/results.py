@@ -9,6 +9,7 @@ import numpy as np
 
 from soar.rotations import matrix_to_quaternion as quaternion_wxyz
 from soar_client.proto import localization_pb2 as pb
+from soar_service.gravity import to_proto_source
 
 TIMING_KEYS = ("decode_ms", "preprocess_ms", "inference_ms", "solver_ms", "queue_ms", "total_ms")
 
@@ -26,6 +27,7 @@ class LocalizeOutcome:
     inlier_ratio: float
     confidence: float
     timings: dict[str, float] = field(default_factory=dict)
+    gravity_source: str = "none"  # "request", "scan" or "none": what levelled the scan
 
     def to_proto(self) -> pb.LocalizeResult:
         q = quaternion_wxyz(self.pose[:3, :3])
@@ -51,6 +53,7 @@ class LocalizeOutcome:
             inlier_ratio=self.inlier_ratio,
             confidence=self.confidence,
             timings=pb.Timings(**{k: float(self.timings.get(k, 0.0)) for k in TIMING_KEYS}),
+            gravity_source=to_proto_source(self.gravity_source),  # type: ignore[arg-type]
         )
 
     def to_json(self) -> dict[str, Any]:
@@ -70,4 +73,5 @@ class LocalizeOutcome:
             "inlier_ratio": self.inlier_ratio,
             "confidence": self.confidence,
             "timings": {k: float(self.timings.get(k, 0.0)) for k in TIMING_KEYS},
+            "gravity_source": self.gravity_source,
         }

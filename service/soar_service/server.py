@@ -1,8 +1,10 @@
 """Runs gRPC and REST in one process over one registry and one worker pool.
 
 `Service.start()` binds and starts both front ends (uvicorn in a thread on a socket bound
-here, so port 0 works); `Service.stop()` drains: readiness goes false, gRPC stops accepting
-and waits `grace` for calls in flight, uvicorn finishes its open requests, then the pool.
+here, so port 0 works); `Service.stop()` drains: readiness goes false while both listeners
+still accept for `drain_delay_s` (a load balancer sees /readyz 503 before connections fail),
+then gRPC stops accepting and waits `grace` for calls in flight, uvicorn finishes its open
+requests, then the pool.
 """
 
 from __future__ import annotations
@@ -16,8 +18,10 @@ import time
 import grpc
 import uvicorn
 
+from soar_service import memory
 from soar_service.executor import AdmissionExecutor
 from soar_service.grpc_server import create_grpc_server
+from soar_service.http_protocol import protocol_for
 from soar_service.metrics import ServiceMetrics
 from soar_service.registry import MapRegistry
 from soar_service.rest_app import create_app
@@ -40,6 +44,7 @@ class Service:
         if not (settings.enable_grpc or settings.enable_http):
             raise ValueError("both gRPC and HTTP are disabled: nothing to serve")
         self.settings = settings
+        memory.tune_malloc()  # before the first scan: freed request memory must leave the process
         self.registry = build_registry(settings)
         self.executor = AdmissionExecutor(settings.pool_size, settings.queue_size)
         self.metrics = ServiceMetrics(self.registry)
@@ -48,6 +53,7 @@ class Service:
         self.http_port: int | None = None
         self._uvicorn: uvicorn.Server | None = None
         self._http_thread: threading.Thread | None = None
+        self.http_socket: socket.socket | None = None
         self.app = None
         self._stopped = False
 
@@ -69,17 +75,16 @@ class Service:
             log.info("gRPC listening on %s:%d", s.host, self.grpc_port)
         if s.enable_http:
             self.app = create_app(s, self.registry, self.executor, self.metrics)
-            sock = socket.socket(socket.AF_INET6 if ":" in s.host else socket.AF_INET, socket.SOCK_STREAM)
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            sock.bind((s.host, s.http_port))
-            sock.listen(128)
-            sock.set_inheritable(True)
+            sock = http_listener(s.host, s.http_port)
+            self.http_socket = sock
             self.http_port = sock.getsockname()[1]
             config = uvicorn.Config(
                 self.app,
+                http=protocol_for(s),  # header/body timeouts, connection cap, JSON errors
                 log_config=None,
                 access_log=False,  # one structured line per request comes from the app itself
                 timeout_graceful_shutdown=max(1, int(s.shutdown_grace_s)),
+                timeout_keep_alive=s.keepalive_timeout_s,  # type: ignore[arg-type]
                 lifespan="off",
             )
             self._uvicorn = uvicorn.Server(config)
@@ -105,9 +110,14 @@ class Service:
         log.info("shutting down: draining requests in flight (grace %.1f s)", grace)
         if self.app is not None:
             self.app.state.draining = True
-        waits = []
         if self.grpc_server is not None:
             self.grpc_server.soar_health.shutdown()  # type: ignore[attr-defined]
+        if self.settings.drain_delay_s > 0:
+            # Still accepting and serving: the load balancer's next probe sees "draining"
+            # and stops sending before the listeners close.
+            time.sleep(self.settings.drain_delay_s)
+        waits = []
+        if self.grpc_server is not None:
             waits.append(self.grpc_server.stop(grace))
         if self._uvicorn is not None:
             self._uvicorn.should_exit = True
@@ -118,6 +128,20 @@ class Service:
         self.executor.shutdown(wait=True)
         self.registry.stop()
         log.info("stopped")
+
+
+def http_listener(host: str, port: int) -> socket.socket:
+    """The REST listening socket. Made with proto IPPROTO_TCP (not 0) so asyncio sets
+    TCP_NODELAY on every accepted connection: without it a keep-alive response waits ~40 ms
+    for the client's delayed ACK (Nagle). Set on the listener too; Linux passes it on."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    sock.bind((host, port))
+    sock.listen(128)
+    sock.set_inheritable(True)
+    return sock
 
 
 def _client_host(host: str) -> str:

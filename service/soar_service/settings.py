@@ -43,16 +43,31 @@ class Settings(BaseSettings):
     queue_size: int = Field(8, ge=0)
     # Scans of one stream in flight at once.
     stream_concurrency: int = Field(2, ge=1)
+    # Calls without a deadline get the default; longer client deadlines are cut to the max.
     default_deadline_s: float = Field(10.0, gt=0)
+    max_deadline_s: float = Field(60.0, gt=0)
     # A raw os1-128 scan is 131072 points * 12 B = 1.5 MB: 4 MB leaves room for slack and JSON.
     max_message_mb: float = Field(4.0, gt=0)
     min_points: int = Field(1, ge=1)
     max_points: int = Field(400_000, ge=1)
+    # Points the map sees after the voxel reduction to its voxel size; a scan that occupies
+    # more voxels is refused (413 / RESOURCE_EXHAUSTED) instead of taking gigabytes.
+    max_scan_voxels: int = Field(60_000, ge=1)
+
+    # HTTP connections: a client that is slow to send headers or body, or idles on a
+    # keep-alive connection, is cut off; past max_connections new ones get a 503 at once.
+    header_timeout_s: float = Field(10.0, gt=0)
+    body_timeout_s: float = Field(30.0, gt=0)
+    keepalive_timeout_s: float = Field(5.0, gt=0)
+    max_connections: int = Field(256, ge=1)
 
     admin_token: str = ""  # empty: admin calls are refused
     log_format: Literal["json", "text"] = "json"
     log_level: str = "INFO"
     shutdown_grace_s: float = Field(10.0, ge=0)
+    # On SIGTERM /readyz answers 503 "draining" (and gRPC health NOT_SERVING) for this long
+    # while both listeners still accept, so a load balancer sees it before connections fail.
+    drain_delay_s: float = Field(5.0, ge=0)
 
     @field_validator("pinned", mode="before")
     @classmethod

@@ -20,7 +20,7 @@ def running_service(store_dir: Path, **settings_overrides: Any) -> Iterator[Serv
     `.registry`, `.executor`, `.settings`) and stops it cleanly on exit.
 
     Defaults for tests: loopback, ports 0, no polling, every map preloaded is not assumed
-    (preload=[]), text logs. Any Settings field can be overridden.
+    (preload=[]), no drain delay on stop. Any Settings field can be overridden.
     """
     values: dict[str, Any] = {
         "map_store": Path(store_dir),
@@ -30,6 +30,7 @@ def running_service(store_dir: Path, **settings_overrides: Any) -> Iterator[Serv
         "reload_interval_s": 0,
         "preload": [],
         "shutdown_grace_s": 5,
+        "drain_delay_s": 0,
     }
     values.update(settings_overrides)
     service = Service(Settings(**values))

@@ -115,9 +115,9 @@ def test_graceful_shutdown_drains_in_flight(store: Path) -> None:
         with svc.registry.lease("tiny") as model:
             slow = model.localize
 
-            def slow_localize(points, *, deadline=None):
+            def slow_localize(points, **kwargs):
                 time.sleep(0.8)
-                return slow(points, deadline=deadline)
+                return slow(points, **kwargs)
 
             model.localize = slow_localize  # this instance only: the next load is unaffected
         results: dict[str, object] = {}

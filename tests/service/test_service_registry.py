@@ -138,3 +138,42 @@ def test_corrupt_map_is_unavailable_others_served(built: dict[str, Path], tmp_pa
         with pytest.raises(ServiceError) as info, reg.lease(bad):
             pass
         assert info.value.code == code
+
+
+def test_version_named_unlike_its_manifest_is_refused_not_reloaded_forever(
+    built: dict[str, Path], tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    import shutil
+
+    _install(built["a1"], tmp_path, "m", "v1")
+    # A copy under a newer directory name whose manifest still says v1.
+    shutil.copytree(tmp_path / "m" / "v1", tmp_path / "m" / "v2")
+    reg = MapRegistry(tmp_path)
+    with reg.lease("m") as m:
+        assert m.version == "v1"
+    assert reg.loads == 1
+    for _ in range(3):
+        reg.poll_once()
+    assert reg.loads == 1  # before: loaded and warmed again on every poll ("swapped v1 -> v1")
+    _, swapped, msg = reg.reload("m")
+    assert not swapped and "directory" in msg and reg.loads == 1
+    assert any("v2" in r.getMessage() and "directory" in r.getMessage() for r in caplog.records)
+
+
+def test_corrupt_map_is_not_serving_at_discovery(built: dict[str, Path], tmp_path: Path) -> None:
+    _install(built["a1"], tmp_path, "good", "v1")
+    corrupt_copy(built["a1"], tmp_path, "bad", "v1")
+    reg = MapRegistry(tmp_path)
+    states: dict[str, str] = {}
+    reg.add_listener(lambda map_id, state: states.__setitem__(map_id, state))
+    reg.start(preload=[])
+    try:
+        # No request has touched either map yet.
+        assert states == {"good": "serving", "bad": "not_serving"}
+        assert "checksum" in (reg.info("bad")["error"] or "") and reg.loads == 0
+        # A new corrupt map that appears later is caught by the poll the same way.
+        corrupt_copy(built["a1"], tmp_path, "late", "v1")
+        reg.poll_once(set(reg.map_ids()) - {"late"})
+        assert states["late"] == "not_serving"
+    finally:
+        reg.stop()

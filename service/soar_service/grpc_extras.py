@@ -1,0 +1,123 @@
+"""Two things grpcio does not do on its own: INVALID_ARGUMENT for a message that does not
+parse, and reflection under grpc.reflection.v1 beside v1alpha.
+
+- grpcio answers a request it cannot deserialize with INTERNAL ("Exception deserializing
+  request!"), which reads as a server bug. `DecodeAsInvalidArgument` makes every method's
+  deserializer hand an `Unparsable` marker to a wrapped behaviour, which aborts with
+  INVALID_ARGUMENT naming the message type.
+- grpcio-reflection serves only v1alpha; buf curl, grpcurl and newer grpc-js ask for v1
+  first. The two protocols are the same messages under another package name, so v1 is the
+  v1alpha servicer behind v1's method path, with v1's file descriptor in the pool.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import grpc
+from google.protobuf import descriptor_pb2, descriptor_pool
+from grpc_reflection.v1alpha import reflection, reflection_pb2
+
+REFLECTION_V1 = "grpc.reflection.v1.ServerReflection"
+
+
+class Unparsable:
+    """What a tolerant deserializer returns for bytes that are not the message."""
+
+    def __init__(self, type_name: str, error: Exception) -> None:
+        self.message = f"request is not a valid {type_name} message: {error or type(error).__name__}"
+
+
+def _tolerant(deserializer: Callable[[bytes], Any] | None) -> Callable[[bytes], Any] | None:
+    if deserializer is None:
+        return None
+    type_name = getattr(getattr(deserializer, "__self__", None), "__name__", "protobuf")
+
+    def deserialize(data: bytes) -> Any:
+        try:
+            return deserializer(data)
+        except Exception as exc:  # DecodeError, or anything a custom deserializer raises
+            return Unparsable(type_name, exc)
+
+    return deserialize
+
+
+def _unary(behavior: Callable[..., Any]) -> Callable[..., Any]:
+    def run(request: Any, context: grpc.ServicerContext) -> Any:
+        if isinstance(request, Unparsable):
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, request.message)
+        return behavior(request, context)
+
+    return run
+
+
+def _streaming(behavior: Callable[..., Any]) -> Callable[..., Any]:
+    def run(requests: Iterator[Any], context: grpc.ServicerContext) -> Any:
+        def checked() -> Iterator[Any]:
+            for request in requests:
+                if isinstance(request, Unparsable):
+                    # The stream cannot pair an unreadable message with a request id: end it.
+                    context.abort(grpc.StatusCode.INVALID_ARGUMENT, request.message)
+                yield request
+
+        return behavior(checked(), context)
+
+    return run
+
+
+class DecodeAsInvalidArgument(grpc.ServerInterceptor):
+    def intercept_service(
+        self, continuation: Callable[[grpc.HandlerCallDetails], Any], details: grpc.HandlerCallDetails
+    ) -> Any:
+        handler = continuation(details)
+        if handler is None or not hasattr(handler, "_replace"):
+            return handler
+        wrap = _streaming if handler.request_streaming else _unary
+        behaviors = {
+            name: wrap(fn)
+            for name in ("unary_unary", "unary_stream", "stream_unary", "stream_stream")
+            if (fn := getattr(handler, name)) is not None
+        }
+        return handler._replace(request_deserializer=_tolerant(handler.request_deserializer), **behaviors)
+
+
+def _register_v1_descriptor() -> None:
+    """grpc/reflection/v1/reflection.proto in the default pool (v1alpha's, renamed)."""
+    pool = descriptor_pool.Default()
+    try:
+        pool.FindServiceByName(REFLECTION_V1)
+        return
+    except KeyError:
+        pass
+    proto = descriptor_pb2.FileDescriptorProto()
+    reflection_pb2.DESCRIPTOR.CopyToProto(proto)
+    proto.name = "grpc/reflection/v1/reflection.proto"
+    proto.package = "grpc.reflection.v1"
+    for message in proto.message_type:
+        for f in message.field:
+            if f.type_name.startswith(".grpc.reflection.v1alpha."):
+                f.type_name = f.type_name.replace(".v1alpha.", ".v1.", 1)
+    for service in proto.service:
+        for method in service.method:
+            method.input_type = method.input_type.replace(".v1alpha.", ".v1.", 1)
+            method.output_type = method.output_type.replace(".v1alpha.", ".v1.", 1)
+    pool.Add(proto)
+
+
+def enable_reflection(service_names: tuple[str, ...], server: grpc.Server) -> None:
+    """Reflection v1alpha and v1 over the same servicer; both list every name given."""
+    _register_v1_descriptor()
+    names = (*service_names, reflection.SERVICE_NAME, REFLECTION_V1)
+    servicer = reflection.ReflectionServicer(names)
+    method = grpc.stream_stream_rpc_method_handler(
+        servicer.ServerReflectionInfo,
+        request_deserializer=reflection_pb2.ServerReflectionRequest.FromString,
+        response_serializer=reflection_pb2.ServerReflectionResponse.SerializeToString,
+    )
+    server.add_generic_rpc_handlers(
+        (
+            grpc.method_handlers_generic_handler(reflection.SERVICE_NAME, {"ServerReflectionInfo": method}),
+            grpc.method_handlers_generic_handler(REFLECTION_V1, {"ServerReflectionInfo": method}),
+        )
+    )
