@@ -8,6 +8,6 @@ if ! command -v haproxy >/dev/null 2>&1; then
   echo "smoke: haproxy is not installed (scripts/install.sh installs it)" >&2
   exit 1
 fi
-haproxy -v | head -n 1
+haproxy -v | sed -n 1p  # sed reads it all: no SIGPIPE under pipefail
 PY=${PYTHON:-.venv/bin/python}
 exec timeout -s TERM 300 "$PY" deploy/smoke/run.py "$@"

@@ -133,11 +133,13 @@ def check_kill(fleet: Fleet, probe: Probe, owner: dict[str, str]) -> None:
     victim = collections.Counter(owner.values()).most_common(1)[0][0]
     mine = [m for m in MAP_IDS if owner[m] == victim]
     fleet.replica(victim).kill()
+    killed_at = time.monotonic()
     m = mine[0]
     rest_now, grpc_now = probe.rest_owner(m), probe.grpc_owner(m)
     now = f"{rest_now} / {grpc_now}"
     check(victim not in (rest_now, grpc_now), f"{victim} killed: {m} served at once by {now}")
     fleet.router.wait_states({victim: "DOWN"})
+    print(f"     the router marked {victim} down {time.monotonic() - killed_at:.1f} s after the kill")
     rest, grpc_ = owners(probe, MAP_IDS)
     moved = [m for m in MAP_IDS if rest[m] != owner[m]]
     what = f"{victim} down: its {len(mine)} ids moved, {len(moved)} moved in all"
