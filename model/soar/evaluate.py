@@ -21,6 +21,9 @@ from soar.mappkg import json_safe
 from soar.pose import Confidence, PoseResult, RansacParams, solve_pose
 
 SOLVERS = ("own", "open3d")
+# Where a cell map's levelling comes from in an evaluation: the data set's IMU (the ground truth's
+# attitude where it records none), the scan itself, or nowhere (6-DoF on the sensor's axes).
+GRAVITY = ("imu", "scan", "none")
 
 
 def get_solver(name: str) -> Callable[..., PoseResult]:
@@ -47,6 +50,60 @@ def _finite_or_none(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
+def frame_prior(frame: Any, gravity: str) -> tuple[Any, str]:
+    """(gravity prior, localize mode) of a frame under an evaluation's gravity setting."""
+    from soar.geometry.gravity import GravityPrior
+
+    if gravity not in GRAVITY:
+        raise ValueError(f"gravity must be one of {GRAVITY}, got {gravity!r}")
+    if gravity == "imu":
+        g = getattr(frame, "gravity", None)
+        sigma = float(getattr(frame, "gravity_sigma_deg", 1.0))
+        prior = GravityPrior(tuple(g), sigma) if g is not None else GravityPrior.from_pose(frame.pose, 0.3)
+        return prior, "auto"
+    return None, gravity
+
+
+def _localize_record(predictor: Any, frame: Any, gravity: str, confidence: Confidence | None, seed: int):
+    """A cell map's frame: the whole serving pipeline (``MapModel.localize``) with the frame's gravity."""
+    gt = np.asarray(frame.pose, dtype=np.float64)
+    prior, mode = frame_prior(frame, gravity)
+    t0 = time.perf_counter()
+    try:
+        loc = predictor.localize(frame.points, gravity=prior, gravity_mode=mode, seed=seed)
+    except ValueError as exc:
+        loc, reason = None, f"prediction refused: {exc}"
+    t1 = time.perf_counter()
+    solved = loc is not None and loc.success
+    t_err = float(metrics.translation_error(gt, loc.pose)) if solved else math.nan
+    r_err = float(metrics.rotation_error(gt, loc.pose)) if solved else math.nan
+    if loc is not None:
+        reason = str(loc.stats.get("reason", ""))
+    stats = _numeric(loc.stats) if loc is not None else {}
+    conf = None
+    if confidence is not None:
+        conf = float(confidence.predict(stats)) if solved else 0.0
+    solver_ms = loc.timings.get("solver_ms", 0.0) if loc is not None else 0.0
+    return {
+        "index": int(frame.index) if hasattr(frame, "index") else None,
+        "timestamp": float(getattr(frame, "timestamp", math.nan)),
+        "t_err": _finite_or_none(t_err),
+        "r_err": _finite_or_none(r_err),
+        "success": bool(solved and metrics.is_success(t_err, r_err)),
+        "solved": bool(solved),
+        "reason": reason,
+        "num_correspondences": int(loc.num_correspondences) if loc is not None else 0,
+        "num_inliers": int(loc.num_inliers) if solved else 0,
+        "inlier_ratio": float(loc.inlier_ratio) if solved else 0.0,
+        "confidence": conf,
+        "gravity_source": loc.gravity_source if loc is not None else "none",
+        "timings_ms": {"predict": (t1 - t0) * 1e3 - solver_ms, "solver": solver_ms, "total": (t1 - t0) * 1e3},
+        "gt_pose": gt.tolist(),
+        "est_pose": loc.pose.tolist() if solved else None,
+        "stats": stats,
+    }
+
+
 def evaluate_frame(
     predictor: Any,
     frame: Any,
@@ -54,8 +111,11 @@ def evaluate_frame(
     solver: Callable[..., PoseResult],
     confidence: Confidence | None = None,
     seed: int = 0,
+    gravity: str = "imu",
 ) -> dict[str, Any]:
     """One frame -> its per-frame record (errors, success, inliers, confidence, timings, poses)."""
+    if getattr(predictor, "pipeline", None) is not None and solver is solve_pose:
+        return _localize_record(predictor, frame, gravity, confidence, seed)
     gt = np.asarray(frame.pose, dtype=np.float64)
     t0 = time.perf_counter()
     try:
@@ -106,6 +166,9 @@ def summarize(frames: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         out["predict_ms_p50"] = float(np.median(pred))
         out["solver_ms_p50"] = float(np.median(solve))
         out["solver_ms_p99"] = float(np.percentile(solve, 99))
+        total = [f["timings_ms"].get("total", f["timings_ms"]["predict"] + f["timings_ms"]["solver"]) for f in frames]
+        out["query_ms_p50"] = float(np.median(total))
+        out["query_ms_p90"] = float(np.percentile(total, 90))
         out["inlier_ratio_mean"] = float(np.mean([f["inlier_ratio"] for f in frames]))
     return out
 
@@ -120,6 +183,7 @@ def evaluate_sequence(
     confidence: Confidence | None = None,
     seed: int = 0,
     progress: bool = True,
+    gravity: str = "imu",
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Evaluate every ``every``-th frame of a sequence -> (summary, per-frame records)."""
     if every < 1:
@@ -134,13 +198,13 @@ def evaluate_sequence(
     n_ok = 0
     for i in bar:
         frame = sequence[i]
-        rec = evaluate_frame(predictor, frame, params, solve, confidence, seed)
+        rec = evaluate_frame(predictor, frame, params, solve, confidence, seed, gravity)
         if rec["index"] is None:
             rec["index"] = i
         frames.append(rec)
         n_ok += rec["success"]
         bar.set_postfix(sr=f"{n_ok / len(frames):.2f}")
-    summary = {"sequence": name, "solver": solver, "every": every, **summarize(frames)}
+    summary = {"sequence": name, "solver": solver, "every": every, "gravity": gravity, **summarize(frames)}
     return summary, frames
 
 
@@ -311,6 +375,7 @@ def run_evaluation(
     seed: int = 0,
     progress: bool = True,
     meta: Mapping[str, Any] | None = None,
+    gravity: str = "imu",
 ) -> dict[str, Any]:
     """Evaluate sequences, write summary.json, frames.json and the plots into out_dir; return the summary."""
     out_dir = Path(out_dir)
@@ -318,7 +383,7 @@ def run_evaluation(
     frames_by_seq: dict[str, list[dict[str, Any]]] = {}
     for seq in sequences:
         s, frames = evaluate_sequence(
-            predictor, seq, params, solver=solver, every=every, seed=seed, progress=progress
+            predictor, seq, params, solver=solver, every=every, seed=seed, progress=progress, gravity=gravity
         )
         name = s["sequence"]
         summaries[name], frames_by_seq[name] = s, frames
@@ -335,6 +400,7 @@ def run_evaluation(
         **(meta or {}),
         "solver": solver,
         "every": every,
+        "gravity": gravity,
         "ransac": params.to_dict(),
         "sequences": summaries,
         "calibration": calibration,

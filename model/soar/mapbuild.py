@@ -230,14 +230,24 @@ def build_cmd(
     train_seqs: str = typer.Option("01,02", help="Training sequences."),
     test_seqs: str = typer.Option("03,04", help="Test sequences for the metrics in the manifest."),
     config: str = typer.Option("cpu", help="Network configuration: cpu, cpu-ctx or paper."),
-    minutes: float = typer.Option(20.0, help="Training time budget."),
+    minutes: float = typer.Option(
+        None, help="Training time budget (default: cells 4 min for the head, full 20 min)."
+    ),
     steps: int = typer.Option(None, help="Training steps (with or instead of --minutes)."),
     holdout_every: int = typer.Option(10, help="Hold out every k-th training frame for the confidence."),
     eval_every: int = typer.Option(1, help="Evaluate every n-th test frame."),
     work: Path = typer.Option(None, help="Checkpoints and reports (default runs/MAP_ID)."),
     resume: bool = typer.Option(False, help="Continue the training in the working directory."),
     seed: int = typer.Option(0),
-    method: str = typer.Option("full", help="full: train the whole network; fast: shared encoder + head."),
+    method: str = typer.Option(
+        "cells",
+        help="cells: levelled descriptors + world-cell head (CPU minutes); full: the paper's network "
+        "(GPU hours); fast: shared encoder + regression head.",
+    ),
+    cell_size: float = typer.Option(12.0, help="cells: world cell size in metres."),
+    copies_cells: int = typer.Option(
+        2, "--augment-copies", help="cells: descriptor passes (clean + augmented)."
+    ),
     encoder: str = typer.Option(
         None, help="fast: encoder file (default: the shipped one), or random / random-xyz (baselines)."
     ),
@@ -256,8 +266,26 @@ def build_cmd(
     work = work or Path("runs") / map_id
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    if method not in ("full", "fast"):
-        raise typer.BadParameter(f"method must be full or fast, got {method!r}")
+    if method not in ("cells", "full", "fast"):
+        raise typer.BadParameter(f"method must be cells, full or fast, got {method!r}")
+    if method == "cells":
+        _build_cells(
+            scene,
+            store,
+            map_id,
+            train_seqs,
+            test_seqs,
+            minutes,
+            cell_size,
+            copies_cells,
+            holdout_every,
+            eval_every,
+            seed,
+            work,
+            t0,
+        )
+        return
+    minutes = 20.0 if minutes is None else minutes
     source = training_frames([scene / s for s in _split(train_seqs)], holdout_every)
     if method == "fast":
         ckpt, extra = _fast_checkpoint(
@@ -293,6 +321,43 @@ def build_cmd(
         training=training,
         config_name=config,
     )
+    _report(path, summary, timings, time.perf_counter() - t0)
+
+
+def _build_cells(
+    scene: Path,
+    store: Path,
+    map_id: str,
+    train_seqs: str,
+    test_seqs: str,
+    minutes: float | None,
+    cell_size: float,
+    copies: int,
+    holdout_every: int,
+    eval_every: int,
+    seed: int,
+    work: Path,
+    t0: float,
+) -> None:
+    from soar.cellmap.build import CellBuildOptions, build_cell_map
+    from soar.cellmap.head import HeadTraining
+    from soar.data.sequence import DatasetError
+
+    opts = CellBuildOptions(
+        cell_size=cell_size,
+        copies=copies,
+        training=HeadTraining(minutes=4.0 if minutes is None else minutes, seed=seed),
+        holdout_every=holdout_every,
+        eval_every=eval_every,
+        seed=seed,
+    )
+    try:
+        path, summary, timings = build_cell_map(
+            scene, store, map_id, _split(train_seqs), _split(test_seqs), opts, work
+        )
+    except (ValueError, FileNotFoundError, DatasetError) as exc:
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(2) from None
     _report(path, summary, timings, time.perf_counter() - t0)
 
 

@@ -290,6 +290,19 @@ class MapModel:
             raise MapError(f"{model_path}: graph inputs do not match the manifest ({sorted(missing)})")
         self.centre = np.asarray(self.manifest["scene_centre"], dtype=np.float64)
         self.limits = {**DEFAULT_LIMITS, **self.manifest["limits"]}
+        self.pipeline = None
+        if self.method == "cells":
+            from soar.pipeline import CellPipeline
+
+            try:
+                self.pipeline = CellPipeline(self.session, self.manifest)
+            except (TypeError, ValueError, KeyError) as exc:
+                raise MapError(f"{self.path}: bad cell-map parameters ({exc})") from None
+
+    @property
+    def method(self) -> str:
+        """``cells`` (descriptors + cell head, the default build) or ``network`` (the paper's network)."""
+        return str(self.manifest.get("method", "network"))
 
     # Descriptive attributes the service and clients need.
     @property
@@ -325,9 +338,20 @@ class MapModel:
         return 3 * self.model_bytes + 64 * 1024 * 1024
 
     def predict(self, points: np.ndarray):
-        """Network only: scene-coordinate correspondences for a scan (used by evaluation)."""
-        from soar.geometry import preprocess
+        """Network only: scene-coordinate correspondences for a scan (used by evaluation).
 
+        A cell map gives its top-1 candidates, levelled with the scan's own gravity estimate.
+        """
+        from soar.geometry import Correspondences, preprocess
+
+        if self.pipeline is not None:
+            pts = check_points(points, self.limits)
+            down, _ = self.pipeline.gravity(pts, None, "scan")
+            from soar.geometry.descriptors import describe
+
+            desc = describe(pts, down, self.pipeline.descriptors)
+            xyz, _ = self.pipeline.predict(desc)
+            return Correspondences(src=desc.anchors @ desc.levelling, dst=xyz[:, 0])
         geo = preprocess(check_points(points, self.limits), self.geometry)
         return self._correspondences(geo)
 
@@ -347,12 +371,19 @@ class MapModel:
         deadline: float | None = None,
         seed: int = 0,
         gravity: GravityPrior | None = None,
+        gravity_mode: str = "auto",
     ) -> Localization:
-        """Scan (sensor frame) -> pose in the map, with inlier ratio, confidence and timings."""
+        """Scan (sensor frame) -> pose in the map, with inlier ratio, confidence and timings.
+
+        ``gravity`` is the client's prior (IMU). ``gravity_mode``: ``auto`` uses the prior, else the
+        scan's own estimate; ``scan`` ignores the prior; ``none`` solves 6-DoF on the sensor's axes.
+        """
         from soar.geometry import preprocess
         from soar.pose import solve_pose
 
         pts = check_points(points, self.limits)
+        if self.pipeline is not None:
+            return self._localize_cells(pts, deadline, seed, gravity, gravity_mode)
         _check_deadline(deadline, "preprocessing")
         t0 = time.perf_counter()
         geo = preprocess(pts, self.geometry)
@@ -378,6 +409,31 @@ class MapModel:
                 "solver_ms": (t3 - t2) * 1e3,
             },
             stats=dict(result.stats),
+        )
+
+    def _localize_cells(
+        self, pts: np.ndarray, deadline: float | None, seed: int, gravity: GravityPrior | None, mode: str
+    ) -> Localization:
+        _check_deadline(deadline, "localization")
+        assert self.pipeline is not None
+        solved = self.pipeline.localize(pts, gravity, mode=mode, seed=seed)
+        _check_deadline(deadline, "the response")
+        res = solved.result
+        return Localization(
+            success=bool(res.success),
+            pose=np.asarray(solved.pose if res.success else np.eye(4), dtype=np.float64),
+            num_points=int(pts.shape[0]),
+            num_correspondences=int(res.num_correspondences),
+            num_inliers=int(res.num_inliers),
+            inlier_ratio=float(res.inlier_ratio),
+            confidence=self.pipeline.confidence(solved),
+            timings={
+                "preprocess_ms": solved.timings.get("gravity_ms", 0.0) + solved.timings.get("describe_ms", 0.0),
+                "inference_ms": solved.timings.get("inference_ms", 0.0),
+                "solver_ms": solved.timings.get("solver_ms", 0.0),
+            },
+            stats=dict(res.stats),
+            gravity_source=solved.gravity_source,
         )
 
     def warmup(self) -> None:

@@ -107,8 +107,9 @@ def train_head(
 ) -> dict[str, Any]:
     """Train ``head`` in place on (features, true class, true offset) rows; returns a log.
 
-    The budget is a wall-clock time: the epoch count is planned from the first epoch's speed so
-    the cosine schedule ends when the time does.
+    The budget is wall-clock time: after a few steps the total step count is planned from the
+    measured step time (at most ``max_epochs`` epochs), so the cosine schedule ends when the time
+    does, and the loop stops at the budget whatever happens to the machine's speed.
     """
     from tqdm import tqdm
 
@@ -123,13 +124,16 @@ def train_head(
     ce = nn.CrossEntropyLoss(label_smoothing=opts.label_smoothing)
     gen = torch.Generator().manual_seed(opts.seed)
     budget = opts.minutes * 60.0
-    t0 = time.perf_counter()
-    total = steps_per_epoch * opts.max_epochs
+    cap = steps_per_epoch * opts.max_epochs
+    total = cap
+    plan_at = 25
     step, epoch = 0, 0
     log: dict[str, Any] = {"rows": n, "epochs": 0, "steps": 0}
     bar = tqdm(total=total, desc="head", unit="step", disable=not progress, leave=False)
     head.train()
-    while epoch < opts.max_epochs and step < total:
+    t0 = time.perf_counter()
+    loss_c = loss_o = torch.zeros(())
+    while step < total:
         perm = torch.randperm(n, generator=gen)
         for b in range(steps_per_epoch):
             idx = perm[b * opts.batch : (b + 1) * opts.batch]
@@ -144,25 +148,23 @@ def train_head(
             opt.step()
             step += 1
             bar.update(1)
+            elapsed = time.perf_counter() - t0
+            if step == plan_at:
+                total = int(max(plan_at + 1, min(cap, budget / (elapsed / step))))
+                bar.total = total
+                bar.refresh()
             if step % 50 == 0:
                 bar.set_postfix(ce=f"{loss_c.item():.2f}", off=f"{loss_o.item():.3f}")
-            if step >= total:
+            if step >= total or elapsed > budget:
                 break
         epoch += 1
-        elapsed = time.perf_counter() - t0
-        if epoch == 1:
-            # Plan the schedule: as many whole epochs as the budget allows (at least one).
-            epochs = int(max(1, min(opts.max_epochs, budget // max(elapsed, 1e-6))))
-            total = steps_per_epoch * epochs
-            bar.total = total
-            bar.refresh()
-        if elapsed > budget * 1.1:
+        if time.perf_counter() - t0 > budget:
             break
     bar.close()
     head.eval()
     log.update(
         {
-            "epochs": epoch,
+            "epochs": round(step / steps_per_epoch, 2),
             "steps": step,
             "seconds": time.perf_counter() - t0,
             "final_ce": float(loss_c.item()),
@@ -180,4 +182,7 @@ def topk_hit_rate(head: CellHead, features: np.ndarray, classes: np.ndarray) -> 
     logits = head.classify(head.features(x))
     top = torch.topk(logits, head.cfg.top_k, dim=-1).indices.numpy()
     y = np.asarray(classes)
-    return {"top1": float((top[:, 0] == y).mean()), f"top{head.cfg.top_k}": float((top == y[:, None]).any(1).mean())}
+    return {
+        "top1": float((top[:, 0] == y).mean()),
+        f"top{head.cfg.top_k}": float((top == y[:, None]).any(1).mean()),
+    }

@@ -63,6 +63,8 @@ class PoseResult:
     num_correspondences: int
     inlier_ratio: float
     stats: dict[str, Any] = field(default_factory=dict)
+    # Solvers with several candidates per point: the candidate each point was scored with.
+    chosen: np.ndarray | None = None
 
     @property
     def reason(self) -> str:

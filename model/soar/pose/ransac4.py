@@ -101,7 +101,13 @@ def _best_residual2(yaw: np.ndarray, t: np.ndarray, src: np.ndarray, dst: np.nda
 
 
 def _sample(
-    rng: np.random.Generator, cum: np.ndarray, n: int, k: int, src: np.ndarray, dst: np.ndarray, p: Ransac4Params
+    rng: np.random.Generator,
+    cum: np.ndarray,
+    n: int,
+    k: int,
+    src: np.ndarray,
+    dst: np.ndarray,
+    p: Ransac4Params,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Hypotheses (yaw (H,), t (H, 3)) from ``n`` candidate pairs that pass the checks."""
     c = np.searchsorted(cum, rng.random((n, 2)) * cum[-1], side="right")
@@ -160,7 +166,7 @@ def solve_pose_4dof(
     best_n, best = 0, None
     pool_yaw, pool_t, pool_n = [], [], []
     rounds = 0
-    for rounds in range(1, params.max_rounds + 1):  # noqa: B007 - the count goes into the stats
+    for rounds in range(1, params.max_rounds + 1):
         yaw, t = _sample(rng, cum, params.pairs_per_round, k, sc, dc, params)
         if len(yaw) == 0:
             continue
@@ -244,4 +250,5 @@ def solve_pose_4dof(
         num_correspondences=m,
         inlier_ratio=n_in / m,
         stats={"reason": "", **stats},
+        chosen=pick,
     )

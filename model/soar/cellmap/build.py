@@ -1,0 +1,225 @@
+"""The default map build: raw flights -> descriptors -> cell head -> served map package.
+
+Phases (each with its progress bar and elapsed time):
+  1. descriptors  the training frames (every ``holdout_every``-th held out) through the one
+                  descriptor step, levelled with their IMU gravity, with augmented copies
+  2. head         world cells from the training scene coordinates; the head on the rows
+  3. export       ONNX + parity against torch, as a draft map package
+  4. calibrate    confidence fitted on the held-out frames through the exported map: 4-DoF
+                  with the IMU's gravity, and 6-DoF (no gravity) on a subset
+  5. evaluate     the paper's metrics on the test sequences through the exported map
+  6. package      ``STORE/<map_id>/<version>/`` written atomically, metrics in the manifest
+"""
+
+from __future__ import annotations
+
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from soar.cellmap.head import HeadConfig, HeadTraining
+from soar.geometry.descriptors import DescriptorConfig
+from soar.pose import RansacParams
+from soar.pose.ransac4 import Ransac4Params
+
+METHOD = "cells"
+# The voxel a client may reduce a scan to before sending (the descriptors' finest voxel is 2 m;
+# scan-gravity estimation wants a few points per 6 m patch).
+CLIENT_VOXEL = 0.5
+# The gravity-free route: 6-DoF RANSAC over every candidate, with the 4-DoF threshold.
+RANSAC_6DOF = RansacParams(inlier_threshold=2.0, max_iterations=20_000, min_inliers=8)
+
+
+@dataclass
+class CellBuildOptions:
+    descriptors: DescriptorConfig = field(
+        default_factory=lambda: DescriptorConfig(max_anchors=768, max_neighbours=3072)
+    )
+    cell_size: float = 12.0
+    copies: int = 1
+    head: HeadConfig = field(default_factory=HeadConfig)
+    training: HeadTraining = field(default_factory=HeadTraining)
+    ransac4: Ransac4Params = field(default_factory=Ransac4Params)
+    holdout_every: int = 10
+    eval_every: int = 1
+    calib_6dof_frames: int = 24
+    seed: int = 0
+
+
+def _frames(paths: list[Path], holdout_every: int, held_out: bool) -> list[Any]:
+    from soar.data.sequence import open_sequence
+    from soar.mapbuild import is_held_out
+
+    out = []
+    for p in paths:
+        seq = open_sequence(p)
+        out += [seq[i] for i in range(len(seq)) if is_held_out(i, holdout_every) == held_out]
+    return out
+
+
+def build_cell_map(
+    scene: Path,
+    store: Path,
+    map_id: str,
+    train_seqs: list[str],
+    test_seqs: list[str],
+    opts: CellBuildOptions,
+    work: Path,
+) -> tuple[Path, dict[str, Any], dict[str, float]]:
+    """Build, evaluate and write one map; returns (version dir, evaluation summary, phase timings)."""
+    import torch
+
+    from soar.cellmap.cells import CellGrid
+    from soar.cellmap.dataset import extract_rows
+    from soar.cellmap.export import export_head, parity
+    from soar.cellmap.head import CellHead, topk_hit_rate, train_head
+    from soar.data.sequence import open_sequence
+    from soar.evaluate import run_evaluation
+    from soar.mapbuild import Phase, _sensor_of, flat_metrics
+    from soar.mappkg import load_map, write_map_package
+
+    timings: dict[str, float] = {}
+    work.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(opts.seed)
+    train_paths = [scene / s for s in train_seqs]
+    with Phase(timings, "descriptors"):
+        frames = _frames(train_paths, opts.holdout_every, held_out=False)
+        if not frames:
+            raise ValueError(f"no training frames in {[str(p) for p in train_paths]}")
+        rows = extract_rows(frames, opts.descriptors, copies=opts.copies, seed=opts.seed)
+    with Phase(timings, "head"):
+        centre = rows.world.mean(axis=0)
+        rel = rows.world - centre
+        grid = CellGrid.fit(rel, opts.cell_size)
+        classes = grid.classify(rel)
+        offsets = grid.offsets(rel, classes)
+        mean, std = rows.features.mean(axis=0), rows.features.std(axis=0) + 1e-3
+        head = CellHead(opts.descriptors.dim, grid.num_classes, grid.ref, grid.size, mean, std, opts.head)
+        fit = train_head(rows.features, classes, offsets, head, opts.training)
+        fit["train_hit"] = topk_hit_rate(head, rows.features[::10], classes[::10])
+    training = {
+        "method": METHOD,
+        "scene": scene.name,
+        "sequences": train_seqs,
+        "frames": len(frames),
+        "rows": len(rows),
+        "copies": opts.copies,
+        "holdout_every": opts.holdout_every,
+        "cells": grid.num_classes,
+        "cell_size_m": grid.size,
+        "head": opts.head.to_dict(),
+        "fit": fit,
+    }
+    sensor = _sensor_of(scene, train_seqs[0])
+    with tempfile.TemporaryDirectory() as tmp:
+        with Phase(timings, "export"):
+            onnx_path = export_head(head, Path(tmp) / "model.onnx")
+            par = parity(head, onnx_path, rows.features[: 4 * opts.descriptors.max_anchors])
+            import typer
+
+            typer.echo(
+                f"ONNX parity vs torch: max |diff| {par['xyz_max_abs_m']:.2e} m on {100 * par['rows_equal']:.2f} % "
+                "of anchors (the rest: near-tied cells ordered differently)",
+                err=True,
+            )
+            manifest = cell_manifest(map_id, head, centre, opts, sensor, training, par)
+            draft = write_map_package(Path(tmp) / "store", manifest, onnx_path)
+            model = load_map(draft)
+        with Phase(timings, "calibrate"):
+            conf4, conf6, calib = calibrate_cells(model, train_paths, opts)
+        summary: dict[str, Any] = {"sequences": {}, "calibration": {}}
+        if test_seqs:
+            with Phase(timings, "evaluate"):
+                seqs = [open_sequence(scene / s) for s in test_seqs]
+                summary = run_evaluation(
+                    model, seqs, work / "eval", every=opts.eval_every, confidence=conf4, gravity="imu"
+                )
+        with Phase(timings, "package"):
+            manifest = dict(model.manifest)
+            manifest["confidence"] = conf4.to_dict()
+            manifest["confidence_6dof"] = conf6.to_dict()
+            manifest["calibration"] = calib
+            manifest["metrics"] = flat_metrics(summary) if summary["sequences"] else {}
+            manifest["evaluation"] = {
+                "sequences": test_seqs,
+                "every": opts.eval_every,
+                "gravity": "imu",
+                "per_sequence": summary["sequences"],
+            }
+            manifest["build_seconds"] = dict(timings)
+            path = write_map_package(store, manifest, draft / "model.onnx")
+    return path, summary, timings
+
+
+def cell_manifest(
+    map_id: str,
+    head: Any,
+    centre: np.ndarray,
+    opts: CellBuildOptions,
+    sensor: dict[str, Any],
+    training: dict[str, Any],
+    par: dict[str, float],
+) -> dict[str, Any]:
+    from datetime import UTC, datetime
+
+    from soar.cellmap.export import OPSET
+    from soar.mappkg import SCHEMA_VERSION
+    from soar.pipeline import INPUT, OUTPUTS
+    from soar.pose import Confidence
+
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "map_id": map_id,
+        "version": "",
+        "method": METHOD,
+        "created": datetime.now(UTC).isoformat(timespec="seconds"),
+        "model": {
+            "file": "model.onnx",
+            "sha256": "",
+            "config": "cells",
+            "parameters": int(sum(p.numel() for p in head.parameters())),
+            "inputs": [INPUT],
+            "outputs": list(OUTPUTS),
+            "opset": OPSET,
+            "parity": par,
+        },
+        "geometry": {"voxel_size": CLIENT_VOXEL},
+        "descriptors": opts.descriptors.to_dict(),
+        "scene_centre": [float(c) for c in np.asarray(centre, dtype=np.float64)],
+        "ransac4": opts.ransac4.to_dict(),
+        "ransac": RANSAC_6DOF.to_dict(),
+        "confidence": Confidence().to_dict(),
+        "confidence_6dof": Confidence().to_dict(),
+        "sensor": sensor,
+        "limits": {"min_points": 100, "max_points": 400_000},
+        "training": training,
+        "metrics": {},
+    }
+
+
+def calibrate_cells(model: Any, train_paths: list[Path], opts: CellBuildOptions):
+    """Confidence models (4-DoF with IMU gravity, 6-DoF without) on the held-out training frames."""
+    import typer
+
+    from soar.evaluate import evaluate_frame
+    from soar.pose import Confidence, solve_pose
+
+    held = _frames(train_paths, opts.holdout_every, held_out=True)
+    report: dict[str, Any] = {}
+    models = []
+    for gravity, frames in (("imu", held), ("none", held[:: max(1, len(held) // opts.calib_6dof_frames)])):
+        recs = [
+            evaluate_frame(model, f, model.ransac, solve_pose, seed=opts.seed, gravity=gravity)
+            for f in frames
+        ]
+        conf = Confidence()
+        if recs:
+            conf.fit([r["stats"] for r in recs], [bool(r["success"]) for r in recs])
+        ok = sum(r["success"] for r in recs)
+        typer.echo(f"confidence ({gravity}) fitted on {len(recs)} held-out frames ({ok} successes)", err=True)
+        report[gravity] = {"frames": len(recs), "successes": int(ok)}
+        models.append(conf)
+    return models[0], models[1], report

@@ -1,0 +1,142 @@
+"""One localization request on a cell map, step by step (numpy + onnxruntime, no torch).
+
+    validate -> gravity -> level + describe -> predict (ONNX) -> solve -> confidence
+
+Gravity comes from the request (the drone's IMU), else from the scan itself; levelled
+scans are solved with the 4-DoF RANSAC (yaw + translation). A scan levelled with its own
+estimate is solved twice: the first pose's inliers give a 6-DoF refit, whose gravity is
+the map's, and the scan is levelled again with it. Without any gravity the descriptors
+are taken on the sensor's own axes and the pose is solved with the 6-DoF RANSAC.
+Training, evaluation and serving all run these same functions.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from soar.geometry.descriptors import DescriptorConfig, ScanDescriptors, describe
+from soar.geometry.gravity import GravityPrior, estimate_gravity
+from soar.pose import Confidence, PoseResult, RansacParams, kabsch, solve_pose
+from soar.pose.ransac4 import Ransac4Params, solve_pose_4dof
+
+INPUT = "descriptors"
+OUTPUTS = ("xyz", "prob")
+GRAVITY_MODES = ("auto", "scan", "none")
+
+
+@dataclass
+class Solved:
+    """What one pass of the pipeline found (pose sensor -> world)."""
+
+    result: PoseResult
+    pose: np.ndarray
+    descriptors: ScanDescriptors
+    gravity_source: str
+    timings: dict[str, float] = field(default_factory=dict)
+    candidates: np.ndarray | None = None  # (M, K, 3) world candidates the solver chose from
+
+
+class CellPipeline:
+    """The steps of a cell map; ``session`` is an onnxruntime session of the map's head."""
+
+    def __init__(self, session: Any, manifest: dict[str, Any]) -> None:
+        self.session = session
+        self.descriptors = DescriptorConfig.from_dict(manifest["descriptors"])
+        self.ransac4 = Ransac4Params.from_dict(manifest["ransac4"])
+        self.ransac6 = RansacParams.from_dict(manifest["ransac"])
+        self.confidence4 = Confidence.from_dict(manifest["confidence"])
+        self.confidence6 = Confidence.from_dict(manifest.get("confidence_6dof"))
+        self.centre = np.asarray(manifest["scene_centre"], dtype=np.float64)
+
+    # -- the steps ------------------------------------------------------------------------------
+    def gravity(
+        self, points: np.ndarray, prior: GravityPrior | None, mode: str
+    ) -> tuple[np.ndarray | None, str]:
+        """(down vector or None, source) for a request."""
+        if mode not in GRAVITY_MODES:
+            raise ValueError(f"gravity mode must be one of {GRAVITY_MODES}, got {mode!r}")
+        if mode == "none":
+            return None, "none"
+        if prior is not None and mode == "auto":
+            return prior.vector, "request"
+        try:
+            return estimate_gravity(points).vector, "scan"
+        except ValueError:
+            return None, "none"
+
+    def predict(self, desc: ScanDescriptors) -> tuple[np.ndarray, np.ndarray]:
+        """(world candidates (M, K, 3) float64, their probabilities (M, K))."""
+        xyz, prob = self.session.run(list(OUTPUTS), {INPUT: desc.features})
+        return xyz.astype(np.float64) + self.centre, prob.astype(np.float64)
+
+    def solve(self, desc: ScanDescriptors, xyz: np.ndarray, prob: np.ndarray, levelled: bool, seed: int):
+        """(PoseResult, pose sensor -> world)."""
+        if levelled:
+            res = solve_pose_4dof(desc.anchors, xyz, prob, self.ransac4, seed=seed)
+            pose = np.eye(4)
+            pose[:3, :3] = res.pose[:3, :3] @ desc.levelling
+            pose[:3, 3] = res.pose[:3, 3]
+            return res, pose
+        k = xyz.shape[1]
+        src = np.repeat(desc.anchors @ desc.levelling, k, axis=0)  # levelling is the identity here
+        res = solve_pose(src, xyz.reshape(-1, 3), self.ransac6, seed=seed)
+        return res, res.pose
+
+    def run_once(self, points: np.ndarray, down: np.ndarray | None, source: str, seed: int) -> Solved:
+        t0 = time.perf_counter()
+        desc = describe(points, down, self.descriptors)
+        t1 = time.perf_counter()
+        xyz, prob = self.predict(desc)
+        t2 = time.perf_counter()
+        res, pose = self.solve(desc, xyz, prob, down is not None, seed)
+        t3 = time.perf_counter()
+        timings = {
+            "describe_ms": (t1 - t0) * 1e3,
+            "inference_ms": (t2 - t1) * 1e3,
+            "solver_ms": (t3 - t2) * 1e3,
+        }
+        return Solved(res, pose, desc, source, timings, xyz)
+
+    def localize(
+        self, points: np.ndarray, prior: GravityPrior | None = None, *, mode: str = "auto", seed: int = 0
+    ) -> Solved:
+        t0 = time.perf_counter()
+        down, source = self.gravity(points, prior, mode)
+        t_g = (time.perf_counter() - t0) * 1e3
+        out = self.run_once(points, down, source, seed)
+        if source == "scan" and out.result.success:
+            # The scan's own levelling is off by a degree or more on sloping ground; the first pose's
+            # inliers know the map's vertical: level again with it and solve once more.
+            refined = refit_gravity(out)
+            if refined is not None:
+                second = self.run_once(points, refined, source, seed)
+                for key, v in out.timings.items():
+                    second.timings[key] = second.timings.get(key, 0.0) + v
+                if second.result.success and second.result.num_inliers >= 0.9 * out.result.num_inliers:
+                    out = second
+        out.timings["gravity_ms"] = t_g
+        return out
+
+    def confidence(self, solved: Solved) -> float:
+        if not solved.result.success:
+            return 0.0
+        model = self.confidence6 if solved.gravity_source == "none" else self.confidence4
+        return float(model.predict(solved.result.stats))
+
+
+def refit_gravity(solved: Solved, min_inliers: int = 6) -> np.ndarray | None:
+    """Gravity (down, sensor frame) from a 6-DoF least-squares fit of a levelled solve's inliers."""
+    res, desc = solved.result, solved.descriptors
+    if not res.success or res.chosen is None or res.num_inliers < min_inliers:
+        return None
+    idx = np.flatnonzero(res.inlier_mask)
+    xyz = solved.candidates
+    if xyz is None:
+        return None
+    src = desc.anchors[idx] @ desc.levelling  # levelled = R @ sensor, so sensor rows = levelled rows @ R
+    full = kabsch(src, xyz[idx, res.chosen[idx]])
+    return full[:3, :3].T @ np.array([0.0, 0.0, -1.0])
