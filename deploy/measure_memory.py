@@ -4,7 +4,7 @@ Starts one `soar serve` on loopback over copies of the demo map, reads the kerne
 and peak RSS (VmHWM) of that process, and prints JSON. The Kubernetes requests and limits
 in deploy/statefulset.yaml come from these numbers (docs/deploy.md).
 
-    python deploy/measure_memory.py [--maps 4] [--points 131072]
+    python deploy/measure_memory.py [--maps 4] [--points 110000]
 """
 
 from __future__ import annotations
@@ -36,7 +36,9 @@ def status_mb(pid: int, key: str) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--maps", type=int, default=4)
-    parser.add_argument("--points", type=int, default=131072, help="points of the large scan (os1-128)")
+    parser.add_argument(
+        "--points", type=int, default=110000, help="points of the large scan (just under the voxel limit)"
+    )
     parser.add_argument("--pool", type=int, default=2, help="worker threads = requests at once")
     args = parser.parse_args()
 
