@@ -122,26 +122,31 @@ def test_deadline_rule(service: Any) -> None:
 
 
 # ---- 3. every error is the one JSON body ----------------------------------------------------
+BOOLEANS = '{"points": [' + ", ".join(["[true, false, true]"] * 300) + "]}"
+
+
 @pytest.mark.parametrize(
-    "body",
+    "body, needle",
     [
-        pytest.param('{"points": [["a", "b", "c"]]}', id="strings"),
-        pytest.param('{"points": [[[1, 2, 3], 2, 3]]}', id="nested"),
-        pytest.param('{"points": [[1, 2, ' + "7" * 4000 + "]]}", id="4000-digits"),
-        pytest.param('{"points": ' + "[" * 10_000 + "]" * 10_000 + "}", id="deep-arrays"),
-        pytest.param('{"a": ' * 50_000 + "1" + "}" * 50_000, id="deep-objects"),
-        pytest.param('{"points": [[true, false, true]]}', id="booleans"),
-        pytest.param('{"points": [[1, 2, NaN]]}', id="nan"),
-        pytest.param('{"points": [[1, 2, 3]', id="truncated"),
-        pytest.param('{"points": {"x": 1}}', id="object"),
+        pytest.param('{"points": [["a", "b", "c"]]}', "three numbers", id="strings"),
+        pytest.param('{"points": [[[1, 2, 3], 2, 3]]}', "three numbers", id="nested"),
+        pytest.param('{"points": [[1, 2, ' + "7" * 4000 + "]]}", "out of range", id="4000-digits"),
+        pytest.param(
+            '{"points": ' + "[" * 10_000 + "]" * 10_000 + "}", "nested too deeply", id="deep-arrays"
+        ),
+        pytest.param('{"a": ' * 50_000 + "1" + "}" * 50_000, "nested too deeply", id="deep-objects"),
+        pytest.param(BOOLEANS, "[true, false, true]", id="booleans"),
+        pytest.param('{"points": [[1, 2, NaN]]}', "NaN", id="nan"),
+        pytest.param('{"points": [[1, 2, 3]', "bad JSON", id="truncated"),
+        pytest.param('{"points": {"x": 1}}', "list", id="object"),
     ],
 )
-def test_malformed_json_is_a_json_400(http: httpx.Client, body: str) -> None:
+def test_malformed_json_is_a_json_400(http: httpx.Client, body: str, needle: str) -> None:
     r = http.post("/v1/maps/tiny/localize", content=body, headers={"Content-Type": "application/json"})
     assert r.status_code == 400, r.text
     assert r.headers["content-type"].startswith("application/json")
     err = r.json()["error"]
-    assert err["code"] == "INVALID_ARGUMENT" and err["http_status"] == 400 and err["message"]
+    assert err["code"] == "INVALID_ARGUMENT" and err["http_status"] == 400 and needle in err["message"], err
 
 
 def test_405_says_405(http: httpx.Client) -> None:

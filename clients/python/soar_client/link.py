@@ -17,8 +17,8 @@ KEEPALIVE_TIMEOUT_MS = 10_000
 INITIAL_RECONNECT_BACKOFF_MS = 100
 MAX_RECONNECT_BACKOFF_MS = 2_000
 MAX_MESSAGE_BYTES = 32 * 1024 * 1024
-# Total time a unary call keeps retrying UNAVAILABLE: a replica restart takes about 4.4 s
-# to answer again (measured), so 10 s rides one out with room for a slow one.
+# Total time a unary call keeps retrying UNAVAILABLE: a replica restart takes a few seconds
+# to answer again (about 4.4 s seen), so 10 s rides one out with room for a slow one.
 RETRY_BUDGET_S = 10.0
 # Consecutive reconnects of a stream without an answer in between, when `retries` is None.
 STREAM_RETRIES = 3
