@@ -157,9 +157,17 @@ def json_safe(obj: Any) -> Any:
 
 
 def write_map_package(
-    store: Path, manifest: dict[str, Any], model_path: Path, *, version: str | None = None
+    store: Path,
+    manifest: dict[str, Any],
+    model_path: Path,
+    *,
+    version: str | None = None,
+    extra_files: dict[str, Path] | None = None,
 ) -> Path:
     """Write a version atomically: build it in a hidden directory, then rename into place.
+
+    ``extra_files`` (name -> source) are copied beside the model and listed with their sha256
+    in ``manifest["files"]`` (a cell map's ``surface.npz``).
 
     A reader never sees a half-written version: ``list_versions`` skips hidden directories
     and ``rename`` within one file system is atomic.
@@ -180,10 +188,18 @@ def write_map_package(
         manifest["version"] = version
         manifest["model"] = dict(manifest["model"], file=MODEL_FILE, sha256=sha256_file(tmp / MODEL_FILE))
         manifest["model"]["bytes"] = (tmp / MODEL_FILE).stat().st_size
+        files = dict(manifest.get("files", {}))
+        for name, src in (extra_files or {}).items():
+            if Path(name).name != name or name in (MODEL_FILE, MANIFEST_FILE):
+                raise ValueError(f"invalid package file name {name!r}")
+            shutil.copyfile(src, tmp / name)
+            files[name] = {"sha256": sha256_file(tmp / name), "bytes": (tmp / name).stat().st_size}
+        if files:
+            manifest["files"] = files
         validate_manifest(manifest)
         text = json.dumps(json_safe(manifest), indent=2, sort_keys=True, allow_nan=False)
         (tmp / MANIFEST_FILE).write_text(text + "\n")
-        for name in (MODEL_FILE, MANIFEST_FILE):
+        for name in (MODEL_FILE, MANIFEST_FILE, *files):
             with open(tmp / name, "rb") as f:
                 os.fsync(f.fileno())
         os.chmod(tmp, 0o755)
@@ -264,6 +280,7 @@ class MapModel:
                     f"{model_path}: checksum mismatch (sha256 {digest[:12]}..., manifest says "
                     f"{model['sha256'][:12]}...): the model file is corrupt"
                 )
+        self.files = self._check_files(verify)
         try:
             self.geometry = GeometryConfig.from_dict(self.manifest["geometry"])
             self.ransac = RansacParams.from_dict(self.manifest["ransac"])
@@ -295,9 +312,24 @@ class MapModel:
             from soar.pipeline import CellPipeline
 
             try:
-                self.pipeline = CellPipeline(self.session, self.manifest)
-            except (TypeError, ValueError, KeyError) as exc:
+                self.pipeline = CellPipeline(self.session, self.manifest, self.files)
+            except (TypeError, ValueError, KeyError, OSError) as exc:
                 raise MapError(f"{self.path}: bad cell-map parameters ({exc})") from None
+
+    def _check_files(self, verify: bool) -> dict[str, Path]:
+        """The package's extra files (name -> path), present and, with ``verify``, matching their sha256."""
+        out: dict[str, Path] = {}
+        listed = self.manifest.get("files", {})
+        if not isinstance(listed, dict):
+            raise MapError(f"{self.path}: manifest field 'files' must be an object")
+        for name, meta in listed.items():
+            path = self.path / str(name)
+            if Path(str(name)).name != name or not path.is_file():
+                raise MapError(f"{self.path}: package file {name!r} is missing")
+            if verify and (not isinstance(meta, dict) or sha256_file(path) != meta.get("sha256")):
+                raise MapError(f"{path}: checksum mismatch: the file is corrupt")
+            out[str(name)] = path
+        return out
 
     @property
     def method(self) -> str:
@@ -327,7 +359,9 @@ class MapModel:
 
     @property
     def model_bytes(self) -> int:
-        return int(self.manifest["model"].get("bytes", (self.path / MODEL_FILE).stat().st_size))
+        """Bytes of the package's model and its extra files (what loading it costs)."""
+        extra = sum(int(m.get("bytes", 0)) for m in self.manifest.get("files", {}).values() if isinstance(m, dict))
+        return int(self.manifest["model"].get("bytes", (self.path / MODEL_FILE).stat().st_size)) + extra
 
     @property
     def config_name(self) -> str:
@@ -430,7 +464,7 @@ class MapModel:
             timings={
                 "preprocess_ms": solved.timings.get("gravity_ms", 0.0) + solved.timings.get("describe_ms", 0.0),
                 "inference_ms": solved.timings.get("inference_ms", 0.0),
-                "solver_ms": solved.timings.get("solver_ms", 0.0),
+                "solver_ms": solved.timings.get("solver_ms", 0.0) + solved.timings.get("refine_ms", 0.0),
             },
             stats=dict(res.stats),
             gravity_source=solved.gravity_source,

@@ -1,12 +1,14 @@
 """One localization request on a cell map, step by step (numpy + onnxruntime, no torch).
 
-    validate -> gravity -> level + describe -> predict (ONNX) -> solve -> confidence
+    validate -> gravity -> level + describe -> predict (ONNX) -> solve -> refine -> confidence
 
 Gravity comes from the request (the drone's IMU), else from the scan itself; levelled
 scans are solved with the 4-DoF RANSAC (yaw + translation). A scan levelled with its own
 estimate is solved twice: the first pose's inliers give a 6-DoF refit, whose gravity is
 the map's, and the scan is levelled again with it. Without any gravity the descriptors
-are taken on the sensor's own axes and the pose is solved with the 6-DoF RANSAC.
+are taken on the sensor's own axes and the pose is solved with the 6-DoF RANSAC. A map with
+a surface layer then refines the pose point-to-plane (6-DoF: it also corrects the few tenths
+of a degree by which an IMU's gravity is off).
 Training, evaluation and serving all run these same functions.
 """
 
@@ -21,7 +23,9 @@ import numpy as np
 from soar.geometry.descriptors import DescriptorConfig, ScanDescriptors, describe
 from soar.geometry.gravity import GravityPrior, estimate_gravity
 from soar.pose import Confidence, PoseResult, RansacParams, kabsch, solve_pose
+from soar.geometry.surface import SurfaceLayer
 from soar.pose.ransac4 import Ransac4Params, solve_pose_4dof
+from soar.pose.refine import RefineParams, refine_pose
 
 INPUT = "descriptors"
 OUTPUTS = ("xyz", "prob")
@@ -43,8 +47,16 @@ class Solved:
 class CellPipeline:
     """The steps of a cell map; ``session`` is an onnxruntime session of the map's head."""
 
-    def __init__(self, session: Any, manifest: dict[str, Any]) -> None:
+    def __init__(self, session: Any, manifest: dict[str, Any], files: dict[str, Any] | None = None) -> None:
         self.session = session
+        self.surface = None
+        self.refine = RefineParams.from_dict(manifest.get("refine", {}))
+        surface = manifest.get("surface")
+        if surface is not None:
+            path = (files or {}).get(surface)
+            if path is None:
+                raise ValueError(f"surface layer {surface!r} is not among the package files")
+            self.surface = SurfaceLayer.load(path)
         self.descriptors = DescriptorConfig.from_dict(manifest["descriptors"])
         self.ransac4 = Ransac4Params.from_dict(manifest["ransac4"])
         self.ransac6 = RansacParams.from_dict(manifest["ransac"])
@@ -119,6 +131,11 @@ class CellPipeline:
                 if second.result.success and second.result.num_inliers >= 0.9 * out.result.num_inliers:
                     out = second
         out.timings["gravity_ms"] = t_g
+        if out.result.success and self.surface is not None:
+            t1 = time.perf_counter()
+            out.pose, st = refine_pose(points, out.pose, self.surface, self.centre, self.refine, four_dof=False)
+            out.result.stats.update(st)
+            out.timings["refine_ms"] = (time.perf_counter() - t1) * 1e3
         return out
 
     def confidence(self, solved: Solved) -> float:

@@ -4,11 +4,12 @@ Phases (each with its progress bar and elapsed time):
   1. descriptors  the training frames (every ``holdout_every``-th held out) through the one
                   descriptor step, levelled with their IMU gravity, with augmented copies
   2. head         world cells from the training scene coordinates; the head on the rows
-  3. export       ONNX + parity against torch, as a draft map package
-  4. calibrate    confidence fitted on the held-out frames through the exported map: 4-DoF
+  3. surface      the compact surface layer of the training frames' points (refinement)
+  4. export       ONNX + parity against torch, as a draft map package
+  5. calibrate    confidence fitted on the held-out frames through the exported map: 4-DoF
                   with the IMU's gravity, and 6-DoF (no gravity) on a subset
-  5. evaluate     the paper's metrics on the test sequences through the exported map
-  6. package      ``STORE/<map_id>/<version>/`` written atomically, metrics in the manifest
+  6. evaluate     the paper's metrics on the test sequences through the exported map
+  7. package      ``STORE/<map_id>/<version>/`` written atomically, metrics in the manifest
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from soar.cellmap.head import HeadConfig, HeadTraining
 from soar.geometry.descriptors import DescriptorConfig
 from soar.pose import RansacParams
 from soar.pose.ransac4 import Ransac4Params
+from soar.pose.refine import RefineParams
 
 METHOD = "cells"
 # The voxel a client may reduce a scan to before sending (the descriptors' finest voxel is 2 m;
@@ -46,6 +48,7 @@ class CellBuildOptions:
     holdout_every: int = 10
     eval_every: int = 1
     calib_6dof_frames: int = 24
+    surface_voxel: float = 1.0  # 0 = no surface layer (no refinement)
     seed: int = 0
 
 
@@ -115,6 +118,12 @@ def build_cell_map(
     }
     sensor = _sensor_of(scene, train_seqs[0])
     with tempfile.TemporaryDirectory() as tmp:
+        extra: dict[str, Path] = {}
+        if opts.surface_voxel > 0:
+            with Phase(timings, "surface"):
+                layer = surface_of(frames, centre, opts.surface_voxel)
+                extra[SURFACE_FILE] = layer.save(Path(tmp) / SURFACE_FILE)
+                training["surface"] = {"voxels": len(layer), "voxel_m": layer.voxel, "bytes": layer.nbytes()}
         with Phase(timings, "export"):
             onnx_path = export_head(head, Path(tmp) / "model.onnx")
             par = parity(head, onnx_path, rows.features[: 4 * opts.descriptors.max_anchors])
@@ -126,7 +135,9 @@ def build_cell_map(
                 err=True,
             )
             manifest = cell_manifest(map_id, head, centre, opts, sensor, training, par)
-            draft = write_map_package(Path(tmp) / "store", manifest, onnx_path)
+            if extra:
+                manifest["surface"] = SURFACE_FILE
+            draft = write_map_package(Path(tmp) / "store", manifest, onnx_path, extra_files=extra)
             model = load_map(draft)
         with Phase(timings, "calibrate"):
             conf4, conf6, calib = calibrate_cells(model, train_paths, opts)
@@ -150,8 +161,20 @@ def build_cell_map(
                 "per_sequence": summary["sequences"],
             }
             manifest["build_seconds"] = dict(timings)
-            path = write_map_package(store, manifest, draft / "model.onnx")
+            extra = {name: draft / name for name in manifest.get("files", {})}
+            path = write_map_package(store, manifest, draft / "model.onnx", extra_files=extra)
     return path, summary, timings
+
+
+SURFACE_FILE = "surface.npz"
+
+
+def surface_of(frames: list[Any], centre: np.ndarray, voxel: float) -> Any:
+    """The surface layer of the frames' points in the world (relative to the scene centre)."""
+    from soar.geometry.surface import build_surface
+
+    pts = [f.points @ f.pose[:3, :3].T + (f.pose[:3, 3] - centre) for f in frames]
+    return build_surface(np.concatenate(pts), voxel)
 
 
 def cell_manifest(
@@ -191,6 +214,7 @@ def cell_manifest(
         "scene_centre": [float(c) for c in np.asarray(centre, dtype=np.float64)],
         "ransac4": opts.ransac4.to_dict(),
         "ransac": RANSAC_6DOF.to_dict(),
+        "refine": RefineParams().to_dict(),
         "confidence": Confidence().to_dict(),
         "confidence_6dof": Confidence().to_dict(),
         "sensor": sensor,

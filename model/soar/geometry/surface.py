@@ -1,0 +1,131 @@
+"""A compact surface layer of a map's scene: one plane per occupied voxel, for refinement.
+
+The cell head's offsets put a pose within a metre or two; a few point-to-plane steps
+against the scene's surfaces bring it to decimetres. The layer holds, per occupied voxel
+of the training flights' points (world frame, relative to the scene centre), the voxel's
+integer index, the centroid inside it and the normal of the points around it (the
+smallest eigenvector of the 3x3x3-voxel neighbourhood's scatter), all quantised: 6 + 3 +
+3 bytes a voxel, compressed in ``surface.npz``. Lookup is a binary search over sorted
+int64 keys (numpy only).
+"""
+
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+KEY_BITS = 21  # per axis: +-1,048 km at 1 m voxels
+_OFFSET = 1 << (KEY_BITS - 1)
+
+
+def _keys(ijk: np.ndarray) -> np.ndarray:
+    u = (ijk + _OFFSET).astype(np.int64)
+    return (u[:, 0] << (2 * KEY_BITS)) | (u[:, 1] << KEY_BITS) | u[:, 2]
+
+
+@dataclass
+class SurfaceLayer:
+    voxel: float
+    ijk: np.ndarray  # (V, 3) int32 voxel indices, sorted by key
+    keys: np.ndarray  # (V,) int64 sorted
+    centroid: np.ndarray  # (V, 3) float32, relative to the scene centre
+    normal: np.ndarray  # (V, 3) float32 unit
+    planarity: np.ndarray  # (V,) float32 in [0, 1]: 1 = a clean plane
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def lookup(self, points: np.ndarray) -> np.ndarray:
+        """Index of the voxel holding each point (relative to the scene centre), -1 where empty."""
+        ijk = np.floor(points / self.voxel).astype(np.int64)
+        k = _keys(ijk)
+        pos = np.searchsorted(self.keys, k)
+        pos = np.minimum(pos, len(self.keys) - 1)
+        return np.where(self.keys[pos] == k, pos, -1)
+
+    def nbytes(self) -> int:
+        buf = io.BytesIO()
+        self.write(buf)
+        return buf.tell()
+
+    def write(self, f) -> None:
+        frac = np.clip(np.round((self.centroid / self.voxel - self.ijk) * 255 - 127.5), -127, 127).astype(np.int8)
+        np.savez_compressed(
+            f,
+            voxel=np.float64(self.voxel),
+            ijk=self.ijk.astype(np.int32),
+            frac=frac,
+            normal=np.round(self.normal * 127).astype(np.int8),
+            planarity=np.round(self.planarity * 255).astype(np.uint8),
+        )
+
+    def save(self, path: Path) -> Path:
+        with open(path, "wb") as f:
+            self.write(f)
+        return Path(path)
+
+    @classmethod
+    def load(cls, path: Path) -> SurfaceLayer:
+        with np.load(path, allow_pickle=False) as z:
+            voxel = float(z["voxel"])
+            ijk = z["ijk"].astype(np.int64)
+            frac = z["frac"].astype(np.float32)
+            normal = z["normal"].astype(np.float32) / 127.0
+            planarity = z["planarity"].astype(np.float32) / 255.0
+        if ijk.ndim != 2 or ijk.shape[1] != 3 or len(frac) != len(ijk) or len(normal) != len(ijk):
+            raise ValueError(f"{path}: malformed surface layer")
+        keys = _keys(ijk)
+        if len(keys) > 1 and not (np.diff(keys) > 0).all():
+            raise ValueError(f"{path}: surface keys are not sorted")
+        centroid = ((ijk + (frac + 127.5) / 255.0) * voxel).astype(np.float32)
+        normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-6)
+        return cls(voxel, ijk.astype(np.int32), keys, centroid, normal, planarity)
+
+
+def build_surface(points: np.ndarray, voxel: float = 1.0, min_points: int = 2) -> SurfaceLayer:
+    """The layer of a cloud (N, 3) relative to the scene centre (the training flights' points)."""
+    pts = np.asarray(points, dtype=np.float64)
+    ijk = np.floor(pts / voxel).astype(np.int64)
+    keys = _keys(ijk)
+    uniq, inv, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    keep = counts >= min_points
+    # Moments per voxel: count, sum, sum of outer products (for the neighbourhood scatter).
+    m1 = np.stack([np.bincount(inv, weights=pts[:, k], minlength=len(uniq)) for k in range(3)], axis=1)
+    pairs = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
+    m2 = np.stack(
+        [np.bincount(inv, weights=pts[:, a] * pts[:, b], minlength=len(uniq)) for a, b in pairs], axis=1
+    )
+    uniq, counts, m1, m2 = uniq[keep], counts[keep].astype(np.float64), m1[keep], m2[keep]
+    first = np.unique(inv, return_index=True)[1]
+    vox_ijk = ijk[first][keep]
+    n_s, s1, s2 = counts.copy(), m1.copy(), m2.copy()
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            for dz in (-1, 0, 1):
+                if dx == dy == dz == 0:
+                    continue
+                k = _keys(vox_ijk + np.array([dx, dy, dz]))
+                pos = np.minimum(np.searchsorted(uniq, k), len(uniq) - 1)
+                hit = uniq[pos] == k
+                n_s[hit] += counts[pos[hit]]
+                s1[hit] += m1[pos[hit]]
+                s2[hit] += m2[pos[hit]]
+    mean = s1 / n_s[:, None]
+    cov = np.empty((len(uniq), 3, 3))
+    for c, (a, b) in enumerate(pairs):
+        cov[:, a, b] = cov[:, b, a] = s2[:, c] / n_s - mean[:, a] * mean[:, b]
+    w, v = np.linalg.eigh(cov)
+    normal = v[:, :, 0]
+    planarity = np.clip(1.0 - w[:, 0] / np.maximum(w[:, 1], 1e-9), 0.0, 1.0)
+    centroid = m1 / counts[:, None]
+    return SurfaceLayer(
+        voxel=float(voxel),
+        ijk=vox_ijk.astype(np.int32),
+        keys=uniq,
+        centroid=centroid.astype(np.float32),
+        normal=normal.astype(np.float32),
+        planarity=planarity.astype(np.float32),
+    )

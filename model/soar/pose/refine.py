@@ -1,0 +1,141 @@
+"""Point-to-plane refinement of a solved pose against a map's surface layer (numpy only).
+
+Gauss-Newton on r = n . (p - c) over the scan's voxel centroids, each matched to the
+surface voxel it falls in (or the nearest of its six face neighbours), with Cauchy weights
+so that points on what the map never saw (new cars, the far side of a roof) count little.
+With gravity known the update is 4-DoF (yaw about the vertical + translation), otherwise
+6-DoF. Rotations are linearised about the matched points' centroid for conditioning.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from soar.geometry.descriptors import voxel_centroids
+from soar.geometry.surface import SurfaceLayer
+
+_FACES = np.array([[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]])
+
+
+@dataclass(frozen=True)
+class RefineParams:
+    scan_voxel: float = 1.0
+    iterations: int = 6
+    max_distance: float = 2.0  # metres from a point to its matched centroid
+    cauchy: float = 0.3  # metres: the scale of the robust weight
+    max_points: int = 1200
+    min_matches: int = 50
+    max_correction_m: float = 3.0  # a refinement that moves further than this is refused
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> RefineParams:
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown refinement parameters: {sorted(unknown)}")
+        return cls(**d)
+
+
+def _skew_apply(omega: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a small rotation vector (Rodrigues)."""
+    theta = float(np.linalg.norm(omega))
+    if theta < 1e-12:
+        return np.eye(3)
+    k = omega / theta
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(theta) * kx + (1 - math.cos(theta)) * (kx @ kx)
+
+
+def _match(layer: SurfaceLayer, p: np.ndarray, max_d2: float) -> tuple[np.ndarray, np.ndarray]:
+    """(point indices, voxel indices) of points with a surface voxel within ``max_distance``."""
+    base = np.floor(p / layer.voxel).astype(np.int64)
+    best = np.full(len(p), -1, dtype=np.int64)
+    best_d2 = np.full(len(p), max_d2)
+    from soar.geometry.surface import _keys
+
+    for off in _FACES:
+        k = _keys(base + off)
+        pos = np.minimum(np.searchsorted(layer.keys, k), len(layer.keys) - 1)
+        hit = layer.keys[pos] == k
+        d = p[hit] - layer.centroid[pos[hit]]
+        d2 = np.einsum("ij,ij->i", d, d)
+        idx = np.flatnonzero(hit)
+        better = d2 < best_d2[idx]
+        best[idx[better]] = pos[hit][better]
+        best_d2[idx[better]] = d2[better]
+    ok = np.flatnonzero(best >= 0)
+    return ok, best[ok]
+
+
+def refine_pose(
+    src: np.ndarray,
+    pose: np.ndarray,
+    layer: SurfaceLayer,
+    centre: np.ndarray,
+    params: RefineParams = RefineParams(),
+    four_dof: bool = True,
+) -> tuple[np.ndarray, dict[str, float]]:
+    """Refine ``pose`` (src frame -> world, float64) of points ``src`` (N, 3) against ``layer``.
+
+    ``four_dof``: src is levelled (z up) and only yaw and translation change. Returns the refined
+    pose (the input pose when the refinement fails or runs away) and its statistics.
+    """
+    pts, _ = voxel_centroids(np.asarray(src, dtype=np.float64), params.scan_voxel)
+    if len(pts) > params.max_points:
+        pts = pts[np.linspace(0, len(pts) - 1, params.max_points).round().astype(np.int64)]
+    r = np.asarray(pose, dtype=np.float64)[:3, :3].copy()
+    t = np.asarray(pose, dtype=np.float64)[:3, 3] - centre
+    stats: dict[str, float] = {"refine_iterations": 0.0}
+    max_d2 = params.max_distance**2
+    matched = np.zeros(0, dtype=np.int64)
+    for it in range(params.iterations):
+        p = pts @ r.T + t
+        matched, vox = _match(layer, p, max_d2)
+        if len(matched) < params.min_matches:
+            stats["refine_reason"] = 1.0
+            return np.asarray(pose, dtype=np.float64), stats | {"refine_matches": float(len(matched))}
+        q, n, c = p[matched], layer.normal[vox].astype(np.float64), layer.centroid[vox].astype(np.float64)
+        res = np.einsum("ij,ij->i", n, q - c)
+        w = layer.planarity[vox] / (1.0 + (res / params.cauchy) ** 2)
+        m = (w[:, None] * q).sum(0) / max(w.sum(), 1e-9)
+        arm = q - m
+        jr = np.cross(arm, n)  # d r / d omega
+        if four_dof:
+            jac = np.column_stack([jr[:, 2], n])
+        else:
+            jac = np.column_stack([jr, n])
+        h = jac.T @ (w[:, None] * jac) + 1e-6 * np.eye(jac.shape[1])
+        delta = -np.linalg.solve(h, jac.T @ (w * res))
+        omega = np.array([0.0, 0.0, delta[0]]) if four_dof else delta[:3]
+        dt = delta[-3:]
+        dr = _skew_apply(omega)
+        # p' = m + dR (p - m) + dt  =>  R' = dR R, t' = dR (t - m) + m + dt
+        r = dr @ r
+        t = dr @ (t - m) + m + dt
+        stats["refine_iterations"] = float(it + 1)
+        if np.linalg.norm(dt) < 1e-3 and np.linalg.norm(omega) < 1e-5:
+            break
+    p = pts @ r.T + t
+    matched, vox = _match(layer, p, max_d2)
+    res = np.abs(np.einsum("ij,ij->i", layer.normal[vox], p[matched] - layer.centroid[vox]))
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = r, t + centre
+    moved = float(np.linalg.norm(out[:3, 3] - np.asarray(pose)[:3, 3]))
+    stats.update(
+        {
+            "refine_matches": float(len(matched)),
+            "refine_fitness": float(len(matched) / max(len(pts), 1)),
+            "refine_residual_median": float(np.median(res)) if len(res) else float("nan"),
+            "refine_moved_m": moved,
+        }
+    )
+    if moved > params.max_correction_m:
+        stats["refine_reason"] = 2.0
+        return np.asarray(pose, dtype=np.float64), stats
+    return out, stats
