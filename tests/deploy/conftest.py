@@ -1,34 +1,12 @@
-"""Shared readers of the deployment files: the rendered kustomization and the router config."""
+"""Fixtures: the rendered kustomization and the map-build Job."""
 
 from __future__ import annotations
 
-import shutil
-import subprocess
-from pathlib import Path
 from typing import Any
 
 import pytest
 import yaml
-
-DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
-
-
-def render_kustomization() -> list[dict[str, Any]]:
-    """`kubectl kustomize deploy/` when kubectl is installed; otherwise the resources the
-    kustomization lists plus its generated ConfigMap, which is all this one uses."""
-    if shutil.which("kubectl"):
-        out = subprocess.run(
-            ["kubectl", "kustomize", str(DEPLOY)], check=True, capture_output=True, text=True
-        ).stdout
-        return [d for d in yaml.safe_load_all(out) if d]
-    kust = yaml.safe_load((DEPLOY / "kustomization.yaml").read_text())
-    docs = [d for f in kust["resources"] for d in yaml.safe_load_all((DEPLOY / f).read_text()) if d]
-    for gen in kust.get("configMapGenerator", []):
-        data = {Path(f).name: (DEPLOY / f).read_text() for f in gen["files"]}
-        docs.append(
-            {"apiVersion": "v1", "kind": "ConfigMap", "metadata": {"name": gen["name"]}, "data": data}
-        )
-    return docs
+from deploy_files import DEPLOY, render_kustomization
 
 
 @pytest.fixture(scope="session")
@@ -39,9 +17,3 @@ def rendered() -> list[dict[str, Any]]:
 @pytest.fixture(scope="session")
 def mapbuild_job() -> dict[str, Any]:
     return yaml.safe_load((DEPLOY / "mapbuild-job.yaml").read_text())
-
-
-def one(docs: list[dict[str, Any]], kind: str, name: str) -> dict[str, Any]:
-    found = [d for d in docs if d["kind"] == kind and d["metadata"]["name"] == name]
-    assert len(found) == 1, f"{kind}/{name}: {len(found)} found"
-    return found[0]

@@ -7,7 +7,7 @@ from typing import Any
 
 import kubernetes_validate
 import pytest
-from conftest import DEPLOY, one
+from deploy_files import DEPLOY, one
 
 # The oldest Kubernetes minor still maintained when these were written, and the newest known.
 VERSIONS = ["1.30.0", "1.37.0"]

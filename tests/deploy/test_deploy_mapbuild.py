@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 
 import httpx
-from conftest import DEPLOY, one
+from deploy_files import DEPLOY, one
 
 from soar.mappkg import write_map_package
 from soar_service.testing import running_service

@@ -9,7 +9,7 @@ import shutil
 import subprocess
 
 import pytest
-from conftest import DEPLOY, one
+from deploy_files import DEPLOY, one
 
 CFG = (DEPLOY / "haproxy.cfg").read_text()
 
