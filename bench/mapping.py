@@ -1,16 +1,19 @@
-"""Fast map building benchmark: per scene the build time by phase and the accuracy table.
+"""Map building and localization benchmark: per scene the build, its accuracy and its peers.
 
-Each run goes through the product command (`soar map build`), so the timings and metrics are
-those a user gets; they are read back from the package's manifest. Runs:
-  fast      the shipped encoder + a head on the feature buffer, per benchmark scene
-  full      the paper protocol (the whole network) with the fast build's training time
-  random    the fast pipeline on an untrained encoder (does pretraining help?)
-  xyz       the fast pipeline with the xyz-input ablation encoder (untrained, as `random`)
-Resumable: a run already in bench/results/mapping.json is skipped; the file is rewritten
-after every run. The generalisation scene (a seed used nowhere else) is generated on demand.
+Each map is built with the product command (`soar map build`, the default cell route), so the
+build time and the IMU-gravity figures are those a user gets; they are read back from the
+package's manifest. The built map is then evaluated in process on the same test frames with
+gravity from the scan, without gravity (6-DoF), and without the surface refinement (the
+head + RANSAC alone). Peers on the same frames: Open3D FPFH + RANSAC against the training
+flights' cloud (6-DoF; 4-DoF with gravity), and an L1 regression head on the same
+descriptors. Resumable: a scene already in bench/results/mapping.json is skipped unless
+--force; the file is rewritten after every scene.
 
-    python bench/mapping.py                               # all scenes, fast + baselines
-    python bench/mapping.py --scenes town --runs fast     # one scene, one run
+    python bench/mapping.py                                  # all scenes, with peers
+    python bench/mapping.py --scenes town --no-peers         # one scene, the map only
+
+Scenes: lab, campus, town, road of `soar data synth` (seed 0), and the generalisation scenes
+`gen-town` (town, seed 7777) and `gen-campus` (campus, seed 9001), used for no tuning.
 """
 
 from __future__ import annotations
@@ -21,87 +24,144 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-
-from soar.mappkg import json_safe
+from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "bench"))
 RESULTS = ROOT / "bench" / "results" / "mapping.json"
 SOAR = [sys.executable, "-m", "soar.cli"]
-GEN_DIR = ROOT / "data" / "synth-gen"
-GEN_SEED = 7777  # soar.fastmap.synthframes.GENERALISATION_SEED: neither benchmark nor pretraining
-ACCURACY = ("sr", "recall_5m", "rte_m", "rre_deg", "mean_t_m", "mean_r_deg", "median_t_m", "median_r_deg")
+GEN = {"gen-town": ("town", 7777), "gen-campus": ("campus", 9001)}
+PER_SEQ = ("sr", "median_t_m", "median_r_deg", "frames", "query_ms_p50", "recall_5m", "mean_t_m")
 
 
 def scene_dir(scene: str) -> Path:
-    if scene == "gen":
-        d = GEN_DIR / "town"
-        if not (d / "04").is_dir():
-            cmd = [*SOAR, "data", "synth", "--out", str(GEN_DIR), "--scenes", "town", "--seed", str(GEN_SEED)]
+    if scene in GEN:
+        kind, seed = GEN[scene]
+        root = ROOT / "data" / f"synth-{scene}"
+        if not (root / kind / "04").is_dir():
+            cmd = [*SOAR, "data", "synth", "--out", str(root), "--scenes", kind, "--seed", str(seed)]
             subprocess.run(cmd, check=True, cwd=ROOT)
-        return d
+        return root / kind
     return ROOT / "data" / "synth" / scene
 
 
-def run_build(scene: str, run: str, args: argparse.Namespace, budget_min: float | None) -> dict:
-    map_id = f"bench-{scene}-{run}"
+def _seq_row(s: dict[str, Any]) -> dict[str, Any]:
+    row = {k: s.get(k) for k in PER_SEQ}
+    row["query_p50_ms"] = row.pop("query_ms_p50")
+    return row
+
+
+def build(scene: str, args: argparse.Namespace) -> tuple[dict[str, Any], Path]:
+    map_id = f"bench-{scene}"
     out = Path(args.store) / map_id
     cmd = [*SOAR, "map", "build", "--scene", str(scene_dir(scene)), "--out", str(out)]
     cmd += ["--eval-every", str(args.eval_every), "--work", str(Path(args.work) / map_id)]
-    if run == "full":
-        cmd += ["--method", "full", "--minutes", f"{budget_min:.2f}"]
-    else:
-        cmd += ["--method", "fast", "--copies", str(args.copies), "--head-steps", str(args.head_steps)]
-        cmd += {"fast": [], "random": ["--encoder", "random"], "xyz": ["--encoder", "random-xyz"]}[run]
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True, cwd=ROOT)
     wall = time.perf_counter() - t0
     version = sorted(p for p in out.iterdir() if (p / "manifest.json").is_file())[-1]
     manifest = json.loads((version / "manifest.json").read_text())
-    per_seq = manifest["evaluation"]["per_sequence"]
-    return {
-        "command": " ".join(cmd[2:]).replace(str(ROOT) + "/", ""),
-        "wall_seconds": wall,
-        "build_seconds": manifest["build_seconds"],
-        "training": manifest.get("training", {}),
-        "accuracy": {s: {k: v.get(k) for k in (*ACCURACY, "frames")} for s, v in per_seq.items()},
-        "metrics": manifest["metrics"],
+    files = manifest.get("files", {})
+    row = {
+        "command": " ".join(["soar", *cmd[3:]]).replace(str(ROOT) + "/", ""),
+        "build_s": wall,
+        "build_phases_s": manifest["build_seconds"],
+        "model_mb": (manifest["model"]["bytes"] + sum(f["bytes"] for f in files.values())) / 1e6,
+        "model_onnx_mb": manifest["model"]["bytes"] / 1e6,
+        "surface_mb": sum(f["bytes"] for f in files.values()) / 1e6,
+        "cells": manifest["training"].get("cells"),
+        "head_fit": manifest["training"].get("fit"),
+        "sequences": {s: _seq_row(v) for s, v in manifest["evaluation"]["per_sequence"].items()},
     }
+    return row, version
+
+
+def variants(version: Path, scene: str, args: argparse.Namespace) -> dict[str, Any]:
+    """The built map on the same frames: gravity from the scan, none (6-DoF), and no refinement."""
+    from soar.data.sequence import open_sequence
+    from soar.evaluate import evaluate_sequence
+    from soar.mappkg import load_map
+
+    model = load_map(version)
+    seqs = [open_sequence(scene_dir(scene) / s) for s in ("03", "04")]
+    out: dict[str, Any] = {}
+    for name, gravity, refine in (
+        ("gravity_scan", "scan", True),
+        ("no_gravity_6dof", "none", True),
+        ("imu_no_refine", "imu", False),
+    ):
+        surface = model.pipeline.surface
+        if not refine:
+            model.pipeline.surface = None
+        every = args.eval_every if gravity != "none" else 2 * args.eval_every
+        out[name] = {
+            s.name: _seq_row(evaluate_sequence(model, s, every=every, gravity=gravity, progress=False)[0])
+            for s in seqs
+        }
+        model.pipeline.surface = surface
+        print(f"   {name}: " + json.dumps({k: (v["sr"], v["median_t_m"]) for k, v in out[name].items()}))
+    return out
+
+
+def peers(scene: str, args: argparse.Namespace) -> dict[str, Any]:
+    import peers as p
+
+    from soar.data.sequence import open_sequence
+    from soar.geometry.descriptors import DescriptorConfig
+
+    d = scene_dir(scene)
+    train = [f for s in ("01", "02") for f in open_sequence(d / s)]
+    test_every = {s: [open_sequence(d / s)[i] for i in range(0, 200, args.eval_every)] for s in ("03", "04")}
+    out: dict[str, Any] = {}
+    cfg = DescriptorConfig(max_anchors=768, max_neighbours=3072)
+    out["l1_regression_head"] = p.run_l1(train[::1], test_every, cfg, args.l1_minutes)
+    print("   l1: " + json.dumps({k: v["sr"] for k, v in out["l1_regression_head"]["sequences"].items()}))
+    sparse = {s: fr[:: max(1, args.fpfh_every // args.eval_every)] for s, fr in test_every.items()}
+    out["open3d_fpfh"] = p.run_fpfh(train[::2], sparse)
+    print(
+        "   fpfh: "
+        + json.dumps(
+            {v: {k: r["sr"] for k, r in s.items()} for v, s in out["open3d_fpfh"]["sequences"].items()}
+        )
+    )
+    return out
 
 
 def main() -> None:
+    from soar.mappkg import json_safe
+
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenes", default="town,lab,campus,road,gen")
-    ap.add_argument("--runs", default="fast,full,random,xyz")
-    ap.add_argument("--xyz-scene", default="gen", help="The one scene of the xyz ablation.")
-    ap.add_argument("--eval-every", type=int, default=4)
-    ap.add_argument("--copies", type=int, default=1)
-    ap.add_argument("--head-steps", type=int, default=3000)
+    ap.add_argument("--scenes", default="lab,campus,town,road,gen-town,gen-campus")
+    ap.add_argument("--eval-every", type=int, default=4, help="every n-th test frame (200 per sequence)")
+    ap.add_argument("--fpfh-every", type=int, default=20, help="FPFH peers: every n-th test frame (slow)")
+    ap.add_argument("--l1-minutes", type=float, default=3.0)
+    ap.add_argument("--no-peers", action="store_true")
+    ap.add_argument("--force", action="store_true")
     ap.add_argument("--store", default="/tmp/soar-bench-maps")
     ap.add_argument("--work", default="/tmp/soar-bench-runs")
     args = ap.parse_args()
-    results = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {"scenes": {}}
-    results["settings"] = {k: getattr(args, k) for k in ("eval_every", "copies", "head_steps")}
+    results = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {}
+    if "method" not in results or results.get("method") != "cells":
+        results = {"method": "cells", "previous": results, "scenes": {}}
+    results["settings"] = {"eval_every": args.eval_every, "fpfh_every": args.fpfh_every}
+    results["command"] = "python bench/mapping.py"
     for scene in args.scenes.split(","):
-        done = results["scenes"].setdefault(scene, {})
-        for run in args.runs.split(","):
-            if run in done or (run == "xyz" and scene != args.xyz_scene):
-                continue
-            budget = None
-            if run == "full":
-                if "fast" not in done:
-                    continue  # equal budget needs the fast build's time
-                b = done["fast"]["build_seconds"]
-                budget = (b.get("features", 0) + b.get("head", 0)) / 60.0
-            print(f"== {scene} {run}", flush=True)
-            done[run] = run_build(scene, run, args, budget)
-            RESULTS.parent.mkdir(parents=True, exist_ok=True)
-            RESULTS.write_text(json.dumps(json_safe(results), indent=2) + "\n")
-            acc = done[run]["accuracy"]
-            print(
-                json.dumps(
-                    {s: {k: a[k] for k in ("sr", "median_t_m", "median_r_deg")} for s, a in acc.items()}
-                )
+        if scene in results["scenes"] and not args.force:
+            continue
+        print(f"== {scene}", flush=True)
+        row, version = build(scene, args)
+        print(
+            "   imu: "
+            + json.dumps(
+                {k: (v["sr"], v["median_t_m"], v["median_r_deg"]) for k, v in row["sequences"].items()}
             )
+        )
+        row["variants"] = variants(version, scene, args)
+        if not args.no_peers:
+            row["peers"] = peers(scene, args)
+        results["scenes"][scene] = row
+        RESULTS.parent.mkdir(parents=True, exist_ok=True)
+        RESULTS.write_text(json.dumps(json_safe(results), indent=1) + "\n")
 
 
 if __name__ == "__main__":

@@ -38,7 +38,8 @@ def main() -> None:
     with SequenceWriter(args.out, sensor) as writer:
         for i in picks:
             frame = seq[int(i)]
-            writer.add(frame.points, frame.pose, frame.timestamp)
+            imu = None if frame.gravity is None else (frame.gravity, frame.gravity_sigma_deg)
+            writer.add(frame.points, frame.pose, frame.timestamp, imu)
     (args.out / "SOURCE.txt").write_text(
         f"frames {picks.tolist()} of sequence {args.sequence.parent.name}/{args.sequence.name}\n"
     )
@@ -49,6 +50,7 @@ def main() -> None:
 
 def record_expected(scans_dir: Path, map_dir: Path) -> None:
     """Localize each bundled scan once and write the outcome to expected.json."""
+    from soar.geometry.gravity import GravityPrior
     from soar.mappkg import open_map
     from soar.metrics import rotation_error, translation_error
 
@@ -57,7 +59,8 @@ def record_expected(scans_dir: Path, map_dir: Path) -> None:
     rows = []
     for i in range(len(seq)):
         frame = seq[i]
-        res = model.localize(frame.points)
+        prior = None if frame.gravity is None else GravityPrior(tuple(frame.gravity), frame.gravity_sigma_deg)
+        res = model.localize(frame.points, gravity=prior)
         t = float(translation_error(frame.pose, res.pose))
         r = float(rotation_error(frame.pose, res.pose))
         rows.append(
@@ -68,6 +71,7 @@ def record_expected(scans_dir: Path, map_dir: Path) -> None:
                 "r_err_deg": r,
                 "success": bool(t <= 5.0 and r <= 5.0),
                 "inlier_ratio": res.inlier_ratio,
+                "gravity_source": res.gravity_source,
             }
         )
     out = {"map_id": model.map_id, "map_version": model.version, "scans": rows}

@@ -11,6 +11,7 @@ import pytest
 
 from soar.assets import demo_map_dir, demo_scans_dir, maps_store_dir
 from soar.data.sequence import open_sequence
+from soar.geometry.gravity import GravityPrior
 from soar.mappkg import list_versions, load_newest
 from soar.metrics import rotation_error, translation_error
 
@@ -38,7 +39,10 @@ def test_bundled_scans_localize_as_recorded(demo_map) -> None:
     successes = []
     for i, want in enumerate(expected["scans"]):
         frame = seq[i]
-        res = demo_map.localize(frame.points)
+        res = demo_map.localize(
+            frame.points, gravity=GravityPrior(tuple(frame.gravity), frame.gravity_sigma_deg)
+        )
+        assert res.gravity_source == want["gravity_source"] == "request"
         t = float(translation_error(frame.pose, res.pose))
         r = float(rotation_error(frame.pose, res.pose))
         assert res.success == want["solved"]
@@ -52,3 +56,23 @@ def test_bundled_scans_localize_as_recorded(demo_map) -> None:
     n, sr = len(successes), demo_map.metrics["sr"]
     band = 3.0 * math.sqrt(max(sr * (1.0 - sr), 1.0 / n) / n) + 1.0 / n
     assert abs(float(np.mean(successes)) - sr) <= band
+
+
+def test_demo_map_localizes_its_scans(demo_map) -> None:
+    """The bundled map is accurate: every bundled scan within 0.5 m / 0.5 deg with the IMU's gravity,
+    and within 5 m / 5 deg with gravity estimated from the scan alone."""
+    assert demo_map.method == "cells"
+    seq = open_sequence(demo_scans_dir())
+    assert seq.gravity is not None, "the bundled scans carry their IMU gravity (imu.txt)"
+    for i in range(len(seq)):
+        frame = seq[i]
+        prior = GravityPrior(tuple(frame.gravity), frame.gravity_sigma_deg)
+        res = demo_map.localize(frame.points, gravity=prior)
+        assert res.success
+        assert translation_error(frame.pose, res.pose) < 0.5
+        assert rotation_error(frame.pose, res.pose) < 0.5
+        assert res.confidence > 0.5
+        own = demo_map.localize(frame.points)
+        assert own.gravity_source == "scan"
+        assert own.success and translation_error(frame.pose, own.pose) < 5.0
+        assert rotation_error(frame.pose, own.pose) < 5.0

@@ -50,15 +50,23 @@ def register(app: typer.Typer) -> None:
         threads: int = typer.Option(
             2, "--threads", min=1, help="torch threads for the checkpoint predictor."
         ),
+        gravity: str = typer.Option(
+            "imu",
+            "--gravity",
+            help="Cell maps: level with the data set's IMU gravity (imu), the scan's own estimate "
+            "(scan), or not at all, solving 6-DoF (none).",
+        ),
     ) -> None:
         """Evaluate a checkpoint or a map: Recall@1, SR, RTE/RRE, errors, confidence calibration."""
         from rich.console import Console
 
-        from soar.evaluate import SOLVERS, results_table, run_evaluation
-        from soar.pose import RansacParams
+        from soar.evaluate import GRAVITY, SOLVERS, results_table, run_evaluation
+        from soar.pose import Confidence, RansacParams
 
         if solver not in SOLVERS:
             raise typer.BadParameter(f"--solver must be one of {SOLVERS}, got {solver!r}")
+        if gravity not in GRAVITY:
+            raise typer.BadParameter(f"--gravity must be one of {GRAVITY}, got {gravity!r}")
         names = [s.strip() for s in seqs.split(",") if s.strip()]
         if not names:
             raise typer.BadParameter("--seqs names no sequence")
@@ -74,6 +82,8 @@ def register(app: typer.Typer) -> None:
             torch.set_num_threads(threads)
         predictor, confidence, ransac, meta = _load_predictor(checkpoint, map_dir)
         params = ransac if isinstance(ransac, RansacParams) else RansacParams()
+        if gravity == "none" and getattr(predictor, "pipeline", None) is not None:
+            confidence = Confidence.from_dict(predictor.manifest.get("confidence_6dof"))
         console = Console()
         try:
             summary = run_evaluation(
@@ -86,6 +96,7 @@ def register(app: typer.Typer) -> None:
                 confidence=confidence,
                 seed=seed,
                 meta={**meta, "data": str(data)},
+                gravity=gravity,
             )
         except (OSError, ValueError) as exc:  # unreadable or malformed scan files mid-run
             console.print(f"[red]evaluation stopped: {exc}[/red]")

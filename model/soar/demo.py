@@ -43,6 +43,14 @@ def _wait_ready(url: str, proc: subprocess.Popen, timeout: float = 180.0) -> Non
     raise RuntimeError(f"the server was not ready within {timeout:.0f} s")
 
 
+def _gravity_query(frame) -> str:
+    """The IMU's gravity as the REST query parameters curl sends."""
+    if frame.gravity is None:
+        return ""
+    g = ",".join(f"{v:.6f}" for v in frame.gravity)
+    return f"?gravity={g}&gravity_sigma_deg={frame.gravity_sigma_deg:g}"
+
+
 def _errors(gt: np.ndarray, est: np.ndarray) -> tuple[float, float]:
     from soar.metrics import rotation_error, translation_error
 
@@ -92,7 +100,11 @@ def main() -> None:
         with Client(f"127.0.0.1:{grpc_port}", timeout=30.0) as client, tempfile.TemporaryDirectory() as tmp:
             for i in range(len(seq)):
                 frame = seq[i]
-                res = client.localize(DEMO_MAP_ID, frame.points)
+                # The drone's IMU gives gravity (roll and pitch); the bundled scans carry it in imu.txt.
+                gravity = None if frame.gravity is None else [float(g) for g in frame.gravity]
+                res = client.localize(
+                    DEMO_MAP_ID, frame.points, gravity=gravity, gravity_sigma_deg=frame.gravity_sigma_deg
+                )
                 t, r = _errors(frame.pose, res.pose)
                 rows.append(("grpc", t, r, res.success))
                 table.add_row(
@@ -120,7 +132,7 @@ def main() -> None:
                         "Content-Type: application/x-soar-scan",
                         "--data-binary",
                         f"@{payload}",
-                        f"{http}/v1/maps/{DEMO_MAP_ID}/localize",
+                        f"{http}/v1/maps/{DEMO_MAP_ID}/localize{_gravity_query(frame)}",
                     ],
                     capture_output=True,
                     text=True,

@@ -166,7 +166,10 @@ def summarize(frames: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         out["predict_ms_p50"] = float(np.median(pred))
         out["solver_ms_p50"] = float(np.median(solve))
         out["solver_ms_p99"] = float(np.percentile(solve, 99))
-        total = [f["timings_ms"].get("total", f["timings_ms"]["predict"] + f["timings_ms"]["solver"]) for f in frames]
+        total = [
+            f["timings_ms"].get("total", f["timings_ms"]["predict"] + f["timings_ms"]["solver"])
+            for f in frames
+        ]
         out["query_ms_p50"] = float(np.median(total))
         out["query_ms_p90"] = float(np.percentile(total, 90))
         out["inlier_ratio_mean"] = float(np.mean([f["inlier_ratio"] for f in frames]))

@@ -360,7 +360,9 @@ class MapModel:
     @property
     def model_bytes(self) -> int:
         """Bytes of the package's model and its extra files (what loading it costs)."""
-        extra = sum(int(m.get("bytes", 0)) for m in self.manifest.get("files", {}).values() if isinstance(m, dict))
+        extra = sum(
+            int(m.get("bytes", 0)) for m in self.manifest.get("files", {}).values() if isinstance(m, dict)
+        )
         return int(self.manifest["model"].get("bytes", (self.path / MODEL_FILE).stat().st_size)) + extra
 
     @property
@@ -462,7 +464,8 @@ class MapModel:
             inlier_ratio=float(res.inlier_ratio),
             confidence=self.pipeline.confidence(solved),
             timings={
-                "preprocess_ms": solved.timings.get("gravity_ms", 0.0) + solved.timings.get("describe_ms", 0.0),
+                "preprocess_ms": solved.timings.get("gravity_ms", 0.0)
+                + solved.timings.get("describe_ms", 0.0),
                 "inference_ms": solved.timings.get("inference_ms", 0.0),
                 "solver_ms": solved.timings.get("solver_ms", 0.0) + solved.timings.get("refine_ms", 0.0),
             },

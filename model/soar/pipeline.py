@@ -22,8 +22,8 @@ import numpy as np
 
 from soar.geometry.descriptors import DescriptorConfig, ScanDescriptors, describe
 from soar.geometry.gravity import GravityPrior, estimate_gravity
-from soar.pose import Confidence, PoseResult, RansacParams, kabsch, solve_pose
 from soar.geometry.surface import SurfaceLayer
+from soar.pose import Confidence, PoseResult, RansacParams, kabsch, solve_pose
 from soar.pose.ransac4 import Ransac4Params, solve_pose_4dof
 from soar.pose.refine import RefineParams, refine_pose
 
@@ -133,7 +133,9 @@ class CellPipeline:
         out.timings["gravity_ms"] = t_g
         if out.result.success and self.surface is not None:
             t1 = time.perf_counter()
-            out.pose, st = refine_pose(points, out.pose, self.surface, self.centre, self.refine, four_dof=False)
+            out.pose, st = refine_pose(
+                points, out.pose, self.surface, self.centre, self.refine, four_dof=False
+            )
             out.result.stats.update(st)
             out.timings["refine_ms"] = (time.perf_counter() - t1) * 1e3
         return out

@@ -130,8 +130,8 @@ def build_cell_map(
             import typer
 
             typer.echo(
-                f"ONNX parity vs torch: max |diff| {par['xyz_max_abs_m']:.2e} m on {100 * par['rows_equal']:.2f} % "
-                "of anchors (the rest: near-tied cells ordered differently)",
+                f"ONNX parity vs torch: max |diff| {par['xyz_max_abs_m']:.2e} m on "
+                f"{100 * par['rows_equal']:.2f} % of anchors (the rest: near-tied cells ordered differently)",
                 err=True,
             )
             manifest = cell_manifest(map_id, head, centre, opts, sensor, training, par)

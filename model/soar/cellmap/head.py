@@ -90,10 +90,11 @@ class CellHead(nn.Module):
         return xyz, p
 
 
-def _lr_at(step: int, total: int, warmup: int, lr: float) -> float:
+def _lr_at(step: int, progress: float, warmup: int, lr: float) -> float:
+    """Linear warm-up over ``warmup`` steps, then a cosine over ``progress`` in [0, 1]."""
     if step < warmup:
         return lr * (step + 1) / warmup
-    frac = min(1.0, (step - warmup) / max(1, total - warmup))
+    frac = min(1.0, max(0.0, progress))
     return lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
 
 
@@ -107,9 +108,9 @@ def train_head(
 ) -> dict[str, Any]:
     """Train ``head`` in place on (features, true class, true offset) rows; returns a log.
 
-    The budget is wall-clock time: after a few steps the total step count is planned from the
-    measured step time (at most ``max_epochs`` epochs), so the cosine schedule ends when the time
-    does, and the loop stops at the budget whatever happens to the machine's speed.
+    The budget is wall-clock time and the cosine schedule runs on the elapsed share of it (or of
+    ``max_epochs``, whichever is further), so it ends when the time does however the machine's
+    speed changes on the way (a busy machine gives fewer steps, never a schedule cut short).
     """
     from tqdm import tqdm
 
@@ -125,20 +126,20 @@ def train_head(
     gen = torch.Generator().manual_seed(opts.seed)
     budget = opts.minutes * 60.0
     cap = steps_per_epoch * opts.max_epochs
-    total = cap
-    plan_at = 25
     step, epoch = 0, 0
     log: dict[str, Any] = {"rows": n, "epochs": 0, "steps": 0}
-    bar = tqdm(total=total, desc="head", unit="step", disable=not progress, leave=False)
+    bar = tqdm(total=int(budget), desc="head", unit="s", disable=not progress, leave=False)
     head.train()
     t0 = time.perf_counter()
     loss_c = loss_o = torch.zeros(())
-    while step < total:
+    done = False
+    while not done:
         perm = torch.randperm(n, generator=gen)
         for b in range(steps_per_epoch):
             idx = perm[b * opts.batch : (b + 1) * opts.batch]
+            frac = max(step / cap, (time.perf_counter() - t0) / budget)
             for g in opt.param_groups:
-                g["lr"] = _lr_at(step, total, opts.warmup, opts.lr)
+                g["lr"] = _lr_at(step, frac, opts.warmup, opts.lr)
             h = head.features(x[idx])
             loss_c = ce(head.classify(h), y[idx])
             loss_o = (head.offsets_for(h, y[idx]) - o[idx]).abs().sum(dim=1).mean()
@@ -147,19 +148,14 @@ def train_head(
             loss.backward()
             opt.step()
             step += 1
-            bar.update(1)
             elapsed = time.perf_counter() - t0
-            if step == plan_at:
-                total = int(max(plan_at + 1, min(cap, budget / (elapsed / step))))
-                bar.total = total
-                bar.refresh()
             if step % 50 == 0:
-                bar.set_postfix(ce=f"{loss_c.item():.2f}", off=f"{loss_o.item():.3f}")
-            if step >= total or elapsed > budget:
+                bar.n = min(int(elapsed), int(budget))
+                bar.set_postfix(step=step, ce=f"{loss_c.item():.2f}", off=f"{loss_o.item():.3f}")
+            if step >= cap or elapsed > budget:
+                done = True
                 break
         epoch += 1
-        if time.perf_counter() - t0 > budget:
-            break
     bar.close()
     head.eval()
     log.update(

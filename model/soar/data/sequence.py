@@ -55,7 +55,9 @@ class Sequence:
             raise IndexError(f"frame {i} out of range for {len(self)} frames")
         i %= len(self)
         g = None if self.gravity is None else self.gravity[i]
-        return Frame(self.load_points(i), self.poses[i], float(self.timestamps[i]), i, g, self.gravity_sigma_deg)
+        return Frame(
+            self.load_points(i), self.poses[i], float(self.timestamps[i]), i, g, self.gravity_sigma_deg
+        )
 
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self)):

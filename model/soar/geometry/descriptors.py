@@ -112,11 +112,11 @@ def _bin_table(radius: float, rings: int) -> tuple[np.ndarray, int, int]:
     Pairs beyond the radius land in the trash bin ``rings * dz_bins``; one extra last entry
     catches r^2 past the table, so a pair's bin is one gather with no mask.
     """
-    n_r2 = int(math.ceil(radius * radius / R2_STEP)) + 1
+    n_r2 = math.ceil(radius * radius / R2_STEP) + 1
     r = np.sqrt(np.arange(n_r2) * R2_STEP)
     ring = np.minimum((r / radius * rings).astype(np.int64), rings - 1)
     top = DZ_EDGES[-1]
-    n_dz = int(round(2 * top / DZ_STEP)) + 1
+    n_dz = round(2 * top / DZ_STEP) + 1
     dz = np.arange(n_dz) * DZ_STEP - top
     edges = np.concatenate([-np.array(DZ_EDGES[::-1]), np.array(DZ_EDGES)])
     dz_bin = np.clip(np.searchsorted(edges, dz, side="right") - 1, 0, len(edges) - 2)
@@ -218,7 +218,8 @@ def describe_levelled(levelled: np.ndarray, cfg: DescriptorConfig) -> tuple[np.n
         anchors = anchors[keep]
     if len(anchors) < cfg.min_anchors:
         raise ValueError(
-            f"the scan gives {len(anchors)} anchors at {cfg.anchor_voxel} m; at least {cfg.min_anchors} needed"
+            f"the scan gives {len(anchors)} anchors at {cfg.anchor_voxel} m; "
+            f"at least {cfg.min_anchors} needed"
         )
     return anchors, ring_descriptors(anchors, nbr, cfg), len(nbr)
 

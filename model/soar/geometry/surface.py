@@ -52,7 +52,9 @@ class SurfaceLayer:
         return buf.tell()
 
     def write(self, f) -> None:
-        frac = np.clip(np.round((self.centroid / self.voxel - self.ijk) * 255 - 127.5), -127, 127).astype(np.int8)
+        frac = np.clip(np.round((self.centroid / self.voxel - self.ijk) * 255 - 127.5), -127, 127).astype(
+            np.int8
+        )
         np.savez_compressed(
             f,
             voxel=np.float64(self.voxel),

@@ -24,12 +24,14 @@ _FACES = np.array([[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 
 @dataclass(frozen=True)
 class RefineParams:
     scan_voxel: float = 1.0
-    iterations: int = 6
-    max_distance: float = 2.0  # metres from a point to its matched centroid
+    iterations: int = 6  # per stage
+    # Coarse to fine: metres from a point to its matched centroid at each stage. The first stage
+    # captures the few metres by which a scan levelled with its own gravity estimate may be off.
+    stages: tuple[float, ...] = (4.0, 2.0, 1.0)
     cauchy: float = 0.3  # metres: the scale of the robust weight
     max_points: int = 1200
     min_matches: int = 50
-    max_correction_m: float = 3.0  # a refinement that moves further than this is refused
+    max_correction_m: float = 10.0  # a refinement that moves further than this is refused
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -39,7 +41,8 @@ class RefineParams:
         unknown = set(d) - set(cls.__dataclass_fields__)
         if unknown:
             raise ValueError(f"unknown refinement parameters: {sorted(unknown)}")
-        return cls(**d)
+        kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
+        return cls(**kw)
 
 
 def _skew_apply(omega: np.ndarray) -> np.ndarray:
@@ -92,11 +95,14 @@ def refine_pose(
     r = np.asarray(pose, dtype=np.float64)[:3, :3].copy()
     t = np.asarray(pose, dtype=np.float64)[:3, 3] - centre
     stats: dict[str, float] = {"refine_iterations": 0.0}
-    max_d2 = params.max_distance**2
+    schedule = [d for d in params.stages for _ in range(params.iterations)]
+    max_d2 = schedule[-1] ** 2
     matched = np.zeros(0, dtype=np.int64)
-    for it in range(params.iterations):
+    it = 0
+    while it < len(schedule):
+        d_max = schedule[it]
         p = pts @ r.T + t
-        matched, vox = _match(layer, p, max_d2)
+        matched, vox = _match(layer, p, d_max * d_max)
         if len(matched) < params.min_matches:
             stats["refine_reason"] = 1.0
             return np.asarray(pose, dtype=np.float64), stats | {"refine_matches": float(len(matched))}
@@ -106,10 +112,7 @@ def refine_pose(
         m = (w[:, None] * q).sum(0) / max(w.sum(), 1e-9)
         arm = q - m
         jr = np.cross(arm, n)  # d r / d omega
-        if four_dof:
-            jac = np.column_stack([jr[:, 2], n])
-        else:
-            jac = np.column_stack([jr, n])
+        jac = np.column_stack([jr[:, 2], n]) if four_dof else np.column_stack([jr, n])
         h = jac.T @ (w[:, None] * jac) + 1e-6 * np.eye(jac.shape[1])
         delta = -np.linalg.solve(h, jac.T @ (w * res))
         omega = np.array([0.0, 0.0, delta[0]]) if four_dof else delta[:3]
@@ -119,8 +122,11 @@ def refine_pose(
         r = dr @ r
         t = dr @ (t - m) + m + dt
         stats["refine_iterations"] = float(it + 1)
+        it += 1
         if np.linalg.norm(dt) < 1e-3 and np.linalg.norm(omega) < 1e-5:
-            break
+            # Converged at this distance: go on with the next, tighter stage.
+            while it < len(schedule) and schedule[it] == d_max:
+                it += 1
     p = pts @ r.T + t
     matched, vox = _match(layer, p, max_d2)
     res = np.abs(np.einsum("ij,ij->i", layer.normal[vox], p[matched] - layer.centroid[vox]))
