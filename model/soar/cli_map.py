@@ -14,17 +14,36 @@ def localize_cmd(
     scan: Path = typer.Argument(..., help="Scan: .pcd, .ply, KITTI .bin, .npy or a codec payload (.soar)."),
     map_dir: Path = typer.Option(None, "--map", help="Map version or map directory (default: the demo map)."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
+    gravity: str = typer.Option(
+        None, "--gravity", help="The IMU's gravity: down vector x,y,z in the sensor frame."
+    ),
+    roll_pitch: str = typer.Option(
+        None, "--roll-pitch", help="The IMU's attitude instead: roll,pitch in degrees."
+    ),
+    gravity_sigma_deg: float = typer.Option(1.0, help="1-sigma of the gravity prior in degrees."),
 ) -> None:
-    """Localize one scan against a map package, in process (no server)."""
+    """Localize one scan against a map package, in process (no server).
+
+    Without --gravity or --roll-pitch, gravity is estimated from the scan itself.
+    """
     from soar.assets import demo_map_dir
+    from soar.geometry.gravity import GravityPrior
     from soar.mappkg import MapError, open_map
     from soar_client.codec import CodecError, decode
     from soar_client.pointfiles import PointFileError, read_points
 
     try:
+        prior = None
+        if gravity and roll_pitch:
+            raise ValueError("give --gravity or --roll-pitch, not both")
+        if gravity:
+            prior = GravityPrior(tuple(float(v) for v in gravity.split(",")), gravity_sigma_deg)
+        elif roll_pitch:
+            roll, pitch = (float(v) for v in roll_pitch.split(","))
+            prior = GravityPrior.from_roll_pitch(roll, pitch, gravity_sigma_deg)
         model = open_map(map_dir or demo_map_dir())
         points = decode(scan.read_bytes()) if scan.suffix == ".soar" else read_points(scan)
-        result = model.localize(points)
+        result = model.localize(points, gravity=prior)
     except (MapError, CodecError, PointFileError, ValueError, OSError) as exc:
         typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
         raise typer.Exit(2) from None
@@ -41,6 +60,7 @@ def localize_cmd(
         "num_inliers": result.num_inliers,
         "num_correspondences": result.num_correspondences,
         "confidence": result.confidence,
+        "gravity_source": result.gravity_source,
         "timings_ms": result.timings,
     }
     if as_json:

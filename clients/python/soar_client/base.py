@@ -50,7 +50,7 @@ class ClientBase:
         return secure_channel(target, creds, options=opts)
 
     def _routed(self, map_id: str) -> tuple[tuple[str, str], ...]:
-        """Call metadata; ``x-soar-map-id`` lets a load balancer route gRPC by map (deploy/nginx.conf)."""
+        """Call metadata; ``x-soar-map-id`` lets a load balancer route gRPC by map (deploy/haproxy.cfg)."""
         return (*self._metadata, ("x-soar-map-id", map_id)) if map_id else self._metadata
 
     @property
