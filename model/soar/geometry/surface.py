@@ -19,9 +19,10 @@ import numpy as np
 
 KEY_BITS = 21  # per axis: +-1,048 km at 1 m voxels
 _OFFSET = 1 << (KEY_BITS - 1)
+FACES = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]])
 
 
-def _keys(ijk: np.ndarray) -> np.ndarray:
+def voxel_keys(ijk: np.ndarray) -> np.ndarray:
     u = (ijk + _OFFSET).astype(np.int64)
     return (u[:, 0] << (2 * KEY_BITS)) | (u[:, 1] << KEY_BITS) | u[:, 2]
 
@@ -38,10 +39,23 @@ class SurfaceLayer:
     def __len__(self) -> int:
         return len(self.keys)
 
+    @property
+    def face_neighbours(self) -> np.ndarray:
+        """(V, 6) index of each voxel's six face neighbours (-1 where empty), built on first use."""
+        cached = getattr(self, "_faces", None)
+        if cached is None:
+            cached = np.full((len(self.keys), 6), -1, dtype=np.int64)
+            for j, off in enumerate(FACES):
+                k = voxel_keys(self.ijk.astype(np.int64) + off)
+                pos = np.minimum(np.searchsorted(self.keys, k), len(self.keys) - 1)
+                cached[:, j] = np.where(self.keys[pos] == k, pos, -1)
+            self._faces = cached
+        return cached
+
     def lookup(self, points: np.ndarray) -> np.ndarray:
         """Index of the voxel holding each point (relative to the scene centre), -1 where empty."""
         ijk = np.floor(points / self.voxel).astype(np.int64)
-        k = _keys(ijk)
+        k = voxel_keys(ijk)
         pos = np.searchsorted(self.keys, k)
         pos = np.minimum(pos, len(self.keys) - 1)
         return np.where(self.keys[pos] == k, pos, -1)
@@ -79,7 +93,7 @@ class SurfaceLayer:
             planarity = z["planarity"].astype(np.float32) / 255.0
         if ijk.ndim != 2 or ijk.shape[1] != 3 or len(frac) != len(ijk) or len(normal) != len(ijk):
             raise ValueError(f"{path}: malformed surface layer")
-        keys = _keys(ijk)
+        keys = voxel_keys(ijk)
         if len(keys) > 1 and not (np.diff(keys) > 0).all():
             raise ValueError(f"{path}: surface keys are not sorted")
         centroid = ((ijk + (frac + 127.5) / 255.0) * voxel).astype(np.float32)
@@ -91,7 +105,7 @@ def build_surface(points: np.ndarray, voxel: float = 1.0, min_points: int = 2) -
     """The layer of a cloud (N, 3) relative to the scene centre (the training flights' points)."""
     pts = np.asarray(points, dtype=np.float64)
     ijk = np.floor(pts / voxel).astype(np.int64)
-    keys = _keys(ijk)
+    keys = voxel_keys(ijk)
     uniq, inv, counts = np.unique(keys, return_inverse=True, return_counts=True)
     keep = counts >= min_points
     # Moments per voxel: count, sum, sum of outer products (for the neighbourhood scatter).
@@ -109,7 +123,7 @@ def build_surface(points: np.ndarray, voxel: float = 1.0, min_points: int = 2) -
             for dz in (-1, 0, 1):
                 if dx == dy == dz == 0:
                     continue
-                k = _keys(vox_ijk + np.array([dx, dy, dz]))
+                k = voxel_keys(vox_ijk + np.array([dx, dy, dz]))
                 pos = np.minimum(np.searchsorted(uniq, k), len(uniq) - 1)
                 hit = uniq[pos] == k
                 n_s[hit] += counts[pos[hit]]

@@ -16,9 +16,7 @@ from typing import Any
 import numpy as np
 
 from soar.geometry.descriptors import voxel_centroids
-from soar.geometry.surface import SurfaceLayer
-
-_FACES = np.array([[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]])
+from soar.geometry.surface import FACES, SurfaceLayer, voxel_keys
 
 
 @dataclass(frozen=True)
@@ -56,24 +54,31 @@ def _skew_apply(omega: np.ndarray) -> np.ndarray:
 
 
 def _match(layer: SurfaceLayer, p: np.ndarray, max_d2: float) -> tuple[np.ndarray, np.ndarray]:
-    """(point indices, voxel indices) of points with a surface voxel within ``max_distance``."""
-    base = np.floor(p / layer.voxel).astype(np.int64)
-    best = np.full(len(p), -1, dtype=np.int64)
-    best_d2 = np.full(len(p), max_d2)
-    from soar.geometry.surface import _keys
+    """(point indices, voxel indices): each point's nearest centroid among the voxel it falls in
+    and that voxel's six face neighbours, where one lies within sqrt(max_d2).
 
-    for off in _FACES:
-        k = _keys(base + off)
-        pos = np.minimum(np.searchsorted(layer.keys, k), len(layer.keys) - 1)
-        hit = layer.keys[pos] == k
-        d = p[hit] - layer.centroid[pos[hit]]
-        d2 = np.einsum("ij,ij->i", d, d)
-        idx = np.flatnonzero(hit)
-        better = d2 < best_d2[idx]
-        best[idx[better]] = pos[hit][better]
-        best_d2[idx[better]] = d2[better]
-    ok = np.flatnonzero(best >= 0)
-    return ok, best[ok]
+    A point in an occupied voxel takes the neighbours from the layer's precomputed table; only
+    points in empty voxels search their six neighbours' keys.
+    """
+    base = np.floor(p / layer.voxel).astype(np.int64)
+    k0 = voxel_keys(base)
+    pos = np.minimum(np.searchsorted(layer.keys, k0), len(layer.keys) - 1)
+    hit = layer.keys[pos] == k0
+    cand = np.full((len(p), 7), -1, dtype=np.int64)
+    cand[hit, 0] = pos[hit]
+    cand[hit, 1:] = layer.face_neighbours[pos[hit]]
+    miss = np.flatnonzero(~hit)
+    for j, off in enumerate(FACES):
+        k = voxel_keys(base[miss] + off)
+        q = np.minimum(np.searchsorted(layer.keys, k), len(layer.keys) - 1)
+        cand[miss, j + 1] = np.where(layer.keys[q] == k, q, -1)
+    valid = cand >= 0
+    d = p[:, None, :] - layer.centroid[np.maximum(cand, 0)]
+    d2 = np.where(valid, np.einsum("nkj,nkj->nk", d, d), np.inf)
+    j = d2.argmin(axis=1)
+    rows = np.arange(len(p))
+    ok = np.flatnonzero(d2[rows, j] < max_d2)
+    return ok, cand[ok, j[ok]]
 
 
 def refine_pose(
