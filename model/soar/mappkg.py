@@ -12,7 +12,6 @@ import hashlib
 import json
 import math
 import os
-import re
 import shutil
 import tempfile
 import time
@@ -23,14 +22,14 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from soar_client.names import check_map_id, check_version, is_map_id, is_version
+
 if TYPE_CHECKING:
     from soar.geometry.gravity import GravityPrior
 
 SCHEMA_VERSION = 1
 MODEL_FILE = "model.onnx"
 MANIFEST_FILE = "manifest.json"
-MAP_ID_PATTERN = re.compile(r"^[a-z0-9][a-z0-9._-]{0,63}$")
-VERSION_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 DEFAULT_LIMITS = {"min_points": 100, "max_points": 400_000}
 
 
@@ -43,12 +42,10 @@ class DeadlineExceeded(TimeoutError):
 
 
 def validate_map_id(map_id: str) -> str:
-    """Return ``map_id`` if it is a safe store key (no path traversal), else raise ValueError."""
-    if not isinstance(map_id, str) or not MAP_ID_PATTERN.fullmatch(map_id):
-        raise ValueError(f"invalid map id {map_id!r}: expected [a-z0-9][a-z0-9._-]{{0,63}}")
-    if ".." in map_id:
-        raise ValueError(f"invalid map id {map_id!r}: '..' is not allowed")
-    return map_id
+    """Return ``map_id`` if it is a safe store key (no path traversal), else raise ValueError.
+
+    The rule is ``soar_client.names``, the one the service and the client apply."""
+    return check_map_id(map_id)
 
 
 def new_version() -> str:
@@ -61,7 +58,7 @@ def list_versions(store: Path, map_id: str) -> list[str]:
     root = Path(store) / validate_map_id(map_id)
     if not root.is_dir():
         return []
-    names = [p.name for p in root.iterdir() if p.is_dir() and VERSION_PATTERN.fullmatch(p.name)]
+    names = [p.name for p in root.iterdir() if p.is_dir() and is_version(p.name)]
     return sorted(names)
 
 
@@ -70,7 +67,7 @@ def list_map_ids(store: Path) -> list[str]:
     store = Path(store)
     if not store.is_dir():
         return []
-    return sorted(p.name for p in store.iterdir() if p.is_dir() and MAP_ID_PATTERN.fullmatch(p.name))
+    return sorted(p.name for p in store.iterdir() if p.is_dir() and is_map_id(p.name))
 
 
 def sha256_file(path: Path) -> str:
@@ -146,7 +143,13 @@ def read_manifest(version_dir: Path) -> dict[str, Any]:
 
 def json_safe(obj: Any) -> Any:
     """NaN and infinity (e.g. the median error of a sequence with no solved frame) -> null,
-    recursively, so the JSON is strict. Used for manifests, evaluation reports and benchmarks."""
+    recursively, so the JSON is strict. numpy scalars become Python numbers and numpy arrays
+    nested lists first, so ``np.float32("nan")`` is caught too (it is no ``float``).
+    Used for manifests, evaluation reports and benchmarks."""
+    if isinstance(obj, np.ndarray):
+        obj = obj.tolist()
+    elif isinstance(obj, np.generic):
+        obj = obj.item()
     if isinstance(obj, float) and not math.isfinite(obj):
         return None
     if isinstance(obj, dict):
@@ -174,8 +177,7 @@ def write_map_package(
     """
     map_id = validate_map_id(manifest["map_id"])
     version = version or manifest.get("version") or new_version()
-    if not VERSION_PATTERN.fullmatch(version):
-        raise ValueError(f"invalid version {version!r}")
+    check_version(version)
     root = Path(store) / map_id
     root.mkdir(parents=True, exist_ok=True)
     final = root / version

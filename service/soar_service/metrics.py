@@ -5,7 +5,8 @@ from __future__ import annotations
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, ProcessCollector, generate_latest
 
-from soar_service.registry import MAP_ID_RE, MapRegistry
+from soar_client.names import is_map_id
+from soar_service.registry import MapRegistry
 from soar_service.results import LocalizeOutcome
 
 STAGE_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
@@ -39,7 +40,7 @@ class ServiceMetrics:
 
     def observe(self, transport: str, map_id: str, code: str, outcome: LocalizeOutcome | None) -> None:
         # Label only ids that name a map in the store, so random ids cannot grow the series.
-        label = map_id if MAP_ID_RE.fullmatch(map_id or "") and code != "NOT_FOUND" else "_other"
+        label = map_id if is_map_id(map_id) and code != "NOT_FOUND" else "_other"
         self.requests.labels(map_id=label, code=code, transport=transport).inc()
         if outcome is not None:
             for stage in STAGES:

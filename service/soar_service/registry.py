@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import logging
-import re
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -28,27 +27,29 @@ from pathlib import Path
 from typing import Any
 
 from soar.mappkg import MapError, MapModel, list_versions, load_map, read_manifest, sha256_file
+from soar_client import names
 from soar_service.errors import ServiceError, invalid, not_found, unavailable
 
 log = logging.getLogger("soar_service.registry")
 
-MAP_ID_RE = re.compile(r"[a-z0-9][a-z0-9._-]{0,63}")
-VERSION_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
 
 # Listeners hear (map_id, state) with state "serving", "not_serving" or "removed".
 Listener = Callable[[str, str], None]
 
 
 def check_map_id(map_id: str) -> str:
-    if not isinstance(map_id, str) or not MAP_ID_RE.fullmatch(map_id):
-        raise invalid(f"invalid map id {map_id!r}: expected [a-z0-9][a-z0-9._-]{{0,63}}")
-    return map_id
+    """``map_id``, or INVALID_ARGUMENT (400) under the one rule of ``soar_client.names``."""
+    try:
+        return names.check_map_id(map_id)
+    except ValueError as exc:
+        raise invalid(str(exc)) from None
 
 
 def check_version(version: str) -> str:
-    if not VERSION_RE.fullmatch(version) or ".." in version:
-        raise invalid(f"invalid map version {version!r}")
-    return version
+    try:
+        return names.check_version(version)
+    except ValueError as exc:
+        raise invalid(str(exc)) from None
 
 
 def _version_signature(path: Path) -> tuple[int, ...]:
@@ -108,13 +109,13 @@ class MapRegistry:
             return []
         ids = []
         for child in sorted(self.store.iterdir()):
-            if child.is_dir() and MAP_ID_RE.fullmatch(child.name) and self._versions(child.name):
+            if child.is_dir() and names.is_map_id(child.name) and self._versions(child.name):
                 ids.append(child.name)
         return ids
 
     def _versions(self, map_id: str) -> list[str]:
         try:
-            return [v for v in list_versions(self.store, map_id) if VERSION_RE.fullmatch(v)]
+            return list_versions(self.store, map_id)
         except (MapError, OSError, ValueError):
             return []
 

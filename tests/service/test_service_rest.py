@@ -154,8 +154,10 @@ def test_unknown_invalid_and_corrupt_maps(http: httpx.Client) -> None:
     scan = {"content": encode(synthetic_points()), "headers": {"Content-Type": "application/x-soar-scan"}}
     _err(http.post("/v1/maps/nope/localize", **scan), 404, "NOT_FOUND")
     _err(http.get("/v1/maps/nope"), 404, "NOT_FOUND")
-    for bad in ("Tiny", "..x", "-x", "a%5C..%5Cb", "x" * 65):
+    for bad in ("Tiny", "..x", "a..b", "-x", "a%5C..%5Cb", "x" * 65):
         _err(http.post(f"/v1/maps/{bad}/localize", **scan), 400, "INVALID_ARGUMENT")
+    for bad_version in ("v" * 65, "a..b"):  # the map packages' rule: 64 characters, no '..'
+        _err(http.post(f"/v1/maps/tiny/localize?version={bad_version}", **scan), 400, "INVALID_ARGUMENT")
     # An encoded slash makes other path segments: no route, never a file-system lookup.
     assert http.post("/v1/maps/a%2F..%2Ftiny/localize", **scan).status_code in (400, 404)
     err = _err(http.post("/v1/maps/broken/localize", **scan), 503, "UNAVAILABLE")
