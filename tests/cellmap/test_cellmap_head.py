@@ -1,0 +1,142 @@
+"""World cells, the cell head's training and its ONNX export (parity with torch)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from soar.cellmap.cells import CellGrid  # noqa: E402
+from soar.cellmap.head import CellHead, HeadConfig, HeadTraining, topk_hit_rate, train_head  # noqa: E402
+
+# --- cells ------------------------------------------------------------------------------------
+
+
+def test_cell_grid_fit_classify_offsets_round_trip() -> None:
+    rng = np.random.default_rng(0)
+    xyz = np.column_stack([rng.uniform(-60, 60, 3000), rng.uniform(-30, 90, 3000), rng.uniform(-5, 25, 3000)])
+    grid = CellGrid.fit(xyz, 12.0)
+    classes = grid.classify(xyz)
+    assert (classes >= 0).all() and classes.max() == grid.num_classes - 1
+    assert grid.num_classes == len(np.unique(classes)) == (grid.lookup >= 0).sum()
+    off = grid.offsets(xyz, classes)
+    np.testing.assert_allclose(grid.ref[classes] + off * grid.size, xyz, atol=1e-9)
+    # The reference is the cell's centre in the plane: offsets stay within half a cell.
+    assert np.abs(off[:, :2]).max() <= 0.5 + 1e-9
+    # ... and its anchors' mean height.
+    for c in (0, grid.num_classes // 2):
+        np.testing.assert_allclose(grid.ref[c, 2], xyz[classes == c, 2].mean())
+
+
+def test_cell_grid_leaves_empty_cells_and_the_outside_unclassified() -> None:
+    xyz = np.array([[0.0, 0.0, 1.0], [1.0, 1.0, 3.0], [25.0, 0.0, 0.0], [0.0, 37.0, 2.0]])
+    grid = CellGrid.fit(xyz, 10.0)
+    assert grid.num_classes == 3  # (0, 0) twice, (2, 0) and (0, 3); the cells between are no classes
+    classes = grid.classify(xyz)
+    assert classes[0] == classes[1] and len(set(classes.tolist())) == 3
+    np.testing.assert_allclose(grid.ref[classes[0], 2], 2.0)
+    outside = np.array([[12.0, 12.0, 0.0], [-50.0, 0.0, 0.0], [0.0, 500.0, 0.0]])
+    assert (grid.classify(outside) == -1).all()
+    sparse = CellGrid.fit(xyz, 10.0, min_count=2)
+    assert sparse.num_classes == 1
+
+
+# --- training -------------------------------------------------------------------------------------
+
+
+def _separable_rows(cells: int = 16, per_cell: int = 60, dim: int = 40, seed: int = 0):
+    """Descriptors that tell their cell apart (a prototype per cell + noise), with world positions."""
+    rng = np.random.default_rng(seed)
+    side = int(np.ceil(np.sqrt(cells)))
+    centres = np.array([[12.0 * (c % side) + 6, 12.0 * (c // side) + 6] for c in range(cells)])
+    proto = rng.normal(0, 1, (cells, dim))
+    label = np.repeat(np.arange(cells), per_cell)
+    feats = (proto[label] + rng.normal(0, 0.6, (len(label), dim))).astype(np.float32)
+    xy = centres[label] + rng.uniform(-5.5, 5.5, (len(label), 2))
+    xyz = np.column_stack([xy, rng.normal(0, 2, len(label))])
+    return feats, xyz
+
+
+def _trained_head(feats: np.ndarray, xyz: np.ndarray, top_k: int = 3):
+    grid = CellGrid.fit(xyz, 12.0)
+    classes = grid.classify(xyz)
+    offsets = grid.offsets(xyz, classes)
+    mean, std = feats.mean(axis=0), feats.std(axis=0) + 1e-3
+    cfg = HeadConfig(width=32, layers=2, top_k=top_k)
+    torch.manual_seed(0)
+    head = CellHead(feats.shape[1], grid.num_classes, grid.ref, grid.size, mean, std, cfg)
+    # Bounded by epochs (70 steps), with wall-clock room to spare on a slow machine.
+    opts = HeadTraining(minutes=1.0, max_epochs=10, batch=128, warmup=10, threads=2)
+    log = train_head(feats, classes, offsets, head, opts, progress=False)
+    return head, grid, classes, log
+
+
+@pytest.fixture(scope="module")
+def trained():
+    feats, xyz = _separable_rows()
+    head, grid, classes, log = _trained_head(feats, xyz)
+    return feats, xyz, head, grid, classes, log
+
+
+def test_train_head_beats_chance_clearly(trained) -> None:
+    feats, _, head, grid, classes, log = trained
+    assert log["steps"] >= 50 and log["rows"] == len(feats)
+    assert np.isfinite(log["final_ce"]) and np.isfinite(log["final_offset_l1"])
+    # Rows it has not seen: the same places under another noise draw.
+    noisy = feats + np.random.default_rng(1).normal(0, 0.3, feats.shape).astype(np.float32)
+    hit = topk_hit_rate(head, noisy, classes)
+    chance = head.cfg.top_k / grid.num_classes  # 3 / 16
+    assert set(hit) == {"top1", "top3"}
+    # Measured: top-1 0.98, top-3 0.99.
+    assert hit["top3"] > 0.9 > 4 * chance, hit
+    assert hit["top1"] > 0.7, hit
+
+
+def test_trained_head_offsets_land_inside_the_right_cell(trained) -> None:
+    feats, xyz, head, grid, classes, _ = trained
+    with torch.no_grad():
+        got, prob = (t.numpy() for t in head(torch.from_numpy(feats[:500])))
+    assert got.shape == (500, 3, 3) and prob.shape == (500, 3)
+    assert (np.diff(prob, axis=1) <= 1e-7).all()  # top-k in order
+    right = grid.classify(got[:, 0].astype(np.float64)) == classes[:500]
+    assert right.mean() > 0.8
+    # Where the top cell is right, the offset brings the hypothesis within a few metres.
+    err = np.linalg.norm(got[right, 0, :2] - xyz[:500][right, :2], axis=1)
+    assert np.median(err) < 5.0
+
+
+def test_untrained_head_is_near_chance() -> None:
+    feats, xyz = _separable_rows(seed=2)
+    grid = CellGrid.fit(xyz, 12.0)
+    classes = grid.classify(xyz)
+    torch.manual_seed(0)
+    head = CellHead(
+        feats.shape[1], grid.num_classes, grid.ref, grid.size, 0.0, 1.0, HeadConfig(width=64, layers=2)
+    )
+    assert topk_hit_rate(head, feats, classes)["top3"] < 0.4
+
+
+# --- export ---------------------------------------------------------------------------------------
+
+
+def test_export_matches_torch_in_onnxruntime(trained, tmp_path) -> None:
+    pytest.importorskip("onnxruntime")
+    import onnxruntime as ort
+
+    from soar.cellmap.export import export_head, parity
+    from soar.pipeline import INPUT, OUTPUTS
+
+    feats, _, head, _, _, _ = trained
+    path = export_head(head, tmp_path / "model.onnx")
+    par = parity(head, path, feats)
+    assert par["rows_equal"] >= 0.99, par
+    assert par["xyz_max_abs_m"] <= 1e-4 and par["prob_max_abs"] <= 1e-4, par
+    # The anchor count is dynamic: one row, an odd count, many.
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    assert [i.name for i in sess.get_inputs()] == [INPUT]
+    for m in (1, 37, 2000):
+        x = np.ascontiguousarray(np.resize(feats, (m, feats.shape[1])))
+        xyz, prob = sess.run(list(OUTPUTS), {INPUT: x})
+        assert xyz.shape == (m, 3, 3) and prob.shape == (m, 3)
+        assert xyz.dtype == np.float32 and np.isfinite(xyz).all()
