@@ -224,8 +224,37 @@ def cell_manifest(
     }
 
 
+@dataclass
+class _Decoy:
+    """A held-out frame mirrored left-right: the same descriptors (they see only r and dz), the
+    same cells, but no rigid motion puts it onto the map, so any pose found for it is wrong."""
+
+    points: np.ndarray
+    pose: np.ndarray
+    gravity: np.ndarray | None
+    gravity_sigma_deg: float
+    index: int
+    timestamp: float = 0.0
+
+    @classmethod
+    def of(cls, frame: Any) -> _Decoy:
+        flip = np.array([1.0, -1.0, 1.0])
+        g = getattr(frame, "gravity", None)
+        return cls(
+            frame.points * flip.astype(np.float32),
+            frame.pose,
+            None if g is None else np.asarray(g) * flip,
+            float(getattr(frame, "gravity_sigma_deg", 1.0)),
+            int(getattr(frame, "index", 0)),
+        )
+
+
 def calibrate_cells(model: Any, train_paths: list[Path], opts: CellBuildOptions):
-    """Confidence models (4-DoF with IMU gravity, 6-DoF without) on the held-out training frames."""
+    """Confidence models (4-DoF with IMU gravity, 6-DoF without) on the held-out training frames.
+
+    Held-out frames of a map's own flights nearly all succeed, which would leave a constant
+    confidence; mirrored copies of them (``_Decoy``) add what a wrong pose's statistics look like.
+    """
     import typer
 
     from soar.evaluate import evaluate_frame
@@ -239,11 +268,29 @@ def calibrate_cells(model: Any, train_paths: list[Path], opts: CellBuildOptions)
             evaluate_frame(model, f, model.ransac, solve_pose, seed=opts.seed, gravity=gravity)
             for f in frames
         ]
+        decoys = [
+            evaluate_frame(model, _Decoy.of(f), model.ransac, solve_pose, seed=opts.seed, gravity=gravity)
+            for f in frames
+        ]
+        for d in decoys:
+            d["success"] = False  # no pose of a mirrored scan is right
         conf = Confidence()
-        if recs:
-            conf.fit([r["stats"] for r in recs], [bool(r["success"]) for r in recs])
+        both = recs + decoys
+        if both:
+            conf.fit([r["stats"] for r in both], [bool(r["success"]) for r in both])
         ok = sum(r["success"] for r in recs)
-        typer.echo(f"confidence ({gravity}) fitted on {len(recs)} held-out frames ({ok} successes)", err=True)
-        report[gravity] = {"frames": len(recs), "successes": int(ok)}
+        solved_decoys = sum(bool(d["solved"]) for d in decoys)
+        typer.echo(
+            f"confidence ({gravity}) fitted on {len(recs)} held-out frames ({ok} successes) and "
+            f"{len(decoys)} mirrored decoys ({solved_decoys} solved, all wrong)",
+            err=True,
+        )
+        report[gravity] = {
+            "frames": len(recs),
+            "successes": int(ok),
+            "decoys": len(decoys),
+            "decoys_solved": int(solved_decoys),
+            "model": conf.kind,
+        }
         models.append(conf)
     return models[0], models[1], report
