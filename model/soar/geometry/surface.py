@@ -12,6 +12,8 @@ int64 keys (numpy only).
 from __future__ import annotations
 
 import io
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -85,12 +87,15 @@ class SurfaceLayer:
 
     @classmethod
     def load(cls, path: Path) -> SurfaceLayer:
-        with np.load(path, allow_pickle=False) as z:
-            voxel = float(z["voxel"])
-            ijk = z["ijk"].astype(np.int64)
-            frac = z["frac"].astype(np.float32)
-            normal = z["normal"].astype(np.float32) / 127.0
-            planarity = z["planarity"].astype(np.float32) / 255.0
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                voxel = float(z["voxel"])
+                ijk = z["ijk"].astype(np.int64)
+                frac = z["frac"].astype(np.float32)
+                normal = z["normal"].astype(np.float32) / 127.0
+                planarity = z["planarity"].astype(np.float32) / 255.0
+        except (KeyError, EOFError, zipfile.BadZipFile, zlib.error) as exc:  # truncated or foreign files
+            raise ValueError(f"{path}: unreadable surface layer ({exc})") from None
         if ijk.ndim != 2 or ijk.shape[1] != 3 or len(frac) != len(ijk) or len(normal) != len(ijk):
             raise ValueError(f"{path}: malformed surface layer")
         keys = voxel_keys(ijk)
