@@ -116,6 +116,12 @@ def test_surface_load_rejects_unsorted_or_malformed_files(world, tmp_path) -> No
     np.savez(tmp_path / "short.npz", **(parts | {"normal": parts["normal"][:-3]}))
     with pytest.raises(ValueError, match="malformed"):
         SurfaceLayer.load(tmp_path / "short.npz")
+    np.savez(tmp_path / "partial.npz", **{k: v for k, v in parts.items() if k != "planarity"})
+    (tmp_path / "truncated.npz").write_bytes((tmp_path / "ok.npz").read_bytes()[:500])
+    (tmp_path / "foreign.npz").write_bytes(b"not a surface layer" * 10)
+    for name in ("partial", "truncated", "foreign"):
+        with pytest.raises(ValueError):
+            SurfaceLayer.load(tmp_path / f"{name}.npz")
 
 
 # --- refinement -----------------------------------------------------------------------------------
