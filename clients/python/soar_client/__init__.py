@@ -27,12 +27,14 @@ if TYPE_CHECKING:
         UnavailableError,
         UnknownMapError,
     )
+    from soar_client.options import ClientOptions
     from soar_client.results import LocalizeResult, MapInfo, StreamItem, Timings
 
 # public name (__all__) -> the module that defines it
 _HOMES = {
     "AsyncClient": "aio",
     "Client": "client",
+    "ClientOptions": "options",
     **dict.fromkeys(["CodecError", "decode", "encode", "encode_range_image", "peek_header"], "codec"),
     **dict.fromkeys(
         [
@@ -73,6 +75,7 @@ __all__ = [
     "AuthError",
     "BadScanError",
     "Client",
+    "ClientOptions",
     "CodecError",
     "DeadlineError",
     "LocalizeResult",

@@ -7,7 +7,6 @@ import contextlib
 import itertools
 import time
 import uuid
-from collections import OrderedDict, deque
 from collections.abc import AsyncIterable, AsyncIterator, Awaitable, Callable, Iterable, Sequence
 from typing import Any, TypeVar
 
@@ -17,14 +16,17 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from soar_client.base import ClientBase
 from soar_client.codec import CodecError
-from soar_client.errors import BadScanError, SoarError, UnavailableError, from_rpc_error, from_status_number
+from soar_client.core import Action, Fail, Reconnect, StreamCore, UnaryRetry
+from soar_client.errors import from_rpc_error
 from soar_client.gravity import gravity_message
-from soar_client.link import RETRY_BUDGET_S, Backoff, is_retryable, retry_delay
+from soar_client.options import ClientOptions
 from soar_client.prepare import prepare_query
 from soar_client.proto import localization_pb2 as pb
 from soar_client.proto import localization_pb2_grpc as pb_grpc
 from soar_client.results import LocalizeResult, MapInfo, StreamItem, map_from_proto, result_from_proto
 from soar_client.stream import ScanInput, split_scan
+
+_POLL_S = 0.05
 
 T = TypeVar("T")
 
@@ -36,35 +38,12 @@ class AsyncClient(ClientBase):
     keepalive and stream resumption as ``Client``. Query preparation (crop, voxel mean,
     encode) is CPU work and runs in a worker thread so the event loop stays responsive."""
 
-    def __init__(
-        self,
-        target: str,
-        *,
-        timeout: float = 5.0,
-        retries: int | None = None,
-        retry_budget_s: float = RETRY_BUDGET_S,
-        token: str | None = None,
-        tls: bool = False,
-        root_certificates: bytes | None = None,
-        keepalive_time_ms: int = 20_000,
-        keepalive_timeout_ms: int = 10_000,
-        backoff: Backoff | None = None,
-        step: float = 0.01,
-        options: dict[str, object] | None = None,
-    ) -> None:
+    def __init__(self, target: str, options: ClientOptions | None = None, /, **overrides: Any) -> None:
+        """``overrides`` are ``ClientOptions`` fields (``timeout=3.0, retries=2, ...``)."""
         self._channel = self._setup(
             target,
-            timeout=timeout,
-            retries=retries,
-            retry_budget_s=retry_budget_s,
-            token=token,
-            tls=tls,
-            root_certificates=root_certificates,
-            keepalive_time_ms=keepalive_time_ms,
-            keepalive_timeout_ms=keepalive_timeout_ms,
-            backoff=backoff,
-            step=step,
-            options=options,
+            options,
+            overrides,
             insecure_channel=grpc.aio.insecure_channel,
             secure_channel=grpc.aio.secure_channel,
         )
@@ -75,27 +54,17 @@ class AsyncClient(ClientBase):
     async def _call(
         self, fn: Callable[..., Awaitable[T]], request: object, timeout: float | None, map_id: str = ""
     ) -> T:
-        deadline = self.timeout if timeout is None else float(timeout)
+        deadline = self._deadline(timeout)
         metadata = self._routed(map_id)
-        started = time.monotonic()
-        attempt = 0
+        retry = UnaryRetry(self.options, time.monotonic())
         while True:
             try:
                 return await fn(request, timeout=deadline, metadata=metadata)
             except grpc.RpcError as err:
-                wait = None
-                if is_retryable(err.code()):
-                    wait = retry_delay(
-                        attempt,
-                        time.monotonic() - started,
-                        retries=self.retries,
-                        budget_s=self.retry_budget_s,
-                        backoff=self.backoff,
-                    )
+                wait = retry.after(err.code(), time.monotonic())
                 if wait is None:
                     raise from_rpc_error(err) from None
                 await asyncio.sleep(wait)
-                attempt += 1
 
     async def close(self) -> None:
         await self._channel.close()
@@ -145,7 +114,7 @@ class AsyncClient(ClientBase):
             encoding=encoding,
             bandwidth_kbps=bandwidth_kbps,
             prepare=prepare,
-            step=self.step,
+            step=self.options.step,
         )
         req = pb.LocalizeRequest(
             map_id=map_id,
@@ -187,7 +156,7 @@ class AsyncClient(ClientBase):
                 encoding=encoding,
                 bandwidth_kbps=bandwidth_kbps,
                 prepare=prepare,
-                step=self.step,
+                step=self.options.step,
             )
             req = pb.LocalizeStreamRequest(
                 map_id=map_id,
@@ -202,10 +171,7 @@ class AsyncClient(ClientBase):
             open_call=lambda: self._stub.LocalizeStream(metadata=self._routed(map_id)),
             build=build,
             scans=scans,
-            window=window,
-            answer_timeout=self.timeout if timeout is None else float(timeout),
-            retries=self.stream_retries,
-            backoff=self.backoff,
+            core=self._stream_core(window, timeout),
         )
         async for item in stream.run():
             yield item
@@ -221,7 +187,8 @@ async def _aiter(scans: Iterable[ScanInput] | AsyncIterable[ScanInput]) -> Async
 
 
 class _AsyncResumableStream:
-    """The asyncio twin of ``stream.ResumableStream``: same bookkeeping, tasks not threads."""
+    """The asyncio driver of ``core.StreamCore``: the same decisions as
+    ``stream.ResumableStream``, tasks instead of threads."""
 
     def __init__(
         self,
@@ -229,30 +196,16 @@ class _AsyncResumableStream:
         open_call: Callable[[], Any],
         build: Callable[[str, np.ndarray], tuple[Any, int]],
         scans: Iterable[ScanInput] | AsyncIterable[ScanInput],
-        window: int,
-        answer_timeout: float,
-        retries: int,
-        backoff: Backoff,
+        core: StreamCore,
     ) -> None:
-        if window < 1:
-            raise ValueError("window must be >= 1")
         self._open_call = open_call
         self._build = build
         self._scans = scans
-        self._window = window
-        self._answer_timeout = answer_timeout
-        self._retries = retries
-        self._backoff = backoff
-        self._unanswered: OrderedDict[str, tuple[Any, int]] = OrderedDict()
-        self._answered: set[str] = set()
-        self._outbox: deque[str] = deque()
-        self._sent_at: dict[str, float] = {}
-        self._feeder_done = False
+        self._core = core
         self._changed = asyncio.Event()  # something was queued, answered or finished
         self._events: asyncio.Queue[tuple[str, int, Any]] = asyncio.Queue()
-        self._attempt = 0
         self._call: Any = None
-        self._tasks: list[asyncio.Task] = []
+        self._tasks: list[asyncio.Task[None]] = []
 
     def _poke(self) -> None:
         self._changed.set()
@@ -260,48 +213,43 @@ class _AsyncResumableStream:
     async def _wait_change(self) -> None:
         self._changed.clear()
         with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(self._changed.wait(), 0.05)
+            await asyncio.wait_for(self._changed.wait(), _POLL_S)
 
     async def _feed(self) -> None:
         counter = itertools.count()
         prefix = uuid.uuid4().hex[:12]
+        core = self._core
         try:
             async for item in _aiter(self._scans):
                 rid, points = split_scan(item, counter, prefix)
-                while len(self._unanswered) >= self._window:
+                while not core.has_room():
                     await self._wait_change()
-                if rid in self._unanswered or rid in self._answered:
-                    await self._events.put(
-                        ("local", -1, StreamItem(rid, error=BadScanError(f"duplicate request_id {rid!r}")))
-                    )
+                if not core.admit(rid):
+                    await self._events.put(("wake", -1, None))
                     continue
                 try:
                     req, nbytes = await asyncio.to_thread(self._build, rid, points)
                 except (CodecError, ValueError, TypeError) as exc:
-                    self._answered.add(rid)
-                    await self._events.put(("local", -1, StreamItem(rid, error=BadScanError(str(exc)))))
+                    core.refuse(rid, str(exc))
+                    await self._events.put(("wake", -1, None))
                     continue
-                self._unanswered[rid] = (req, nbytes)
-                self._outbox.append(rid)
+                core.queue(rid, req, nbytes)
                 self._poke()
         except Exception as exc:
             await self._events.put(("fail", -1, exc))
         finally:
-            self._feeder_done = True
+            core.end_input()
             self._poke()
             await self._events.put(("wake", -1, None))
 
     async def _write(self, call: Any, attempt: int) -> None:
+        core = self._core
         try:
-            while attempt == self._attempt:
-                if self._outbox:
-                    rid = self._outbox.popleft()
-                    entry = self._unanswered.get(rid)
-                    if entry is None:
-                        continue
-                    self._sent_at[rid] = time.monotonic()
-                    await call.write(entry[0])
-                elif self._feeder_done:
+            while attempt == core.attempt:
+                req = core.next_request(time.monotonic())
+                if req is not None:
+                    await call.write(req)
+                elif core.writing_done():
                     await call.done_writing()
                     return
                 else:
@@ -321,83 +269,47 @@ class _AsyncResumableStream:
             await self._events.put(("end", attempt, err))
 
     def _open(self) -> None:
-        self._attempt += 1
-        call = self._open_call()
-        self._call = call
-        self._tasks += [
-            asyncio.create_task(self._write(call, self._attempt)),
-            asyncio.create_task(self._read(call, self._attempt)),
-        ]
-
-    def _reopen(self) -> None:
-        self._outbox = deque(self._unanswered.keys())
-        self._sent_at.clear()
+        """Drop the current stream (if any) and open the next; unanswered scans go first."""
+        attempt = self._core.reopen()
         if self._call is not None:
             self._call.cancel()
-        self._open()
-
-    def _answer(self, resp: Any) -> StreamItem | None:
-        rid = resp.request_id
-        entry = self._unanswered.pop(rid, None)
-        if entry is None:
-            return None
-        self._answered.add(rid)
-        now = time.monotonic()
-        latency = (now - self._sent_at.pop(rid, now)) * 1000.0
-        self._poke()
-        if resp.WhichOneof("outcome") == "error":
-            err = from_status_number(resp.error.code, resp.error.message)
-            return StreamItem(rid, error=err, bytes_sent=entry[1], latency_ms=latency)
-        result = result_from_proto(resp.result, bytes_sent=entry[1], latency_ms=latency)
-        return StreamItem(rid, result=result, bytes_sent=entry[1], latency_ms=latency)
-
-    def _finished(self) -> bool:
-        return self._feeder_done and not self._unanswered and self._events.empty()
-
-    def _stalled(self) -> bool:
-        oldest = min(self._sent_at.values(), default=None)
-        return oldest is not None and time.monotonic() - oldest > self._answer_timeout
+        self._call = call = self._open_call()
+        self._tasks += [
+            asyncio.create_task(self._write(call, attempt)),
+            asyncio.create_task(self._read(call, attempt)),
+        ]
 
     async def run(self) -> AsyncIterator[StreamItem]:
         self._tasks.append(asyncio.create_task(self._feed()))
-        failures = 0
+        core = self._core
         try:
             self._open()
-            while not self._finished():
+            while not core.finished():
+                local = core.take_local()
+                if local is not None:
+                    yield local
+                    continue
                 try:
-                    kind, attempt, value = await asyncio.wait_for(self._events.get(), 0.05)
+                    kind, attempt, value = await asyncio.wait_for(self._events.get(), _POLL_S)
                 except TimeoutError:
                     kind, attempt, value = "tick", -1, None
+                action: Action | None = None
                 if kind == "resp":
-                    item = self._answer(value)
+                    item = core.receive(value, time.monotonic())
+                    self._poke()  # room for the feeder
                     if item is not None:
-                        failures = 0
                         yield item
-                    continue
-                if kind == "local":
-                    yield value
-                    continue
-                if kind == "fail":
+                elif kind == "fail":
                     raise value
-                broken: SoarError | None = None
-                if kind == "end" and attempt == self._attempt:
-                    if value is None:
-                        if self._finished():
-                            break
-                        broken = UnavailableError("UNAVAILABLE: stream ended with scans unanswered")
-                    elif is_retryable(value.code()):
-                        broken = from_rpc_error(value)
-                    else:
-                        raise from_rpc_error(value)
-                elif kind == "tick" and self._stalled():
-                    broken = UnavailableError(f"UNAVAILABLE: no answer within {self._answer_timeout:.1f} s")
-                if broken is None:
-                    continue
-                if failures >= self._retries:
-                    raise broken
-                await asyncio.sleep(self._backoff.delay(failures))
-                failures += 1
-                self._reopen()
+                elif kind == "end":
+                    action = core.stream_ended(attempt, value)
+                elif kind == "tick":
+                    action = core.tick(time.monotonic())
+                if isinstance(action, Fail):
+                    raise action.error
+                if isinstance(action, Reconnect):
+                    await asyncio.sleep(action.delay_s)
+                    self._open()
         finally:
             if self._call is not None:
                 self._call.cancel()

@@ -6,16 +6,17 @@ import threading
 import time
 import uuid
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import grpc
 import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from soar_client.base import ClientBase
+from soar_client.core import UnaryRetry
 from soar_client.errors import from_rpc_error
 from soar_client.gravity import gravity_message
-from soar_client.link import RETRY_BUDGET_S, Backoff, is_retryable, retry_delay
+from soar_client.options import ClientOptions
 from soar_client.prepare import prepare_query
 from soar_client.proto import localization_pb2 as pb
 from soar_client.proto import localization_pb2_grpc as pb_grpc
@@ -34,35 +35,12 @@ class Client(ClientBase):
     enough to ride out a replica restart; localization is idempotent; nothing else is
     retried."""
 
-    def __init__(
-        self,
-        target: str,
-        *,
-        timeout: float = 5.0,
-        retries: int | None = None,
-        retry_budget_s: float = RETRY_BUDGET_S,
-        token: str | None = None,
-        tls: bool = False,
-        root_certificates: bytes | None = None,
-        keepalive_time_ms: int = 20_000,
-        keepalive_timeout_ms: int = 10_000,
-        backoff: Backoff | None = None,
-        step: float = 0.01,
-        options: dict[str, object] | None = None,
-    ) -> None:
+    def __init__(self, target: str, options: ClientOptions | None = None, /, **overrides: Any) -> None:
+        """``overrides`` are ``ClientOptions`` fields (``timeout=3.0, retries=2, ...``)."""
         self._channel = self._setup(
             target,
-            timeout=timeout,
-            retries=retries,
-            retry_budget_s=retry_budget_s,
-            token=token,
-            tls=tls,
-            root_certificates=root_certificates,
-            keepalive_time_ms=keepalive_time_ms,
-            keepalive_timeout_ms=keepalive_timeout_ms,
-            backoff=backoff,
-            step=step,
-            options=options,
+            options,
+            overrides,
             insecure_channel=grpc.insecure_channel,
             secure_channel=grpc.secure_channel,
         )
@@ -74,27 +52,17 @@ class Client(ClientBase):
     # ------------------------------------------------------------ plumbing
 
     def _call(self, fn: Callable[..., T], request: object, timeout: float | None, map_id: str = "") -> T:
-        deadline = self.timeout if timeout is None else float(timeout)
+        deadline = self._deadline(timeout)
         metadata = self._routed(map_id)
-        started = time.monotonic()
-        attempt = 0
+        retry = UnaryRetry(self.options, time.monotonic())
         while True:
             try:
                 return fn(request, timeout=deadline, metadata=metadata)
             except grpc.RpcError as err:
-                wait = None
-                if is_retryable(err.code()):
-                    wait = retry_delay(
-                        attempt,
-                        time.monotonic() - started,
-                        retries=self.retries,
-                        budget_s=self.retry_budget_s,
-                        backoff=self.backoff,
-                    )
+                wait = retry.after(err.code(), time.monotonic())
                 if wait is None:
                     raise from_rpc_error(err) from None
                 time.sleep(wait)
-                attempt += 1
 
     def close(self) -> None:
         self._channel.close()
@@ -153,7 +121,12 @@ class Client(ClientBase):
         prior = gravity_message(gravity, roll_pitch_deg, gravity_sigma_deg)  # bad input fails here
         info = self.get_map(map_id, timeout=timeout) if prepare else None
         q = prepare_query(
-            points, info, encoding=encoding, bandwidth_kbps=bandwidth_kbps, prepare=prepare, step=self.step
+            points,
+            info,
+            encoding=encoding,
+            bandwidth_kbps=bandwidth_kbps,
+            prepare=prepare,
+            step=self.options.step,
         )
         req = pb.LocalizeRequest(
             map_id=map_id,
@@ -199,7 +172,7 @@ class Client(ClientBase):
                 encoding=encoding,
                 bandwidth_kbps=bandwidth_kbps,
                 prepare=prepare,
-                step=self.step,
+                step=self.options.step,
             )
             req = pb.LocalizeStreamRequest(
                 map_id=map_id,
@@ -214,10 +187,7 @@ class Client(ClientBase):
             open_call=lambda requests: self._stub.LocalizeStream(requests, metadata=self._routed(map_id)),
             build=build,
             scans=scans,
-            window=window,
-            answer_timeout=self.timeout if timeout is None else float(timeout),
-            retries=self.stream_retries,
-            backoff=self.backoff,
+            core=self._stream_core(window, timeout),
         )
         yield from stream.run()
 
