@@ -53,7 +53,8 @@ def publish(store: Path, map_id: str, version: str) -> None:
     src = sorted(p for p in DEMO.iterdir() if p.is_dir())[-1]
     manifest = json.loads((src / "manifest.json").read_text())
     manifest["map_id"] = map_id
-    write_map_package(store, manifest, src / "model.onnx", version=version)
+    extra = {name: src / name for name in manifest.get("files", {})}  # a cell map's surface.npz
+    write_map_package(store, manifest, src / "model.onnx", version=version, extra_files=extra)
 
 
 def wait_for(url: str, want: str, timeout: float = 15.0) -> dict:
