@@ -1,0 +1,143 @@
+"""POST /v1/maps/{map_id}/localize: one scan in (any upload form of rest_scans), a pose out."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from typing import Annotated
+
+from fastapi import APIRouter, Header, Query, Request
+from fastapi.responses import JSONResponse
+
+from soar_service.errors import ServiceError, invalid
+from soar_service.registry import check_map_id
+from soar_service.rest_deps import LocalizerDep, MetricsDep, RegistryDep, RequestIdDep, SettingsDep
+from soar_service.rest_errors import error_response
+from soar_service.rest_models import LocalizeResponseModel
+from soar_service.rest_scans import SCAN_CONTENT_TYPE, read_body, scan_from_request
+from soar_service.routers.responses import ERROR_RESPONSES
+
+log = logging.getLogger("soar_service.rest")
+
+router = APIRouter(prefix="/v1/maps", tags=["localize"])
+
+LOCALIZE_BODY = {
+    "requestBody": {
+        "required": True,
+        "description": "One scan, sensor frame, metres.",
+        "content": {
+            SCAN_CONTENT_TYPE: {"schema": {"type": "string", "format": "binary"}},
+            "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+            "application/x-kitti-bin": {"schema": {"type": "string", "format": "binary"}},
+            "application/x-pcd": {"schema": {"type": "string", "format": "binary"}},
+            "application/x-ply": {"schema": {"type": "string", "format": "binary"}},
+            "application/x-npy": {"schema": {"type": "string", "format": "binary"}},
+            "multipart/form-data": {
+                "schema": {"type": "object", "properties": {"scan": {"type": "string", "format": "binary"}}}
+            },
+            "application/json": {
+                "schema": {
+                    "type": "object",
+                    "properties": {
+                        "points": {"type": "array"},
+                        "gravity": {
+                            "type": "object",
+                            "properties": {"down": {"type": "array"}, "sigma_deg": {"type": "number"}},
+                        },
+                    },
+                },
+                "example": {
+                    "points": [[1.0, 2.0, 0.5], [3.5, -1.0, 0.2], [10.0, 4.0, -2.0]],
+                    "gravity": {"down": [0.0, 0.0, -1.0], "sigma_deg": 1.0},
+                },
+            },
+        },
+    }
+}
+
+
+@router.post(
+    "/{map_id}/localize",
+    response_model=LocalizeResponseModel,
+    responses=ERROR_RESPONSES,
+    openapi_extra=LOCALIZE_BODY,
+    summary="Localize one scan in a map",
+)
+async def localize(
+    request: Request,
+    map_id: str,
+    settings: SettingsDep,
+    registry: RegistryDep,
+    localizer: LocalizerDep,
+    metrics: MetricsDep,
+    rid: RequestIdDep,
+    format: Annotated[str | None, Query(description="bin | pcd | ply | npy for octet-stream bodies")] = None,
+    version: Annotated[str | None, Query(description="require this map version")] = None,
+    gravity: Annotated[
+        str | None,
+        Query(description="gravity prior for binary bodies: down vector x,y,z in the sensor frame"),
+    ] = None,
+    gravity_sigma_deg: Annotated[
+        float | None, Query(description="1-sigma of the gravity prior, degrees (default 1)")
+    ] = None,
+    x_gravity: Annotated[
+        str | None, Header(description="gravity prior as a header: x,y,z or x,y,z;sigma_deg")
+    ] = None,
+    x_request_timeout_ms: Annotated[int | None, Header(description="deadline in milliseconds")] = None,
+) -> JSONResponse:
+    t0 = time.monotonic()
+    code, outcome = "OK", None
+    try:
+        if x_request_timeout_ms is not None and x_request_timeout_ms <= 0:
+            raise invalid("X-Request-Timeout-Ms must be a positive number of milliseconds")
+        remaining = x_request_timeout_ms / 1000.0 if x_request_timeout_ms is not None else None
+        deadline_at = localizer.deadline_at(remaining)
+        check_map_id(map_id)
+        registry.require(map_id)
+        body = await read_body(request, settings.max_message_bytes)
+        t_dec = time.monotonic()
+        # gravity, gravity_sigma_deg and x_gravity are read there, beside the body's own.
+        points, prior = await scan_from_request(request, body, localizer, format)
+        decode_ms = 1000.0 * (time.monotonic() - t_dec)
+        fut = localizer.submit(
+            map_id,
+            points,
+            request_id=rid,
+            deadline_at=deadline_at,
+            version=version,
+            decode_ms=decode_ms,
+            received_at=t0,
+            gravity=prior,
+        )
+        wrapped = asyncio.wrap_future(fut)
+        # asyncio.wait never cancels what it waits on; the job stops by its own deadline.
+        done, _ = await asyncio.wait({wrapped}, timeout=max(0.0, deadline_at - time.monotonic()))
+        if not done:
+            fut.cancel()
+            raise ServiceError("DEADLINE_EXCEEDED", "deadline exceeded")
+        try:
+            outcome = wrapped.result()
+        except ServiceError:
+            raise
+        except Exception as exc:
+            log.exception("localization failed")
+            raise ServiceError("INTERNAL", f"internal error: {type(exc).__name__}") from exc
+        return JSONResponse(outcome.to_json())
+    except ServiceError as err:
+        code = err.code
+        return error_response(request, err)
+    finally:
+        metrics.observe("rest", map_id, code, outcome)
+        log.info(
+            "localize %s %s",
+            map_id,
+            code,
+            extra={
+                "request_id": rid,
+                "map_id": map_id,
+                "code": code,
+                "transport": "rest",
+                "latency_ms": round(1000.0 * (time.monotonic() - t0), 2),
+            },
+        )
