@@ -1,4 +1,4 @@
-"""Morton and Hilbert codes on small grids: hand cases, bijectivity, locality."""
+"""Morton and Hilbert codes on small grids: hand cases, bijectivity, Hilbert adjacency, aligned blocks."""
 
 import itertools
 
@@ -33,10 +33,25 @@ def test_hilbert_steps_are_face_adjacent(bits: int) -> None:
     assert walk[0].tolist() == [0, 0, 0]
 
 
-def test_morton_is_not_always_adjacent_but_hilbert_is_more_local() -> None:
+def test_morton_jumps_where_hilbert_steps_to_a_neighbour() -> None:
     grid = full_grid(3)
-    zwalk = grid[np.argsort(morton_encode(grid, 3))]
-    assert np.abs(np.diff(zwalk, axis=0)).sum(axis=1).max() > 1
+    zsteps = np.abs(np.diff(grid[np.argsort(morton_encode(grid, 3))], axis=0)).sum(axis=1)
+    hsteps = np.abs(np.diff(grid[np.argsort(hilbert_encode(grid, 3))], axis=0)).sum(axis=1)
+    assert zsteps.max() > 1 and hsteps.max() == 1
+    assert hsteps.mean() < zsteps.mean()
+
+
+@pytest.mark.parametrize("encode", [morton_encode, hilbert_encode])
+def test_code_blocks_are_aligned_cubes(encode) -> None:
+    """Codes sharing ``code >> 3k`` fill one aligned cube of side 2**k (pooling by ``code >> 3``)."""
+    bits = 3
+    grid = full_grid(bits)
+    codes = encode(grid, bits)
+    for k in range(1, bits + 1):
+        cube = grid >> k
+        for block in np.unique(codes >> (3 * k)):
+            members = cube[(codes >> (3 * k)) == block]
+            assert len(members) == 8**k and (members == members[0]).all()
 
 
 def test_trans_orders_swap_x_and_y() -> None:
