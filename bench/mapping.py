@@ -136,6 +136,7 @@ def main() -> None:
     ap.add_argument("--fpfh-every", type=int, default=20, help="FPFH peers: every n-th test frame (slow)")
     ap.add_argument("--l1-minutes", type=float, default=3.0)
     ap.add_argument("--no-peers", action="store_true")
+    ap.add_argument("--peers-only", action="store_true", help="add the peers to scenes already measured")
     ap.add_argument("--force", action="store_true")
     ap.add_argument("--store", default="/tmp/soar-bench-maps")
     ap.add_argument("--work", default="/tmp/soar-bench-runs")
@@ -146,6 +147,12 @@ def main() -> None:
     results["settings"] = {"eval_every": args.eval_every, "fpfh_every": args.fpfh_every}
     results["command"] = "python bench/mapping.py"
     for scene in args.scenes.split(","):
+        if args.peers_only:
+            if scene in results["scenes"] and "peers" not in results["scenes"][scene]:
+                print(f"== {scene} peers", flush=True)
+                results["scenes"][scene]["peers"] = peers(scene, args)
+                RESULTS.write_text(json.dumps(json_safe(results), indent=1) + "\n")
+            continue
         if scene in results["scenes"] and not args.force:
             continue
         print(f"== {scene}", flush=True)
