@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import functools
 import logging
 import queue
 import threading
@@ -152,7 +153,7 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
                     except ServiceError as err:
                         answer(req, rid, t0, None, err)
                         continue
-                    fut.add_done_callback(lambda f, req=req, rid=rid, t0=t0: answer(req, rid, t0, f, None))
+                    fut.add_done_callback(functools.partial(answer, req, rid, t0, err=None))
             except Exception as exc:  # the client cancelled or the stream broke
                 log.debug("stream reader ended: %s", exc)
             finally:
@@ -292,5 +293,5 @@ def create_grpc_server(
     port = server.add_insecure_port(f"{settings.host}:{settings.grpc_port}")
     if port == 0:
         raise OSError(f"cannot bind gRPC on {settings.host}:{settings.grpc_port}")
-    server.soar_health = reporter  # type: ignore[attr-defined]  # serve() marks shutdown with it
+    server.soar_health = reporter  # serve() marks shutdown with it
     return server, port

@@ -328,7 +328,7 @@ class MapRegistry:
         with self._lock:
             entry = self._entries.get(map_id)
             was_loaded = entry is not None and entry.model is not None
-            if was_loaded:
+            if entry is not None:
                 entry.model = None
         if was_loaded:
             log.info("unloaded map %s", map_id)
@@ -340,8 +340,9 @@ class MapRegistry:
         with entry.load_lock:
             current = entry.model
             if current is None:
-                self._swap(entry, self._load(entry))
-                return self.info(map_id), True, f"loaded version {entry.model.version}"
+                model = self._load(entry)
+                self._swap(entry, model)
+                return self.info(map_id), True, f"loaded version {model.version}"
             target = self._target_version(map_id)
             if target == current.version:
                 return self.info(map_id), False, f"version {current.version} is already the newest"

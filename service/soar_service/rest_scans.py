@@ -127,7 +127,7 @@ async def points_from_request(
         raise invalid(f"unknown format {fmt!r}: expected one of {', '.join(FILE_FORMATS)}")
     if ctype == SCAN_CONTENT_TYPE or (ctype == "application/octet-stream" and fmt is None):
         return await run_in_threadpool(localizer.decode_payload, body)
-    if ctype == "application/octet-stream":
+    if ctype == "application/octet-stream" and fmt is not None:
         return await run_in_threadpool(localizer.decode_file, body, fmt)
     if ctype in FILE_CONTENT_TYPES:
         return await run_in_threadpool(localizer.decode_file, body, FILE_CONTENT_TYPES[ctype])

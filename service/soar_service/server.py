@@ -17,6 +17,7 @@ import time
 
 import grpc
 import uvicorn
+from fastapi import FastAPI
 
 from soar_service import memory
 from soar_service.executor import AdmissionExecutor
@@ -54,7 +55,7 @@ class Service:
         self._uvicorn: uvicorn.Server | None = None
         self._http_thread: threading.Thread | None = None
         self.http_socket: socket.socket | None = None
-        self.app = None
+        self.app: FastAPI | None = None
         self._stopped = False
 
     @property
@@ -74,12 +75,12 @@ class Service:
             self.grpc_server.start()
             log.info("gRPC listening on %s:%d", s.host, self.grpc_port)
         if s.enable_http:
-            self.app = create_app(s, self.registry, self.executor, self.metrics)
+            self.app = app = create_app(s, self.registry, self.executor, self.metrics)
             sock = http_listener(s.host, s.http_port)
             self.http_socket = sock
             self.http_port = sock.getsockname()[1]
             config = uvicorn.Config(
-                self.app,
+                app,
                 http=protocol_for(s),  # header/body timeouts, connection cap, JSON errors
                 log_config=None,
                 access_log=False,  # one structured line per request comes from the app itself
@@ -111,7 +112,7 @@ class Service:
         if self.app is not None:
             self.app.state.draining = True
         if self.grpc_server is not None:
-            self.grpc_server.soar_health.shutdown()  # type: ignore[attr-defined]
+            self.grpc_server.soar_health.shutdown()
         if self.settings.drain_delay_s > 0:
             # Still accepting and serving: the load balancer's next probe sees "draining"
             # and stops sending before the listeners close.
