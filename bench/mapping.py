@@ -11,6 +11,10 @@ descriptors. Resumable: a scene already in bench/results/mapping.json is skipped
 
     python bench/mapping.py                                  # all scenes, with peers
     python bench/mapping.py --scenes town --no-peers         # one scene, the map only
+    python bench/mapping.py --table                          # the results as Markdown tables
+
+Takes: about 8 minutes per scene without peers (a 4-minute head, the build's evaluation and
+three more evaluations), 15-20 with them, on 2 cores.
 
 Scenes: lab, campus, town, road of `soar data synth` (seed 0), and the generalisation scenes
 `gen-town` (town, seed 7777) and `gen-campus` (campus, seed 9001), used for no tuning.
@@ -127,6 +131,53 @@ def peers(scene: str, args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
+def _f(v: Any, pct: bool = False, nd: int = 2) -> str:
+    if v is None:
+        return "-"
+    return f"{100 * v:.0f} %" if pct else f"{v:.{nd}f}"
+
+
+def table(results: dict[str, Any]) -> str:
+    """Markdown: per scene and test flight the map's figures, its variants and the peers."""
+    out = [
+        "| scene | flight | build s | MB | SR imu | median imu (m / °) | query p50 ms | SR scan "
+        "| SR no gravity | SR imu, no refine | median no refine (m / °) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for scene, row in results["scenes"].items():
+        v = row.get("variants", {})
+        for seq, s in row["sequences"].items():
+            nr = v.get("imu_no_refine", {}).get(seq, {})
+            out.append(
+                f"| {scene} | {seq} | {row['build_s']:.0f} | {row['model_mb']:.1f} | {_f(s['sr'], True)} "
+                f"| {_f(s['median_t_m'], nd=3)} / {_f(s['median_r_deg'], nd=3)} "
+                f"| {_f(s['query_p50_ms'], nd=0)} "
+                f"| {_f(v.get('gravity_scan', {}).get(seq, {}).get('sr'), True)} "
+                f"| {_f(v.get('no_gravity_6dof', {}).get(seq, {}).get('sr'), True)} "
+                f"| {_f(nr.get('sr'), True)} | {_f(nr.get('median_t_m'))} / {_f(nr.get('median_r_deg'))} |"
+            )
+    peers = [(k, r["peers"]) for k, r in results["scenes"].items() if "peers" in r]
+    if peers:
+        out += [
+            "",
+            "| scene | flight | peer | frames | SR | median (m / °) | query p50 ms | map MB |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for scene, p in peers:
+            rows = [("L1 regression head, 4-DoF", p["l1_regression_head"]["sequences"], None)]
+            fp = p["open3d_fpfh"]
+            rows += [("FPFH + RANSAC, 6-DoF", fp["sequences"]["6dof"], fp["map_mb"])]
+            rows += [("FPFH + 4-DoF RANSAC, gravity", fp["sequences"]["4dof_gravity"], fp["map_mb"])]
+            for name, seqs, mb in rows:
+                for seq, s in seqs.items():
+                    out.append(
+                        f"| {scene} | {seq} | {name} | {s['frames']} | {_f(s['sr'], True)} "
+                        f"| {_f(s['median_t_m'])} / {_f(s['median_r_deg'])} | {_f(s['query_p50_ms'], nd=0)} "
+                        f"| {_f(mb, nd=1)} |"
+                    )
+    return "\n".join(out)
+
+
 def main() -> None:
     from soar.mappkg import json_safe
 
@@ -138,10 +189,14 @@ def main() -> None:
     ap.add_argument("--no-peers", action="store_true")
     ap.add_argument("--peers-only", action="store_true", help="add the peers to scenes already measured")
     ap.add_argument("--force", action="store_true")
+    ap.add_argument("--table", action="store_true", help="print the results as Markdown and stop")
     ap.add_argument("--store", default="/tmp/soar-bench-maps")
     ap.add_argument("--work", default="/tmp/soar-bench-runs")
     args = ap.parse_args()
     results = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {}
+    if args.table:
+        print(table(results))
+        return
     if "method" not in results or results.get("method") != "cells":
         results = {"method": "cells", "previous": results, "scenes": {}}
     results["settings"] = {"eval_every": args.eval_every, "fpfh_every": args.fpfh_every}
