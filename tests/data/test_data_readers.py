@@ -106,6 +106,32 @@ def test_scan_folder_with_tum_poses(tmp_path: Path, suffix: str) -> None:
     np.testing.assert_allclose(seq.poses, poses[:3], atol=1e-7)
     np.testing.assert_allclose(seq.timestamps, scan_t[:3])
     np.testing.assert_allclose(seq[1].points, clouds[1], atol=1e-5)
+    assert seq.gravity is None and seq[0].gravity is None
+    # An imu.txt gives each scan the gravity nearest in time (normalised), and its sigma.
+    rows = [f"{scan_t[k] + 0.02:.9f} 0.1 {k} -2 0.25" for k in range(4)]
+    (tmp_path / "imu.txt").write_text("\n".join(rows) + "\n")
+    seq = open_sequence(tmp_path)
+    for k in range(3):
+        want = np.array([0.1, k, -2.0]) / np.linalg.norm([0.1, k, -2.0])
+        np.testing.assert_allclose(seq[k].gravity, want)
+    assert seq[0].gravity_sigma_deg == pytest.approx(0.25)
+    (tmp_path / "imu.txt").write_text("0 0 0 -1\n")  # nothing near the scans' times
+    with pytest.raises(DatasetError, match="IMU"):
+        open_sequence(tmp_path)
+
+
+def test_native_sequence_reads_imu_gravity(tmp_path: Path) -> None:
+    rng = np.random.default_rng(3)
+    poses, clouds = _random_poses(rng, 3), _clouds(rng, 3)
+    with SequenceWriter(tmp_path / "s", {"preset": "test"}) as w:
+        for k in range(3):
+            w.add(clouds[k], poses[k], float(k), (np.array([0.0, 0.0, -2.0]), 0.3))
+    seq = open_sequence(tmp_path / "s")
+    np.testing.assert_allclose(seq[2].gravity, [0, 0, -1])
+    assert seq.gravity_sigma_deg == pytest.approx(0.3)
+    (tmp_path / "s" / "imu.txt").write_text("0 0 0 -1 0.3\n")  # one row for three frames
+    with pytest.raises(DatasetError, match="imu.txt"):
+        open_sequence(tmp_path / "s")
 
 
 def test_timestamp_helpers() -> None:

@@ -4,7 +4,9 @@ Scan times come from a `timestamps.txt` (one per scan, in file-name order) or fr
 file names (seconds, or milli/micro/nanoseconds, told apart by magnitude). The pose file
 (`poses.txt`, `poses.csv`, `groundtruth.txt` or `*_poses.txt`) holds `timestamp tx ty tz
 qx qy qz qw` per line; each scan takes the pose nearest in time, and scans with no pose
-within `tolerance` seconds are skipped.
+within `tolerance` seconds are skipped. An optional `imu.txt` (`timestamp gx gy gz
+[sigma_deg]`: gravity pointing down in the sensor frame) gives each scan the IMU's gravity
+nearest in time.
 """
 
 from __future__ import annotations
@@ -54,6 +56,37 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
         ],
         axis=1,
     )
+
+
+def read_imu_nearest(path: Path, stamps: np.ndarray, tolerance: float) -> tuple[np.ndarray | None, float]:
+    """Gravity per scan from an ``imu.txt`` (timestamp gx gy gz [sigma_deg], gravity pointing down in
+    the sensor frame), each scan taking the nearest row in time; (None, 1.0) without the file."""
+    if not path.is_file():
+        return None, 1.0
+    try:
+        table = np.loadtxt(path, dtype=np.float64, ndmin=2, delimiter=None)
+    except ValueError as exc:
+        raise DatasetError(f"{path}: {exc}") from exc
+    if table.shape[1] not in (4, 5) or not np.isfinite(table).all() or len(table) == 0:
+        raise DatasetError(f"{path}: expected rows of timestamp gx gy gz [sigma_deg]")
+    order = np.argsort(table[:, 0])
+    table = table[order]
+    idx = (
+        np.clip(np.searchsorted(table[:, 0], stamps), 1, len(table) - 1)
+        if len(table) > 1
+        else np.zeros(len(stamps), dtype=np.int64)
+    )
+    if len(table) > 1:
+        prev = idx - 1
+        idx = np.where(np.abs(table[prev, 0] - stamps) <= np.abs(table[idx, 0] - stamps), prev, idx)
+    if (np.abs(table[idx, 0] - stamps) > tolerance).any():
+        raise DatasetError(f"{path}: some scans have no IMU row within {tolerance} s")
+    g = table[idx, 1:4]
+    norm = np.linalg.norm(g, axis=1, keepdims=True)
+    if (norm < 1e-6).any():
+        raise DatasetError(f"{path}: a zero gravity vector")
+    sigma = float(np.median(table[:, 4])) if table.shape[1] == 5 else 1.0
+    return g / norm, sigma
 
 
 def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -150,6 +183,9 @@ class FolderSequence(Sequence):
             "pose_file": pose_file.name,
             "skipped_unmatched": self.skipped,
         }
+        self.gravity, self.gravity_sigma_deg = read_imu_nearest(
+            self.path / "imu.txt", self.timestamps, tolerance
+        )
 
     def load_points(self, i: int) -> np.ndarray:
         try:
