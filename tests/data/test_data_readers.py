@@ -130,7 +130,7 @@ def test_native_sequence_reads_imu_gravity(tmp_path: Path) -> None:
     np.testing.assert_allclose(seq[2].gravity, [0, 0, -1])
     assert seq.gravity_sigma_deg == pytest.approx(0.3)
     (tmp_path / "s" / "imu.txt").write_text("0 0 0 -1 0.3\n")  # one row for three frames
-    with pytest.raises(DatasetError, match="imu.txt"):
+    with pytest.raises(DatasetError, match=r"imu\.txt"):
         open_sequence(tmp_path / "s")
 
 
