@@ -133,8 +133,11 @@ def ring_descriptors(anchors: np.ndarray, neighbours: np.ndarray, cfg: Descripto
 
     Invariant to any rotation about z and any translation applied to both sets.
     """
-    anchors = np.asarray(anchors, dtype=np.float64)
-    neighbours = np.asarray(neighbours, dtype=np.float64)
+    # Relative to the neighbours' mean in float64 first: the pair maths runs in float32, which
+    # would quantise coordinates far from the origin (UTM values) to decimetres.
+    origin = np.asarray(neighbours, dtype=np.float64).mean(axis=0)
+    anchors = np.asarray(anchors, dtype=np.float64) - origin
+    neighbours = np.asarray(neighbours, dtype=np.float64) - origin
     a_n, nb = len(anchors), cfg.dz_bins
     flat_table, n_r2, n_dz = _bin_table(float(cfg.radius), int(cfg.rings))
     last = len(flat_table) - 1
