@@ -30,6 +30,8 @@ from soar.pose.refine import RefineParams, refine_pose
 INPUT = "descriptors"
 OUTPUTS = ("xyz", "prob")
 GRAVITY_MODES = ("auto", "scan", "none")
+# A solve explaining fewer anchors than this is weak: right poses explain 30-80 %, wrong ones 1-3 %.
+WEAK_INLIER_RATIO = 0.1
 
 
 @dataclass
@@ -120,16 +122,8 @@ class CellPipeline:
         down, source = self.gravity(points, prior, mode)
         t_g = (time.perf_counter() - t0) * 1e3
         out = self.run_once(points, down, source, seed)
-        if source == "scan" and out.result.success:
-            # The scan's own levelling is off by a degree or more on sloping ground; the first pose's
-            # inliers know the map's vertical: level again with it and solve once more.
-            refined = refit_gravity(out)
-            if refined is not None:
-                second = self.run_once(points, refined, source, seed)
-                for key, v in out.timings.items():
-                    second.timings[key] = second.timings.get(key, 0.0) + v
-                if second.result.success and second.result.num_inliers >= 0.9 * out.result.num_inliers:
-                    out = second
+        if source == "scan":
+            out = self._level_from_map(points, out, seed)
         out.timings["gravity_ms"] = t_g
         if out.result.success and self.surface is not None:
             t1 = time.perf_counter()
@@ -140,11 +134,45 @@ class CellPipeline:
             out.timings["refine_ms"] = (time.perf_counter() - t1) * 1e3
         return out
 
+    def _level_from_map(self, points: np.ndarray, first: Solved, seed: int) -> Solved:
+        """A scan levelled with its own estimate: let the map say where the vertical is.
+
+        On hilly ground the estimate is off by several degrees (the terrain's slope), which the
+        descriptors at 55 m do not survive; a drone's own z axis is rarely more than a few degrees
+        from the vertical either. So when the first solve is weak, the sensor's axes are tried as a
+        second levelling (if they differ from the estimate), the better solve (more inliers) is kept, its inliers give a
+        6-DoF fit whose vertical is the map's, and the scan is levelled with that and solved again.
+        """
+        out = first
+        own_down = np.array([0.0, 0.0, -1.0])
+        used = first.descriptors.levelling.T @ own_down
+        weak = not first.result.success or first.result.inlier_ratio < WEAK_INLIER_RATIO
+        if weak and float(used @ own_down) < np.cos(np.radians(1.0)):
+            other = self.run_once(points, own_down, "scan", seed)
+            _add_timings(other, out)
+            if other.result.num_inliers > out.result.num_inliers:
+                out = other
+        if not out.result.success:
+            return out
+        refined = refit_gravity(out)
+        if refined is None:
+            return out
+        second = self.run_once(points, refined, "scan", seed)
+        _add_timings(second, out)
+        if second.result.success and second.result.num_inliers >= 0.9 * out.result.num_inliers:
+            return second
+        return out
+
     def confidence(self, solved: Solved) -> float:
         if not solved.result.success:
             return 0.0
         model = self.confidence6 if solved.gravity_source == "none" else self.confidence4
         return float(model.predict(solved.result.stats))
+
+
+def _add_timings(into: Solved, other: Solved) -> None:
+    for key, v in other.timings.items():
+        into.timings[key] = into.timings.get(key, 0.0) + v
 
 
 def refit_gravity(solved: Solved, min_inliers: int = 6) -> np.ndarray | None:
