@@ -140,8 +140,9 @@ class CellPipeline:
         On hilly ground the estimate is off by several degrees (the terrain's slope), which the
         descriptors at 55 m do not survive; a drone's own z axis is rarely more than a few degrees
         from the vertical either. So when the first solve is weak, the sensor's axes are tried as a
-        second levelling (if they differ from the estimate), the better solve (more inliers) is kept, its inliers give a
-        6-DoF fit whose vertical is the map's, and the scan is levelled with that and solved again.
+        second levelling (if they differ from the estimate) and the better solve (more inliers) is
+        kept; its inliers give a 6-DoF fit whose vertical is the map's, and the scan is levelled
+        with that and solved again.
         """
         out = first
         own_down = np.array([0.0, 0.0, -1.0])
