@@ -126,9 +126,12 @@ def refine_pose(
         # p' = m + dR (p - m) + dt  =>  R' = dR R, t' = dR (t - m) + m + dt
         r = dr @ r
         t = dr @ (t - m) + m + dt
-        stats["refine_iterations"] = float(it + 1)
+        stats["refine_iterations"] += 1.0
         it += 1
-        if np.linalg.norm(dt) < 1e-3 and np.linalg.norm(omega) < 1e-5:
+        # Coarse stages only need to hand over within the next stage's reach; the last converges.
+        last = d_max == schedule[-1]
+        tol_t, tol_r = (1e-3, 1e-5) if last else (2e-2, 2e-4)
+        if np.linalg.norm(dt) < tol_t and np.linalg.norm(omega) < tol_r:
             # Converged at this distance: go on with the next, tighter stage.
             while it < len(schedule) and schedule[it] == d_max:
                 it += 1
