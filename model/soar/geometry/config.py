@@ -2,14 +2,15 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import dataclass
+
+from soar.manifest_params import ManifestParams
 
 ORDER_NAMES = ("z", "z-trans", "hilbert", "hilbert-trans")
 
 
 @dataclass(frozen=True)
-class GeometryConfig:
+class GeometryConfig(ManifestParams):
     """How a scan becomes network inputs.
 
     Level 0 is the voxel grid; each further level pools the previous one with kernel 2
@@ -17,6 +18,8 @@ class GeometryConfig:
     holds 2k+1 tokens), ``orders_per_level[l]`` how many of ``orders`` (cycled across the
     blocks of that level) the network needs there.
     """
+
+    KIND = "geometry config keys"
 
     voxel_size: float = 0.3
     half_windows: tuple[int, ...] = (8, 8, 8, 16)
@@ -49,15 +52,3 @@ class GeometryConfig:
     def level_voxel(self, level: int) -> float:
         """Edge length of a cell at ``level`` in metres."""
         return self.voxel_size * (1 << level)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> GeometryConfig:
-        known = {f for f in cls.__dataclass_fields__}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown geometry config keys: {sorted(unknown)}")
-        kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
-        return cls(**kw)

@@ -21,13 +21,13 @@ counts are capped, which bounds time and memory per scan whatever its size.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any
 
 import numpy as np
 
 from soar.geometry.gravity import levelling_rotation
+from soar.manifest_params import ManifestParams
 
 DZ_EDGES = (0.5, 1.5, 3.0, 5.0, 8.0, 12.0)  # positive edges; mirrored: 11 bins over +-12 m
 DZ_STEP = 0.125  # lookup-table resolution of dz (m)
@@ -36,8 +36,10 @@ BLOCK_PAIRS = 1 << 16  # pairs per dense block (256 kB per float32 array: stays 
 
 
 @dataclass(frozen=True)
-class DescriptorConfig:
+class DescriptorConfig(ManifestParams):
     """How a levelled scan becomes anchors and their descriptors (stored in every manifest)."""
+
+    KIND = "descriptor config keys"
 
     neighbour_voxel: float = 2.0
     anchor_voxel: float = 4.0
@@ -63,16 +65,6 @@ class DescriptorConfig:
     @property
     def dim(self) -> int:
         return self.rings * self.dz_bins + self.rings + 2
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> DescriptorConfig:
-        unknown = set(d) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"unknown descriptor config keys: {sorted(unknown)}")
-        return cls(**d)
 
 
 @dataclass

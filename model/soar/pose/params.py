@@ -3,18 +3,22 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from soar.manifest_params import ManifestParams
+
 
 @dataclass(frozen=True)
-class RansacParams:
+class RansacParams(ManifestParams):
     """Pose-solver settings; the defaults are the paper's (appendix "Parameter Settings").
 
     The field names are also the keys of ``manifest["ransac"]``: ``RansacParams(**d)`` rebuilds it.
     """
+
+    KIND = "RANSAC parameters"
 
     inlier_threshold: float = 0.6  # metres, residual of a correspondence under a pose
     edge_length: float = 0.9  # similarity of corresponding edge lengths of a sample (Open3D's checker)
@@ -37,16 +41,6 @@ class RansacParams:
             raise ValueError(f"min_inliers must be an integer >= 3, got {self.min_inliers}")
         if int(self.refit_rounds) != self.refit_rounds or self.refit_rounds < 0:
             raise ValueError(f"refit_rounds must be an integer >= 0, got {self.refit_rounds}")
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> RansacParams:
-        unknown = set(data) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"unknown RANSAC parameters: {sorted(unknown)}")
-        return cls(**data)
 
 
 @dataclass

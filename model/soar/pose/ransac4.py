@@ -13,18 +13,21 @@ by least squares on its inliers (2-D Procrustes for yaw, the mean for translatio
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from soar.manifest_params import ManifestParams
 from soar.pose.params import PoseResult, failure
 from soar.pose.support import runner_up_ratio, spread
 
 
 @dataclass(frozen=True)
-class Ransac4Params:
+class Ransac4Params(ManifestParams):
     """Settings of the 4-DoF solver (the keys of ``manifest["ransac4"]``)."""
+
+    KIND = "4-DoF RANSAC parameters"
 
     inlier_threshold: float = 2.0  # metres: the cell offsets are coarse, a wider threshold suits them
     pairs_per_round: int = 2048  # sampled candidate pairs per round
@@ -47,16 +50,6 @@ class Ransac4Params:
                 raise ValueError(f"{name} must be >= 1")
         if not 0.0 < self.confidence < 1.0:
             raise ValueError(f"confidence must be in (0, 1), got {self.confidence}")
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> Ransac4Params:
-        unknown = set(data) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"unknown 4-DoF RANSAC parameters: {sorted(unknown)}")
-        return cls(**data)
 
 
 def yaw_matrix(yaw: np.ndarray) -> np.ndarray:

@@ -10,17 +10,21 @@ With gravity known the update is 4-DoF (yaw about the vertical + translation), o
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 
 from soar.geometry.descriptors import voxel_centroids
 from soar.geometry.surface import FACES, SurfaceLayer, voxel_keys
+from soar.manifest_params import ManifestParams
 
 
 @dataclass(frozen=True)
-class RefineParams:
+class RefineParams(ManifestParams):
+    """Refinement settings (the keys of ``manifest["refine"]``)."""
+
+    KIND = "refinement parameters"
+
     scan_voxel: float = 1.0
     iterations: int = 6  # per stage
     # Coarse to fine: metres from a point to its matched centroid at each stage. The first stage
@@ -30,17 +34,6 @@ class RefineParams:
     max_points: int = 1200
     min_matches: int = 50
     max_correction_m: float = 10.0  # a refinement that moves further than this is refused
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> RefineParams:
-        unknown = set(d) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise ValueError(f"unknown refinement parameters: {sorted(unknown)}")
-        kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
-        return cls(**kw)
 
 
 def _skew_apply(omega: np.ndarray) -> np.ndarray:
