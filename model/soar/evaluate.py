@@ -64,44 +64,57 @@ def frame_prior(frame: Any, gravity: str) -> tuple[Any, str]:
     return None, gravity
 
 
-def _localize_record(predictor: Any, frame: Any, gravity: str, confidence: Confidence | None, seed: int):
-    """A cell map's frame: the whole serving pipeline (``MapModel.localize``) with the frame's gravity."""
+def _record(
+    frame: Any,
+    outcome: Any,
+    reason: str,
+    confidence: Confidence | None,
+    timings_ms: dict[str, float],
+    **extra: Any,
+) -> dict[str, Any]:
+    """The per-frame record of an outcome (a PoseResult or a Localization; None when refused)."""
     gt = np.asarray(frame.pose, dtype=np.float64)
-    prior, mode = frame_prior(frame, gravity)
-    t0 = time.perf_counter()
-    try:
-        loc = predictor.localize(frame.points, gravity=prior, gravity_mode=mode, seed=seed)
-    except ValueError as exc:
-        loc, reason = None, f"prediction refused: {exc}"
-    t1 = time.perf_counter()
-    solved = loc is not None and loc.success
-    t_err = float(metrics.translation_error(gt, loc.pose)) if solved else math.nan
-    r_err = float(metrics.rotation_error(gt, loc.pose)) if solved else math.nan
-    if loc is not None:
-        reason = str(loc.stats.get("reason", ""))
-    stats = _numeric(loc.stats) if loc is not None else {}
+    solved = outcome is not None and bool(outcome.success)
+    t_err = float(metrics.translation_error(gt, outcome.pose)) if solved else math.nan
+    r_err = float(metrics.rotation_error(gt, outcome.pose)) if solved else math.nan
+    stats = _numeric(outcome.stats) if outcome is not None else {}
     conf = None
     if confidence is not None:
         conf = float(confidence.predict(stats)) if solved else 0.0
-    solver_ms = loc.timings.get("solver_ms", 0.0) if loc is not None else 0.0
     return {
         "index": int(frame.index) if hasattr(frame, "index") else None,
         "timestamp": float(getattr(frame, "timestamp", math.nan)),
         "t_err": _finite_or_none(t_err),
         "r_err": _finite_or_none(r_err),
         "success": bool(solved and metrics.is_success(t_err, r_err)),
-        "solved": bool(solved),
+        "solved": solved,
         "reason": reason,
-        "num_correspondences": int(loc.num_correspondences) if loc is not None else 0,
-        "num_inliers": int(loc.num_inliers) if solved else 0,
-        "inlier_ratio": float(loc.inlier_ratio) if solved else 0.0,
+        "num_correspondences": int(outcome.num_correspondences) if outcome is not None else 0,
+        "num_inliers": int(outcome.num_inliers) if solved else 0,
+        "inlier_ratio": float(outcome.inlier_ratio) if solved else 0.0,
         "confidence": conf,
-        "gravity_source": loc.gravity_source if loc is not None else "none",
-        "timings_ms": {"predict": (t1 - t0) * 1e3 - solver_ms, "solver": solver_ms, "total": (t1 - t0) * 1e3},
+        **extra,
+        "timings_ms": timings_ms,
         "gt_pose": gt.tolist(),
-        "est_pose": loc.pose.tolist() if solved else None,
+        "est_pose": outcome.pose.tolist() if solved else None,
         "stats": stats,
     }
+
+
+def _localize_record(predictor: Any, frame: Any, gravity: str, confidence: Confidence | None, seed: int):
+    """A cell map's frame: the whole serving pipeline (``MapModel.localize``) with the frame's gravity."""
+    prior, mode = frame_prior(frame, gravity)
+    t0 = time.perf_counter()
+    try:
+        loc = predictor.localize(frame.points, gravity=prior, gravity_mode=mode, seed=seed)
+        reason = str(loc.stats.get("reason", ""))
+    except ValueError as exc:
+        loc, reason = None, f"prediction refused: {exc}"
+    total = (time.perf_counter() - t0) * 1e3
+    solver_ms = loc.timings.get("solver_ms", 0.0) if loc is not None else 0.0
+    timings = {"predict": total - solver_ms, "solver": solver_ms, "total": total}
+    source = loc.gravity_source if loc is not None else "none"
+    return _record(frame, loc, reason, confidence, timings, gravity_source=source)
 
 
 def evaluate_frame(
@@ -116,8 +129,8 @@ def evaluate_frame(
     """One frame -> its per-frame record (errors, success, inliers, confidence, timings, poses)."""
     if getattr(predictor, "pipeline", None) is not None and solver is solve_pose:
         return _localize_record(predictor, frame, gravity, confidence, seed)
-    gt = np.asarray(frame.pose, dtype=np.float64)
     t0 = time.perf_counter()
+    result = None
     try:
         corr = predictor.predict(frame.points)
     except ValueError as exc:  # a scan the predictor refuses (too few points, ...) is a failed frame
@@ -127,32 +140,8 @@ def evaluate_frame(
         result = solver(corr.src, corr.dst, params, seed=seed)
         reason = result.reason
     t2 = time.perf_counter()
-    solved = corr is not None and result.success
-    if solved:
-        t_err = float(metrics.translation_error(gt, result.pose))
-        r_err = float(metrics.rotation_error(gt, result.pose))
-    else:
-        t_err = r_err = math.nan
-    conf = None
-    if confidence is not None:
-        conf = float(confidence.predict(result.stats)) if solved else 0.0
-    return {
-        "index": int(frame.index) if hasattr(frame, "index") else None,
-        "timestamp": float(getattr(frame, "timestamp", math.nan)),
-        "t_err": _finite_or_none(t_err),
-        "r_err": _finite_or_none(r_err),
-        "success": bool(solved and metrics.is_success(t_err, r_err)),
-        "solved": bool(solved),
-        "reason": reason,
-        "num_correspondences": int(result.num_correspondences) if corr is not None else 0,
-        "num_inliers": int(result.num_inliers) if solved else 0,
-        "inlier_ratio": float(result.inlier_ratio) if solved else 0.0,
-        "confidence": conf,
-        "timings_ms": {"predict": (t1 - t0) * 1e3, "solver": (t2 - t1) * 1e3},
-        "gt_pose": gt.tolist(),
-        "est_pose": result.pose.tolist() if solved else None,
-        "stats": _numeric(result.stats) if corr is not None else {},
-    }
+    timings = {"predict": (t1 - t0) * 1e3, "solver": (t2 - t1) * 1e3}
+    return _record(frame, result, reason, confidence, timings)
 
 
 def summarize(frames: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
