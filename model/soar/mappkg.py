@@ -477,7 +477,7 @@ class MapModel:
 
     def warmup(self) -> None:
         """One full query on a synthetic scan, so the first real request pays no start-up cost."""
-        from soar.data.samples import synthetic_scan
+        from soar.warmup import synthetic_scan
 
         self.localize(synthetic_scan(max(self.limits["min_points"], 4000), seed=0))
 

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from soar_client import codec
+import soar_client.codec as codec
 from soar_client.codec import CodecError
 from soar_client.results import MapInfo
 

@@ -53,8 +53,8 @@ class CellBuildOptions:
 
 
 def _frames(paths: list[Path], holdout_every: int, held_out: bool) -> list[Any]:
+    from soar.buildsteps import is_held_out
     from soar.data.sequence import open_sequence
-    from soar.mapbuild import is_held_out
 
     out = []
     for p in paths:
@@ -75,13 +75,13 @@ def build_cell_map(
     """Build, evaluate and write one map; returns (version dir, evaluation summary, phase timings)."""
     import torch
 
+    from soar.buildsteps import Phase, flat_metrics, sensor_of
     from soar.cellmap.cells import CellGrid
     from soar.cellmap.dataset import extract_rows
     from soar.cellmap.export import export_head, parity
     from soar.cellmap.head import CellHead, topk_hit_rate, train_head
     from soar.data.sequence import open_sequence
     from soar.evaluate import run_evaluation
-    from soar.mapbuild import Phase, _sensor_of, flat_metrics
     from soar.mappkg import load_map, write_map_package
 
     timings: dict[str, float] = {}
@@ -116,7 +116,7 @@ def build_cell_map(
         "head": opts.head.to_dict(),
         "fit": fit,
     }
-    sensor = _sensor_of(scene, train_seqs[0])
+    sensor = sensor_of(scene, train_seqs[0])
     with tempfile.TemporaryDirectory() as tmp:
         extra: dict[str, Path] = {}
         if opts.surface_voxel > 0:

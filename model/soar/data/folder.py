@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from soar.data.sequence import DatasetError, Sequence
+from soar.data.base import DatasetError, Sequence
 from soar_client.pointfiles import PointFileError, read_points
 
 SCAN_SUFFIXES = (".pcd", ".ply")

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from soar.data.base import DatasetError, Sequence
 from soar.data.native import parse_poses
-from soar.data.sequence import DatasetError, Sequence
 from soar_client.pointfiles import PointFileError, read_points
 
 

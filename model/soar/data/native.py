@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from soar.data.sequence import DatasetError, Sequence
+from soar.data.base import DatasetError, Sequence
 
 
 def is_native(path: Path) -> bool:

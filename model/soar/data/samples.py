@@ -8,6 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from soar.warmup import synthetic_scan
+
+__all__ = ["simulate_scans", "synthetic_scan"]
+
 
 def simulate_scans(
     frames: int, *, kind: str = "town", seed: int = 0, sensor_preset: str = "os1-128", extent: float = 320.0
@@ -28,16 +32,3 @@ def simulate_scans(
     rngs = [np.random.default_rng([seed, 9, k]) for k in range(frames)]
     scans = [pts.astype(np.float32) for pts in sim.scan_batch(poses, rngs)]
     return scans, list(poses)
-
-
-def synthetic_scan(n: int, seed: int) -> np.ndarray:
-    """A scan-like cloud (rolling ground below the sensor plus a few boxes) for tracing and parity."""
-    rng = np.random.default_rng(seed)
-    xy = rng.uniform(-45.0, 45.0, size=(n, 2))
-    z = -55.0 + 3.0 * np.sin(xy[:, 0] / 9.0) * np.cos(xy[:, 1] / 13.0)
-    boxes = rng.uniform(-35, 35, size=(6, 2))
-    for bx, by in boxes:
-        inside = (np.abs(xy[:, 0] - bx) < 6) & (np.abs(xy[:, 1] - by) < 4)
-        z[inside] += 12.0
-    z += rng.normal(0.0, 0.03, size=n)
-    return np.column_stack([xy, z]).astype(np.float32)

@@ -8,63 +8,12 @@ file, and returns a `Sequence`. Poses are (4, 4) float64 sensor -> world through
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
+from soar.data.base import DatasetError, Frame, Sequence
 
-
-class DatasetError(ValueError):
-    """A data set on disk is missing files or is malformed."""
-
-
-@dataclass
-class Frame:
-    points: np.ndarray  # (N, 3) float32, sensor frame
-    pose: np.ndarray  # (4, 4) float64, sensor -> world
-    timestamp: float
-    index: int
-    # The IMU's gravity direction (unit, pointing down, sensor frame) and its 1-sigma in
-    # degrees, where the data set records an attitude; None where it does not.
-    gravity: np.ndarray | None = None
-    gravity_sigma_deg: float = 1.0
-
-
-class Sequence:
-    """Base: subclasses fill `name`, `poses`, `timestamps`, `sensor` and implement `load_points`.
-
-    `gravity` (F, 3) is the IMU's gravity direction per frame where the data set has one.
-    """
-
-    name: str
-    poses: np.ndarray
-    timestamps: np.ndarray
-    sensor: dict
-    gravity: np.ndarray | None = None
-    gravity_sigma_deg: float = 1.0
-
-    def __len__(self) -> int:
-        return len(self.poses)
-
-    def load_points(self, i: int) -> np.ndarray:
-        raise NotImplementedError
-
-    def __getitem__(self, i: int) -> Frame:
-        if not -len(self) <= i < len(self):
-            raise IndexError(f"frame {i} out of range for {len(self)} frames")
-        i %= len(self)
-        g = None if self.gravity is None else self.gravity[i]
-        return Frame(
-            self.load_points(i), self.poses[i], float(self.timestamps[i]), i, g, self.gravity_sigma_deg
-        )
-
-    def __iter__(self) -> Iterator[Frame]:
-        for i in range(len(self)):
-            yield self[i]
-
-    def __repr__(self) -> str:
-        return f"{type(self).__name__}({self.name!r}, {len(self)} frames)"
+__all__ = ["DatasetError", "Frame", "SceneData", "Sequence", "open_scene", "open_sequence"]
 
 
 def open_sequence(path: str | Path) -> Sequence:

@@ -46,10 +46,10 @@ def build_fast_checkpoint(
     """(assembled checkpoint, training summary) from a frame source (``load(i)``, ``len``)."""
     import torch
 
+    from soar.buildsteps import Phase
     from soar.fastmap.assemble import assemble
     from soar.fastmap.buffer import extract_buffer, scene_centre
     from soar.fastmap.head import buffer_error, train_head
-    from soar.mapbuild import Phase
 
     torch.set_num_threads(opts.threads)
     work.mkdir(parents=True, exist_ok=True)
