@@ -126,18 +126,10 @@ def _sample(
     return yaw, t
 
 
-def solve_pose_4dof(
-    src: np.ndarray,
-    dst: np.ndarray,
-    weights: np.ndarray | None = None,
-    params: Ransac4Params = Ransac4Params(),
-    seed: int = 0,
-) -> PoseResult:
-    """Levelled scan points src (M, 3) -> candidates dst (M, K, 3) in the world: yaw + translation.
-
-    ``weights`` (M, K) are the candidates' sampling weights (the head's probabilities). The pose is
-    levelled frame -> world. Never raises on degenerate input: ``success`` False with a reason.
-    """
+def _checked(
+    src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | PoseResult:
+    """(src (M, 3), dst (M, K, 3), weights (M, K)) as float64, or the failure they amount to."""
     src = np.asarray(src, dtype=np.float64)
     dst = np.asarray(dst, dtype=np.float64)
     if dst.ndim == 2:
@@ -152,11 +144,27 @@ def solve_pose_4dof(
     w = np.ones((m, k)) if weights is None else np.clip(np.asarray(weights, dtype=np.float64), 0, None)
     if w.shape != (m, k) or not np.isfinite(w).all() or w.sum() <= 0:
         raise ValueError(f"weights must be ({m}, {k}) finite and not all zero")
-    # Centre in float64 (world coordinates may be large); score in float32 on centred values.
-    mu_s, mu_d = src.mean(0), dst.reshape(-1, 3).mean(0)
-    sc, dc = src - mu_s, dst - mu_d
+    return src, dst, w
+
+
+@dataclass
+class _Search:
+    """What the sampling rounds found: the best hypothesis and every fully scored one."""
+
+    best_n: int
+    best: tuple[float, np.ndarray] | None
+    yaw: np.ndarray
+    t: np.ndarray
+    counts: np.ndarray
+    rounds: int
+
+
+def _search(
+    sc: np.ndarray, dc: np.ndarray, w: np.ndarray, params: Ransac4Params, rng: np.random.Generator
+) -> _Search:
+    """Sampling rounds with preemptive scoring, until the adaptive stopping bound is met."""
+    m, k = dc.shape[:2]
     sc32, dc32 = sc.astype(np.float32), dc.astype(np.float32)
-    rng = np.random.default_rng(seed)
     cum = np.cumsum(w.reshape(-1))
     subset = rng.permutation(m)[: min(m, params.preemptive_subset)]
     thr2 = params.inlier_threshold**2
@@ -182,41 +190,76 @@ def solve_pose_4dof(
         drawn = rounds * params.pairs_per_round
         if ratio > 0 and drawn * ratio**2 > -math.log(1 - params.confidence):
             break
-    stats: dict[str, Any] = {"rounds": float(rounds), "hypotheses_scored": float(sum(len(n) for n in pool_n))}
-    if best is None:
-        return failure(m, "no sample passed the height and distance checks", stats)
-    yaw_b, t_b = best
-    ys, ts, ns = np.concatenate(pool_yaw), np.concatenate(pool_t), np.concatenate(pool_n)
-    rots = yaw_matrix(ys)
-    positions = ts + mu_d - np.einsum("hij,j->hi", rots, mu_s)
-    ib = int(np.argmax(ns))
-    stats["runner_up_ratio"] = runner_up_ratio(ns, rots, positions, ib)
-    stats["hypothesis_inliers"] = float(best_n)
+    if not pool_n:
+        empty = np.zeros(0)
+        return _Search(0, None, empty, np.zeros((0, 3)), empty.astype(np.int64), rounds)
+    cat = np.concatenate
+    return _Search(best_n, best, cat(pool_yaw), cat(pool_t), cat(pool_n), rounds)
 
-    def assign(yaw_v: float, t_v: np.ndarray, thr: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(inlier mask, chosen candidate per anchor, its residual) under one pose."""
-        moved = sc @ yaw_matrix(np.array(yaw_v)).T + t_v
-        d2 = ((moved[:, None, :] - dc) ** 2).sum(axis=2)
-        pick = d2.argmin(axis=1)
-        r2 = d2[np.arange(m), pick]
-        return r2 < thr * thr, pick, np.sqrt(r2)
 
-    mask, pick, res = assign(yaw_b, t_b, params.inlier_threshold)
+def _assign(
+    sc: np.ndarray, dc: np.ndarray, yaw: float, t: np.ndarray, thr: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(inlier mask, chosen candidate per anchor, its residual) under one pose."""
+    moved = sc @ yaw_matrix(np.array(yaw)).T + t
+    d2 = ((moved[:, None, :] - dc) ** 2).sum(axis=2)
+    pick = d2.argmin(axis=1)
+    r2 = d2[np.arange(len(sc)), pick]
+    return r2 < thr * thr, pick, np.sqrt(r2)
+
+
+def _polish(sc: np.ndarray, dc: np.ndarray, yaw: float, t: np.ndarray, params: Ransac4Params):
+    """Least-squares refits on the inliers (kept while they hold 98 % of them), then one on the
+    inliers within ``final_threshold``: (yaw, t, mask, pick, residuals)."""
+    thr = params.inlier_threshold
+    mask, pick, res = _assign(sc, dc, yaw, t, thr)
     for _ in range(params.refit_rounds):
         if mask.sum() < 3:
             break
         yaw_n, t_n = fit_4dof(sc[mask], dc[mask, pick[mask]])
-        mask_n, pick_n, res_n = assign(yaw_n, t_n, params.inlier_threshold)
+        mask_n, pick_n, res_n = _assign(sc, dc, yaw_n, t_n, thr)
         if mask_n.sum() < 0.98 * mask.sum():
             break
         same = np.array_equal(mask_n, mask)
-        yaw_b, t_b, mask, pick, res = yaw_n, t_n, mask_n, pick_n, res_n
+        yaw, t, mask, pick, res = yaw_n, t_n, mask_n, pick_n, res_n
         if same:
             break
     tight = mask & (res < params.final_threshold)
     if tight.sum() >= max(3, params.min_inliers // 2):
-        yaw_b, t_b = fit_4dof(sc[tight], dc[tight, pick[tight]])
-        mask, pick, res = assign(yaw_b, t_b, params.inlier_threshold)
+        yaw, t = fit_4dof(sc[tight], dc[tight, pick[tight]])
+        mask, pick, res = _assign(sc, dc, yaw, t, thr)
+    return yaw, t, mask, pick, res
+
+
+def solve_pose_4dof(
+    src: np.ndarray,
+    dst: np.ndarray,
+    weights: np.ndarray | None = None,
+    params: Ransac4Params = Ransac4Params(),
+    seed: int = 0,
+) -> PoseResult:
+    """Levelled scan points src (M, 3) -> candidates dst (M, K, 3) in the world: yaw + translation.
+
+    ``weights`` (M, K) are the candidates' sampling weights (the head's probabilities). The pose is
+    levelled frame -> world. Never raises on degenerate input: ``success`` False with a reason.
+    """
+    checked = _checked(src, dst, weights)
+    if isinstance(checked, PoseResult):
+        return checked
+    src, dst, w = checked
+    m = len(src)
+    # Centre in float64 (world coordinates may be large); score in float32 on centred values.
+    mu_s, mu_d = src.mean(0), dst.reshape(-1, 3).mean(0)
+    sc, dc = src - mu_s, dst - mu_d
+    found = _search(sc, dc, w, params, np.random.default_rng(seed))
+    stats: dict[str, Any] = {"rounds": float(found.rounds), "hypotheses_scored": float(len(found.counts))}
+    if found.best is None:
+        return failure(m, "no sample passed the height and distance checks", stats)
+    rots = yaw_matrix(found.yaw)
+    positions = found.t + mu_d - np.einsum("hij,j->hi", rots, mu_s)
+    stats["runner_up_ratio"] = runner_up_ratio(found.counts, rots, positions, int(np.argmax(found.counts)))
+    stats["hypothesis_inliers"] = float(found.best_n)
+    yaw_b, t_b, mask, pick, res = _polish(sc, dc, found.best[0], found.best[1], params)
     n_in = int(mask.sum())
     sp = spread(src[mask]) if n_in >= 2 else np.zeros(3)
     stats.update(
