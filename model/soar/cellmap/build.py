@@ -76,13 +76,10 @@ def build_cell_map(
     import torch
 
     from soar.buildsteps import Phase, flat_metrics, sensor_of
-    from soar.cellmap.cells import CellGrid
     from soar.cellmap.dataset import extract_rows
-    from soar.cellmap.export import export_head, parity
-    from soar.cellmap.head import CellHead, topk_hit_rate, train_head
     from soar.data.sequence import open_sequence
     from soar.evaluate import run_evaluation
-    from soar.mappkg import load_map, write_map_package
+    from soar.mappkg import write_map_package
 
     timings: dict[str, float] = {}
     work.mkdir(parents=True, exist_ok=True)
@@ -94,29 +91,8 @@ def build_cell_map(
             raise ValueError(f"no training frames in {[str(p) for p in train_paths]}")
         rows = extract_rows(frames, opts.descriptors, copies=opts.copies, seed=opts.seed)
     with Phase(timings, "head"):
-        centre = rows.world.mean(axis=0)
-        rel = rows.world - centre
-        grid = CellGrid.fit(rel, opts.cell_size)
-        classes = grid.classify(rel)
-        offsets = grid.offsets(rel, classes)
-        mean, std = rows.features.mean(axis=0), rows.features.std(axis=0) + 1e-3
-        head = CellHead(opts.descriptors.dim, grid.num_classes, grid.ref, grid.size, mean, std, opts.head)
-        fit = train_head(rows.features, classes, offsets, head, opts.training)
-        fit["train_hit"] = topk_hit_rate(head, rows.features[::10], classes[::10])
-    training = {
-        "method": METHOD,
-        "scene": scene.name,
-        "sequences": train_seqs,
-        "frames": len(frames),
-        "rows": len(rows),
-        "copies": opts.copies,
-        "holdout_every": opts.holdout_every,
-        "cells": grid.num_classes,
-        "cell_size_m": grid.size,
-        "head": opts.head.to_dict(),
-        "fit": fit,
-    }
-    sensor = sensor_of(scene, train_seqs[0])
+        head, centre, training = _train_cells(rows, opts)
+    training = {"scene": scene.name, "sequences": train_seqs, "frames": len(frames), **training}
     with tempfile.TemporaryDirectory() as tmp:
         extra: dict[str, Path] = {}
         if opts.surface_voxel > 0:
@@ -125,20 +101,8 @@ def build_cell_map(
                 extra[SURFACE_FILE] = layer.save(Path(tmp) / SURFACE_FILE)
                 training["surface"] = {"voxels": len(layer), "voxel_m": layer.voxel, "bytes": layer.nbytes()}
         with Phase(timings, "export"):
-            onnx_path = export_head(head, Path(tmp) / "model.onnx")
-            par = parity(head, onnx_path, rows.features[: 4 * opts.descriptors.max_anchors])
-            import typer
-
-            typer.echo(
-                f"ONNX parity vs torch: max |diff| {par['xyz_max_abs_m']:.2e} m on "
-                f"{100 * par['rows_equal']:.2f} % of anchors (the rest: near-tied cells ordered differently)",
-                err=True,
-            )
-            manifest = cell_manifest(map_id, head, centre, opts, sensor, training, par)
-            if extra:
-                manifest["surface"] = SURFACE_FILE
-            draft = write_map_package(Path(tmp) / "store", manifest, onnx_path, extra_files=extra)
-            model = load_map(draft)
+            sensor = sensor_of(scene, train_seqs[0])
+            model, draft = _export_draft(head, centre, rows, opts, map_id, sensor, training, extra, Path(tmp))
         with Phase(timings, "calibrate"):
             conf4, conf6, calib = calibrate_cells(model, train_paths, opts)
         summary: dict[str, Any] = {"sequences": {}, "calibration": {}}
@@ -164,6 +128,65 @@ def build_cell_map(
             extra = {name: draft / name for name in manifest.get("files", {})}
             path = write_map_package(store, manifest, draft / "model.onnx", extra_files=extra)
     return path, summary, timings
+
+
+def _train_cells(rows: Any, opts: CellBuildOptions) -> tuple[Any, np.ndarray, dict[str, Any]]:
+    """World cells from the rows' scene coordinates and the head trained on them:
+    (head, scene centre, the training record)."""
+    from soar.cellmap.cells import CellGrid
+    from soar.cellmap.head import CellHead, topk_hit_rate, train_head
+
+    centre = rows.world.mean(axis=0)
+    rel = rows.world - centre
+    grid = CellGrid.fit(rel, opts.cell_size)
+    classes = grid.classify(rel)
+    offsets = grid.offsets(rel, classes)
+    mean, std = rows.features.mean(axis=0), rows.features.std(axis=0) + 1e-3
+    head = CellHead(opts.descriptors.dim, grid.num_classes, grid.ref, grid.size, mean, std, opts.head)
+    fit = train_head(rows.features, classes, offsets, head, opts.training)
+    fit["train_hit"] = topk_hit_rate(head, rows.features[::10], classes[::10])
+    record = {
+        "method": METHOD,
+        "rows": len(rows),
+        "copies": opts.copies,
+        "holdout_every": opts.holdout_every,
+        "cells": grid.num_classes,
+        "cell_size_m": grid.size,
+        "head": opts.head.to_dict(),
+        "fit": fit,
+    }
+    return head, centre, record
+
+
+def _export_draft(
+    head: Any,
+    centre: np.ndarray,
+    rows: Any,
+    opts: CellBuildOptions,
+    map_id: str,
+    sensor: dict[str, Any],
+    training: dict[str, Any],
+    extra: dict[str, Path],
+    tmp: Path,
+) -> tuple[Any, Path]:
+    """ONNX export checked against torch on real descriptors, as a draft package: (loaded map, its dir)."""
+    import typer
+
+    from soar.cellmap.export import export_head, parity
+    from soar.mappkg import load_map, write_map_package
+
+    onnx_path = export_head(head, tmp / "model.onnx")
+    par = parity(head, onnx_path, rows.features[: 4 * opts.descriptors.max_anchors])
+    typer.echo(
+        f"ONNX parity vs torch: max |diff| {par['xyz_max_abs_m']:.2e} m on "
+        f"{100 * par['rows_equal']:.2f} % of anchors (the rest: near-tied cells ordered differently)",
+        err=True,
+    )
+    manifest = cell_manifest(map_id, head, centre, opts, sensor, training, par)
+    if extra:
+        manifest["surface"] = SURFACE_FILE
+    draft = write_map_package(tmp / "store", manifest, onnx_path, extra_files=extra)
+    return load_map(draft), draft
 
 
 SURFACE_FILE = "surface.npz"
