@@ -57,13 +57,83 @@ def _errors(gt: np.ndarray, est: np.ndarray) -> tuple[float, float]:
     return float(translation_error(gt, est)), float(rotation_error(gt, est))
 
 
+def _start_server(grpc_port: int, http_port: int, log_path: Path) -> subprocess.Popen:
+    """`soar serve` as a real process on the bundled map store, its output in ``log_path``."""
+    env = dict(os.environ, SOAR_LOG_FORMAT="text")
+    cmd = [
+        sys.executable,
+        "-m",
+        "soar.cli",
+        "serve",
+        "--grpc-port",
+        str(grpc_port),
+        "--http-port",
+        str(http_port),
+    ]
+    with open(log_path, "w") as log:
+        return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env)
+
+
+def _via_grpc(client, map_id: str, frame) -> tuple[np.ndarray, bool, float, float, float, int, str]:
+    """(pose, success, inlier ratio, confidence, latency ms, bytes sent, gravity source) via the client."""
+    # The drone's IMU gives gravity (roll and pitch); the bundled scans carry it in imu.txt.
+    gravity = None if frame.gravity is None else [float(g) for g in frame.gravity]
+    res = client.localize(map_id, frame.points, gravity=gravity, gravity_sigma_deg=frame.gravity_sigma_deg)
+    return (
+        res.pose,
+        res.success,
+        res.inlier_ratio,
+        res.confidence,
+        res.latency_ms,
+        res.bytes_sent,
+        str(getattr(res, "gravity_source", "")),
+    )
+
+
+def _via_curl(
+    http: str, map_id: str, frame, payload: Path
+) -> tuple[np.ndarray, bool, float, float, float, int, str]:
+    """The same through curl: the codec payload as the body, the IMU's gravity as query parameters."""
+    from soar_client import encode
+
+    payload.write_bytes(encode(frame.points))
+    t_start = time.perf_counter()
+    cmd = ["curl", "-sS", "--fail-with-body", "-X", "POST", "-H", "Content-Type: application/x-soar-scan"]
+    cmd += ["--data-binary", f"@{payload}", f"{http}/v1/maps/{map_id}/localize{_gravity_query(frame)}"]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    latency = (time.perf_counter() - t_start) * 1e3
+    if out.returncode != 0:
+        raise RuntimeError(f"curl failed: {out.stdout or out.stderr}")
+    body = json.loads(out.stdout)
+    est = np.asarray(body["pose"]["matrix"], dtype=np.float64).reshape(4, 4)
+    return (
+        est,
+        body["success"],
+        body["inlier_ratio"],
+        body["confidence"],
+        latency,
+        payload.stat().st_size,
+        str(body.get("gravity_source", "")),
+    )
+
+
+def _stop(proc: subprocess.Popen) -> int:
+    """SIGTERM (graceful drain), then the exit code; killed after 30 s."""
+    proc.send_signal(signal.SIGTERM)
+    try:
+        return proc.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.wait()
+
+
 def main() -> None:
     from rich.console import Console
     from rich.table import Table
 
     from soar.assets import DEMO_MAP_ID, demo_scans_dir
     from soar.data.sequence import open_sequence
-    from soar_client import Client, encode
+    from soar_client import Client
 
     console = Console()
     seq = open_sequence(demo_scans_dir())
@@ -72,90 +142,39 @@ def main() -> None:
     log_path = Path(tempfile.gettempdir()) / "soar-demo-server.log"
     console.print(f"[bold]SOAR demo[/]: serving the bundled map on gRPC :{grpc_port}, REST :{http_port}")
     console.print(f"server log: {log_path}")
-    env = dict(os.environ, SOAR_LOG_FORMAT="text")
-    with open(log_path, "w") as log:
-        proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "soar.cli",
-                "serve",
-                "--grpc-port",
-                str(grpc_port),
-                "--http-port",
-                str(http_port),
-            ],
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            env=env,
-        )
+    proc = _start_server(grpc_port, http_port, log_path)
     try:
         t0 = time.perf_counter()
         _wait_ready(f"{http}/readyz", proc)
         console.print(f"ready in {time.perf_counter() - t0:.1f} s")
         table = Table(title=f"{len(seq)} held-out scans, map '{DEMO_MAP_ID}'")
-        for col in ("scan", "via", "ok", "t err m", "r err deg", "inliers", "conf", "latency ms", "bytes"):
+        cols = ("scan", "via", "ok", "t err m", "r err °", "inliers", "conf", "gravity", "ms", "bytes")
+        for col in cols:
             table.add_column(col, justify="right")
         rows = []
         with Client(f"127.0.0.1:{grpc_port}", timeout=30.0) as client, tempfile.TemporaryDirectory() as tmp:
             for i in range(len(seq)):
                 frame = seq[i]
-                # The drone's IMU gives gravity (roll and pitch); the bundled scans carry it in imu.txt.
-                gravity = None if frame.gravity is None else [float(g) for g in frame.gravity]
-                res = client.localize(
-                    DEMO_MAP_ID, frame.points, gravity=gravity, gravity_sigma_deg=frame.gravity_sigma_deg
-                )
-                t, r = _errors(frame.pose, res.pose)
-                rows.append(("grpc", t, r, res.success))
-                table.add_row(
-                    str(i),
-                    "gRPC",
-                    "yes" if res.success else "no",
-                    f"{t:.2f}",
-                    f"{r:.2f}",
-                    f"{res.inlier_ratio:.2f}",
-                    f"{res.confidence:.2f}",
-                    f"{res.latency_ms:.0f}",
-                    str(res.bytes_sent),
-                )
-                payload = Path(tmp) / f"{i:06d}.soar"
-                payload.write_bytes(encode(frame.points))
-                t_start = time.perf_counter()
-                out = subprocess.run(
-                    [
-                        "curl",
-                        "-sS",
-                        "--fail-with-body",
-                        "-X",
-                        "POST",
-                        "-H",
-                        "Content-Type: application/x-soar-scan",
-                        "--data-binary",
-                        f"@{payload}",
-                        f"{http}/v1/maps/{DEMO_MAP_ID}/localize{_gravity_query(frame)}",
-                    ],
-                    capture_output=True,
-                    text=True,
-                    check=False,
-                )
-                latency = (time.perf_counter() - t_start) * 1e3
-                if out.returncode != 0:
-                    raise RuntimeError(f"curl failed: {out.stdout or out.stderr}")
-                body = json.loads(out.stdout)
-                est = np.asarray(body["pose"]["matrix"], dtype=np.float64).reshape(4, 4)
-                t, r = _errors(frame.pose, est)
-                rows.append(("rest", t, r, body["success"]))
-                table.add_row(
-                    str(i),
-                    "REST/curl",
-                    "yes" if body["success"] else "no",
-                    f"{t:.2f}",
-                    f"{r:.2f}",
-                    f"{body['inlier_ratio']:.2f}",
-                    f"{body['confidence']:.2f}",
-                    f"{latency:.0f}",
-                    str(payload.stat().st_size),
-                )
+                for via, name in (("grpc", "gRPC"), ("rest", "curl")):
+                    if via == "grpc":
+                        pose, ok, ratio, conf, ms, size, source = _via_grpc(client, DEMO_MAP_ID, frame)
+                    else:
+                        payload = Path(tmp) / f"{i:06d}.soar"
+                        pose, ok, ratio, conf, ms, size, source = _via_curl(http, DEMO_MAP_ID, frame, payload)
+                    t, r = _errors(frame.pose, pose)
+                    rows.append((via, t, r, ok))
+                    table.add_row(
+                        str(i),
+                        name,
+                        "yes" if ok else "no",
+                        f"{t:.2f}",
+                        f"{r:.2f}",
+                        f"{ratio:.0%}",
+                        f"{conf:.2f}",
+                        {"request": "IMU"}.get(source, source),
+                        f"{ms:.0f}",
+                        str(size),
+                    )
         console.print(table)
         raw = sum(seq[i].points.nbytes for i in range(len(seq))) / len(seq)
         for via in ("grpc", "rest"):
@@ -167,12 +186,7 @@ def main() -> None:
             )
         console.print(f"raw float32 scan: {raw / 1024:.0f} KiB on average")
     finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            code = proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            code = proc.wait()
+        code = _stop(proc)
         console.print(f"server stopped (exit code {code})")
     if code not in (0, -signal.SIGTERM):
         sys.exit(f"the server did not stop cleanly (exit code {code}); see {log_path}")
