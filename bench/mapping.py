@@ -188,6 +188,9 @@ def main() -> None:
     ap.add_argument("--l1-minutes", type=float, default=3.0)
     ap.add_argument("--no-peers", action="store_true")
     ap.add_argument("--peers-only", action="store_true", help="add the peers to scenes already measured")
+    ap.add_argument(
+        "--variants-only", action="store_true", help="re-measure the variants of the maps already built"
+    )
     ap.add_argument("--force", action="store_true")
     ap.add_argument("--table", action="store_true", help="print the results as Markdown and stop")
     ap.add_argument("--store", default="/tmp/soar-bench-maps")
@@ -202,6 +205,15 @@ def main() -> None:
     results["settings"] = {"eval_every": args.eval_every, "fpfh_every": args.fpfh_every}
     results["command"] = "python bench/mapping.py"
     for scene in args.scenes.split(","):
+        if args.variants_only:
+            if scene in results["scenes"]:
+                print(f"== {scene} variants", flush=True)
+                out = Path(args.store) / f"bench-{scene}"
+                version = sorted(p for p in out.iterdir() if (p / "manifest.json").is_file())[-1]
+                fresh = json.loads(RESULTS.read_text())  # another run may have added peers meanwhile
+                fresh["scenes"][scene]["variants"] = variants(version, scene, args)
+                RESULTS.write_text(json.dumps(json_safe(fresh), indent=1) + "\n")
+            continue
         if args.peers_only:
             if scene in results["scenes"] and "peers" not in results["scenes"][scene]:
                 print(f"== {scene} peers", flush=True)
