@@ -51,7 +51,11 @@ def _finite_or_none(x: float) -> float | None:
 
 
 def frame_prior(frame: Any, gravity: str) -> tuple[Any, str]:
-    """(gravity prior, localize mode) of a frame under an evaluation's gravity setting."""
+    """(gravity prior, localize mode) of a frame under an evaluation's gravity setting.
+
+    ``imu`` uses the data set's IMU gravity; a data set without one (KITTI odometry) is levelled
+    with its ground-truth attitude, declared at a 0.3-degree sigma, which is kinder than an IMU.
+    """
     from soar.geometry.gravity import GravityPrior
 
     if gravity not in GRAVITY:
