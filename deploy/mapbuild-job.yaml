@@ -42,8 +42,8 @@ spec:
           imagePullPolicy: IfNotPresent
           env:
             - {name: SCENES, value: "town campus"}
-            - {name: METHOD, value: fast}
-            - {name: MINUTES, value: "20"}
+            - {name: METHOD, value: cells}
+            - {name: MINUTES, value: "4"}
             # One torch thread per requested core.
             - {name: OMP_NUM_THREADS, value: "2"}
           # tini as PID 1, as in the image's own entrypoint (which this command replaces).
@@ -56,16 +56,16 @@ spec:
               shift "$JOB_COMPLETION_INDEX"
               scene="$1"
               exec soar map build --scene "/scenes/$scene" --out "/maps/$scene" \
-                --method "$METHOD" --minutes "$MINUTES" --work "/work/$scene"
-          # Not measured on a cluster: a fast build of one synthetic scene ran in about
-          # 100 s to 4 min on 2 cores (docs/mapping.md); memory is a generous guess.
+                --method "$METHOD" --minutes "$MINUTES" --work "/build/$scene"
+          # Not measured on a cluster: a cell-route build of one synthetic scene takes 277-300 s
+          # on 2 cores (bench/results/mapping.json); memory is a generous guess.
           resources:
             requests: {cpu: "2", memory: 4Gi}
             limits: {memory: 8Gi}
           volumeMounts:
             - {name: maps, mountPath: /maps}
             - {name: scenes, mountPath: /scenes, readOnly: true}
-            - {name: work, mountPath: /work}
+            - {name: work, mountPath: /build}
             - {name: tmp, mountPath: /tmp}
           securityContext:
             runAsNonRoot: true
