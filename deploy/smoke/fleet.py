@@ -34,7 +34,8 @@ def demo_version() -> Path:
 
 def add_map(store: Path, map_id: str, corrupt: bool = False) -> None:
     """The demo map under another id: the manifest's map_id must match its directory; the
-    model is linked, or copied with one byte flipped so its sha256 no longer matches."""
+    model is linked, or copied with one byte flipped so its sha256 no longer matches. The
+    package's other files (a cell map's surface layer) are linked as they are."""
     src = demo_version()
     dest = store / map_id / src.name
     dest.mkdir(parents=True)
@@ -47,6 +48,8 @@ def add_map(store: Path, map_id: str, corrupt: bool = False) -> None:
         (dest / "model.onnx").write_bytes(bytes(data))
     else:
         (dest / "model.onnx").symlink_to(src / "model.onnx")
+    for name in manifest.get("files", {}):
+        (dest / name).symlink_to(src / name)
 
 
 class Replica:

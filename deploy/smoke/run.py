@@ -81,14 +81,15 @@ def check_request_id_and_deadline(fleet: Fleet, probe: Probe, owner: dict[str, s
     trailing = dict(call.trailing_metadata())
     check(trailing.get("x-request-id") == "smoke-grpc-1", "gRPC: the request id reaches the replica")
 
-    # A deadline far shorter than one localization: the replica's own answer proves it got it.
+    # A deadline far shorter than one localization (about 35 ms on an idle machine, more in CI)
+    # but longer than the loopback hops: the replica's own answer proves it got it.
     r = probe.rest_localize(m, {"X-Request-Timeout-Ms": "1"})
     code = r.json().get("error", {}).get("code") if r.status_code == 504 else r.status_code
     check(code == "DEADLINE_EXCEEDED", f"REST: X-Request-Timeout-Ms reaches the replica (got {code})")
     target = fleet.replica(owner[m])
     before = request_count(target.metrics(), m, "grpc", "DEADLINE_EXCEEDED")
     try:
-        probe.grpc_localize(m, timeout=0.05)
+        probe.grpc_localize(m, timeout=0.01)
     except grpc.RpcError as err:
         assert err.code() == grpc.StatusCode.DEADLINE_EXCEEDED, err
     after = before
