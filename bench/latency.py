@@ -9,6 +9,8 @@ map's own scene (town, seed 11, 160 m; a flight of its own), with gravity from t
 the ONNX head (inference), RANSAC + refinement (solver), total. Map size on disk.
 Writes bench/results/latency.json (the paper-network figures measured before the cell
 route stay under ``previous``).
+
+Takes: about 1 minute on 2 cores (80 simulated scans).
 """
 
 from __future__ import annotations

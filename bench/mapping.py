@@ -13,8 +13,8 @@ descriptors. Resumable: a scene already in bench/results/mapping.json is skipped
     python bench/mapping.py --scenes town --no-peers         # one scene, the map only
     python bench/mapping.py --table                          # the results as Markdown tables
 
-Takes: about 8 minutes per scene without peers (a 4-minute head, the build's evaluation and
-three more evaluations), 15-20 with them, on 2 cores.
+Takes: about 8 minutes per scene without peers, 15-20 with them, on 2 cores.
+(A scene: the 4-minute head, the build's own evaluation and three more evaluations.)
 
 Scenes: lab, campus, town, road of `soar data synth` (seed 0), and the generalisation scenes
 `gen-town` (town, seed 7777) and `gen-campus` (campus, seed 9001), used for no tuning.

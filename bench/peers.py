@@ -5,6 +5,8 @@
   Open3D's own solver, and 4-DoF with gravity through ``soar.pose.solve_pose_4dof``.
 - ``l1``: the same descriptors and 4-DoF solver with a per-point L1 regression head (scene
   coordinates directly, no cells), trained for the same time as the cell head.
+
+Takes: run by bench/mapping.py (about 8 minutes per scene: FPFH queries take 4-10 s each).
 """
 
 from __future__ import annotations

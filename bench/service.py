@@ -8,6 +8,8 @@ Writes bench/results/service.json.
     .venv/bin/python bench/service.py                      # bundled demo map, else a tiny map
     .venv/bin/python bench/service.py --store DIR --map-id ID
     .venv/bin/python bench/service.py --sections memory,keepalive
+
+Takes: about 2 minutes on 2 cores with the bundled demo map (latency 40 s with --requests 40).
 """
 
 from __future__ import annotations
