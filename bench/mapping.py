@@ -233,6 +233,8 @@ def main() -> None:
         row["variants"] = variants(version, scene, args)
         if not args.no_peers:
             row["peers"] = peers(scene, args)
+        elif "peers" in results["scenes"].get(scene, {}):
+            row["peers"] = results["scenes"][scene]["peers"]  # a rebuild keeps the peers measured before
         results["scenes"][scene] = row
         RESULTS.parent.mkdir(parents=True, exist_ok=True)
         RESULTS.write_text(json.dumps(json_safe(results), indent=1) + "\n")
