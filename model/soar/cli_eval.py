@@ -20,11 +20,11 @@ def _load_predictor(checkpoint: Path | None, map_dir: Path | None):
             raise typer.BadParameter(f"the torch predictor is unavailable ({exc})") from None
         return TorchPredictor(checkpoint), None, None, {"checkpoint": str(checkpoint)}
     try:
-        from soar.mappkg import MapError, load_map
+        from soar.mappkg import MapError, open_map
     except ImportError as exc:
         raise typer.BadParameter(f"map packages are not supported by this installation ({exc})") from None
     try:
-        model = load_map(map_dir)
+        model = open_map(map_dir)  # a version folder, or a map folder (its newest valid version)
     except MapError as exc:
         raise typer.BadParameter(str(exc)) from None
     return model, getattr(model, "confidence", None), getattr(model, "ransac", None), {"map": str(map_dir)}
@@ -42,7 +42,9 @@ def register(app: typer.Typer) -> None:
         data: Path = typer.Option(..., "--data", help="Scene folder holding the sequences (DATA/<scene>)."),
         out: Path = typer.Option(..., "--out", help="Output folder: summary.json, frames.json, plots."),
         checkpoint: Path | None = typer.Option(None, "--checkpoint", help="A training checkpoint."),
-        map_dir: Path | None = typer.Option(None, "--map", help="An exported map version folder."),
+        map_dir: Path | None = typer.Option(
+            None, "--map", help="A map folder (its newest valid version) or one version folder."
+        ),
         seqs: str = typer.Option("03,04", "--seqs", help="Comma-separated test sequences."),
         every: int = typer.Option(1, "--every", min=1, help="Evaluate every N-th frame."),
         solver: str = typer.Option("own", "--solver", help="Pose solver: own | open3d (the reference)."),
