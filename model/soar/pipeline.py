@@ -150,19 +150,15 @@ class CellPipeline:
         weak = not first.result.success or first.result.inlier_ratio < WEAK_INLIER_RATIO
         if weak and float(used @ own_down) < np.cos(np.radians(1.0)):
             other = self.run_once(points, own_down, "scan", seed)
-            _add_timings(other, out)
-            if other.result.num_inliers > out.result.num_inliers:
-                out = other
+            out = _keep(other, out, other.result.num_inliers > out.result.num_inliers)
         if not out.result.success:
             return out
         refined = refit_gravity(out)
         if refined is None:
             return out
         second = self.run_once(points, refined, "scan", seed)
-        _add_timings(second, out)
-        if second.result.success and second.result.num_inliers >= 0.9 * out.result.num_inliers:
-            return second
-        return out
+        better = second.result.success and second.result.num_inliers >= 0.9 * out.result.num_inliers
+        return _keep(second, out, better)
 
     def confidence(self, solved: Solved) -> float:
         if not solved.result.success:
@@ -171,9 +167,12 @@ class CellPipeline:
         return float(model.predict(solved.result.stats))
 
 
-def _add_timings(into: Solved, other: Solved) -> None:
+def _keep(new: Solved, old: Solved, take_new: bool) -> Solved:
+    """The chosen pass, carrying the time of both (a request pays for every pass it ran)."""
+    kept, other = (new, old) if take_new else (old, new)
     for key, v in other.timings.items():
-        into.timings[key] = into.timings.get(key, 0.0) + v
+        kept.timings[key] = kept.timings.get(key, 0.0) + v
+    return kept
 
 
 def refit_gravity(solved: Solved, min_inliers: int = 6) -> np.ndarray | None:
