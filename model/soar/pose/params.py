@@ -78,3 +78,20 @@ def failure(num_correspondences: int, reason: str, stats: dict[str, Any] | None 
         # What the best rejected hypothesis had (if any) stays in stats for diagnosis.
         stats={**(stats or {}), "reason": reason, "num_correspondences": float(m)},
     )
+
+
+def solved(
+    pose: np.ndarray, inlier_mask: np.ndarray, stats: dict[str, Any], chosen: np.ndarray | None = None
+) -> PoseResult:
+    """A successful result: the pose, its inliers among all correspondences, and the stats."""
+    n_in, m = int(inlier_mask.sum()), len(inlier_mask)
+    return PoseResult(
+        success=True,
+        pose=pose,
+        inlier_mask=inlier_mask,
+        num_inliers=n_in,
+        num_correspondences=m,
+        inlier_ratio=n_in / m,
+        stats={"reason": "", **stats},
+        chosen=chosen,
+    )

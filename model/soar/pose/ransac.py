@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from soar.pose.kabsch import kabsch, kabsch_batch
-from soar.pose.params import PoseResult, RansacParams, failure
+from soar.pose.params import PoseResult, RansacParams, failure, solved
 from soar.pose.support import judge, runner_up_ratio, support_stats
 
 SAMPLE_SIZE = 3
@@ -193,13 +193,4 @@ def solve_pose(src, dst, params: RansacParams = RansacParams(), seed: int = 0) -
     reason = judge(stats, params.min_inliers)
     if reason:
         return failure(m, reason, stats)
-    n_in = int(mask.sum())
-    return PoseResult(
-        success=True,
-        pose=pose,
-        inlier_mask=mask,
-        num_inliers=n_in,
-        num_correspondences=m,
-        inlier_ratio=n_in / m,
-        stats={"reason": "", **stats},
-    )
+    return solved(pose, mask, stats)

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from soar.manifest_params import ManifestParams
-from soar.pose.params import PoseResult, failure
+from soar.pose.params import PoseResult, failure, solved
 from soar.pose.support import runner_up_ratio, spread
 
 
@@ -282,13 +282,4 @@ def solve_pose_4dof(
         return failure(m, f"too few inliers ({n_in} < {params.min_inliers})", stats)
     if sp[1] < params.inlier_threshold:
         return failure(m, "the inliers lie along one line: the yaw is undetermined", stats)
-    return PoseResult(
-        success=True,
-        pose=pose,
-        inlier_mask=mask,
-        num_inliers=n_in,
-        num_correspondences=m,
-        inlier_ratio=n_in / m,
-        stats={"reason": "", **stats},
-        chosen=pick,
-    )
+    return solved(pose, mask, stats, chosen=pick)
