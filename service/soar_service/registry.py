@@ -52,6 +52,14 @@ def check_version(version: str) -> str:
         raise invalid(str(exc)) from None
 
 
+def _known_bad(entry: _Entry, version: str, signature: tuple[int, ...]) -> str | None:
+    """Why ``version`` failed before, while its files are unchanged since; None otherwise."""
+    known = entry.bad_versions.get(version)
+    if known is not None and known[0] == signature:
+        return known[1]
+    return None
+
+
 def _version_signature(path: Path) -> tuple[int, ...]:
     """Changes whenever the files of a version change: a failed version is retried then."""
     sig: list[int] = []
@@ -199,9 +207,9 @@ class MapRegistry:
         for version in candidates:
             path = self.store / map_id / version
             sig = _version_signature(path)
-            known = entry.bad_versions.get(version)
-            if known is not None and known[0] == sig:
-                reasons.append(f"{version}: {known[1]}")
+            known = _known_bad(entry, version, sig)
+            if known is not None:
+                reasons.append(f"{version}: {known}")
                 continue
             try:
                 started = time.monotonic()
@@ -255,9 +263,9 @@ class MapRegistry:
         for version in candidates:
             path = self.store / map_id / version
             sig = _version_signature(path)
-            known = entry.bad_versions.get(version)
-            if known is not None and known[0] == sig:
-                reasons.append(f"{version}: {known[1]}")
+            known = _known_bad(entry, version, sig)
+            if known is not None:
+                reasons.append(f"{version}: {known}")
                 continue
             reason = _package_problem(path, map_id, version)
             if reason is None:
