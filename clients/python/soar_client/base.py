@@ -5,9 +5,13 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
+
 from soar_client.core import StreamCore
 from soar_client.link import channel_options, make_credentials
 from soar_client.options import ClientOptions
+from soar_client.prepare import Prepared, prepare_query
+from soar_client.results import MapInfo
 
 
 class ClientBase:
@@ -36,6 +40,24 @@ class ClientBase:
 
     def _deadline(self, timeout: float | None) -> float:
         return self.options.timeout if timeout is None else float(timeout)
+
+    def _prepare(
+        self,
+        points: np.ndarray,
+        info: MapInfo | None,
+        encoding: str | None,
+        bandwidth_kbps: float | None,
+        prepare: bool,
+    ) -> Prepared:
+        """One scan cropped, reduced and encoded for ``info``'s map with this client's step."""
+        return prepare_query(
+            points,
+            info,
+            encoding=encoding,
+            bandwidth_kbps=bandwidth_kbps,
+            prepare=prepare,
+            step=self.options.step,
+        )
 
     def _routed(self, map_id: str) -> tuple[tuple[str, str], ...]:
         """Call metadata; ``x-soar-map-id`` lets a load balancer route gRPC by map (deploy/haproxy.cfg)."""

@@ -17,7 +17,6 @@ from soar_client.core import UnaryRetry
 from soar_client.errors import from_rpc_error
 from soar_client.gravity import gravity_message
 from soar_client.options import ClientOptions
-from soar_client.prepare import prepare_query
 from soar_client.proto import localization_pb2 as pb
 from soar_client.proto import localization_pb2_grpc as pb_grpc
 from soar_client.results import LocalizeResult, MapInfo, StreamItem, map_from_proto, result_from_proto
@@ -120,14 +119,7 @@ class Client(ClientBase):
         Without either the server estimates gravity from the scan (``gravity_source``)."""
         prior = gravity_message(gravity, roll_pitch_deg, gravity_sigma_deg)  # bad input fails here
         info = self.get_map(map_id, timeout=timeout) if prepare else None
-        q = prepare_query(
-            points,
-            info,
-            encoding=encoding,
-            bandwidth_kbps=bandwidth_kbps,
-            prepare=prepare,
-            step=self.options.step,
-        )
+        q = self._prepare(points, info, encoding, bandwidth_kbps, prepare)
         req = pb.LocalizeRequest(
             map_id=map_id,
             request_id=request_id or uuid.uuid4().hex,
@@ -166,14 +158,7 @@ class Client(ClientBase):
         info = self.get_map(map_id, timeout=timeout) if prepare else None
 
         def build(rid: str, points: np.ndarray) -> tuple[pb.LocalizeStreamRequest, int]:
-            q = prepare_query(
-                points,
-                info,
-                encoding=encoding,
-                bandwidth_kbps=bandwidth_kbps,
-                prepare=prepare,
-                step=self.options.step,
-            )
+            q = self._prepare(points, info, encoding, bandwidth_kbps, prepare)
             req = pb.LocalizeStreamRequest(
                 map_id=map_id,
                 request_id=rid,
