@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from soar.pose.confidence import DEFAULT_THRESHOLD, status_for
 from soar_client.names import check_map_id, check_version, is_map_id, is_version
 
 if TYPE_CHECKING:
@@ -229,8 +230,14 @@ class Localization:
     timings: dict[str, float] = field(default_factory=dict)
     stats: dict[str, float] = field(default_factory=dict)
     # Where the levelling gravity came from: "request" (the client's IMU), "scan" (estimated
-    # from the points) or "none" (a 6-DoF solve without levelling).
+    # from the points), "request_corrected" (the prior disagreed with the map and the scan was
+    # re-levelled) or "none" (a 6-DoF solve without levelling).
     gravity_source: str = "none"
+    # soar.pose.confidence.STATUSES: "localized" | "uncertain" | "failed".
+    status: str = "failed"
+    # "global" (searched the whole map) or "tracking" (near a pose prior).
+    mode: str = "global"
+    deskewed: bool = False
 
 
 def check_points(points: Any, limits: dict[str, int]) -> np.ndarray:
@@ -309,6 +316,8 @@ class MapModel:
             raise MapError(f"{model_path}: graph inputs do not match the manifest ({sorted(missing)})")
         self.centre = np.asarray(self.manifest["scene_centre"], dtype=np.float64)
         self.limits = {**DEFAULT_LIMITS, **self.manifest["limits"]}
+        # Confidence at or above which a pose is "localized" (the map build writes it).
+        self.confidence_threshold = float(self.manifest.get("confidence_threshold", DEFAULT_THRESHOLD))
         self.pipeline = None
         if self.method == "cells":
             from soar.pipeline import CellPipeline
@@ -441,6 +450,7 @@ class MapModel:
             num_inliers=int(result.num_inliers),
             inlier_ratio=float(result.inlier_ratio),
             confidence=confidence,
+            status=status_for(bool(result.success), confidence, self.confidence_threshold),
             timings={
                 "preprocess_ms": (t1 - t0) * 1e3,
                 "inference_ms": (t2 - t1) * 1e3,
@@ -457,6 +467,7 @@ class MapModel:
         solved = self.pipeline.localize(pts, gravity, mode=mode, seed=seed)
         _check_deadline(deadline, "the response")
         res = solved.result
+        confidence = self.pipeline.confidence(solved)
         return Localization(
             success=bool(res.success),
             pose=np.asarray(solved.pose if res.success else np.eye(4), dtype=np.float64),
@@ -464,7 +475,8 @@ class MapModel:
             num_correspondences=int(res.num_correspondences),
             num_inliers=int(res.num_inliers),
             inlier_ratio=float(res.inlier_ratio),
-            confidence=self.pipeline.confidence(solved),
+            confidence=confidence,
+            status=status_for(bool(res.success), confidence, self.confidence_threshold),
             timings={
                 "preprocess_ms": solved.timings.get("gravity_ms", 0.0)
                 + solved.timings.get("describe_ms", 0.0),

@@ -20,6 +20,20 @@ FEATURES = ("log_inliers", "inlier_ratio", "residual_median", "log_spread_min", 
 PRIOR = {"log_inliers": 2.0, "inlier_ratio": 10.0, "centre_inliers": 20.0, "centre_ratio": 0.15}
 
 
+# What a caller may act on (the wire's LocalizationStatus): a pose at or above the map's
+# confidence threshold is "localized", a pose below it "uncertain", no pose "failed".
+STATUSES = ("localized", "uncertain", "failed")
+# Used when a manifest names no threshold of its own (the map build writes one).
+DEFAULT_THRESHOLD = 0.5
+
+
+def status_for(success: bool, confidence: float, threshold: float = DEFAULT_THRESHOLD) -> str:
+    """The status of one answer: ``failed`` without a pose, else by the confidence threshold."""
+    if not success:
+        return "failed"
+    return "localized" if confidence >= threshold else "uncertain"
+
+
 def features(stats: Mapping[str, Any]) -> np.ndarray:
     """The feature vector (len(FEATURES),) of one solver result's stats; NaN where a statistic is missing."""
 
