@@ -16,6 +16,11 @@ A payload is a fixed 28-byte header, an encoding-specific parameter block and a 
   rotation in the parameters. The body is an occupancy bitmap and the filled cells'
   ranges as second differences along each beam, byte-planed and zstd'd.
 
+Any encoding may carry a per-point time channel (``FLAG_TIMES``): seconds within the sweep
+as ticks of a stated step (1 us by default), in the decoded points' order, as second
+differences (a sensor fires at a steady rate), byte-planed and zstd'd after the points.
+``decode_scan`` returns both; ``decode`` the points alone.
+
 The decoder trusts nothing: every declared size is checked against the payload length
 and the caller's limits before anything is allocated or decompressed.
 """
@@ -27,7 +32,9 @@ import struct
 from dataclasses import dataclass
 
 import numpy as np
-import zstandard
+
+from soar_client import codec_bits as bits
+from soar_client.codec_bits import CodecError
 
 MAGIC = b"SOAR"
 VERSION = 1
@@ -47,16 +54,22 @@ FLAG_WIDE = 0x1  # range-image cells are uint32 instead of uint16
 FLAG_UNIFORM_AZIMUTH = 0x2  # range-image azimuths are az0 + j * daz instead of a table
 FLAG_ROTATED = 0x4  # range-image points are R @ p_lidar, R carried in the parameters
 FLAG_SECOND_ORDER = 0x8  # zstd-q deltas are second differences (smooth sensor order)
-_KNOWN_FLAGS = FLAG_WIDE | FLAG_UNIFORM_AZIMUTH | FLAG_ROTATED | FLAG_SECOND_ORDER
+FLAG_TIMES = 0x10  # a per-point time channel follows the points (any encoding)
+_KNOWN_FLAGS = FLAG_WIDE | FLAG_UNIFORM_AZIMUTH | FLAG_ROTATED | FLAG_SECOND_ORDER | FLAG_TIMES
+
+# The time channel's descriptor, first in the parameters when FLAG_TIMES is set: the time
+# step (seconds per tick) and the byte length of the time body, which ends the payload.
+_TIMES = struct.Struct("<dI")
+DEFAULT_TIME_STEP = 1e-6  # 1 us: far below any sweep's motion that matters, 2147 s of range
+
+# Content types of a scan on the wire (REST Content-Type, gRPC Scan.content_type).
+SCAN_CONTENT_TYPE = "application/x-soar-scan"
+ROS_CONTENT_TYPES: tuple[str, ...] = ()
 
 DEFAULT_MAX_POINTS = 400_000
 DEFAULT_MAX_BYTES = 32 * 1024 * 1024
 DEFAULT_MAX_CELLS = 1 << 21
 _MORTON_BITS = 21  # per axis: 2^21 steps of 1 cm is 21 km, far past any sensor's range
-
-
-class CodecError(ValueError):
-    """A payload that cannot be encoded or decoded; the message says why."""
 
 
 @dataclass(frozen=True)
@@ -73,32 +86,42 @@ class Header:
     total_bytes: int
     beams: int = 0
     columns: int = 0
+    time_step: float = 0.0  # seconds per tick of the time channel; 0 without one
+    time_bytes: int = 0  # the time channel's share of the body
+
+    @property
+    def has_times(self) -> bool:
+        return bool(self.flags & FLAG_TIMES)
+
+    @property
+    def param_offset(self) -> int:
+        """Where the encoding's own parameters start (after the time descriptor)."""
+        return HEADER_BYTES + (_TIMES.size if self.has_times else 0)
+
+    @property
+    def point_param_bytes(self) -> int:
+        return self.param_bytes - (_TIMES.size if self.has_times else 0)
+
+    @property
+    def point_body(self) -> slice:
+        """The slice of the payload that holds the points' body (the time body follows it)."""
+        start = HEADER_BYTES + self.param_bytes
+        return slice(start, start + self.body_bytes - self.time_bytes)
+
+
+@dataclass(frozen=True)
+class DecodedScan:
+    """A decoded scan: points (N, 3) float32 in the sensor frame and, where the payload
+    carries them, each point's time in seconds within the sweep (N,) float32."""
+
+    points: np.ndarray
+    times: np.ndarray | None = None
 
 
 # ---------------------------------------------------------------- helpers
 
-
-def _zigzag(d: np.ndarray) -> np.ndarray:
-    """int32 -> uint32 so that small negative deltas become small numbers too."""
-    d = d.astype(np.int32, copy=False)
-    return ((d << 1) ^ (d >> 31)).view(np.uint32)
-
-
-def _unzigzag(u: np.ndarray) -> np.ndarray:
-    u = u.astype(np.uint32, copy=False)
-    return ((u >> 1) ^ (-(u & 1).astype(np.int64)).astype(np.uint32)).view(np.int32)
-
-
-def _shuffle(a: np.ndarray) -> bytes:
-    """Byte planes: all first bytes, then all second bytes, ... (little-endian)."""
-    a = np.ascontiguousarray(a)
-    return a.view(np.uint8).reshape(a.size, a.itemsize).T.tobytes()
-
-
-def _unshuffle(buf: bytes, dtype: np.dtype, count: int) -> np.ndarray:
-    itemsize = np.dtype(dtype).itemsize
-    planes = np.frombuffer(buf, dtype=np.uint8).reshape(itemsize, count)
-    return np.ascontiguousarray(planes.T).view(dtype).reshape(count)
+_zigzag, _unzigzag, _shuffle, _unshuffle = bits.zigzag, bits.unzigzag, bits.shuffle, bits.unshuffle
+_compress, _decompress, _differences = bits.compress, bits.decompress, bits.differences
 
 
 def _spread_bits(v: np.ndarray) -> np.ndarray:
@@ -155,41 +178,64 @@ def _quantize(values: np.ndarray, step: float, lo: int, hi: int, what: str) -> n
     return q.astype(np.int64)
 
 
-def _pack(encoding: str, flags: int, num_points: int, step: float, params: bytes, body: bytes) -> bytes:
+def _pack(
+    encoding: str,
+    flags: int,
+    num_points: int,
+    step: float,
+    params: bytes,
+    body: bytes,
+    time_channel: tuple[float, bytes] | None = None,
+) -> bytes:
+    if time_channel is not None:
+        time_step, time_body = time_channel
+        flags |= FLAG_TIMES
+        params = _TIMES.pack(time_step, len(time_body)) + params
+        body = body + time_body
     head = _HEADER.pack(
         MAGIC, VERSION, _ENCODING_IDS[encoding], flags, num_points, step, len(params), len(body)
     )
     return head + params + body
 
 
-def _compress(data: bytes, level: int) -> bytes:
-    if not -7 <= int(level) <= 22:
-        raise CodecError(f"zstd level must be in [-7, 22], got {level}")
-    # write_content_size lets the decoder check the frame's declared size before inflating it.
-    return zstandard.ZstdCompressor(level=int(level), write_content_size=True).compress(data)
+# ---------------------------------------------------------------- time channel
 
 
-def _decompress(body: bytes, expected: int) -> bytes:
-    try:
-        declared = zstandard.frame_content_size(body)
-    except zstandard.ZstdError as exc:
-        raise CodecError(f"body is not a zstd frame: {exc}") from exc
-    if declared < 0:
-        raise CodecError("zstd frame does not declare its size; refused unbounded decompression")
-    if declared != expected:
-        raise CodecError(f"zstd frame declares {declared} bytes, the header implies {expected}")
-    dobj = zstandard.ZstdDecompressor().decompressobj(write_size=max(expected, 1))
-    try:
-        # Bounded by the size checked above: libzstd stops a frame that inflates past its
-        # declared content size ("destination buffer is too small").
-        out = dobj.decompress(body)
-    except zstandard.ZstdError as exc:
-        raise CodecError(f"corrupt zstd body: {exc}") from exc
-    if len(out) != expected or not dobj.eof:
-        raise CodecError(f"zstd body is truncated: {len(out)} of {expected} bytes")
-    if dobj.unused_data:
-        raise CodecError(f"{len(dobj.unused_data)} bytes of trailing data after the zstd frame")
-    return out
+def check_times(times: object, count: int) -> np.ndarray:
+    """(count,) finite float64 seconds, or CodecError."""
+    t = np.asarray(times)
+    if not np.issubdtype(t.dtype, np.number):
+        raise CodecError(f"times must be numeric, got dtype {t.dtype}")
+    t = t.astype(np.float64, copy=False).reshape(-1)
+    if t.shape != (count,):
+        raise CodecError(f"times must hold one value per point ({count}), got {t.size}")
+    if not np.isfinite(t).all():
+        raise CodecError("times contain NaN or inf")
+    return t
+
+
+def encode_times(times: np.ndarray, time_step: float, level: int) -> tuple[float, bytes]:
+    """Per-point times -> (time step, body): ticks of ``time_step`` seconds as second
+    differences (a sensor fires at a steady rate, so they are mostly zero), zigzag, byte
+    planes, zstd. The times keep the points' order on the wire."""
+    time_step = float(time_step)
+    if not math.isfinite(time_step) or time_step <= 0.0:
+        raise CodecError(f"time_step must be a positive finite number of seconds, got {time_step}")
+    ticks = _quantize(times, time_step, -(2**31) + 1, 2**31 - 1, "times")
+    resid = bits.wrap_int32(bits.differences(ticks, 2))
+    return time_step, _compress(_shuffle(_zigzag(resid)), level)
+
+
+def decode_times(body: bytes, count: int, time_step: float) -> np.ndarray:
+    raw = _decompress(body, 4 * count)
+    ticks = _unzigzag(_unshuffle(raw, np.dtype(np.uint32), count)).astype(np.int64)
+    ticks = np.cumsum(np.cumsum(ticks))
+    ticks = (ticks + 2**31) % 2**32 - 2**31
+    return (ticks.astype(np.float64) * time_step).astype(np.float32)
+
+
+def _time_channel(times: object, count: int, time_step: float, level: int) -> tuple[float, bytes] | None:
+    return None if times is None else encode_times(check_times(times, count), time_step, level)
 
 
 # ---------------------------------------------------------------- encode
@@ -203,49 +249,55 @@ def encode(
     level: int = 3,
     elevations_rad: np.ndarray | None = None,
     azimuths_rad: np.ndarray | int | None = None,
+    times: np.ndarray | None = None,
+    time_step: float = DEFAULT_TIME_STEP,
 ) -> bytes:
     """Encode a scan. ``points`` is (N, 3); for ``range-image`` it may also be an organized
     (beams, columns, 3) array (empty cells all zero or NaN), whose beam and column angles
-    are measured from the points unless given."""
+    are measured from the points unless given. ``times`` (one per point, or per cell of an
+    organized scan) are seconds within the sweep, sent quantized to ``time_step``."""
     if encoding not in _ENCODING_IDS:
         raise CodecError(f"unknown encoding {encoding!r}; expected one of {', '.join(ENCODINGS)}")
     if encoding == "range-image":
-        return _encode_organized(np.asarray(points), step, level, elevations_rad, azimuths_rad)
+        return _encode_organized(
+            np.asarray(points), step, level, elevations_rad, azimuths_rad, times, time_step
+        )
+    if encoding not in ("raw-f32", "zstd-q"):
+        raise CodecError(f"{encoding} is encoded by its own encoder (see soar_client.sensor_image)")
     pts = _check_points(points)
     n = pts.shape[0]
+    t = None if times is None else check_times(times, n)
     if encoding == "raw-f32":
-        return _pack(encoding, 0, n, 0.0, b"", pts.astype("<f4").tobytes())
+        return _pack(
+            encoding, 0, n, 0.0, b"", pts.astype("<f4").tobytes(), _time_channel(t, n, time_step, level)
+        )
     step = _check_step(step)
     q = _quantize(pts, step, -(2**31) + 1, 2**31 - 1, "points")
     flags = 0
+    order: np.ndarray | None = None
     if n > 1:
         # A scan read in sensor order (along each beam) is often smoother than any curve,
         # smooth enough that second differences beat first ones; a shuffled cloud wants the
         # Morton sort. Keep the cheapest (bits estimated from the residuals, not compressed).
-        ordered = q[_spatial_order(q)]
-        lex = q[np.lexsort((q[:, 2], q[:, 1], q[:, 0]))]  # sparse random clouds: x deltas tiny
+        spatial = _spatial_order(q)
+        lex = np.lexsort((q[:, 2], q[:, 1], q[:, 0]))  # sparse random clouds: x deltas tiny
         d1 = np.diff(q, axis=0)
-        options = [
-            (_residual_bits(np.diff(ordered, axis=0)), ordered, 0),
-            (_residual_bits(np.diff(lex, axis=0)), lex, 0),
-            (_residual_bits(d1), q, 0),
-            (_residual_bits(np.diff(d1, axis=0)), q, FLAG_SECOND_ORDER),
+        options: list[tuple[float, np.ndarray | None, int]] = [
+            (_residual_bits(np.diff(q[spatial], axis=0)), spatial, 0),
+            (_residual_bits(np.diff(q[lex], axis=0)), lex, 0),
+            (_residual_bits(d1), None, 0),
+            (_residual_bits(np.diff(d1, axis=0)), None, FLAG_SECOND_ORDER),
         ]
-        _, q, flags = min(options, key=lambda o: o[0])
+        _, order, flags = min(options, key=lambda o: o[0])
+    if order is not None:
+        q = q[order]
+        t = None if t is None else t[order]  # the times travel with their points
     residual = _differences(q, 2 if flags & FLAG_SECOND_ORDER else 1)
     # Modular int32 residuals are lossless whatever the spread (cumsum wraps back the same way).
-    zz = _zigzag(((residual + 2**31) % 2**32 - 2**31).astype(np.int32))
+    zz = _zigzag(bits.wrap_int32(residual))
     # Axis-major then byte planes: x's residuals, y's, z's, each split into 4 planes.
     body = _compress(_shuffle(np.ascontiguousarray(zz.T).reshape(-1)), level)
-    return _pack(encoding, flags, n, step, b"", body)
-
-
-def _differences(q: np.ndarray, order: int) -> np.ndarray:
-    """First or second differences along axis 0, the first rows kept as they are."""
-    d = q.astype(np.int64)
-    for _ in range(order):
-        d = np.diff(d, axis=0, prepend=np.zeros((1, *d.shape[1:]), np.int64))
-    return d
+    return _pack(encoding, flags, n, step, b"", body, _time_channel(t, n, time_step, level))
 
 
 def encode_range_image(
@@ -257,12 +309,15 @@ def encode_range_image(
     level: int = 3,
     azimuth0_rad: float = 0.0,
     rotation: np.ndarray | None = None,
+    times: np.ndarray | None = None,
+    time_step: float = DEFAULT_TIME_STEP,
 ) -> bytes:
     """Encode an organized scan given as ranges (beams, columns) in metres, 0 or NaN for an
     empty cell. ``azimuths_rad`` is one angle per column, or the number of columns for
     ``azimuth0_rad + j * 2 pi / columns``. Point (b, c) is ``R @ p`` with
     ``p = r * (cos(el_b) cos(az_c), cos(el_b) sin(az_c), sin(el_b))`` in the LiDAR's own
-    frame and ``R`` the ``rotation`` into the sensor frame (a tilted mount; identity if None)."""
+    frame and ``R`` the ``rotation`` into the sensor frame (a tilted mount; identity if None).
+    ``times`` is (beams, columns) or one per filled cell (row-major), seconds."""
     step = _check_step(step)
     r = np.asarray(ranges, dtype=np.float64)
     if r.ndim != 2 or r.shape[0] == 0 or r.shape[1] == 0:
@@ -296,21 +351,41 @@ def encode_range_image(
         az_params = az.astype("<f4").tobytes()
     empty = ~np.isfinite(r) | (r <= 0.0)
     q = _quantize(np.where(empty, 0.0, r), step, 0, 2**32 - 1, "ranges")
+    wide, body = range_body(q, empty, level)
+    flags |= FLAG_WIDE if wide else 0
+    params = _RI_DIMS.pack(beams, columns) + rot_params + el.astype("<f4").tobytes() + az_params
+    n = int((~empty).sum())
+    cell_times = None if times is None else cell_values(times, empty, "times")
+    return _pack("range-image", flags, n, step, params, body, _time_channel(cell_times, n, time_step, level))
+
+
+def cell_values(values: object, empty: np.ndarray, what: str) -> np.ndarray:
+    """Per-cell values of an organized scan, (beams, columns) or one per filled cell -> the
+    filled cells' values in row-major order."""
+    v = np.asarray(values)
+    if v.shape == empty.shape:
+        return v[~empty]
+    if v.ndim == 1 and v.shape[0] == int((~empty).sum()):
+        return v
+    raise CodecError(f"{what} must be (beams, columns) {empty.shape} or one per filled cell, got {v.shape}")
+
+
+def range_body(q: np.ndarray, empty: np.ndarray, level: int) -> tuple[bool, bytes]:
+    """Quantized ranges (beams, columns) -> (wide cells?, body).
+
+    The body is the occupancy bitmap (runs of sky compress to nothing), then the ranges of
+    the filled cells in row-major order as second differences: along a beam the range
+    changes almost linearly over the ground, so the residuals are mostly noise. Arithmetic
+    is in the cell's own width, modular, so it is lossless whatever the jumps."""
+    q = q.copy()
     # A real range that rounds to 0 would read as empty: keep it at one step.
     q[(~empty) & (q == 0)] = 1
-    if q.max() >= 1 << 16:
-        flags |= FLAG_WIDE
-    dtype = np.uint32 if flags & FLAG_WIDE else np.uint16
-    # Body: the occupancy bitmap (runs of sky compress to nothing), then the ranges of the
-    # filled cells in row-major order as second differences: along a beam the range changes
-    # almost linearly over the ground, so the residuals are mostly noise. Arithmetic is in
-    # the cell's own width, modular, so it is lossless whatever the jumps.
+    wide = bool(q.size and q.max() >= 1 << 16)
+    dtype = np.uint32 if wide else np.uint16
     bitmap = np.packbits(~empty.reshape(-1)).tobytes()
     values = q[~empty].astype(dtype)
     resid = np.diff(np.diff(values, prepend=dtype(0)), prepend=dtype(0))
-    body = _compress(bitmap + _shuffle(_zigzag_cells(resid, dtype)), level)
-    params = _RI_DIMS.pack(beams, columns) + rot_params + el.astype("<f4").tobytes() + az_params
-    return _pack("range-image", flags, int((~empty).sum()), step, params, body)
+    return wide, _compress(bitmap + _shuffle(_zigzag_cells(resid, dtype)), level)
 
 
 def _zigzag_cells(deltas: np.ndarray, dtype: type) -> np.ndarray:
@@ -331,6 +406,8 @@ def _encode_organized(
     level: int,
     elevations_rad: np.ndarray | None,
     azimuths_rad: np.ndarray | int | None,
+    times: np.ndarray | None = None,
+    time_step: float = DEFAULT_TIME_STEP,
 ) -> bytes:
     """(B, C, 3) points -> range image; angles measured per beam and per column."""
     if grid.ndim != 3 or grid.shape[2] != 3 or grid.shape[0] == 0 or grid.shape[1] == 0:
@@ -352,7 +429,11 @@ def _encode_organized(
         az_cell = np.arctan2(gl[..., 1], gl[..., 0])
     el = np.asarray(elevations_rad, np.float64) if elevations_rad is not None else _row_angle(el_cell, valid)
     az = azimuths_rad if azimuths_rad is not None else _column_azimuths(az_cell, valid)
-    payload = encode_range_image(np.where(valid, r, 0.0), el, az, step, level=level, rotation=rot)
+    if times is not None:
+        times = cell_values(times, ~valid, "times")
+    payload = encode_range_image(
+        np.where(valid, r, 0.0), el, az, step, level=level, rotation=rot, times=times, time_step=time_step
+    )
     # The angles are shared per beam and per column: refuse a scan they do not describe.
     h = peek_header(payload, max_points=2**32, max_bytes=len(payload))
     el32, az32, rot32 = _range_angles(payload, h)
@@ -460,22 +541,33 @@ def peek_header(
     encoding = ENCODINGS[enc_id]
     if encoding != "raw-f32":
         _check_step_decoded(step)
+    time_step, time_bytes, off = 0.0, 0, HEADER_BYTES
+    if flags & FLAG_TIMES:
+        if plen < _TIMES.size:
+            raise CodecError("time channel descriptor is truncated")
+        time_step, time_bytes = _TIMES.unpack_from(payload, HEADER_BYTES)
+        if not math.isfinite(time_step) or time_step <= 0.0:
+            raise CodecError(f"time step {time_step} is not a positive finite number")
+        if time_bytes > blen:
+            raise CodecError(f"time channel of {time_bytes} bytes is longer than the {blen}-byte body")
+        off += _TIMES.size
+    own = plen - (off - HEADER_BYTES)  # the encoding's own parameters
     beams = columns = 0
     if encoding == "range-image":
-        if plen < _RI_DIMS.size:
+        if own < _RI_DIMS.size:
             raise CodecError("range-image parameters are truncated")
-        beams, columns = _RI_DIMS.unpack_from(payload, HEADER_BYTES)
+        beams, columns = _RI_DIMS.unpack_from(payload, off)
         az_len = _RI_UNIFORM.size if flags & FLAG_UNIFORM_AZIMUTH else 4 * columns
         az_len += _RI_ROTATION.size if flags & FLAG_ROTATED else 0
         if beams == 0 or columns == 0:
             raise CodecError(f"range image of {beams} x {columns} cells is empty")
-        if plen != _RI_DIMS.size + 4 * beams + az_len:
-            raise CodecError(f"range-image parameters are {plen} bytes, {beams} x {columns} needs more")
+        if own != _RI_DIMS.size + 4 * beams + az_len:
+            raise CodecError(f"range-image parameters are {own} bytes, {beams} x {columns} needs more")
         if n > beams * columns:
             raise CodecError(f"{n} points do not fit a {beams} x {columns} range image")
-    elif plen != 0:
-        raise CodecError(f"{encoding} takes no parameters, got {plen} bytes")
-    return Header(encoding, version, flags, n, step, plen, blen, total, beams, columns)
+    elif own != 0:
+        raise CodecError(f"{encoding} takes no parameters, got {own} bytes")
+    return Header(encoding, version, flags, n, step, plen, blen, total, beams, columns, time_step, time_bytes)
 
 
 def _check_step_decoded(step: float) -> None:
@@ -491,12 +583,33 @@ def decode(
     max_cells: int = DEFAULT_MAX_CELLS,
 ) -> np.ndarray:
     """Payload -> (N, 3) float32 points; ``CodecError`` on anything malformed or over a limit."""
+    return decode_scan(payload, max_points=max_points, max_bytes=max_bytes, max_cells=max_cells).points
+
+
+def decode_scan(
+    payload: bytes,
+    *,
+    content_type: str | None = None,
+    max_points: int = DEFAULT_MAX_POINTS,
+    max_bytes: int = DEFAULT_MAX_BYTES,
+    max_cells: int = DEFAULT_MAX_CELLS,
+) -> DecodedScan:
+    """A scan payload of any content type the wire accepts -> points and per-point times.
+
+    ``content_type`` is ``application/x-soar-scan`` (the default: this module's payloads).
+    The one function a server calls, whatever the transport; ``CodecError`` on anything
+    malformed or over a limit."""
+    ctype = (content_type or SCAN_CONTENT_TYPE).split(";")[0].strip().lower()
+    if ctype != SCAN_CONTENT_TYPE:
+        accepted = ", ".join((SCAN_CONTENT_TYPE, *ROS_CONTENT_TYPES))
+        raise CodecError(f"unknown scan content type {ctype!r}; expected one of {accepted}")
     h = peek_header(payload, max_points=max_points, max_bytes=max_bytes)
-    body = bytes(payload[HEADER_BYTES + h.param_bytes :])
+    body = bytes(payload[h.point_body])
+    point_bytes = h.body_bytes - h.time_bytes
     if h.encoding == "raw-f32":
-        if h.body_bytes != 12 * h.num_points:
+        if point_bytes != 12 * h.num_points:
             raise CodecError(
-                f"raw-f32 body is {h.body_bytes} bytes, {h.num_points} points need {12 * h.num_points}"
+                f"raw-f32 body is {point_bytes} bytes, {h.num_points} points need {12 * h.num_points}"
             )
         pts = np.frombuffer(body, dtype="<f4").reshape(h.num_points, 3).astype(np.float32)
     elif h.encoding == "zstd-q":
@@ -516,34 +629,42 @@ def decode(
             raise CodecError(f"range image holds {pts.shape[0]} points, the header declares {h.num_points}")
     if not np.isfinite(pts).all():
         raise CodecError("decoded points contain NaN or inf")
-    return pts
+    times = None
+    if h.has_times:
+        times = decode_times(bytes(payload[h.point_body.stop :]), h.num_points, h.time_step)
+    return DecodedScan(pts, times)
 
 
 def _range_cells(payload: bytes, h: Header) -> np.ndarray:
-    """(beams, columns) quantized ranges, 0 in empty cells; the bitmap must match the count."""
-    dtype = np.uint32 if h.flags & FLAG_WIDE else np.uint16
+    return range_cells(
+        bytes(payload[h.point_body]), h.beams, h.columns, h.num_points, bool(h.flags & FLAG_WIDE)
+    )
+
+
+def range_cells(body: bytes, beams: int, columns: int, count: int, wide: bool) -> np.ndarray:
+    """A ``range_body`` -> (beams, columns) quantized ranges, 0 in empty cells; the bitmap
+    must match the declared count."""
+    dtype = np.uint32 if wide else np.uint16
     itemsize = np.dtype(dtype).itemsize
-    size = h.beams * h.columns
+    size = beams * columns
     nbitmap = (size + 7) // 8
-    raw = _decompress(bytes(payload[HEADER_BYTES + h.param_bytes :]), nbitmap + h.num_points * itemsize)
+    raw = _decompress(body, nbitmap + count * itemsize)
     filled = np.unpackbits(np.frombuffer(raw, np.uint8, nbitmap), count=size).astype(bool)
-    if int(filled.sum()) != h.num_points:
-        raise CodecError(
-            f"range image marks {int(filled.sum())} cells filled, the header declares {h.num_points}"
-        )
-    resid = _unzigzag_cells(_unshuffle(raw[nbitmap:], np.dtype(dtype), h.num_points), dtype)
+    if int(filled.sum()) != count:
+        raise CodecError(f"range image marks {int(filled.sum())} cells filled, the header declares {count}")
+    resid = _unzigzag_cells(_unshuffle(raw[nbitmap:], np.dtype(dtype), count), dtype)
     mask = (1 << (8 * itemsize)) - 1
     values = np.cumsum(np.cumsum(resid) & mask) & mask
-    if h.num_points and values.min() == 0:
+    if count and values.min() == 0:
         raise CodecError("range image has a filled cell at range 0")
     cells = np.zeros(size, np.int64)
     cells[filled] = values
-    return cells.reshape(h.beams, h.columns)
+    return cells.reshape(beams, columns)
 
 
 def _range_angles(payload: bytes, h: Header) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """The elevations, azimuths and rotation a range-image payload carries, checked."""
-    off = HEADER_BYTES + _RI_DIMS.size
+    off = h.param_offset + _RI_DIMS.size
     rot = None
     if h.flags & FLAG_ROTATED:
         rot = np.array(_RI_ROTATION.unpack_from(payload, off)).reshape(3, 3)
