@@ -211,7 +211,8 @@ def test_trailing_bytes_are_refused(payload: bytes) -> None:
         ({"magic": b"SOAP"}, "magic"),
         ({"version": 2}, "version"),
         ({"encoding": 9}, "encoding"),
-        ({"flags": 0x80}, "flags"),
+        ({"flags": 0x8000}, "flags"),
+        ({"flags": 0x20}, "flags"),  # a sensor-range flag on another encoding
         ({"step": float("nan")}, "step"),
         ({"step": -0.01}, "step"),
     ],

@@ -34,11 +34,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from soar_client import codec_bits as bits
+from soar_client import sensor_image
 from soar_client.codec_bits import CodecError
+from soar_client.sensor_image import SENSORS, SensorCache, SensorIntrinsics, UnknownSensorError  # noqa: F401
 
 MAGIC = b"SOAR"
 VERSION = 1
-ENCODINGS = ("raw-f32", "zstd-q", "range-image")
+ENCODINGS = ("raw-f32", "zstd-q", "range-image", "sensor-range")
 _ENCODING_IDS = {name: i for i, name in enumerate(ENCODINGS)}
 
 # magic, version, encoding id, flags, num_points, step (float64), params length, body length
@@ -55,7 +57,22 @@ FLAG_UNIFORM_AZIMUTH = 0x2  # range-image azimuths are az0 + j * daz instead of 
 FLAG_ROTATED = 0x4  # range-image points are R @ p_lidar, R carried in the parameters
 FLAG_SECOND_ORDER = 0x8  # zstd-q deltas are second differences (smooth sensor order)
 FLAG_TIMES = 0x10  # a per-point time channel follows the points (any encoding)
-_KNOWN_FLAGS = FLAG_WIDE | FLAG_UNIFORM_AZIMUTH | FLAG_ROTATED | FLAG_SECOND_ORDER | FLAG_TIMES
+FLAG_INTRINSICS = 0x20  # sensor-range: the sensor's intrinsics block follows its id
+FLAG_COLUMN_TIMES = 0x40  # sensor-range: the time channel holds one time per firing column
+FLAG_REFLECTIVITY = 0x80  # sensor-range: a reflectivity byte per point follows the ranges
+_KNOWN_FLAGS = (
+    FLAG_WIDE
+    | FLAG_UNIFORM_AZIMUTH
+    | FLAG_ROTATED
+    | FLAG_SECOND_ORDER
+    | FLAG_TIMES
+    | FLAG_INTRINSICS
+    | FLAG_COLUMN_TIMES
+    | FLAG_REFLECTIVITY
+)
+# sensor-range parameters: sensor id, beams, columns, range body bytes, reflectivity bytes.
+_SR_PARAMS = struct.Struct("<QIIII")
+DEFAULT_SENSOR_STEP = 0.02  # 2 cm range steps: every point within 1 cm, >= 20x on an OS1-128
 
 # The time channel's descriptor, first in the parameters when FLAG_TIMES is set: the time
 # step (seconds per tick) and the byte length of the time body, which ends the payload.
@@ -88,6 +105,9 @@ class Header:
     columns: int = 0
     time_step: float = 0.0  # seconds per tick of the time channel; 0 without one
     time_bytes: int = 0  # the time channel's share of the body
+    sensor_id: int = 0  # sensor-range: the intrinsics' id
+    range_bytes: int = 0  # sensor-range: the range channel's share of the body
+    reflectivity_bytes: int = 0  # sensor-range: the reflectivity channel's share
 
     @property
     def has_times(self) -> bool:
@@ -112,10 +132,12 @@ class Header:
 @dataclass(frozen=True)
 class DecodedScan:
     """A decoded scan: points (N, 3) float32 in the sensor frame and, where the payload
-    carries them, each point's time in seconds within the sweep (N,) float32."""
+    carries them, each point's time in seconds within the sweep (N,) float32 (and, from a
+    sensor range image, its reflectivity (N,) uint8)."""
 
     points: np.ndarray
     times: np.ndarray | None = None
+    reflectivity: np.ndarray | None = None
 
 
 # ---------------------------------------------------------------- helpers
@@ -539,6 +561,8 @@ def peek_header(
     if n > max_points:
         raise CodecError(f"scan declares {n} points, more than the limit of {max_points}")
     encoding = ENCODINGS[enc_id]
+    if encoding != "sensor-range" and flags & (FLAG_INTRINSICS | FLAG_COLUMN_TIMES | FLAG_REFLECTIVITY):
+        raise CodecError(f"flags 0x{flags:04x} are for sensor-range payloads only")
     if encoding != "raw-f32":
         _check_step_decoded(step)
     time_step, time_bytes, off = 0.0, 0, HEADER_BYTES
@@ -565,6 +589,27 @@ def peek_header(
             raise CodecError(f"range-image parameters are {own} bytes, {beams} x {columns} needs more")
         if n > beams * columns:
             raise CodecError(f"{n} points do not fit a {beams} x {columns} range image")
+    elif encoding == "sensor-range":
+        if own < _SR_PARAMS.size:
+            raise CodecError("sensor-range parameters are truncated")
+        sid, beams, columns, rbytes, fbytes = _SR_PARAMS.unpack_from(payload, off)
+        block = sensor_image.block_bytes(beams) if flags & FLAG_INTRINSICS else 0
+        if beams == 0 or columns == 0:
+            raise CodecError(f"range image of {beams} x {columns} cells is empty")
+        if own != _SR_PARAMS.size + block:
+            raise CodecError(f"sensor-range parameters are {own} bytes, expected {_SR_PARAMS.size + block}")
+        if rbytes + fbytes + time_bytes != blen:
+            raise CodecError(
+                f"sensor-range channels declare {rbytes + fbytes + time_bytes} bytes, body is {blen}"
+            )
+        if bool(fbytes) != bool(flags & FLAG_REFLECTIVITY):
+            raise CodecError("sensor-range reflectivity flag and length disagree")
+        if n > beams * columns:
+            raise CodecError(f"{n} points do not fit a {beams} x {columns} range image")
+        return Header(
+            encoding, version, flags, n, step, plen, blen, total, beams, columns, time_step, time_bytes,
+            sid, rbytes, fbytes,
+        )  # fmt: skip
     elif own != 0:
         raise CodecError(f"{encoding} takes no parameters, got {own} bytes")
     return Header(encoding, version, flags, n, step, plen, blen, total, beams, columns, time_step, time_bytes)
@@ -593,17 +638,24 @@ def decode_scan(
     max_points: int = DEFAULT_MAX_POINTS,
     max_bytes: int = DEFAULT_MAX_BYTES,
     max_cells: int = DEFAULT_MAX_CELLS,
+    sensors: SensorCache | None = None,
 ) -> DecodedScan:
     """A scan payload of any content type the wire accepts -> points and per-point times.
 
     ``content_type`` is ``application/x-soar-scan`` (the default: this module's payloads).
     The one function a server calls, whatever the transport; ``CodecError`` on anything
-    malformed or over a limit."""
+    malformed or over a limit. A sensor range image's intrinsics are looked up in (or, when
+    it carries them, added to) ``sensors``, the process's ``SENSORS`` by default; an id not
+    held raises ``UnknownSensorError`` (a ``CodecError``) asking for them again."""
     ctype = (content_type or SCAN_CONTENT_TYPE).split(";")[0].strip().lower()
     if ctype != SCAN_CONTENT_TYPE:
         accepted = ", ".join((SCAN_CONTENT_TYPE, *ROS_CONTENT_TYPES))
         raise CodecError(f"unknown scan content type {ctype!r}; expected one of {accepted}")
     h = peek_header(payload, max_points=max_points, max_bytes=max_bytes)
+    if h.encoding == "sensor-range":
+        if h.beams * h.columns > max_cells:
+            raise CodecError(f"range image of {h.beams} x {h.columns} cells exceeds the limit of {max_cells}")
+        return _decode_sensor_range(payload, h, SENSORS if sensors is None else sensors)
     body = bytes(payload[h.point_body])
     point_bytes = h.body_bytes - h.time_bytes
     if h.encoding == "raw-f32":
@@ -699,3 +751,150 @@ def _range_image(payload: bytes, h: Header) -> tuple[np.ndarray, np.ndarray]:
     el, az, rot = _range_angles(payload, h)
     cells = _range_cells(payload, h)
     return _ray_points(cells.astype(np.float64) * h.step, el, az, rot), cells > 0
+
+
+# ---------------------------------------------------------------- sensor range images
+
+
+def encode_sensor_range(
+    ranges: np.ndarray,
+    intrinsics: SensorIntrinsics,
+    *,
+    step: float = DEFAULT_SENSOR_STEP,
+    level: int = 3,
+    send_intrinsics: bool = True,
+    reflectivity: np.ndarray | None = None,
+    times: np.ndarray | None = None,
+    column_times: np.ndarray | None = None,
+    time_step: float = DEFAULT_TIME_STEP,
+) -> bytes:
+    """A real sensor's organized scan -> a ``sensor-range`` payload.
+
+    ``ranges`` (beams, columns) in metres, destaggered as ``intrinsics.pixel_shift`` says (0
+    or NaN: no return); the server rebuilds each point within ``step / 2`` along its ray.
+    ``send_intrinsics`` carries the intrinsics block (about 3.4 kB for 128 beams); without
+    it the payload names only the sensor id, which the server must already hold.
+    ``reflectivity`` (beams, columns) uint8 rides along; times are ``times`` per cell or
+    ``column_times`` per firing column (an Ouster's per-column timestamps, far smaller)."""
+    step = _check_step(step)
+    r = np.asarray(ranges, dtype=np.float64)
+    shape = (intrinsics.beams, intrinsics.columns)
+    if r.shape != shape:
+        raise CodecError(f"ranges of shape {r.shape} do not fit the sensor's {shape[0]} x {shape[1]} image")
+    empty = ~np.isfinite(r) | (r <= 0.0)
+    q = _quantize(np.where(empty, 0.0, r), step, 0, 2**32 - 1, "ranges")
+    q[(~empty) & (q == 0)] = 1  # a real range that rounds to 0 would read as empty
+    n = int((~empty).sum())
+    flags = FLAG_INTRINSICS if send_intrinsics else 0
+    body = sensor_image.encode_ranges(q, empty, level)
+    refl = b""
+    if reflectivity is not None:
+        f = np.asarray(reflectivity)
+        if f.shape != shape or f.dtype.kind not in "ui" or f.min(initial=0) < 0 or f.max(initial=0) > 255:
+            raise CodecError(f"reflectivity must be {shape} integers in [0, 255]")
+        v = f[~empty].astype(np.uint8)
+        refl = _compress(np.diff(v, prepend=np.uint8(0)).tobytes(), level)  # mod 256 deltas
+        flags |= FLAG_REFLECTIVITY
+    channel = None
+    if times is not None and column_times is not None:
+        raise CodecError("give times (per cell) or column_times (per firing column), not both")
+    if column_times is not None:
+        channel = encode_times(check_times(column_times, intrinsics.columns), time_step, level)
+        flags |= FLAG_COLUMN_TIMES
+    elif times is not None:
+        channel = encode_times(check_times(cell_values(times, empty, "times"), n), time_step, level)
+    params = _SR_PARAMS.pack(intrinsics.sensor_id, shape[0], shape[1], len(body), len(refl))
+    if send_intrinsics:
+        params += intrinsics.block
+    return _pack("sensor-range", flags, n, step, params, body + refl, channel)
+
+
+def _decode_sensor_range(payload: bytes, h: Header, sensors: SensorCache) -> DecodedScan:
+    off = h.param_offset + _SR_PARAMS.size
+    if h.flags & FLAG_INTRINSICS:
+        intr = SensorIntrinsics.from_block(bytes(payload[off : off + sensor_image.block_bytes(h.beams)]))
+        if intr.sensor_id != h.sensor_id:
+            raise CodecError(
+                f"the intrinsics carried hash to {sensor_image.sensor_id_hex(intr.sensor_id)}, "
+                f"not to the sensor id {sensor_image.sensor_id_hex(h.sensor_id)} they come with"
+            )
+    else:
+        intr = sensors.get(h.sensor_id)
+    if (intr.beams, intr.columns) != (h.beams, h.columns):
+        raise CodecError(
+            f"sensor {sensor_image.sensor_id_hex(h.sensor_id)} is {intr.beams} x {intr.columns}, "
+            f"the payload declares {h.beams} x {h.columns}"
+        )
+    start = HEADER_BYTES + h.param_bytes
+    q = sensor_image.decode_ranges(
+        bytes(payload[start : start + h.range_bytes]), h.beams, h.columns, h.num_points
+    )
+    cells = np.flatnonzero(q)
+    pts = intr.points(q.reshape(-1)[cells] * h.step, cells).astype(np.float32)
+    if not np.isfinite(pts).all():
+        raise CodecError("decoded points contain NaN or inf")
+    refl = None
+    if h.flags & FLAG_REFLECTIVITY:
+        fstart = start + h.range_bytes
+        deltas = np.frombuffer(
+            _decompress(bytes(payload[fstart : fstart + h.reflectivity_bytes]), h.num_points), np.uint8
+        )
+        refl = np.cumsum(deltas, dtype=np.uint8)
+    times = None
+    if h.has_times:
+        tbody = bytes(payload[h.total_bytes - h.time_bytes :])
+        if h.flags & FLAG_COLUMN_TIMES:
+            per_column = decode_times(tbody, h.columns, h.time_step)
+            times = per_column[intr.measurement_columns().reshape(-1)[cells]]
+        else:
+            times = decode_times(tbody, h.num_points, h.time_step)
+    if h.flags & FLAG_INTRINSICS:
+        sensors.put(intr)  # only once the whole payload decoded: no junk in the cache
+    return DecodedScan(pts, times, refl)
+
+
+class SensorEncoder:
+    """A client's encoder for one sensor: the first payload carries the intrinsics, later
+    ones only the sensor id. After the server answers ``unknown sensor id`` (restarted, or
+    its cache moved on), ``forget()`` and send again: the next payload carries them."""
+
+    def __init__(self, intrinsics: SensorIntrinsics, *, step: float = DEFAULT_SENSOR_STEP, level: int = 3):
+        self.intrinsics = intrinsics
+        self.step = _check_step(step)
+        self.level = level
+        self._sent = False
+
+    @property
+    def sensor_id(self) -> int:
+        return self.intrinsics.sensor_id
+
+    def forget(self) -> None:
+        self._sent = False
+
+    def encode(
+        self,
+        ranges: np.ndarray,
+        *,
+        reflectivity: np.ndarray | None = None,
+        times: np.ndarray | None = None,
+        column_times: np.ndarray | None = None,
+        time_step: float = DEFAULT_TIME_STEP,
+    ) -> bytes:
+        payload = encode_sensor_range(
+            ranges,
+            self.intrinsics,
+            step=self.step,
+            level=self.level,
+            send_intrinsics=not self._sent,
+            reflectivity=reflectivity,
+            times=times,
+            column_times=column_times,
+            time_step=time_step,
+        )
+        self._sent = True
+        return payload
+
+
+def is_unknown_sensor(message: str) -> bool:
+    """Whether a server's error message is the one asking for the intrinsics again."""
+    return "unknown sensor id" in message

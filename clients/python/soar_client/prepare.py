@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 import soar_client.codec as codec
-from soar_client.codec import CodecError
+from soar_client.codec import CodecError, SensorEncoder
 from soar_client.results import MapInfo
 
 # Links slower than this get the most compact encoding at a higher zstd level: the extra
@@ -101,18 +101,30 @@ def prepare_query(
     bandwidth_kbps: float | None = None,
     prepare: bool = True,
     step: float = 0.01,
+    sensor: SensorEncoder | None = None,
+    ranges: np.ndarray | None = None,
 ) -> Prepared:
     """Crop, voxel-downsample and encode a scan for ``info``'s map.
 
-    ``encoding`` forces one; otherwise the smallest of zstd-q and (for an organized scan)
-    range-image is sent; the bandwidth hint raises the zstd level on a slow link and sends
-    raw float32 on a link so fast that encoding would cost more than it saves."""
+    ``encoding`` forces one; otherwise, for an organized scan of a ``sensor`` whose
+    intrinsics the client knows, ``sensor-range`` (the range channel alone, the intrinsics
+    sent once; ``ranges`` (beams, columns) in metres if the caller has them, else measured
+    from the points); for other scans the smallest of zstd-q and (organized) range-image.
+    The bandwidth hint raises the zstd level on a slow link and sends raw float32 on a link
+    so fast that encoding would cost more than it saves."""
     arr = np.asarray(points)
     organized = arr.ndim == 3 and arr.shape[2] == 3 and arr.shape[0] > 1
     if encoding is not None and encoding not in codec.ENCODINGS:
         raise CodecError(f"unknown encoding {encoding!r}; expected one of {', '.join(codec.ENCODINGS)}")
     if encoding == "range-image" and not organized:
         raise CodecError("range-image needs an organized (beams, columns, 3) scan")
+    if encoding == "sensor-range" and (sensor is None or not organized):
+        raise CodecError(
+            "sensor-range needs an organized (beams, columns, 3) scan and the sensor's intrinsics"
+        )
+    fast = bandwidth_kbps is not None and bandwidth_kbps >= FAST_LINK_KBPS
+    if sensor is not None and organized and (encoding == "sensor-range" or (encoding is None and not fast)):
+        return _sensor_query(arr, ranges, info if prepare else None, sensor)
 
     flat = flat_points(arr)
     if prepare:
@@ -146,3 +158,27 @@ def prepare_query(
             best = Prepared(payload, name, n)
     assert best is not None
     return best
+
+
+def _sensor_query(
+    grid: np.ndarray, ranges: np.ndarray | None, info: MapInfo | None, sensor: SensorEncoder
+) -> Prepared:
+    """An organized scan of a known sensor -> its range channel, cropped to the map's range
+    (a range image cannot voxel-average; at 2 cm steps it is smaller than any cloud)."""
+    intr = sensor.intrinsics
+    if ranges is None:
+        ranges = intr.ranges_from_points(grid)
+    r = np.array(ranges, dtype=np.float64)
+    if r.shape != (intr.beams, intr.columns):
+        raise CodecError(f"ranges of shape {r.shape} do not fit the sensor's {intr.beams} x {intr.columns}")
+    # Crop on the points' distance from the sensor origin, as crop_range does for clouds.
+    dist = np.linalg.norm(np.asarray(grid, dtype=np.float64), axis=2)
+    bad = ~np.isfinite(r) | ~np.isfinite(dist)
+    if info is not None and info.min_range_m > 0:
+        bad |= dist < info.min_range_m
+    if info is not None and info.max_range_m > 0:
+        bad |= dist > info.max_range_m
+    r[bad] = 0.0
+    payload = sensor.encode(r)
+    n = codec.peek_header(payload, max_points=2**32, max_bytes=len(payload)).num_points
+    return Prepared(payload, "sensor-range", n)
