@@ -1,9 +1,11 @@
 """Reading a REST scan upload: a size-bounded body, then points by content type.
 
 Accepted: the codec payload (application/x-soar-scan, or application/octet-stream without
-`?format=`), a plain file (application/octet-stream + `?format=bin|pcd|ply|npy`, or
-application/x-pcd | x-ply | x-kitti-bin | x-npy), multipart upload (field `scan`, the format
-from the file name's suffix; no known suffix means a codec payload) and JSON
+`?format=`), a ROS PointCloud2 buffer (application/x-ros-pointcloud2+zstd, decoded by the
+same `soar_client.codec.decode_scan` that reads gRPC's `Scan.content_type`), a plain file
+(application/octet-stream + `?format=bin|pcd|ply|npy`, or application/x-pcd | x-ply |
+x-kitti-bin | x-npy), multipart upload (field `scan`, the format from the file name's
+suffix; no known suffix means a codec payload) and JSON
 `{"points": [[x, y, z], ...], "gravity": {"down": [x, y, z], "sigma_deg": 1.0}}`.
 
 JSON is read strictly: every coordinate a JSON number (not a boolean or a string), each
@@ -29,6 +31,22 @@ from soar_service.errors import ServiceError, invalid
 from soar_service.localizer import FILE_CONTENT_TYPES, FILE_FORMATS, Localizer
 
 SCAN_CONTENT_TYPE = "application/x-soar-scan"
+ROS_CONTENT_TYPE = "application/x-ros-pointcloud2+zstd"
+
+
+def _ros_points(body: bytes, localizer: Localizer) -> np.ndarray:
+    """A PointCloud2 payload -> checked points; malformed or too large is INVALID_ARGUMENT."""
+    from soar_client import codec
+
+    if not body:
+        raise invalid("empty scan payload")
+    try:
+        scan = codec.decode_scan(
+            body, content_type=ROS_CONTENT_TYPE, max_points=localizer.settings.max_points
+        )
+    except ValueError as exc:  # CodecError is a ValueError
+        raise invalid(f"bad PointCloud2 payload: {exc}") from exc
+    return localizer.check_points(scan.points)
 
 
 async def read_body(request: Request, limit: int) -> bytes:
@@ -127,6 +145,8 @@ async def points_from_request(
         raise invalid(f"unknown format {fmt!r}: expected one of {', '.join(FILE_FORMATS)}")
     if ctype == SCAN_CONTENT_TYPE or (ctype == "application/octet-stream" and fmt is None):
         return await run_in_threadpool(localizer.decode_payload, body)
+    if ctype == ROS_CONTENT_TYPE:
+        return await run_in_threadpool(_ros_points, body, localizer)
     if ctype == "application/octet-stream" and fmt is not None:
         return await run_in_threadpool(localizer.decode_file, body, fmt)
     if ctype in FILE_CONTENT_TYPES:
@@ -138,6 +158,7 @@ async def points_from_request(
         return await _multipart_points(request, body, localizer, fmt)
     accepted = [
         SCAN_CONTENT_TYPE,
+        ROS_CONTENT_TYPE,
         "application/octet-stream",
         *FILE_CONTENT_TYPES,
         "application/json",

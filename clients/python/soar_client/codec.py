@@ -81,7 +81,8 @@ DEFAULT_TIME_STEP = 1e-6  # 1 us: far below any sweep's motion that matters, 214
 
 # Content types of a scan on the wire (REST Content-Type, gRPC Scan.content_type).
 SCAN_CONTENT_TYPE = "application/x-soar-scan"
-ROS_CONTENT_TYPES: tuple[str, ...] = ()
+ROS_CONTENT_TYPE = "application/x-ros-pointcloud2+zstd"  # soar_client.pointcloud2
+ROS_CONTENT_TYPES = (ROS_CONTENT_TYPE,)
 
 DEFAULT_MAX_POINTS = 400_000
 DEFAULT_MAX_BYTES = 32 * 1024 * 1024
@@ -642,12 +643,18 @@ def decode_scan(
 ) -> DecodedScan:
     """A scan payload of any content type the wire accepts -> points and per-point times.
 
-    ``content_type`` is ``application/x-soar-scan`` (the default: this module's payloads).
-    The one function a server calls, whatever the transport; ``CodecError`` on anything
+    ``content_type`` is ``application/x-soar-scan`` (the default: this module's payloads) or
+    ``application/x-ros-pointcloud2+zstd`` (``soar_client.pointcloud2``; ``max_points``
+    bounds its declared height x width). The one function a server calls, whatever the
+    transport (gRPC ``Scan.content_type``, REST ``Content-Type``); ``CodecError`` on anything
     malformed or over a limit. A sensor range image's intrinsics are looked up in (or, when
     it carries them, added to) ``sensors``, the process's ``SENSORS`` by default; an id not
     held raises ``UnknownSensorError`` (a ``CodecError``) asking for them again."""
     ctype = (content_type or SCAN_CONTENT_TYPE).split(";")[0].strip().lower()
+    if ctype in ROS_CONTENT_TYPES:
+        from soar_client import pointcloud2
+
+        return pointcloud2.decode(payload, max_points=max_points, max_bytes=max_bytes)
     if ctype != SCAN_CONTENT_TYPE:
         accepted = ", ".join((SCAN_CONTENT_TYPE, *ROS_CONTENT_TYPES))
         raise CodecError(f"unknown scan content type {ctype!r}; expected one of {accepted}")
