@@ -160,7 +160,7 @@ def decode(payload: bytes, *, max_points: int, max_bytes: int) -> Any:
     if row_step < width * point_step or row_step > width * point_step + MAX_POINT_STEP:
         raise CodecError(f"row_step {row_step} does not fit {width} points of {point_step} bytes")
     fields, body_at = _read_fields(payload, nfields)
-    layout = []
+    layout: list[tuple[str, tuple[int, int, int]]] = []
     for axis in ("x", "y", "z"):
         if axis not in fields:
             raise CodecError(f"PointCloud2 has no {axis!r} field (has {', '.join(fields) or 'none'})")
