@@ -11,7 +11,12 @@ map_app = typer.Typer(help="Build maps from training flights.", no_args_is_help=
 
 
 def localize_cmd(
-    scan: Path = typer.Argument(..., help="Scan: .pcd, .ply, KITTI .bin, .npy or a codec payload (.soar)."),
+    scan: Path = typer.Argument(
+        ...,
+        help="Scan: .pcd, .ply, KITTI .bin, .npy, a codec payload (.soar), or a recording "
+        "(Ouster .pcap/.osf, ROS 2 .mcap: see --frame).",
+    ),
+    frame: int = typer.Option(0, "--frame", help="Which frame of a recording (0 = the first)."),
     map_dir: Path = typer.Option(None, "--map", help="Map version or map directory (default: the demo map)."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
     gravity: str = typer.Option(
@@ -24,9 +29,11 @@ def localize_cmd(
 ) -> None:
     """Localize one scan against a map package, in process (no server).
 
-    Without --gravity or --roll-pitch, gravity is estimated from the scan itself.
+    Without --gravity or --roll-pitch, gravity comes from a recording's IMU where it has
+    one, else it is estimated from the scan itself.
     """
     from soar.assets import demo_map_dir
+    from soar.data.recording import is_recording, read_frame
     from soar.geometry.gravity import GravityPrior
     from soar.mappkg import MapError, open_map
     from soar_client.codec import CodecError, decode
@@ -42,7 +49,13 @@ def localize_cmd(
             roll, pitch = (float(v) for v in roll_pitch.split(","))
             prior = GravityPrior.from_roll_pitch(roll, pitch, gravity_sigma_deg)
         model = open_map(map_dir or demo_map_dir())
-        points = decode(scan.read_bytes()) if scan.suffix == ".soar" else read_points(scan)
+        if is_recording(scan):
+            recorded = read_frame(scan, frame)
+            points = recorded.points
+            if prior is None and recorded.gravity is not None:
+                prior = GravityPrior(tuple(float(v) for v in recorded.gravity), gravity_sigma_deg)
+        else:
+            points = decode(scan.read_bytes()) if scan.suffix == ".soar" else read_points(scan)
         result = model.localize(points, gravity=prior)
     except (MapError, CodecError, PointFileError, ValueError, OSError) as exc:
         typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)

@@ -132,8 +132,6 @@ def _read_fields(payload: bytes, count: int) -> tuple[dict[str, tuple[int, int, 
 
 def decode(payload: bytes, *, max_points: int, max_bytes: int) -> Any:
     """Payload -> ``soar_client.codec.DecodedScan``; every declared size checked first."""
-    from soar_client.codec import DecodedScan
-
     if not isinstance(payload, bytes | bytearray | memoryview):
         raise CodecError(f"payload must be bytes, got {type(payload).__name__}")
     if len(payload) > max_bytes:
@@ -160,6 +158,15 @@ def decode(payload: bytes, *, max_points: int, max_bytes: int) -> Any:
     if row_step < width * point_step or row_step > width * point_step + MAX_POINT_STEP:
         raise CodecError(f"row_step {row_step} does not fit {width} points of {point_step} bytes")
     fields, body_at = _read_fields(payload, nfields)
+    layout = _layout(fields, point_step)
+    data = bits.decompress(bytes(payload[body_at:]), height * row_step)
+    return cloud_from_buffer(data, layout, height, width, point_step, row_step)
+
+
+def _layout(
+    fields: dict[str, tuple[int, int, int]], point_step: int
+) -> list[tuple[str, tuple[int, int, int]]]:
+    """x, y, z and the time field (if any) with their (offset, datatype, count), checked."""
     layout: list[tuple[str, tuple[int, int, int]]] = []
     for axis in ("x", "y", "z"):
         if axis not in fields:
@@ -173,7 +180,25 @@ def decode(payload: bytes, *, max_points: int, max_bytes: int) -> Any:
             raise CodecError(f"PointCloud2 field {name!r} has an unsupported datatype {datatype}")
         if cnt < 1 or offset + np.dtype(DATATYPES[datatype]).itemsize > point_step:
             raise CodecError(f"PointCloud2 field {name!r} does not fit in point_step {point_step}")
-    data = bits.decompress(bytes(payload[body_at:]), height * row_step)
+    return layout
+
+
+def cloud_from_buffer(
+    data: bytes,
+    layout: list[tuple[str, tuple[int, int, int]]],
+    height: int,
+    width: int,
+    point_step: int,
+    row_step: int,
+) -> Any:
+    """A PointCloud2's data (``height * row_step`` bytes) -> ``DecodedScan``."""
+    from soar_client.codec import DecodedScan
+
+    if not 0 < point_step <= MAX_POINT_STEP or row_step < width * point_step:
+        raise CodecError(f"point_step {point_step} and row_step {row_step} do not fit {width} points")
+    if len(data) != height * row_step:
+        raise CodecError(f"PointCloud2 data is {len(data)} bytes, height * row_step is {height * row_step}")
+    time_name = layout[3][0] if len(layout) > 3 else None
     dtype = np.dtype(
         {
             "names": [n for n, _ in layout],
@@ -202,3 +227,17 @@ def decode(payload: bytes, *, max_points: int, max_bytes: int) -> Any:
             t = t - t.min()  # absolute stamps: seconds since the sweep's first point
         times = t.astype(np.float32)
     return DecodedScan(pts, times)
+
+
+def message_cloud(msg: Any) -> Any:
+    """A decoded ``sensor_msgs/PointCloud2`` message (rclpy's, or from a bag) -> ``DecodedScan``."""
+    if bool(msg.is_bigendian):
+        raise CodecError("big-endian PointCloud2 data is not supported")
+    fields: dict[str, tuple[int, int, int]] = {}
+    for f in msg.fields:
+        fields.setdefault(str(f.name), (int(f.offset), int(f.datatype), int(f.count)))
+    point_step = int(msg.point_step)
+    layout = _layout(fields, point_step)
+    return cloud_from_buffer(
+        bytes(msg.data), layout, int(msg.height), int(msg.width), point_step, int(msg.row_step)
+    )

@@ -1,8 +1,9 @@
 """Sequences of LiDAR frames with ground-truth poses, whatever their on-disk format.
 
 `open_sequence(path)` detects the native layout (docs/data.md), KITTI odometry
-(`sequences/XX` with `velodyne/*.bin`) or a folder of PLY/PCD scans with a TUM-style pose
-file, and returns a `Sequence`. Poses are (4, 4) float64 sensor -> world throughout.
+(`sequences/XX` with `velodyne/*.bin`), a folder of PLY/PCD scans with a TUM-style pose
+file, or a recording file (Ouster `.pcap`/`.osf`, ROS 2 `.mcap`: `soar.data.recording`),
+and returns a `Sequence`. Poses are (4, 4) float64 sensor -> world throughout.
 """
 
 from __future__ import annotations
@@ -18,9 +19,11 @@ __all__ = ["DatasetError", "Frame", "SceneData", "Sequence", "open_scene", "open
 
 def open_sequence(path: str | Path) -> Sequence:
     """Open a sequence folder in any supported layout (auto-detected)."""
-    from soar.data import folder, kitti, native
+    from soar.data import folder, kitti, native, recording
 
     p = Path(path)
+    if recording.is_recording(p):  # one file: an Ouster pcap/OSF or a ROS 2 MCAP bag
+        return recording.open_recording(p)
     if not p.is_dir():
         raise DatasetError(f"{p} is not a directory")
     if native.is_native(p):
@@ -64,10 +67,12 @@ def open_scene(path: str | Path) -> SceneData:
         except json.JSONDecodeError as exc:
             raise DatasetError(f"{p / 'scene.json'}: {exc}") from exc
     seqs = {}
+    from soar.data.recording import is_recording
+
     for child in sorted(p.iterdir()):
-        if child.is_dir():
+        if child.is_dir() or is_recording(child):  # a recording file is named by its stem
             try:
-                seqs[child.name] = open_sequence(child)
+                seqs[child.stem if child.is_file() else child.name] = open_sequence(child)
             except DatasetError:
                 continue
     if not seqs:

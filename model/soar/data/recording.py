@@ -1,0 +1,172 @@
+"""Sensor recordings as sequences: an Ouster pcap/OSF or a ROS 2 MCAP bag, one file each.
+
+The readers live in the client (``soar_client.ouster``, ``soar_client.rosbag``: optional
+extras, imported only here and only when such a file is opened); this module gives them
+the ``Sequence`` shape the data tools use (``soar data stats``, ``soar eval``), and
+``read_frame`` the one frame ``soar localize`` needs.
+
+Ground truth: an Ouster recording's poses come from ``<stem>_poses_kitti.txt`` beside it
+(KITTI rows of 12 values, LiDAR -> world, one per frame, as ouster-sdk's own samples ship
+them); a bag's from its odometry or pose topic, times the LiDAR -> body extrinsic from
+``/tf_static``. Gravity comes from each recording's IMU where it has one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from soar.data.base import DatasetError, Sequence
+from soar.data.native import parse_poses
+
+OUSTER_SUFFIXES = (".pcap", ".osf")
+BAG_SUFFIXES = (".mcap",)
+SUFFIXES = OUSTER_SUFFIXES + BAG_SUFFIXES
+
+
+def is_recording(path: Path) -> bool:
+    return path.is_file() and path.suffix.lower() in SUFFIXES
+
+
+@dataclass(frozen=True)
+class RecordedFrame:
+    """One frame of a recording, whatever its kind."""
+
+    points: np.ndarray  # (N, 3) float32, sensor frame
+    times: np.ndarray | None  # (N,) seconds within the sweep
+    timestamp: float
+    gravity: np.ndarray | None  # unit, down, sensor frame
+    organized: np.ndarray | None = None  # (beams, columns, 3) for an Ouster frame
+    ranges: np.ndarray | None = None  # (beams, columns) metres for an Ouster frame
+    sensor: Any = None  # soar_client.sensor_image.SensorIntrinsics for an Ouster frame
+
+
+def _open_ouster(path: Path) -> Any:
+    from soar_client.ouster import OusterRecording, RecordingError
+
+    try:
+        return OusterRecording(path)
+    except RecordingError as exc:
+        raise DatasetError(str(exc)) from exc
+
+
+def _open_bag(path: Path) -> Any:
+    from soar_client.rosbag import BagRecording, RecordingError
+
+    try:
+        return BagRecording(path)
+    except RecordingError as exc:
+        raise DatasetError(str(exc)) from exc
+
+
+def read_frame(path: str | Path, index: int = 0) -> RecordedFrame:
+    """Frame ``index`` of a recording (no ground truth needed)."""
+    p = Path(path)
+    if not is_recording(p):
+        raise DatasetError(f"{p}: not a recording ({', '.join(SUFFIXES)})")
+    if p.suffix.lower() in OUSTER_SUFFIXES:
+        from soar_client.ouster import RecordingError
+
+        rec = _open_ouster(p)
+        try:
+            f = rec.frame(index)
+        except RecordingError as exc:
+            raise DatasetError(str(exc)) from exc
+        return RecordedFrame(
+            f.points(), f.point_times(), f.timestamp, f.gravity, f.organized_points(), f.ranges, f.intrinsics
+        )
+    from soar_client.rosbag import RecordingError as BagError
+
+    bag = _open_bag(p)
+    try:
+        b = bag.frame(index)
+    except BagError as exc:
+        raise DatasetError(str(exc)) from exc
+    return RecordedFrame(b.scan.points, b.scan.times, b.timestamp, b.gravity)
+
+
+class OusterSequence(Sequence):
+    """An Ouster pcap/OSF with ``<stem>_poses_kitti.txt`` beside it."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.name = self.path.stem
+        self.recording = _open_ouster(self.path)
+        pose_file = self.path.with_name(self.path.stem + "_poses_kitti.txt")
+        if not pose_file.is_file():
+            raise DatasetError(f"{self.path}: no ground-truth poses ({pose_file.name} beside it)")
+        _, self.poses = parse_poses(pose_file.read_text(), str(pose_file))
+        stamps, grav = [], []
+        for f in self._frames_from(0):
+            stamps.append(f.timestamp)
+            grav.append(f.gravity)
+        if len(stamps) != len(self.poses):
+            raise DatasetError(
+                f"{self.path}: {len(stamps)} frames but {len(self.poses)} poses in {pose_file.name}"
+            )
+        self.timestamps = np.array(stamps)
+        self.gravity = np.stack(grav) if grav and all(g is not None for g in grav) else None
+        intr = self.recording.intrinsics
+        self.sensor = {"format": "ouster", "beams": intr.beams, "columns": intr.columns}
+        self._cursor: Any = None
+        self._next = 0
+
+    def _frames_from(self, start: int) -> Any:
+        from soar_client.ouster import RecordingError
+
+        try:
+            for f in self.recording.frames():
+                if f.index >= start:
+                    yield f
+        except RecordingError as exc:
+            raise DatasetError(str(exc)) from exc
+
+    def load_points(self, i: int) -> np.ndarray:
+        # A pcap has no index to seek by: frames are decoded in order, restarting only when
+        # asked for one already passed (a sequential pass decodes each frame once).
+        if self._cursor is None or i < self._next:
+            self._cursor, self._next = self._frames_from(i), i
+        for f in self._cursor:
+            self._next = f.index + 1
+            if f.index == i:
+                return f.points()
+        raise DatasetError(f"{self.path}: no frame {i}")
+
+
+class BagSequence(Sequence):
+    """A ROS 2 MCAP bag with an odometry or pose topic."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.name = self.path.stem
+        self.bag = _open_bag(self.path)
+        poses = self.bag.poses()
+        if poses is None:
+            raise DatasetError(
+                f"{self.path}: no ground-truth poses (no nav_msgs/Odometry or PoseStamped topic)"
+            )
+        self.poses = poses
+        self.timestamps = self.bag.timestamps
+        grav = [self.bag.gravity_at(float(s)) for s in self.timestamps]
+        self.gravity = np.stack(grav) if grav and all(g is not None for g in grav) else None
+        self.sensor = {"format": "mcap", "topic": self.bag.cloud_topic, "frame": self.bag.lidar_frame}
+
+    def load_points(self, i: int) -> np.ndarray:
+        from soar_client.rosbag import RecordingError
+
+        try:
+            return self.bag.frame(i).scan.points
+        except RecordingError as exc:
+            raise DatasetError(str(exc)) from exc
+
+
+def open_recording(path: str | Path) -> Sequence:
+    p = Path(path)
+    if p.suffix.lower() in OUSTER_SUFFIXES:
+        return OusterSequence(p)
+    if p.suffix.lower() in BAG_SUFFIXES:
+        return BagSequence(p)
+    raise DatasetError(f"{p}: not a recording ({', '.join(SUFFIXES)})")

@@ -1,0 +1,113 @@
+"""Recordings as data sets: a ROS 2 bag the test writes (3 demo frames, IMU, /tf_static,
+odometry) and the vendored Ouster frame; the demo map localizes a frame read from the bag."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from soar.assets import demo_scans_dir
+from soar.data.base import DatasetError
+from soar.data.recording import read_frame
+from soar.data.sequence import open_scene, open_sequence
+
+rosbag = pytest.importorskip("soar_client.rosbag")
+pytest.importorskip("mcap_ros2")
+
+OUSTER = Path(__file__).resolve().parents[1] / "data" / "ouster"
+
+
+def _rotation(axis: np.ndarray, deg: float) -> np.ndarray:
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    t = np.deg2rad(deg)
+    return np.eye(3) + np.sin(t) * k + (1 - np.cos(t)) * k @ k
+
+
+# LiDAR -> body: mounted 0.1 m forward, 0.05 m down, turned 30 deg about z.
+EXTRINSIC = np.eye(4)
+EXTRINSIC[:3, :3] = _rotation([0, 0, 1], 30.0)
+EXTRINSIC[:3, 3] = [0.1, 0.0, -0.05]
+
+
+@pytest.fixture(scope="module")
+def bag(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, object]:
+    demo = open_sequence(demo_scans_dir())
+    frames = [demo[i] for i in range(3)]
+    inv = np.linalg.inv(EXTRINSIC)
+    clouds = [
+        (1000.0 + 0.1 * i, f.points, np.linspace(0.0, 0.1, len(f.points))) for i, f in enumerate(frames)
+    ]
+    body_poses = [f.pose @ inv for f in frames]  # world <- body = (world <- LiDAR)(LiDAR <- body)
+    # The IMU (in the body frame) reads each frame's gravity.
+    imu = [(s, EXTRINSIC[:3, :3] @ f.gravity) for (s, _, _), f in zip(clouds, frames, strict=True)]
+    path = tmp_path_factory.mktemp("bags") / "03.mcap"
+    rosbag.write_bag(path, clouds, lidar_to_body=EXTRINSIC, body_poses=body_poses, imu=imu)
+    return path, frames
+
+
+def test_bag_round_trips_as_a_sequence(bag: tuple[Path, list]) -> None:
+    path, frames = bag
+    seq = open_sequence(path)
+    assert len(seq) == 3 and seq.name == "03"
+    rec = seq.bag
+    assert rec.lidar_frame == "lidar" and rec.body_frame == "base_link"
+    np.testing.assert_allclose(rec.extrinsic, EXTRINSIC, atol=1e-9)
+    for i, want in enumerate(frames):
+        got = seq[i]
+        np.testing.assert_array_equal(got.points, want.points)
+        np.testing.assert_allclose(got.pose, want.pose, atol=1e-6)  # odometry x extrinsic
+        assert (
+            got.gravity is not None
+            and np.degrees(np.arccos(np.clip(got.gravity @ want.gravity, -1, 1))) < 0.01
+        )
+    np.testing.assert_allclose(seq.timestamps, [1000.0, 1000.1, 1000.2], atol=1e-6)
+    scan = rec.frame(1).scan
+    assert scan.times is not None and abs(float(scan.times.max()) - 0.1) < 1e-6
+
+
+def test_scene_folder_reads_bags_by_stem(bag: tuple[Path, list]) -> None:
+    scene = open_scene(bag[0].parent)
+    assert list(scene.sequences) == ["03"]
+
+
+def test_demo_map_localizes_a_frame_read_from_the_bag(bag: tuple[Path, list]) -> None:
+    from soar.cli import build_app
+
+    path, frames = bag
+    out = CliRunner().invoke(build_app(), ["localize", str(path), "--frame", "1", "--json"])
+    assert out.exit_code == 0, out.output
+    res = json.loads(out.output)
+    assert res["success"] and res["gravity_source"] == "request"  # the bag's IMU levelled it
+    assert np.linalg.norm(np.asarray(res["translation"]) - frames[1].pose[:3, 3]) < 5.0
+
+
+def test_bad_bags_are_clear_errors(tmp_path: Path, bag: tuple[Path, list]) -> None:
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not an mcap file at all")
+    with pytest.raises(DatasetError, match="MCAP"):
+        open_sequence(junk)
+    with pytest.raises(DatasetError, match="no frame 7"):
+        read_frame(bag[0], 7)
+    no_odom = rosbag.write_bag(tmp_path / "bare.mcap", [(5.0, np.ones((10, 3)), None)])
+    with pytest.raises(DatasetError, match="no ground-truth poses"):
+        open_sequence(no_odom)
+    assert read_frame(no_odom).points.shape == (10, 3)  # localizing needs no ground truth
+
+
+def test_ouster_recording_as_a_sequence() -> None:
+    pytest.importorskip("ouster.sdk")
+    seq = open_sequence(OUSTER / "OS-1-128_v2.3.0_1024x10_lb_n1.pcap")
+    assert len(seq) == 1 and seq.sensor["beams"] == 128
+    f = seq[0]
+    ref = np.load(OUSTER / "os1-128_frame0.npz")
+    assert len(f.points) == int((ref["range_mm"] > 0).sum())
+    np.testing.assert_allclose(f.pose, np.eye(4), atol=1e-9)  # the sample's first pose
+    assert f.gravity is not None and abs(np.linalg.norm(f.gravity) - 1) < 1e-9  # from its IMU packets
+    one = read_frame(OUSTER / "OS-0-128-U1_v2.3.0_1024x10.pcap")
+    assert one.organized is not None and one.organized.shape == (128, 1024, 3)
+    assert one.times is not None and 0.09 < float(one.times.max()) < 0.1  # a 10 Hz sweep
