@@ -171,13 +171,13 @@ def _sensor_query(
     r = np.array(ranges, dtype=np.float64)
     if r.shape != (intr.beams, intr.columns):
         raise CodecError(f"ranges of shape {r.shape} do not fit the sensor's {intr.beams} x {intr.columns}")
-    # Crop on the points' distance from the sensor origin, as crop_range does for clouds.
-    dist = np.linalg.norm(np.asarray(grid, dtype=np.float64), axis=2)
-    bad = ~np.isfinite(r) | ~np.isfinite(dist)
+    # Crop on the range itself: within the beam origin's few centimetres of the distance
+    # crop_range measures for clouds, and no pass over the points.
+    bad = ~np.isfinite(r)
     if info is not None and info.min_range_m > 0:
-        bad |= dist < info.min_range_m
+        bad |= r < info.min_range_m
     if info is not None and info.max_range_m > 0:
-        bad |= dist > info.max_range_m
+        bad |= r > info.max_range_m
     r[bad] = 0.0
     payload = sensor.encode(r)
     n = codec.peek_header(payload, max_points=2**32, max_bytes=len(payload)).num_points

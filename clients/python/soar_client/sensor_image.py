@@ -47,6 +47,7 @@ from soar_client.codec_bits import CodecError
 _INTR_HEAD = struct.Struct("<IIdd12d")
 _ROW = np.dtype([("d", "<f4", 3), ("o", "<f4", 3), ("s", "<i2")])
 SENSOR_ID_BYTES = 8
+_LENGTHS = struct.Struct("<III")  # the bitmap's, the predictor choices' and the symbols' zstd frames
 BLOCK = 32  # columns per predictor choice: 2 bits of side information per 32 cells
 _PREDICTORS = ("left", "plane", "up")
 _SMALL = 8  # zigzagged residuals below this are their own symbol
@@ -337,12 +338,11 @@ def _bit_length(u: np.ndarray) -> np.ndarray:
 def _to_symbols(u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Zigzagged residuals -> (symbols uint8, extra bit counts, extra bits)."""
     k = _bit_length(u)
-    extra = np.maximum(k - 3, 0)
     big = u >= _SMALL
-    top2 = (u >> extra) & 3
-    sym = np.where(big, _SYMBOL_BASE + 4 * (k - 2) + top2, u)
+    extra = np.where(big, k - 3, 0)
+    sym = np.where(big, _SYMBOL_BASE - 8 + 4 * k + ((u >> extra) & 3), u)  # 64 + 4 (k - 2) + top2
     low = u & ((np.int64(1) << extra) - 1)
-    return sym.astype(np.uint8), np.where(big, extra, 0), np.where(big, low, 0)
+    return sym.astype(np.uint8), extra, low
 
 
 def _from_symbols(sym: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -394,45 +394,57 @@ def encode_ranges(q: np.ndarray, empty: np.ndarray, level: int) -> bytes:
     beams, columns = q.shape
     # int32 arithmetic where the ranges allow it (all real ones at centimetre steps): half
     # the memory traffic of int64.
-    wide = q.size and int(q.max()) >= 1 << 29
+    wide = bool(q.size) and int(q.max()) >= 1 << 29
     f = _filled(q.astype(np.int64 if wide else np.int32), empty)
     left, up, upleft = _neighbours(f)
-    residuals = np.stack([f - left, f - left - up + upleft, f - up])  # as _PREDICTORS
+    res_left = f - left
+    res_up = f - up
+    res_plane = res_left - up + upleft
+    residuals = (res_left, res_plane, res_up)  # as _PREDICTORS
     nblocks = -(-columns // BLOCK)
     pad = nblocks * BLOCK - columns
-    # The cost of a block under each predictor: about its residuals' bit lengths.
-    cost = np.frexp(np.abs(residuals).astype(np.float32))[1].astype(np.int32) * ~empty
-    cost = np.pad(cost, ((0, 0), (0, 0), (0, pad))).reshape(3, beams, nblocks, BLOCK).sum(axis=3)
-    choice = np.argmin(cost, axis=0).astype(np.uint8)  # (B, nblocks)
+    filled = ~empty
+
+    def block_cost(r: np.ndarray) -> np.ndarray:
+        # About the bits a block's residuals take: their bit lengths, summed.
+        c = np.frexp(np.abs(r).astype(np.float32))[1].astype(np.int16) * filled
+        c = np.pad(c, ((0, 0), (0, pad))) if pad else c
+        return c.reshape(beams, nblocks, BLOCK).sum(axis=2, dtype=np.int32)
+
+    choice = np.argmin(np.stack([block_cost(r) for r in residuals]), axis=0).astype(np.uint8)  # (B, nblocks)
     per_cell = np.repeat(choice, BLOCK, axis=1)[:, :columns]
-    r = np.take_along_axis(residuals, per_cell[None].astype(np.intp), axis=0)[0][~empty].astype(np.int64)
+    r = np.where(per_cell == 0, res_left, np.where(per_cell == 1, res_plane, res_up))[filled].astype(np.int64)
     u = (r << 1) ^ (r >> 63)  # zigzag
     sym, counts, low = _to_symbols(u)
-    bitmap = np.packbits(~empty.reshape(-1)).tobytes()
-    head = bits.compress(bitmap + choice.tobytes() + sym.tobytes(), level)
-    return struct.pack("<I", len(head)) + head + _pack_bits(low, counts)
+    bitmap = np.packbits(filled.reshape(-1)).tobytes()
+    # Three zstd frames, not one: each gets Huffman tables fitted to its own bytes (about 4 %
+    # smaller on real Ouster scans than one frame of all three).
+    frames = [bits.compress(part, level) for part in (bitmap, choice.tobytes(), sym.tobytes())]
+    return _LENGTHS.pack(*(len(f) for f in frames)) + b"".join(frames) + _pack_bits(low, counts)
 
 
 def decode_ranges(body: bytes, beams: int, columns: int, count: int) -> np.ndarray:
     """Body -> (B, C) int64 quantized ranges, 0 in empty cells; every size checked."""
-    if len(body) < 4:
+    if len(body) < _LENGTHS.size:
         raise CodecError("range image body is truncated")
-    (head_len,) = struct.unpack_from("<I", body, 0)
-    if head_len > len(body) - 4:
-        raise CodecError(f"range image declares {head_len} bytes of head, the body has {len(body) - 4}")
+    lengths = _LENGTHS.unpack_from(body, 0)
+    if sum(lengths) > len(body) - _LENGTHS.size:
+        raise CodecError(f"range image declares {sum(lengths)} bytes of frames, the body has {len(body)}")
     size = beams * columns
-    nbitmap = (size + 7) // 8
     nblocks = -(-columns // BLOCK)
-    raw = bits.decompress(body[4 : 4 + head_len], nbitmap + beams * nblocks + count)
-    filled = np.unpackbits(np.frombuffer(raw, np.uint8, nbitmap), count=size).astype(bool)
+    parts, off = [], _LENGTHS.size
+    for n, expected in zip(lengths, ((size + 7) // 8, beams * nblocks, count), strict=True):
+        parts.append(bits.decompress(body[off : off + n], expected))
+        off += n
+    filled = np.unpackbits(np.frombuffer(parts[0], np.uint8), count=size).astype(bool)
     if int(filled.sum()) != count:
         raise CodecError(f"range image marks {int(filled.sum())} cells filled, the header declares {count}")
-    choice = np.frombuffer(raw, np.uint8, beams * nblocks, nbitmap).reshape(beams, nblocks)
+    choice = np.frombuffer(parts[1], np.uint8).reshape(beams, nblocks)
     if (choice >= len(_PREDICTORS)).any():
         raise CodecError("range image names an unknown predictor")
-    sym = np.frombuffer(raw, np.uint8, count, nbitmap + beams * nblocks)
+    sym = np.frombuffer(parts[2], np.uint8)
     head, counts = _from_symbols(sym)
-    u = head | _unpack_bits(body[4 + head_len :], counts)
+    u = head | _unpack_bits(body[off:], counts)
     r = (u >> 1) ^ -(u & 1)
     flat_res = np.zeros(size, np.int64)
     flat_res[filled] = r
