@@ -1,5 +1,6 @@
-"""REST content types of real sensors: a ROS PointCloud2 buffer and a sensor range image
-(intrinsics once, then the id alone), against a real uvicorn on loopback."""
+"""REST content types of real sensors against a real uvicorn on loopback serving the demo
+map: a ROS PointCloud2 buffer (one forwarded from an MCAP bag the test writes) and a sensor
+range image (intrinsics once, then the id alone)."""
 
 from __future__ import annotations
 
@@ -11,24 +12,47 @@ import httpx
 import numpy as np
 import pytest
 
+from soar.assets import demo_scans_dir, maps_store_dir
+from soar.data.sequence import open_sequence
 from soar_client import codec, pointcloud2
 from soar_client.sensor_image import SensorIntrinsics
-from soar_service.testing import running_service, synthetic_points
+from soar_service.testing import running_service
 
-testing = pytest.importorskip("soar.testing")
-pytestmark = pytest.mark.slow  # a real service and a tiny map: about 30 s
+pytestmark = pytest.mark.slow  # a real service on the demo map
 OUSTER = Path(__file__).resolve().parents[1] / "data" / "ouster"
-URL = "/v1/maps/tiny/localize"
+URL = "/v1/maps/demo/localize"
 
 
 @pytest.fixture(scope="module")
-def http(tmp_path_factory: pytest.TempPathFactory) -> Iterator[httpx.Client]:
-    store = tmp_path_factory.mktemp("store")
-    testing.make_tiny_map(store, "tiny")
-    with running_service(store, preload=["tiny"]) as svc:
+def http() -> Iterator[httpx.Client]:
+    with running_service(maps_store_dir(), preload=["demo"]) as svc:
         assert svc.registry.wait_ready(60)
-        with httpx.Client(base_url=svc.http_url, timeout=30) as client:
+        with httpx.Client(base_url=svc.http_url, timeout=60) as client:
             yield client
+
+
+def test_a_bag_frame_forwarded_as_it_is_localizes(http: httpx.Client, tmp_path: Path) -> None:
+    pytest.importorskip("mcap_ros2")
+    from soar_client import rosbag
+
+    demo = open_sequence(demo_scans_dir())
+    frames = [demo[i] for i in range(3)]
+    bag = rosbag.write_bag(
+        tmp_path / "demo.mcap",
+        [(10.0 + 0.1 * i, f.points, np.linspace(0, 0.1, len(f.points))) for i, f in enumerate(frames)],
+        body_poses=[f.pose for f in frames],
+        imu=[(10.0 + 0.1 * i, f.gravity) for i, f in enumerate(frames)],
+    )
+    rec = rosbag.BagRecording(bag)
+    payload = pointcloud2.from_message(rec.message(2))  # what a ROS 2 node would forward
+    down = ",".join(f"{v:.6f}" for v in rec.gravity_at(rec.timestamps[2]))
+    resp = http.post(
+        URL, content=payload, headers={"Content-Type": codec.ROS_CONTENT_TYPE, "X-Gravity": down}
+    )
+    assert resp.status_code == 200, resp.text
+    body = resp.json()
+    assert body["success"] and body["num_points"] == len(frames[2].points)
+    assert np.linalg.norm(np.asarray(body["pose"]["translation"]) - frames[2].pose[:3, 3]) < 5.0
 
 
 def _error(resp: httpx.Response) -> dict:
@@ -39,7 +63,7 @@ def _error(resp: httpx.Response) -> dict:
 
 
 def test_pointcloud2_payload(http: httpx.Client) -> None:
-    pts = synthetic_points()
+    pts = open_sequence(demo_scans_dir())[0].points
     payload = pointcloud2.encode(pts, np.linspace(0.0, 0.1, len(pts)))
     resp = http.post(URL, content=payload, headers={"Content-Type": codec.ROS_CONTENT_TYPE})
     assert resp.status_code == 200, resp.text

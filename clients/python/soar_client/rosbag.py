@@ -249,19 +249,27 @@ class BagRecording:
     def lidar_frame(self) -> str:
         return self._index.lidar_frame
 
+    def message(self, index: int) -> Any:
+        """Frame ``index``'s PointCloud2 message as decoded (for ``pointcloud2.from_message``:
+        forwarding it as it is)."""
+        if not -len(self) <= index < len(self):
+            raise RecordingError(f"{self.path}: no frame {index} ({len(self)} frames)")
+        t = self._index.cloud_times[index % len(self)]
+        for _, _, _, msg in self._messages([self.cloud_topic], start=t, end=t + 1):
+            return msg
+        raise RecordingError(f"{self.path}: frame {index} vanished while reading")
+
     def frame(self, index: int) -> BagFrame:
         if not -len(self) <= index < len(self):
             raise RecordingError(f"{self.path}: no frame {index} ({len(self)} frames)")
         index %= len(self)
-        t = self._index.cloud_times[index]
-        for _, _, _, msg in self._messages([self.cloud_topic], start=t, end=t + 1):
-            try:
-                scan = message_cloud(msg)
-            except CodecError as exc:
-                raise RecordingError(f"{self.path}: frame {index}: {exc}") from exc
-            stamp = _stamp(msg.header)
-            return BagFrame(index, stamp, str(msg.header.frame_id), scan, self.gravity_at(stamp))
-        raise RecordingError(f"{self.path}: frame {index} vanished while reading")
+        msg = self.message(index)
+        try:
+            scan = message_cloud(msg)
+        except CodecError as exc:
+            raise RecordingError(f"{self.path}: frame {index}: {exc}") from exc
+        stamp = _stamp(msg.header)
+        return BagFrame(index, stamp, str(msg.header.frame_id), scan, self.gravity_at(stamp))
 
     def frames(self) -> Iterator[BagFrame]:
         for i in range(len(self)):
