@@ -128,3 +128,35 @@ def test_unknown_content_type_is_refused() -> None:
         codec.decode_scan(codec.encode(pts), content_type="image/png")
     scan = codec.decode_scan(codec.encode(pts), content_type="application/x-soar-scan; v=1")
     assert scan.points.shape == (10, 3)
+
+
+def test_prepared_queries_carry_times_voxel_means_their_mean() -> None:
+    from soar_client.prepare import prepare_query
+    from soar_client.results import MapInfo
+
+    info = MapInfo("m", "v1", ("v1",), True, True, 0.5, 1.0, 100.0, "cpu", 0)
+    rng = np.random.default_rng(5)
+    # Two tight clusters fired at different times of the sweep, plus a point out of range.
+    a = np.array([10.0, 0.0, 0.0]) + rng.uniform(0, 0.1, (50, 3))
+    b = np.array([0.0, 20.0, 0.0]) + rng.uniform(0, 0.1, (50, 3))
+    pts = np.vstack([a, b, [[500.0, 0, 0]]]).astype(np.float32)
+    t = np.concatenate([np.full(50, 0.01), np.full(50, 0.09), [0.05]]) + rng.uniform(0, 1e-3, 101)
+    q = prepare_query(pts, info, encoding="zstd-q", times=t)
+    scan = codec.decode_scan(q.payload)
+    assert scan.times is not None and len(scan.points) == len(scan.times) <= 16
+    near_a = np.linalg.norm(scan.points - [10, 0, 0], axis=1) < 1.0
+    assert near_a.any() and (~near_a).any()
+    assert np.abs(scan.times[near_a] - 0.0105).max() < 1e-3
+    assert np.abs(scan.times[~near_a] - 0.0905).max() < 1e-3
+    with pytest.raises(CodecError, match="one per point"):
+        prepare_query(pts, info, times=t[:-1])
+
+
+def test_prepared_organized_scans_carry_cell_times() -> None:
+    from soar_client.prepare import prepare_query
+
+    grid, r = organized_scan()
+    cell_t = np.broadcast_to(np.arange(r.shape[1]) * 1e-4, r.shape)
+    q = prepare_query(grid, None, encoding="range-image", prepare=False, times=cell_t)
+    scan = codec.decode_scan(q.payload)
+    assert scan.times is not None and np.abs(scan.times - cell_t[r > 0]).max() <= 1e-6

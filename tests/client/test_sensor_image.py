@@ -251,3 +251,19 @@ def test_auto_sends_a_known_sensor_as_its_range_channel(os1: tuple[SensorIntrins
     assert prepare_query(grid, info, sensor=enc, bandwidth_kbps=2e6).encoding == "raw-f32"
     with pytest.raises(CodecError, match="intrinsics"):
         prepare_query(grid, info, encoding="sensor-range")
+
+
+def test_auto_with_a_sensor_sends_column_times(os1: tuple[SensorIntrinsics, dict]) -> None:
+    from soar_client.prepare import prepare_query
+
+    intr, frame = os1
+    ranges = frame["range_mm"] / 1000.0
+    grid = intr.points(ranges.reshape(-1)).reshape(*ranges.shape, 3)
+    ts = frame["column_timestamps_ns"].astype(np.float64)
+    col_t = (ts - ts[0]) * 1e-9
+    q = prepare_query(grid, None, sensor=codec.SensorEncoder(intr), ranges=ranges, times=col_t)
+    h = codec.peek_header(q.payload)
+    assert h.flags & codec.FLAG_COLUMN_TIMES
+    scan = codec.decode_scan(q.payload, sensors=SensorCache())
+    assert scan.times is not None
+    assert np.abs(scan.times - col_t[intr.measurement_columns()][ranges > 0]).max() < 1e-6

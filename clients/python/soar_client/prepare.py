@@ -31,23 +31,38 @@ class Prepared:
     num_points: int
 
 
-def crop_range(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:
-    """Keep points whose distance from the sensor lies in [min_range, max_range] (0: no bound)."""
-    if min_range <= 0.0 and max_range <= 0.0:
-        return points
-    r2 = np.einsum("ij,ij->i", points, points, dtype=np.float64)
+def range_mask(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:
+    """Which points lie at a distance from the sensor in [min_range, max_range] (0: no bound)."""
     keep = np.ones(len(points), dtype=bool)
+    if min_range <= 0.0 and max_range <= 0.0:
+        return keep
+    r2 = np.einsum("ij,ij->i", points, points, dtype=np.float64)
     if min_range > 0.0:
         keep &= r2 >= min_range * min_range
     if max_range > 0.0:
         keep &= r2 <= max_range * max_range
-    return points[keep]
+    return keep
+
+
+def crop_range(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:
+    """Keep points whose distance from the sensor lies in [min_range, max_range] (0: no bound)."""
+    if min_range <= 0.0 and max_range <= 0.0:
+        return points
+    return points[range_mask(points, min_range, max_range)]
 
 
 def voxel_mean(points: np.ndarray, voxel: float) -> np.ndarray:
     """One point per occupied voxel of side ``voxel``: the mean of its members (float32)."""
+    return voxel_mean_times(points, None, voxel)[0]
+
+
+def voxel_mean_times(
+    points: np.ndarray, times: np.ndarray | None, voxel: float
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """``voxel_mean``, and each voxel's mean time (its members are neighbours in space,
+    fired within a few microseconds, except where a voxel straddles the sweep's seam)."""
     if voxel <= 0.0 or len(points) == 0:
-        return points.astype(np.float32, copy=False)
+        return points.astype(np.float32, copy=False), times
     cell = np.floor(points.astype(np.float64) / voxel).astype(np.int64)
     cell -= cell.min(axis=0)
     span = cell.max(axis=0) + 1
@@ -66,7 +81,10 @@ def voxel_mean(points: np.ndarray, voxel: float) -> np.ndarray:
     # Voxels in the order of their first point: a scan in sensor order stays in sensor order,
     # which the codec compresses better than any sort.
     order = np.argsort(first, kind="stable")
-    return (out[order] / counts[order, None]).astype(np.float32)
+    mean_t = None
+    if times is not None:
+        mean_t = (np.bincount(inverse, weights=times, minlength=len(counts)) / counts)[order]
+    return (out[order] / counts[order, None]).astype(np.float32), mean_t
 
 
 def _organized_crop(grid: np.ndarray, info: MapInfo | None) -> np.ndarray:
@@ -80,6 +98,24 @@ def _organized_crop(grid: np.ndarray, info: MapInfo | None) -> np.ndarray:
         bad |= r > info.max_range_m
     g[bad] = 0.0
     return g
+
+
+def _flat_times(points: np.ndarray, times: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+    """``flat_points`` and the times that go with the points it keeps."""
+    if times is None:
+        return flat_points(points), None
+    pts = np.asarray(points)
+    t = np.asarray(times, dtype=np.float64)
+    if pts.ndim == 3 and pts.shape[2] == 3:
+        if t.size != pts.shape[0] * pts.shape[1]:
+            raise CodecError(f"times must be one per cell {pts.shape[:2]}, got shape {t.shape}")
+        flat = pts.reshape(-1, 3)
+        keep = np.isfinite(flat).all(axis=1) & (np.abs(flat).sum(axis=1) > 0)
+        return flat_points(pts), t.reshape(-1)[keep]
+    flat = flat_points(pts)
+    if t.shape != (len(flat),):
+        raise CodecError(f"times must be one per point ({len(flat)}), got shape {t.shape}")
+    return flat, t
 
 
 def flat_points(points: np.ndarray) -> np.ndarray:
@@ -103,6 +139,7 @@ def prepare_query(
     step: float = 0.01,
     sensor: SensorEncoder | None = None,
     ranges: np.ndarray | None = None,
+    times: np.ndarray | None = None,
 ) -> Prepared:
     """Crop, voxel-downsample and encode a scan for ``info``'s map.
 
@@ -111,7 +148,11 @@ def prepare_query(
     sent once; ``ranges`` (beams, columns) in metres if the caller has them, else measured
     from the points); for other scans the smallest of zstd-q and (organized) range-image.
     The bandwidth hint raises the zstd level on a slow link and sends raw float32 on a link
-    so fast that encoding would cost more than it saves."""
+    so fast that encoding would cost more than it saves.
+
+    ``times`` (seconds within the sweep, for deskewing) ride along: one per point (N,), per
+    cell of an organized scan (B, C), or for a known sensor one per firing column (C,);
+    a voxel mean carries its members' mean time."""
     arr = np.asarray(points)
     organized = arr.ndim == 3 and arr.shape[2] == 3 and arr.shape[0] > 1
     if encoding is not None and encoding not in codec.ENCODINGS:
@@ -124,14 +165,16 @@ def prepare_query(
         )
     fast = bandwidth_kbps is not None and bandwidth_kbps >= FAST_LINK_KBPS
     if sensor is not None and organized and (encoding == "sensor-range" or (encoding is None and not fast)):
-        return _sensor_query(arr, ranges, info if prepare else None, sensor)
+        return _sensor_query(arr, ranges, info if prepare else None, sensor, times)
 
-    flat = flat_points(arr)
+    flat, t = _flat_times(arr, times)
     if prepare:
         # No-return rows (NaN, inf) are not points: a prepared query drops them.
-        flat = flat[np.isfinite(flat).all(axis=1)]
+        finite = np.isfinite(flat).all(axis=1)
+        flat, t = flat[finite], None if t is None else t[finite]
     if prepare and info is not None:
-        flat = voxel_mean(crop_range(flat, info.min_range_m, info.max_range_m), info.voxel_size_m)
+        keep = range_mask(flat, info.min_range_m, info.max_range_m)
+        flat, t = voxel_mean_times(flat[keep], None if t is None else t[keep], info.voxel_size_m)
     if not np.isfinite(flat).all():
         raise CodecError("points contain NaN or inf")
 
@@ -140,15 +183,16 @@ def prepare_query(
     if encoding is None and bandwidth_kbps is not None and bandwidth_kbps >= FAST_LINK_KBPS:
         encoding = "raw-f32"
     if encoding == "raw-f32" or encoding == "zstd-q":
-        return Prepared(codec.encode(flat, encoding, step=step, level=level), encoding, len(flat))
+        return Prepared(codec.encode(flat, encoding, step=step, level=level, times=t), encoding, len(flat))
 
-    candidates = [] if encoding == "range-image" else [("zstd-q", flat)]
+    candidates = [] if encoding == "range-image" else [("zstd-q", flat, t)]
     if organized and (encoding == "range-image" or encoding is None):
-        candidates.append(("range-image", _organized_crop(arr, info if prepare else None)))
+        cell_t = None if times is None else np.asarray(times, np.float64).reshape(arr.shape[:2])
+        candidates.append(("range-image", _organized_crop(arr, info if prepare else None), cell_t))
     best: Prepared | None = None
-    for name, data in candidates:
+    for name, data, data_t in candidates:
         try:
-            payload = codec.encode(data, name, step=step, level=level)
+            payload = codec.encode(data, name, step=step, level=level, times=data_t)
         except CodecError:
             if encoding == name:
                 raise
@@ -161,7 +205,11 @@ def prepare_query(
 
 
 def _sensor_query(
-    grid: np.ndarray, ranges: np.ndarray | None, info: MapInfo | None, sensor: SensorEncoder
+    grid: np.ndarray,
+    ranges: np.ndarray | None,
+    info: MapInfo | None,
+    sensor: SensorEncoder,
+    times: np.ndarray | None = None,
 ) -> Prepared:
     """An organized scan of a known sensor -> its range channel, cropped to the map's range
     (a range image cannot voxel-average; at 2 cm steps it is smaller than any cloud)."""
@@ -179,6 +227,10 @@ def _sensor_query(
     if info is not None and info.max_range_m > 0:
         bad |= r > info.max_range_m
     r[bad] = 0.0
-    payload = sensor.encode(r)
+    t = None if times is None else np.asarray(times, dtype=np.float64)
+    if t is not None and t.shape == (intr.columns,):
+        payload = sensor.encode(r, column_times=t)  # one time per firing column
+    else:
+        payload = sensor.encode(r, times=t)
     n = codec.peek_header(payload, max_points=2**32, max_bytes=len(payload)).num_points
     return Prepared(payload, "sensor-range", n)
