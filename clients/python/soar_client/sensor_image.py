@@ -459,15 +459,21 @@ def decode_ranges(body: bytes, beams: int, columns: int, count: int) -> np.ndarr
     start = np.where(reset, np.arange(columns)[None, :], -1)
     np.maximum.accumulate(start, axis=1, out=start)
     has_reset = reset.any(axis=1)
+    has_plane = plane.any(axis=1)
     f = np.zeros((beams, columns), np.int64)
     prev = np.zeros(columns, np.int64)
+    up_step = np.zeros(columns, np.int64)
     for b in range(beams):
-        e = base_e[b] + plane[b] * np.diff(prev, prepend=0)  # up - upleft
-        cs = np.cumsum(e)
+        e = base_e[b]
+        if has_plane[b]:
+            up_step[0] = prev[0]
+            np.subtract(prev[1:], prev[:-1], out=up_step[1:])  # up - upleft
+            e = e + plane[b] * up_step
+        cs = f[b]
+        np.cumsum(e, out=cs)
         if has_reset[b]:
             k = np.maximum(start[b], 0)
             cs += np.where(start[b] >= 0, prev[k] + res[b, k] - cs[k], 0)
-        f[b] = cs
         prev = cs
     q = np.where(valid, f, 0)
     if count and ((q[valid] <= 0).any() or (q[valid] >= 1 << 32).any()):
