@@ -1,6 +1,7 @@
 """The paper's evaluation metrics and the confidence calibration metrics: pure numpy.
 
-Errors: translation ||t_gt - t_est|| in metres, rotation = angle of R_gt^T R_est in degrees.
+Errors: translation ||t_gt - t_est|| in metres, rotation = angle of R_gt^T R_est in degrees (by
+atan2, see ``soar.pose.support.rotation_angle_deg``).
 Per sequence: SR (5 m AND 5 degrees), Recall@1 at 5 m (translation only), RTE/RRE (mean errors over
 the successful frames), mean and median of both errors over the frames that got a pose. Rates are
 fractions.
@@ -12,6 +13,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+
+from soar.pose.support import rotation_angle_deg
 
 SUCCESS_T_M = 5.0
 SUCCESS_R_DEG = 5.0
@@ -27,8 +30,7 @@ def rotation_error(pose_gt: np.ndarray, pose_est: np.ndarray) -> np.ndarray:
     """Angle of R_gt^T R_est of (..., 4, 4) poses (or (..., 3, 3) rotations), degrees."""
     gt, est = np.asarray(pose_gt, dtype=np.float64), np.asarray(pose_est, dtype=np.float64)
     rel = np.swapaxes(gt[..., :3, :3], -1, -2) @ est[..., :3, :3]
-    cos = (np.trace(rel, axis1=-2, axis2=-1) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    return rotation_angle_deg(rel)
 
 
 def is_success(t_err, r_err, t_thr: float = SUCCESS_T_M, r_thr: float = SUCCESS_R_DEG) -> np.ndarray:

@@ -40,7 +40,7 @@ def test_large_world_coordinates_stay_exact() -> None:
     pose[:3, 3] += shift
     res = solve_pose(src, dst)
     t_err, r_err = pose_errors(pose, res.pose)
-    assert res.success and t_err < 1e-6 and r_err < 1e-4  # arccos resolves ~1e-6 degrees
+    assert res.success and t_err < 1e-6 and r_err < 1e-4  # errors of a noise-free fit: rounding only
 
 
 def test_stats_for_confidence() -> None:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from soar.metrics import rotation_error, translation_error
+
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
     q = rng.normal(size=4)
@@ -36,9 +38,7 @@ def make_correspondences(
 
 
 def pose_errors(pose_gt: np.ndarray, pose_est: np.ndarray) -> tuple[float, float]:
-    t = float(np.linalg.norm(pose_gt[:3, 3] - pose_est[:3, 3]))
-    cos = (np.trace(pose_gt[:3, :3].T @ pose_est[:3, :3]) - 1) / 2
-    return t, float(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+    return float(translation_error(pose_gt, pose_est)), float(rotation_error(pose_gt, pose_est))
 
 
 def test_generator_is_a_rigid_transform_with_the_stated_outliers() -> None:
@@ -47,4 +47,6 @@ def test_generator_is_a_rigid_transform_with_the_stated_outliers() -> None:
     assert np.allclose(r.T @ r, np.eye(3)) and np.isclose(np.linalg.det(r), 1.0)
     assert inlier.sum() == 150
     assert np.allclose(src[inlier] @ r.T + pose[:3, 3], dst[inlier])
-    assert pose_errors(pose, pose) == (0.0, 0.0)
+    # The same pose: zero up to rounding (the BLAS kernel, which the CPU picks, sets the last bits).
+    t_err, r_err = pose_errors(pose, pose)
+    assert t_err < 1e-12 and r_err < 1e-9
