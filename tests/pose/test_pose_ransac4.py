@@ -172,3 +172,51 @@ def test_params_validation_and_round_trip() -> None:
             Ransac4Params(**bad)
     with pytest.raises(ValueError, match="unknown"):
         Ransac4Params.from_dict({"bogus": 1})
+
+
+def test_early_stop_counts_candidates_not_anchors() -> None:
+    """Half the anchors are right, each with one right candidate of three (equal weights).
+
+    A pair is two right candidates with probability (0.5 / 3)^2 = 1/36, not 0.5^2 = 1/4: at 64
+    pairs a round, 0.999 confidence (-ln 0.001 = 6.9 clean pairs expected) takes at least four
+    rounds. Counting anchors instead (64 x 0.25 = 16 > 6.9) stops after the first.
+    """
+    src, dst, _, _, inlier, _ = make_candidates(m=400, outliers=0.5, seed=7)
+    params = Ransac4Params(pairs_per_round=64, max_rounds=20, full_scored=8)
+    res = solve_pose_4dof(src, dst, params=params, seed=7)
+    assert res.success and np.array_equal(res.inlier_mask, inlier)
+    assert res.stats["rounds"] >= math.ceil(-math.log(1 - params.confidence) / (64 / 36))
+
+
+def test_clean_pair_probability_weighs_the_matched_candidates() -> None:
+    from soar.pose.ransac4 import clean_pair_probability
+
+    src, dst, yaw, t, inlier, slot = make_candidates(m=300, outliers=0.6, seed=2)
+    w = np.ones(dst.shape[:2])
+    p = clean_pair_probability(src, dst, w, yaw, t, thr=2.0)
+    assert p == pytest.approx((inlier.mean() / 3) ** 2, rel=1e-9)
+    w[np.flatnonzero(inlier), slot[inlier]] = 4.0  # the head puts its weight on the right cells
+    right = 4.0 * inlier.sum()
+    assert clean_pair_probability(src, dst, w, yaw, t, thr=2.0) == pytest.approx(
+        (right / w.sum()) ** 2, rel=1e-9
+    )
+
+
+def test_refits_answer_to_the_most_inliers_not_the_previous_round(monkeypatch) -> None:
+    """Refits losing 1.5 % a round: the second is within 98 % of the first refit but not of the best."""
+    from soar.pose import ransac4
+
+    m = 1000
+    counts = iter([1000, 985, 970, 955])  # inliers under the start pose, then under each refit
+    fits = iter(range(1, 10))
+
+    def scripted_assign(sc, dc, yaw, t, thr):
+        mask = np.zeros(m, dtype=bool)
+        mask[: next(counts)] = True
+        return mask, np.zeros(m, dtype=np.int64), np.full(m, 5.0)  # residuals above final_threshold
+
+    monkeypatch.setattr(ransac4, "_assign", scripted_assign)
+    monkeypatch.setattr(ransac4, "fit_4dof", lambda s, d, w=None: (float(next(fits)), np.zeros(3)))
+    sc, dc = np.zeros((m, 3)), np.zeros((m, 1, 3))
+    yaw, _, mask, _, _ = ransac4._polish(sc, dc, 0.0, np.zeros(3), Ransac4Params(refit_rounds=3))
+    assert yaw == 1.0 and mask.sum() == 985  # the first refit kept, the second (970 < 980) refused

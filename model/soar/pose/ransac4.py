@@ -7,7 +7,10 @@ probabilities. Two cheap checks run before any scoring: the height difference of
 points and their horizontal distance must agree between scan and map (a levelled scan
 keeps both). Hypotheses are scored preemptively (first on a fixed subset of anchors, the
 best few on all), an anchor counts once with its best candidate, and the winner is refitted
-by least squares on its inliers (2-D Procrustes for yaw, the mean for translation).
+by least squares on its inliers (2-D Procrustes for yaw, the mean for translation). Sampling
+stops once a pair of two right candidates has been drawn with the wanted confidence, the odds
+of one taken from the weight on the best pose's matched candidates
+(``clean_pair_probability``).
 """
 
 from __future__ import annotations
@@ -147,6 +150,21 @@ def _checked(
     return src, dst, w
 
 
+def clean_pair_probability(
+    sc: np.ndarray, dc: np.ndarray, w: np.ndarray, yaw: float, t: np.ndarray, thr: float
+) -> float:
+    """Probability that one sampled pair is two right candidates, if the pose (yaw, t) is right.
+
+    A sample draws two *candidates* by weight from all M x K of them, not two anchors: what counts
+    is the weight on the candidate each inlier anchor matches, over the total weight. With three
+    candidates per anchor of equal weight that is a third of the anchor inlier ratio, so its
+    square is a ninth of the ratio squared that an anchor count would give.
+    """
+    mask, pick, _ = _assign(sc, dc, yaw, t, thr)
+    right = w[np.flatnonzero(mask), pick[mask]].sum()
+    return float(right / w.sum()) ** 2
+
+
 @dataclass
 class _Search:
     """What the sampling rounds found: the best hypothesis and every fully scored one."""
@@ -168,7 +186,7 @@ def _search(
     cum = np.cumsum(w.reshape(-1))
     subset = rng.permutation(m)[: min(m, params.preemptive_subset)]
     thr2 = params.inlier_threshold**2
-    best_n, best = 0, None
+    best_n, best, p_clean = 0, None, 0.0
     pool_yaw, pool_t, pool_n = [], [], []
     rounds = 0
     for rounds in range(1, params.max_rounds + 1):
@@ -185,10 +203,10 @@ def _search(
         i = int(np.argmax(counts))
         if counts[i] > best_n:
             best_n, best = int(counts[i]), (float(yaw[i]), t[i].copy())
-        # Stop once a 2-anchor all-inlier sample has been drawn with the wanted confidence.
-        ratio = best_n / m
+            p_clean = clean_pair_probability(sc, dc, w, best[0], best[1], params.inlier_threshold)
+        # Stop once a sample of two right candidates has been drawn with the wanted confidence.
         drawn = rounds * params.pairs_per_round
-        if ratio > 0 and drawn * ratio**2 > -math.log(1 - params.confidence):
+        if best_n > 0 and drawn * p_clean > -math.log(1 - params.confidence):
             break
     if not pool_n:
         empty = np.zeros(0)
@@ -209,19 +227,22 @@ def _assign(
 
 
 def _polish(sc: np.ndarray, dc: np.ndarray, yaw: float, t: np.ndarray, params: Ransac4Params):
-    """Least-squares refits on the inliers (kept while they hold 98 % of them), then one on the
+    """Least-squares refits on the inliers, each kept while it holds 98 % of the most inliers any
+    kept fit had (not of the previous round's: small losses must not add up), then one on the
     inliers within ``final_threshold``: (yaw, t, mask, pick, residuals)."""
     thr = params.inlier_threshold
     mask, pick, res = _assign(sc, dc, yaw, t, thr)
+    most = int(mask.sum())  # the most inliers any accepted fit had: refits answer to it
     for _ in range(params.refit_rounds):
         if mask.sum() < 3:
             break
         yaw_n, t_n = fit_4dof(sc[mask], dc[mask, pick[mask]])
         mask_n, pick_n, res_n = _assign(sc, dc, yaw_n, t_n, thr)
-        if mask_n.sum() < 0.98 * mask.sum():
+        if mask_n.sum() < 0.98 * most:
             break
         same = np.array_equal(mask_n, mask)
         yaw, t, mask, pick, res = yaw_n, t_n, mask_n, pick_n, res_n
+        most = max(most, int(mask.sum()))
         if same:
             break
     tight = mask & (res < params.final_threshold)
