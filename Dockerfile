@@ -22,10 +22,10 @@ ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_
 # tini as PID 1: it forwards SIGTERM to the service (which drains) and reaps zombies.
 RUN apt-get update && apt-get install -y --no-install-recommends tini \
     && rm -rf /var/lib/apt/lists/*
-# The shared encoder checkpoint (torch) is for map building; serving reads ONNX only.
+# The paper network's demo checkpoint (torch) is for its tests only; serving reads ONNX only.
 RUN --mount=type=bind,from=wheels,source=/wheels,target=/wheels \
     pip install /wheels/*.whl \
-    && rm -rf "$(python -c 'import soar, os; print(os.path.dirname(soar.__file__))')/assets/encoder"
+    && rm -f "$(python -c 'import soar, os; print(os.path.dirname(soar.__file__))')/assets/demo_checkpoint.pt"
 RUN useradd --uid 10001 --no-create-home --shell /usr/sbin/nologin soar
 USER 10001
 EXPOSE 50051 8080

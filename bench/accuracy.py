@@ -2,7 +2,7 @@
 
     python bench/accuracy.py --minutes 60 [--scenes town,road] [--ablation-scene town]
 
-For each (method, scene): `soar.train` on sequences 01 and 02 within the stated wall-clock
+For each (method, scene): `soar.paper.train` on sequences 01 and 02 within the stated wall-clock
 budget, then `soar.evaluate` on 03 and 04 with the paper's RANSAC. Methods: `soar` (the
 default network), and on one scene the ablations `xyz` (raw xyz input) and `softmax`
 (softmax in the first layer). Resumable: a finished (method, scene) in the results file is
@@ -40,9 +40,10 @@ ABLATIONS = {"soar": {}, "xyz": {"xyz_input": True}, "softmax": {"first_softmax"
 def run_one(method: str, scene: Path, args: argparse.Namespace, work: Path) -> dict:
     from soar.data.sequence import open_sequence
     from soar.evaluate import evaluate_sequence
-    from soar.nn.config import named_config
-    from soar.nn.predict import TorchPredictor
-    from soar.train import SequenceFrames, TrainOptions, train
+    from soar.paper.evaluate import correspondence_frame
+    from soar.paper.nn.config import named_config
+    from soar.paper.nn.predict import TorchPredictor
+    from soar.paper.train import SequenceFrames, TrainOptions, train
 
     model_cfg, geom_cfg = named_config(args.config, **ABLATIONS[method])
     source = SequenceFrames([scene / "01", scene / "02"])
@@ -53,7 +54,9 @@ def run_one(method: str, scene: Path, args: argparse.Namespace, work: Path) -> d
     predictor = TorchPredictor(work / "last.pt")
     out = {"_train_s": train_s, "_steps": predictor.ckpt.step, "_train_summary": summary}
     for seq in ("03", "04"):
-        s, _ = evaluate_sequence(predictor, open_sequence(scene / seq), every=args.every, progress=True)
+        s, _ = evaluate_sequence(
+            predictor, open_sequence(scene / seq), frame_fn=correspondence_frame(), every=args.every
+        )
         out[seq] = {k: s.get(k) for k in FIELDS}
     return out
 

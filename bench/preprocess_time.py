@@ -18,9 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from soar.geometry import preprocess
-from soar.geometry.procedural import ProceduralScene
-from soar.nn.config import named_config
+from soar.paper.geometry import preprocess
+from soar.paper.geometry.procedural import ProceduralScene
+from soar.paper.nn.config import named_config
 
 
 def simulated_scans() -> tuple[dict[str, np.ndarray], str]:

@@ -58,7 +58,7 @@ def _frames(seqs: list, n: int) -> list:
 
 
 def _simulate(frame, geometry_cfg, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, float]:
-    from soar.geometry import preprocess
+    from soar.paper.geometry import preprocess
 
     src = np.asarray(preprocess(frame.points, geometry_cfg).coarse_xyz, dtype=np.float64)
     pose = frame.pose
@@ -90,16 +90,16 @@ def main() -> None:
     if ARGS.checkpoint is not None:
         import torch
 
-        from soar.nn.predict import TorchPredictor
+        from soar.paper.nn.predict import TorchPredictor
 
         torch.set_num_threads(ARGS.threads)
         predictor, source = TorchPredictor(ARGS.checkpoint), f"network ({ARGS.checkpoint})"
     elif ARGS.map is not None:
-        from soar.mappkg import load_map
+        from soar.paper.maps import open_network_map
 
-        predictor, source = load_map(ARGS.map), f"network ({ARGS.map})"
+        predictor, source = open_network_map(ARGS.map), f"network ({ARGS.map})"
     else:
-        from soar.geometry import GeometryConfig
+        from soar.paper.geometry import GeometryConfig
 
         geometry_cfg, source = GeometryConfig(), "simulated"
 

@@ -42,7 +42,6 @@ spec:
           imagePullPolicy: IfNotPresent
           env:
             - {name: SCENES, value: "town campus"}
-            - {name: METHOD, value: cells}
             - {name: MINUTES, value: "4"}
             # One torch thread per requested core.
             - {name: OMP_NUM_THREADS, value: "2"}
@@ -56,7 +55,7 @@ spec:
               shift "$JOB_COMPLETION_INDEX"
               scene="$1"
               exec soar map build --scene "/scenes/$scene" --out "/maps/$scene" \
-                --method "$METHOD" --minutes "$MINUTES" --work "/build/$scene"
+                --minutes "$MINUTES" --work "/build/$scene"
           # Not measured on a cluster: a cell-route build of one synthetic scene takes 277-300 s
           # on 2 cores (bench/results/mapping.json); memory is a generous guess.
           resources:

@@ -12,7 +12,8 @@ from typer.testing import CliRunner
 from soar.data.native import SequenceWriter
 from soar.data.sequence import open_sequence
 from soar.evaluate import evaluate_sequence, run_evaluation
-from soar.pose import Confidence, RansacParams
+from soar.mappkg import Localization
+from soar.pose import Confidence, RansacParams, solve_pose
 
 
 class _Correspondences:
@@ -38,6 +39,23 @@ class GroundTruthPredictor:
         dst[:k] = self.rng.uniform(dst.min(0), dst.max(0), (k, 3))
         return _Correspondences(src, dst)
 
+    def localize(self, points: np.ndarray, *, gravity=None, gravity_mode: str = "auto", seed: int = 0):
+        """What ``MapModel.localize`` answers, from these correspondences and the real 6-DoF solver."""
+        corr = self.predict(points)
+        res = solve_pose(corr.src, corr.dst, RansacParams(), seed=seed)
+        return Localization(
+            success=bool(res.success),
+            pose=res.pose,
+            num_points=len(points),
+            num_correspondences=res.num_correspondences,
+            num_inliers=res.num_inliers,
+            inlier_ratio=res.inlier_ratio,
+            confidence=0.0,
+            timings={"solver_ms": 1.0},
+            stats=dict(res.stats),
+            gravity_source="request" if gravity is not None else gravity_mode,
+        )
+
 
 def _write_sequence(path: Path, frames: int = 8, seed: int = 0) -> dict[float, np.ndarray]:
     rng = np.random.default_rng(seed)
@@ -58,23 +76,22 @@ def _write_sequence(path: Path, frames: int = 8, seed: int = 0) -> dict[float, n
 def test_evaluate_sequence_perfect_predictor(tmp_path: Path) -> None:
     poses = _write_sequence(tmp_path / "03")
     seq = open_sequence(tmp_path / "03")
-    summary, frames = evaluate_sequence(GroundTruthPredictor(poses), seq, RansacParams(), progress=False)
+    summary, frames = evaluate_sequence(GroundTruthPredictor(poses), seq, progress=False)
     assert summary["sr"] == 1.0 and summary["recall_5m"] == 1.0 and summary["frames"] == 8
     assert summary["median_t_m"] < 0.1 and summary["rre_deg"] < 0.5
     f = frames[3]
     assert f["index"] == 3 and f["timestamp"] == pytest.approx(0.3)
     assert f["success"] and 0.3 < f["inlier_ratio"] < 0.6 and f["num_inliers"] > 50
     assert np.allclose(f["gt_pose"], seq[3].pose)
-    assert set(f["timings_ms"]) == {"predict", "solver"}
+    assert set(f["timings_ms"]) == {"predict", "solver", "total"}
 
 
 def test_every_and_outlier_only_predictor(tmp_path: Path) -> None:
     poses = _write_sequence(tmp_path / "04")
     seq = open_sequence(tmp_path / "04")
     summary, frames = evaluate_sequence(
-        GroundTruthPredictor(poses, outliers=1.0), seq, RansacParams(max_iterations=2000), every=3,
-        progress=False,
-    )  # fmt: skip
+        GroundTruthPredictor(poses, outliers=1.0), seq, every=3, progress=False
+    )
     assert [f["index"] for f in frames] == [0, 3, 6]
     assert summary["sr"] == 0.0 and summary["frames"] == 3
 
@@ -126,27 +143,16 @@ def test_cli_eval(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
         """Placeholder."""
 
     res = runner.invoke(app, ["eval", "--data", str(tmp_path), "--seqs", "03", "--out", str(tmp_path / "o")])
-    assert res.exit_code != 0 and "exactly one of --checkpoint or --map" in res.output
-    monkeypatch.setattr(
-        cli_eval,
-        "_load_predictor",
-        lambda c, m: (GroundTruthPredictor(poses), None, None, {"checkpoint": "x"}),
-    )
+    assert res.exit_code != 0 and "--map" in res.output
+    predictor = GroundTruthPredictor(poses)
+    predictor.confidence = Confidence()  # type: ignore[attr-defined]
+    predictor.manifest = {"confidence_6dof": None}  # type: ignore[attr-defined]
+    monkeypatch.setattr(cli_eval, "_load_map", lambda m: predictor)
     args = ["eval", "--data", str(tmp_path), "--seqs", "03", "--out", str(tmp_path / "o"), "--map", "m"]
     res = runner.invoke(app, args)
     assert res.exit_code == 0, res.output
     assert "SR 5m" in res.output and (tmp_path / "o" / "summary.json").is_file()
-    res = runner.invoke(app, [*args, "--solver", "magic"])
-    assert res.exit_code != 0 and "--solver" in res.output
+    res = runner.invoke(app, [*args, "--gravity", "magic"])
+    assert res.exit_code != 0 and "--gravity" in res.output
     res = runner.invoke(app, ["eval", "--data", str(tmp_path), "--seqs", "09", "--out", "o", "--map", "m"])
     assert res.exit_code != 0
-
-
-def test_open3d_solver_choice(tmp_path: Path) -> None:
-    pytest.importorskip("open3d")
-    poses = _write_sequence(tmp_path / "03", frames=3)
-    seq = open_sequence(tmp_path / "03")
-    summary, _ = evaluate_sequence(GroundTruthPredictor(poses), seq, solver="open3d", progress=False)
-    assert summary["solver"] == "open3d" and summary["sr"] == 1.0
-    with pytest.raises(ValueError, match="unknown solver"):
-        evaluate_sequence(GroundTruthPredictor(poses), seq, solver="magic", progress=False)

@@ -120,3 +120,16 @@ def test_unreadable_manifest_is_a_map_error(tmp_path: Path) -> None:
     (tmp_path / MANIFEST_FILE).write_text(json.dumps([1, 2]))
     with pytest.raises(MapError, match="not a JSON object"):
         read_manifest(tmp_path)
+
+
+def test_a_map_of_the_paper_network_is_refused_naming_its_extra(tmp_path: Path) -> None:
+    """The served route takes cell maps only; a network package says where it is evaluated."""
+    from soar.mappkg import MapError, load_map
+    from soar.testing import make_tiny_map
+
+    version = make_tiny_map(tmp_path, "net")
+    manifest = json.loads((version / "manifest.json").read_text())
+    manifest["method"] = "network"
+    (version / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(MapError, match=r"paper's network.*soar paper eval.*soar\[paper\]"):
+        load_map(version)

@@ -1,8 +1,8 @@
-"""Steps every map build shares, whatever its method: frame selection with held-out
-frames, the phase timer that prints progress, the manifest's metrics and its sensor record.
+"""Steps every map build shares: frame selection with held-out frames, the phase timer that
+prints progress, the manifest's metrics and its sensor record.
 
-``soar.mapbuild`` (the command), ``soar.cellmap.build`` and ``soar.fastmap.build`` import
-these; nothing here imports a build, so the builds form no import cycle.
+``soar.mapbuild`` (the command), ``soar.cellmap.build`` and ``soar.paper.build`` import these;
+nothing here imports a build, so the builds form no import cycle.
 """
 
 from __future__ import annotations
@@ -35,17 +35,6 @@ class FrameSubset:
 def is_held_out(index: int, holdout_every: int) -> bool:
     """Frames kept out of training to calibrate the confidence (every k-th, offset so frame 0 trains)."""
     return holdout_every > 0 and index % holdout_every == holdout_every - 1
-
-
-def training_frames(paths: list[Path], holdout_every: int) -> Any:
-    """The training sequences' frames without the held-out ones (a ``soar.train`` frame source)."""
-    from soar.train import SequenceFrames  # torch: imported only when a build runs
-
-    frames = SequenceFrames(paths)
-    frames.index = [(s, i) for s, i in frames.index if not is_held_out(i, holdout_every)]
-    if not frames.index:
-        raise ValueError(f"no training frames in {[str(p) for p in paths]}")
-    return frames
 
 
 def held_out_subsets(paths: list[Path], holdout_every: int) -> list[FrameSubset]:

@@ -13,10 +13,9 @@ import typer
 # Each module exposes `register(app: typer.Typer) -> None`.
 COMMAND_MODULES = (
     "soar.data.cli",  # soar data synth | stats
-    "soar.cli_train",  # soar train
     "soar.cli_eval",  # soar eval
-    "soar.cli_map",  # soar export | localize | map build
-    "soar.cli_encoder",  # soar encoder train
+    "soar.cli_map",  # soar localize | map build
+    "soar.paper.cli",  # soar paper train | build | export | eval (the paper network, optional)
     "soar_service.cli",  # soar serve
 )
 

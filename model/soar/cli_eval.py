@@ -1,4 +1,5 @@
-"""`soar eval`: a checkpoint or a map package on test sequences, with the paper's metrics."""
+"""`soar eval`: a map package on test sequences, with the paper's metrics (the network's own
+checkpoints and packages: `soar paper eval`)."""
 
 from __future__ import annotations
 
@@ -7,27 +8,13 @@ from pathlib import Path
 import typer
 
 
-def _load_predictor(checkpoint: Path | None, map_dir: Path | None):
-    """-> (predictor, confidence or None, ransac params or None, description)."""
-    if (checkpoint is None) == (map_dir is None):
-        raise typer.BadParameter("give exactly one of --checkpoint or --map")
-    if checkpoint is not None:
-        if not checkpoint.is_file():
-            raise typer.BadParameter(f"{checkpoint}: no such checkpoint file")
-        try:
-            from soar.nn.predict import TorchPredictor
-        except ImportError as exc:
-            raise typer.BadParameter(f"the torch predictor is unavailable ({exc})") from None
-        return TorchPredictor(checkpoint), None, None, {"checkpoint": str(checkpoint)}
+def _load_map(map_dir: Path):
+    from soar.mappkg import MapError, open_map
+
     try:
-        from soar.mappkg import MapError, open_map
-    except ImportError as exc:
-        raise typer.BadParameter(f"map packages are not supported by this installation ({exc})") from None
-    try:
-        model = open_map(map_dir)  # a version folder, or a map folder (its newest valid version)
+        return open_map(map_dir)  # a version folder, or a map folder (its newest valid version)
     except MapError as exc:
         raise typer.BadParameter(str(exc)) from None
-    return model, getattr(model, "confidence", None), getattr(model, "ransac", None), {"map": str(map_dir)}
 
 
 def _fmt(value: float | None) -> str:
@@ -41,17 +28,12 @@ def register(app: typer.Typer) -> None:
     def eval_command(
         data: Path = typer.Option(..., "--data", help="Scene folder holding the sequences (DATA/<scene>)."),
         out: Path = typer.Option(..., "--out", help="Output folder: summary.json, frames.json, plots."),
-        checkpoint: Path | None = typer.Option(None, "--checkpoint", help="A training checkpoint."),
-        map_dir: Path | None = typer.Option(
-            None, "--map", help="A map folder (its newest valid version) or one version folder."
+        map_dir: Path = typer.Option(
+            ..., "--map", help="A map folder (its newest valid version) or one version folder."
         ),
         seqs: str = typer.Option("03,04", "--seqs", help="Comma-separated test sequences."),
         every: int = typer.Option(1, "--every", min=1, help="Evaluate every N-th frame."),
-        solver: str = typer.Option("own", "--solver", help="Pose solver: own | open3d (the reference)."),
         seed: int = typer.Option(0, "--seed", help="RANSAC seed."),
-        threads: int = typer.Option(
-            2, "--threads", min=1, help="torch threads for the checkpoint predictor."
-        ),
         gravity: str = typer.Option(
             "imu",
             "--gravity",
@@ -59,14 +41,12 @@ def register(app: typer.Typer) -> None:
             "(scan), or not at all, solving 6-DoF (none).",
         ),
     ) -> None:
-        """Evaluate a checkpoint or a map: Recall@1, SR, RTE/RRE, errors, confidence calibration."""
+        """Evaluate a map: Recall@1, SR, RTE/RRE, errors, confidence calibration."""
         from rich.console import Console
 
-        from soar.evaluate import GRAVITY, SOLVERS, results_table, run_evaluation
-        from soar.pose import Confidence, RansacParams
+        from soar.evaluate import GRAVITY, results_table, run_evaluation
+        from soar.pose import Confidence
 
-        if solver not in SOLVERS:
-            raise typer.BadParameter(f"--solver must be one of {SOLVERS}, got {solver!r}")
         if gravity not in GRAVITY:
             raise typer.BadParameter(f"--gravity must be one of {GRAVITY}, got {gravity!r}")
         names = [s.strip() for s in seqs.split(",") if s.strip()]
@@ -78,32 +58,26 @@ def register(app: typer.Typer) -> None:
             sequences = [open_sequence(data / name) for name in names]
         except DatasetError as exc:
             raise typer.BadParameter(str(exc)) from None
-        if checkpoint is not None:
-            import torch
-
-            torch.set_num_threads(threads)
-        predictor, confidence, ransac, meta = _load_predictor(checkpoint, map_dir)
-        params = ransac if isinstance(ransac, RansacParams) else RansacParams()
-        if gravity == "none" and getattr(predictor, "pipeline", None) is not None:
-            confidence = Confidence.from_dict(predictor.manifest.get("confidence_6dof"))
+        model = _load_map(map_dir)
+        confidence = model.confidence
+        if gravity == "none":
+            confidence = Confidence.from_dict(model.manifest.get("confidence_6dof"))
         console = Console()
         try:
             summary = run_evaluation(
-                predictor,
+                model,
                 sequences,
                 out,
-                params,
-                solver=solver,
                 every=every,
                 confidence=confidence,
                 seed=seed,
-                meta={**meta, "data": str(data)},
+                meta={"map": str(map_dir), "data": str(data)},
                 gravity=gravity,
             )
         except (OSError, ValueError) as exc:  # unreadable or malformed scan files mid-run
             console.print(f"[red]evaluation stopped: {exc}[/red]")
             raise typer.Exit(1) from None
-        console.print(results_table(summary["sequences"], title=f"SOAR evaluation ({solver} solver)"))
+        console.print(results_table(summary["sequences"], title="SOAR evaluation"))
         cal = summary["calibration"]
         console.print(
             f"confidence ({cal['protocol']}, {cal['frames']} frames): ECE {_fmt(cal['ece'])}, "

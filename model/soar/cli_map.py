@@ -1,4 +1,4 @@
-"""`soar export`, `soar localize` and `soar map build`: from a trained network to a served map."""
+"""`soar localize` and `soar map build`: from flights to a served map, and one scan against it."""
 
 from __future__ import annotations
 
@@ -82,9 +82,8 @@ def localize_cmd(
 
 
 def register(app: typer.Typer) -> None:
-    from soar.mapbuild import build_cmd, export_cmd
+    from soar.mapbuild import build_cmd
 
     app.command("localize")(localize_cmd)
-    app.command("export")(export_cmd)
     map_app.command("build")(build_cmd)
     app.add_typer(map_app, name="map")

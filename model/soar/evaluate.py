@@ -1,8 +1,9 @@
-"""Evaluation: scans -> predicted correspondences -> pose solver -> the paper's metrics, plots, JSON.
+"""Evaluation: scans -> the served pipeline -> the paper's metrics, plots, JSON.
 
-Works with any predictor that has ``predict(points) -> obj`` with ``.src`` and ``.dst`` (M, 3) (the
-torch checkpoint predictor and the ONNX map package both do) and any sequence with ``len``,
-``seq[i]`` giving ``.points``, ``.pose``, ``.timestamp`` and a ``.name``.
+A frame is localized by ``MapModel.localize``, the very call the service makes, with the
+frame's gravity as the evaluation asks (``frame_prior``). Sequences are anything with ``len``
+and ``seq[i]`` giving ``.points``, ``.pose``, ``.timestamp`` (and a ``.name``). Another route
+(the paper network's, in ``soar.paper``) passes its own ``frame_fn`` and reuses the rest.
 """
 
 from __future__ import annotations
@@ -18,23 +19,11 @@ import numpy as np
 
 from soar import metrics
 from soar.mappkg import json_safe
-from soar.pose import Confidence, PoseResult, RansacParams, solve_pose
+from soar.pose import Confidence
 
-SOLVERS = ("own", "open3d")
 # Where a cell map's levelling comes from in an evaluation: the data set's IMU (the ground truth's
 # attitude where it records none), the scan itself, or nowhere (6-DoF on the sensor's axes).
 GRAVITY = ("imu", "scan", "none")
-
-
-def get_solver(name: str) -> Callable[..., PoseResult]:
-    """The pose solver by name: ``own`` (soar.pose) or ``open3d`` (the reference)."""
-    if name == "own":
-        return solve_pose
-    if name == "open3d":
-        from soar.pose.reference import solve_pose_open3d
-
-        return solve_pose_open3d
-    raise ValueError(f"unknown solver {name!r}; choose one of {SOLVERS}")
 
 
 def _numeric(stats: Mapping[str, Any]) -> dict[str, float | None]:
@@ -68,7 +57,7 @@ def frame_prior(frame: Any, gravity: str) -> tuple[Any, str]:
     return None, gravity
 
 
-def _record(
+def frame_record(
     frame: Any,
     outcome: Any,
     reason: str,
@@ -118,34 +107,18 @@ def _localize_record(predictor: Any, frame: Any, gravity: str, confidence: Confi
     solver_ms = loc.timings.get("solver_ms", 0.0) if loc is not None else 0.0
     timings = {"predict": total - solver_ms, "solver": solver_ms, "total": total}
     source = loc.gravity_source if loc is not None else "none"
-    return _record(frame, loc, reason, confidence, timings, gravity_source=source)
+    return frame_record(frame, loc, reason, confidence, timings, gravity_source=source)
 
 
 def evaluate_frame(
-    predictor: Any,
-    frame: Any,
-    params: RansacParams,
-    solver: Callable[..., PoseResult],
-    confidence: Confidence | None = None,
-    seed: int = 0,
-    gravity: str = "imu",
+    model: Any, frame: Any, confidence: Confidence | None = None, seed: int = 0, gravity: str = "imu"
 ) -> dict[str, Any]:
     """One frame -> its per-frame record (errors, success, inliers, confidence, timings, poses)."""
-    if getattr(predictor, "pipeline", None) is not None and solver is solve_pose:
-        return _localize_record(predictor, frame, gravity, confidence, seed)
-    t0 = time.perf_counter()
-    result = None
-    try:
-        corr = predictor.predict(frame.points)
-    except ValueError as exc:  # a scan the predictor refuses (too few points, ...) is a failed frame
-        corr, reason = None, f"prediction refused: {exc}"
-    t1 = time.perf_counter()
-    if corr is not None:
-        result = solver(corr.src, corr.dst, params, seed=seed)
-        reason = result.reason
-    t2 = time.perf_counter()
-    timings = {"predict": (t1 - t0) * 1e3, "solver": (t2 - t1) * 1e3}
-    return _record(frame, result, reason, confidence, timings)
+    return _localize_record(model, frame, gravity, confidence, seed)
+
+
+# The per-frame step of an evaluation: (predictor, frame, confidence, seed, gravity) -> record.
+FrameFn = Callable[[Any, Any, Confidence | None, int, str], dict[str, Any]]
 
 
 def summarize(frames: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
@@ -172,9 +145,8 @@ def summarize(frames: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 def evaluate_sequence(
     predictor: Any,
     sequence: Any,
-    params: RansacParams = RansacParams(),
     *,
-    solver: str = "own",
+    frame_fn: FrameFn = evaluate_frame,
     every: int = 1,
     confidence: Confidence | None = None,
     seed: int = 0,
@@ -184,7 +156,6 @@ def evaluate_sequence(
     """Evaluate every ``every``-th frame of a sequence -> (summary, per-frame records)."""
     if every < 1:
         raise ValueError(f"every must be >= 1, got {every}")
-    solve = get_solver(solver)
     name = str(getattr(sequence, "name", "sequence"))
     indices = range(0, len(sequence), every)
     frames = []
@@ -194,13 +165,13 @@ def evaluate_sequence(
     n_ok = 0
     for i in bar:
         frame = sequence[i]
-        rec = evaluate_frame(predictor, frame, params, solve, confidence, seed, gravity)
+        rec = frame_fn(predictor, frame, confidence, seed, gravity)
         if rec["index"] is None:
             rec["index"] = i
         frames.append(rec)
         n_ok += rec["success"]
         bar.set_postfix(sr=f"{n_ok / len(frames):.2f}")
-    summary = {"sequence": name, "solver": solver, "every": every, "gravity": gravity, **summarize(frames)}
+    summary = {"sequence": name, "every": every, "gravity": gravity, **summarize(frames)}
     return summary, frames
 
 
@@ -363,9 +334,8 @@ def run_evaluation(
     predictor: Any,
     sequences: Sequence[Any],
     out_dir: Path,
-    params: RansacParams = RansacParams(),
     *,
-    solver: str = "own",
+    frame_fn: FrameFn = evaluate_frame,
     every: int = 1,
     confidence: Confidence | None = None,
     seed: int = 0,
@@ -379,7 +349,7 @@ def run_evaluation(
     frames_by_seq: dict[str, list[dict[str, Any]]] = {}
     for seq in sequences:
         s, frames = evaluate_sequence(
-            predictor, seq, params, solver=solver, every=every, seed=seed, progress=progress, gravity=gravity
+            predictor, seq, frame_fn=frame_fn, every=every, seed=seed, progress=progress, gravity=gravity
         )
         name = s["sequence"]
         summaries[name], frames_by_seq[name] = s, frames
@@ -394,10 +364,8 @@ def run_evaluation(
         plots["reliability"] = metrics.plot_reliability(probs, outcomes, out_dir / "reliability.png").name
     summary = {
         **(meta or {}),
-        "solver": solver,
         "every": every,
         "gravity": gravity,
-        "ransac": params.to_dict(),
         "sequences": summaries,
         "calibration": calibration,
         "plots": plots,

@@ -1,9 +1,11 @@
 """Map packages: the on-disk unit the service serves, and its loader.
 
-A map package is ``MAP_STORE/<map_id>/<version>/`` holding ``model.onnx`` and
+A map package is ``MAP_STORE/<map_id>/<version>/`` holding ``model.onnx``, ``surface.npz`` and
 ``manifest.json`` (see docs/design.md). This module needs only numpy and onnxruntime: it
-is the engine of the service and of ``soar localize``. It runs exactly the steps of
-training and evaluation: ``soar.geometry.preprocess`` -> network -> ``soar.pose.solve_pose``.
+is the engine of the service, of ``soar localize`` and of evaluation. It serves cell maps
+(manifest schema 2; schema 1 cell maps still load) through ``soar.pipeline.CellPipeline``, the
+steps that map building and evaluation run too. A package of the paper's network is refused
+with a message naming the optional ``soar.paper`` route that evaluates it.
 """
 
 from __future__ import annotations
@@ -28,7 +30,9 @@ from soar_client.names import check_map_id, check_version, is_map_id, is_version
 if TYPE_CHECKING:
     from soar.geometry.gravity import GravityPrior
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+# Schema 1 is the same layout with the paper network's packages still allowed beside cell maps.
+READABLE_SCHEMAS = (1, 2)
 MODEL_FILE = "model.onnx"
 MANIFEST_FILE = "manifest.json"
 DEFAULT_LIMITS = {"min_points": 100, "max_points": 400_000}
@@ -105,8 +109,9 @@ def validate_manifest(manifest: Any, *, where: str = "manifest") -> dict[str, An
             raise MapError(f"{where}: missing field {key!r}")
         if not isinstance(manifest[key], kind):
             raise MapError(f"{where}: field {key!r} has the wrong type")
-    if manifest["schema_version"] != SCHEMA_VERSION:
-        raise MapError(f"{where}: schema_version {manifest['schema_version']} is not {SCHEMA_VERSION}")
+    if manifest["schema_version"] not in READABLE_SCHEMAS:
+        got = manifest["schema_version"]
+        raise MapError(f"{where}: schema_version {got} is not one of {READABLE_SCHEMAS}")
     try:
         validate_map_id(manifest["map_id"])
     except ValueError as exc:
@@ -265,67 +270,74 @@ def _check_deadline(deadline: float | None, stage: str) -> None:
         raise DeadlineExceeded(f"deadline exceeded before {stage}")
 
 
+def open_session(
+    version_dir: Path, manifest: dict[str, Any], *, threads: int | None, verify: bool, optimize: bool
+) -> Any:
+    """The package's ONNX graph as an onnxruntime session, its file checked against the manifest."""
+    import onnxruntime as ort
+
+    model = manifest["model"]
+    model_path = Path(version_dir) / model["file"]
+    if not model_path.is_file():
+        raise MapError(f"{version_dir}: model file {model['file']} is missing")
+    if verify:
+        digest = sha256_file(model_path)
+        if digest != model["sha256"]:
+            raise MapError(
+                f"{model_path}: checksum mismatch (sha256 {digest[:12]}..., manifest says "
+                f"{model['sha256'][:12]}...): the model file is corrupt"
+            )
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = (
+        ort.GraphOptimizationLevel.ORT_ENABLE_ALL if optimize else ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    )
+    threads = threads if threads is not None else int(os.environ.get("SOAR_ORT_THREADS", "0"))
+    if threads > 0:
+        opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    try:
+        session = ort.InferenceSession(str(model_path), opts, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime raises its own exception types for bad graphs
+        raise MapError(f"{model_path}: onnxruntime cannot load the model ({exc})") from None
+    names = [i.name for i in session.get_inputs()]
+    missing = set(model["inputs"]) ^ set(names)
+    if missing:
+        raise MapError(f"{model_path}: graph inputs do not match the manifest ({sorted(missing)})")
+    return session
+
+
 class MapModel:
     """A loaded map: ONNX session + manifest. ``localize`` is the whole query pipeline."""
 
     def __init__(
         self, version_dir: Path, *, threads: int | None = None, verify: bool = True, optimize: bool = True
     ) -> None:
-        import onnxruntime as ort
-
-        from soar.geometry import GeometryConfig
+        from soar.pipeline import CellPipeline
         from soar.pose import Confidence, RansacParams
 
         self.path = Path(version_dir)
         self.manifest = read_manifest(self.path)
-        model = self.manifest["model"]
-        model_path = self.path / model["file"]
-        if not model_path.is_file():
-            raise MapError(f"{self.path}: model file {model['file']} is missing")
-        if verify:
-            digest = sha256_file(model_path)
-            if digest != model["sha256"]:
-                raise MapError(
-                    f"{model_path}: checksum mismatch (sha256 {digest[:12]}..., manifest says "
-                    f"{model['sha256'][:12]}...): the model file is corrupt"
-                )
+        method = str(self.manifest.get("method", "network"))
+        if method != "cells":
+            raise MapError(
+                f"{self.path}: a map of the paper's network (method {method!r}); the served route "
+                "takes cell maps only. Evaluate it with `soar paper eval --map ...` "
+                "(pip install 'soar[paper]'), or build a cell map with `soar map build`"
+            )
+        self.session = open_session(
+            self.path, self.manifest, threads=threads, verify=verify, optimize=optimize
+        )
         self.files = self._check_files(verify)
         try:
-            self.geometry = GeometryConfig.from_dict(self.manifest["geometry"])
             self.ransac = RansacParams.from_dict(self.manifest["ransac"])
             self.confidence = Confidence.from_dict(self.manifest["confidence"])
-        except (TypeError, ValueError, KeyError) as exc:
-            raise MapError(f"{self.path}: bad manifest parameters ({exc})") from None
-        opts = ort.SessionOptions()
-        opts.graph_optimization_level = (
-            ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-            if optimize
-            else ort.GraphOptimizationLevel.ORT_DISABLE_ALL
-        )
-        threads = threads if threads is not None else int(os.environ.get("SOAR_ORT_THREADS", "0"))
-        if threads > 0:
-            opts.intra_op_num_threads = threads
-        opts.inter_op_num_threads = 1
-        try:
-            self.session = ort.InferenceSession(str(model_path), opts, providers=["CPUExecutionProvider"])
-        except Exception as exc:  # onnxruntime raises its own exception types for bad graphs
-            raise MapError(f"{model_path}: onnxruntime cannot load the model ({exc})") from None
-        self.input_names = [i.name for i in self.session.get_inputs()]
-        missing = set(model["inputs"]) ^ set(self.input_names)
-        if missing:
-            raise MapError(f"{model_path}: graph inputs do not match the manifest ({sorted(missing)})")
+            self.pipeline = CellPipeline(self.session, self.manifest, self.files)
+        except (TypeError, ValueError, KeyError, OSError) as exc:
+            raise MapError(f"{self.path}: bad cell-map parameters ({exc})") from None
         self.centre = np.asarray(self.manifest["scene_centre"], dtype=np.float64)
         self.limits = {**DEFAULT_LIMITS, **self.manifest["limits"]}
         # Confidence at or above which a pose is "localized" (the map build writes it).
         self.confidence_threshold = float(self.manifest.get("confidence_threshold", DEFAULT_THRESHOLD))
-        self.pipeline = None
-        if self.method == "cells":
-            from soar.pipeline import CellPipeline
-
-            try:
-                self.pipeline = CellPipeline(self.session, self.manifest, self.files)
-            except (TypeError, ValueError, KeyError, OSError) as exc:
-                raise MapError(f"{self.path}: bad cell-map parameters ({exc})") from None
 
     def _check_files(self, verify: bool) -> dict[str, Path]:
         """The package's extra files (name -> path), present and, with ``verify``, matching their sha256."""
@@ -344,8 +356,8 @@ class MapModel:
 
     @property
     def method(self) -> str:
-        """``cells`` (descriptors + cell head, the default build) or ``network`` (the paper's network)."""
-        return str(self.manifest.get("method", "network"))
+        """Always ``cells``: descriptors + cell head (the loader refuses anything else)."""
+        return "cells"
 
     # Descriptive attributes the service and clients need.
     @property
@@ -384,33 +396,6 @@ class MapModel:
         """Estimate of resident memory: weights (held twice by onnxruntime while optimising) + arenas."""
         return 3 * self.model_bytes + 64 * 1024 * 1024
 
-    def predict(self, points: np.ndarray):
-        """Network only: scene-coordinate correspondences for a scan (used by evaluation).
-
-        A cell map gives its top-1 candidates, levelled with the scan's own gravity estimate.
-        """
-        from soar.geometry import Correspondences, preprocess
-
-        if self.pipeline is not None:
-            pts = check_points(points, self.limits)
-            down, _ = self.pipeline.gravity(pts, None, "scan")
-            from soar.geometry.descriptors import describe
-
-            desc = describe(pts, down, self.pipeline.descriptors)
-            xyz, _ = self.pipeline.predict(desc)
-            return Correspondences(src=desc.anchors @ desc.levelling, dst=xyz[:, 0])
-        geo = preprocess(check_points(points, self.limits), self.geometry)
-        return self._correspondences(geo)
-
-    def _correspondences(self, geo):
-        from soar.geometry import Correspondences
-
-        arrays = geo.as_arrays()
-        feeds = {name: arrays[name] for name in self.input_names}
-        (offsets,) = self.session.run(["offsets"], feeds)
-        dst = offsets.astype(np.float64) + self.centre
-        return Correspondences(src=np.asarray(geo.coarse_xyz, dtype=np.float64), dst=dst)
-
     def localize(
         self,
         points: np.ndarray,
@@ -425,45 +410,13 @@ class MapModel:
         ``gravity`` is the client's prior (IMU). ``gravity_mode``: ``auto`` uses the prior, else the
         scan's own estimate; ``scan`` ignores the prior; ``none`` solves 6-DoF on the sensor's axes.
         """
-        from soar.geometry import preprocess
-        from soar.pose import solve_pose
-
         pts = check_points(points, self.limits)
-        if self.pipeline is not None:
-            return self._localize_cells(pts, deadline, seed, gravity, gravity_mode)
-        _check_deadline(deadline, "preprocessing")
-        t0 = time.perf_counter()
-        geo = preprocess(pts, self.geometry)
-        t1 = time.perf_counter()
-        _check_deadline(deadline, "inference")
-        corr = self._correspondences(geo)
-        t2 = time.perf_counter()
-        _check_deadline(deadline, "pose solving")
-        result = solve_pose(corr.src, corr.dst, self.ransac, seed=seed)
-        t3 = time.perf_counter()
-        confidence = float(self.confidence.predict(result.stats)) if result.success else 0.0
-        return Localization(
-            success=bool(result.success),
-            pose=np.asarray(result.pose, dtype=np.float64),
-            num_points=int(pts.shape[0]),
-            num_correspondences=int(result.num_correspondences),
-            num_inliers=int(result.num_inliers),
-            inlier_ratio=float(result.inlier_ratio),
-            confidence=confidence,
-            status=status_for(bool(result.success), confidence, self.confidence_threshold),
-            timings={
-                "preprocess_ms": (t1 - t0) * 1e3,
-                "inference_ms": (t2 - t1) * 1e3,
-                "solver_ms": (t3 - t2) * 1e3,
-            },
-            stats=dict(result.stats),
-        )
+        return self._localize_cells(pts, deadline, seed, gravity, gravity_mode)
 
     def _localize_cells(
         self, pts: np.ndarray, deadline: float | None, seed: int, gravity: GravityPrior | None, mode: str
     ) -> Localization:
         _check_deadline(deadline, "localization")
-        assert self.pipeline is not None
         solved = self.pipeline.localize(pts, gravity, mode=mode, seed=seed)
         _check_deadline(deadline, "the response")
         res = solved.result

@@ -55,7 +55,7 @@ def test_localize_against_the_service(proxy) -> None:
         maps = c.list_maps()
         assert [m.map_id for m in maps] == ["tiny"]
         info = c.get_map("tiny")
-        assert info.voxel_size_m == pytest.approx(0.3) and info.max_range_m > info.min_range_m
+        assert info.voxel_size_m == pytest.approx(0.5) and info.max_range_m > info.min_range_m
         pts = scan()
         res = c.localize("tiny", pts, request_id="svc-1")
         assert res.request_id == "svc-1" and res.map_id == "tiny" and res.map_version == info.version

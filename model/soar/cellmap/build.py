@@ -281,20 +281,14 @@ def calibrate_cells(model: Any, train_paths: list[Path], opts: CellBuildOptions)
     import typer
 
     from soar.evaluate import evaluate_frame
-    from soar.pose import Confidence, solve_pose
+    from soar.pose import Confidence
 
     held = _frames(train_paths, opts.holdout_every, held_out=True)
     report: dict[str, Any] = {}
     models = []
     for gravity, frames in (("imu", held), ("none", held[:: max(1, len(held) // opts.calib_6dof_frames)])):
-        recs = [
-            evaluate_frame(model, f, model.ransac, solve_pose, seed=opts.seed, gravity=gravity)
-            for f in frames
-        ]
-        decoys = [
-            evaluate_frame(model, _Decoy.of(f), model.ransac, solve_pose, seed=opts.seed, gravity=gravity)
-            for f in frames
-        ]
+        recs = [evaluate_frame(model, f, seed=opts.seed, gravity=gravity) for f in frames]
+        decoys = [evaluate_frame(model, _Decoy.of(f), seed=opts.seed, gravity=gravity) for f in frames]
         for d in decoys:
             d["success"] = False  # no pose of a mirrored scan is right
         conf = Confidence()

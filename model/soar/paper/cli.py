@@ -1,0 +1,137 @@
+"""`soar paper ...`: the paper network's commands (train, build, export, eval).
+
+Each needs the `paper` extra (torch, onnx), imported only when the command runs.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+paper_app = typer.Typer(
+    help="The paper's full network: a research route for GPU machines (never served).", no_args_is_help=True
+)
+
+
+def register(app: typer.Typer) -> None:
+    """Add `soar paper` and its commands to the root app."""
+    from soar.paper.build import build_network, export_cmd
+
+    paper_app.command("build")(build_network)
+    paper_app.command("export")(export_cmd)
+    paper_app.command("eval")(eval_command)
+    app.add_typer(paper_app, name="paper")
+
+    @paper_app.command()
+    def train(
+        data: Path = typer.Option(..., help="Scene folder, e.g. data/synth/town"),
+        train_seqs: str = typer.Option("01,02", help="Comma-separated training sequences"),
+        config: str = typer.Option("cpu", help="Named network configuration: cpu | cpu-ctx | paper"),
+        out: Path = typer.Option(..., help="Run folder (checkpoint last.pt, log.jsonl)"),
+        minutes: float | None = typer.Option(None, help="Time budget"),
+        steps: int | None = typer.Option(None, help="Optimizer steps"),
+        resume: bool = typer.Option(False, help="Continue from OUT/last.pt"),
+        form: str = typer.Option("soar", help="Layer form: soar | literal"),
+        xyz_input: bool = typer.Option(False, help="Ablation: raw xyz instead of the constant input"),
+        first_softmax: bool = typer.Option(False, help="Ablation: softmax in the first LoSWAtt"),
+        no_pos: bool = typer.Option(False, help="Ablation: no positional encoding"),
+        lr: float = typer.Option(2e-3, help="Adam learning rate (cosine schedule)"),
+        batch: int = typer.Option(1, help="Frames per optimizer step"),
+        augment: float = typer.Option(0.5, help="Probability of yaw/dropout/jitter augmentation per frame"),
+        stride: int = typer.Option(1, help="Use every n-th frame"),
+        seed: int = typer.Option(0),
+        threads: int = typer.Option(2, help="torch CPU threads"),
+        cache: Path | None = typer.Option(None, help="Preprocessing cache (default OUT/cache)"),
+    ) -> None:
+        """Train on DATA/<seq> for each training sequence (DistributedDataParallel under torchrun)."""
+        from soar.paper.nn.config import named_config
+        from soar.paper.train import SequenceFrames, TrainOptions
+        from soar.paper.train import train as run_training
+
+        seqs = [s.strip() for s in train_seqs.split(",") if s.strip()]
+        paths = [data / s for s in seqs]
+        missing = [str(p) for p in paths if not p.is_dir()]
+        if missing:
+            raise typer.BadParameter(f"no sequence folders {missing}", param_hint="--data/--train-seqs")
+        try:
+            model_cfg, geom_cfg = named_config(
+                config, form=form, xyz_input=xyz_input, first_softmax=first_softmax, no_pos=no_pos
+            )
+            opts = TrainOptions(
+                steps=steps, minutes=minutes, lr=lr, batch=batch, augment=augment, seed=seed,
+                threads=threads, cache_dir=str(cache or out / "cache"),
+            )  # fmt: skip
+            source = SequenceFrames(paths, stride=stride)
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc)) from exc
+        typer.echo(f"training {config}/{form} on {len(source)} frames of {data} ({', '.join(seqs)})")
+        summary = run_training(source, model_cfg, geom_cfg, opts, out, resume=resume)
+        summary["data"], summary["sequences"] = str(data), seqs
+        (out / "train_summary.json").write_text(json.dumps(summary, indent=2))
+        typer.echo(json.dumps(summary, indent=2))
+
+
+def eval_command(
+    data: Path = typer.Option(..., "--data", help="Scene folder holding the sequences (DATA/<scene>)."),
+    out: Path = typer.Option(..., "--out", help="Output folder: summary.json, frames.json, plots."),
+    checkpoint: Path | None = typer.Option(None, "--checkpoint", help="A training checkpoint."),
+    map_dir: Path | None = typer.Option(None, "--map", help="A network map package (or its map folder)."),
+    seqs: str = typer.Option("03,04", "--seqs", help="Comma-separated test sequences."),
+    every: int = typer.Option(1, "--every", min=1, help="Evaluate every N-th frame."),
+    solver: str = typer.Option("own", "--solver", help="Pose solver: own | open3d (the reference)."),
+    seed: int = typer.Option(0, "--seed", help="RANSAC seed."),
+    threads: int = typer.Option(2, "--threads", min=1, help="torch threads for the checkpoint predictor."),
+) -> None:
+    """Evaluate a network checkpoint or network map: Recall@1, SR, RTE/RRE, confidence calibration."""
+    from rich.console import Console
+
+    from soar.data.sequence import DatasetError, open_sequence
+    from soar.evaluate import results_table, run_evaluation
+    from soar.mappkg import MapError
+    from soar.paper.evaluate import SOLVERS, correspondence_frame
+    from soar.pose import RansacParams
+
+    if solver not in SOLVERS:
+        raise typer.BadParameter(f"--solver must be one of {SOLVERS}, got {solver!r}")
+    if (checkpoint is None) == (map_dir is None):
+        raise typer.BadParameter("give exactly one of --checkpoint or --map")
+    names = [s.strip() for s in seqs.split(",") if s.strip()]
+    try:
+        sequences = [open_sequence(data / name) for name in names]
+    except DatasetError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    confidence, params = None, RansacParams()
+    if checkpoint is not None:
+        if not checkpoint.is_file():
+            raise typer.BadParameter(f"{checkpoint}: no such checkpoint file")
+        import torch
+
+        from soar.paper.nn.predict import TorchPredictor
+
+        torch.set_num_threads(threads)
+        predictor: object = TorchPredictor(checkpoint)
+        meta = {"checkpoint": str(checkpoint)}
+    else:
+        from soar.paper.maps import open_network_map
+        from soar.pose import Confidence
+
+        try:
+            net_map = open_network_map(map_dir)
+        except MapError as exc:
+            raise typer.BadParameter(str(exc)) from None
+        predictor, meta = net_map, {"map": str(map_dir)}
+        confidence = Confidence.from_dict(net_map.manifest["confidence"])
+        params = RansacParams.from_dict(net_map.manifest["ransac"])
+    summary = run_evaluation(
+        predictor,
+        sequences,
+        out,
+        frame_fn=correspondence_frame(solver, params),
+        every=every,
+        confidence=confidence,
+        seed=seed,
+        meta={**meta, "data": str(data), "solver": solver},
+    )
+    Console().print(results_table(summary["sequences"], title=f"paper network ({solver} solver)"))

@@ -1,0 +1,16 @@
+"""The SOAR network in torch: LoSWAtt, SoarNet, checkpoints and the torch predictor."""
+
+from soar.paper.nn.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from soar.paper.nn.config import CPU, PAPER, ModelConfig, named_config
+from soar.paper.nn.model import SoarNet
+
+__all__ = [
+    "CPU",
+    "PAPER",
+    "Checkpoint",
+    "ModelConfig",
+    "SoarNet",
+    "load_checkpoint",
+    "named_config",
+    "save_checkpoint",
+]

@@ -1,0 +1,372 @@
+"""Training loop: scene coordinate regression of the coarse points with an L1 loss.
+
+Targets are the ground-truth world positions of each coarse point (the pose applied to the
+member mean, float64) minus a scene centre stored with the model, divided by nothing: the
+network's last layer is scaled by ``target_scale`` so it works at order one internally,
+while the loss is computed in metres as in the paper.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+
+from soar.paper.geometry import GeometryConfig, load_cached, preprocess
+from soar.paper.nn.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from soar.paper.nn.config import ModelConfig
+from soar.paper.nn.model import SoarNet
+from soar.paper.nn.predict import to_tensors
+
+
+class FrameSource(Protocol):
+    """Frames with ground truth: ``load(i) -> (points (N,3) float32 sensor, pose (4,4) float64)``."""
+
+    def __len__(self) -> int: ...
+    def load(self, i: int) -> tuple[np.ndarray, np.ndarray]: ...
+    def pose(self, i: int) -> np.ndarray: ...
+    def key(self, i: int) -> str: ...
+
+
+class MemoryFrames:
+    def __init__(self, frames: Sequence[tuple[np.ndarray, np.ndarray]], name: str = "mem") -> None:
+        self.frames, self.name = list(frames), name
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def load(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        return self.frames[i]
+
+    def pose(self, i: int) -> np.ndarray:
+        return self.frames[i][1]
+
+    def key(self, i: int) -> str:
+        return f"{self.name}-{i:06d}"
+
+
+class SequenceFrames:
+    """The frames of several recorded sequences (read with ``soar.data.sequence.open_sequence``)."""
+
+    def __init__(self, paths: Sequence[str | Path], stride: int = 1) -> None:
+        from soar.data.sequence import open_sequence
+
+        self.seqs = [open_sequence(p) for p in paths]
+        self.index = [(s, i) for s, seq in enumerate(self.seqs) for i in range(0, len(seq), stride)]
+        self.names = [str(Path(p).resolve()) for p in paths]
+        if not self.index:
+            raise ValueError(f"no frames in {list(paths)}")
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def load(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        s, j = self.index[i]
+        frame = self.seqs[s][j]
+        return np.asarray(frame.points, dtype=np.float32), np.asarray(frame.pose, dtype=np.float64)
+
+    def pose(self, i: int) -> np.ndarray:
+        s, j = self.index[i]
+        return np.asarray(self.seqs[s].poses[j], dtype=np.float64)  # without reading the scan
+
+    def key(self, i: int) -> str:
+        s, j = self.index[i]
+        return f"{hashlib.sha1(self.names[s].encode()).hexdigest()[:10]}-{j:06d}"
+
+
+@dataclass
+class TrainOptions:
+    steps: int | None = None
+    minutes: float | None = None
+    lr: float = 2e-3
+    warmup_steps: int = 20
+    batch: int = 1  # frames per optimizer step (gradient accumulation: sizes differ per frame)
+    seed: int = 0
+    augment: float = 0.5  # probability that a frame gets a random yaw, point dropout and jitter
+    dropout: float = 0.1
+    jitter: float = 0.01
+    threads: int = 2
+    ckpt_every: int = 200
+    cache_dir: str | None = None
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.steps is None and self.minutes is None:
+            raise ValueError("give a step count, a time budget in minutes, or both")
+        if (self.steps is not None and self.steps < 1) or (self.minutes is not None and self.minutes <= 0):
+            raise ValueError("steps and minutes must be positive")
+        if not 0.0 <= self.augment <= 1.0 or not 0.0 <= self.dropout < 1.0:
+            raise ValueError("augment must be in [0, 1] and dropout in [0, 1)")
+
+
+def geometry_key(cfg: GeometryConfig) -> str:
+    return hashlib.sha1(json.dumps(cfg.to_dict(), sort_keys=True).encode()).hexdigest()[:10]
+
+
+def yaw_matrix(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def world_targets(coarse_xyz: np.ndarray, pose: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """Ground-truth offsets (M,3) of the coarse points from the scene centre, computed in float64."""
+    return coarse_xyz @ pose[:3, :3].T + pose[:3, 3] - centre
+
+
+def augment(
+    points: np.ndarray,
+    pose: np.ndarray,
+    rng: np.random.Generator,
+    dropout: float,
+    jitter: float,
+    min_points: int = 16,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A random yaw about the sensor's vertical axis folded into the pose, point dropout and
+    jitter: (float32 points, new pose) of the same world points, so targets computed from the
+    new pose stay exact. Shared by full training, encoder pretraining and the feature buffer."""
+    rot = yaw_matrix(rng.uniform(-math.pi, math.pi))
+    keep = rng.random(len(points)) >= dropout
+    if keep.sum() < min_points:
+        keep[:] = True
+    pts = points[keep].astype(np.float64) @ rot.T + rng.normal(0.0, jitter, (int(keep.sum()), 3))
+    new_pose = pose.copy()
+    new_pose[:3, :3] = pose[:3, :3] @ rot.T  # R p = (R rot^T)(rot p): same world points
+    return pts.astype(np.float32), new_pose
+
+
+class SampleMaker:
+    """Frame i -> (network inputs, target offsets); clean frames come from the per-frame cache."""
+
+    def __init__(self, source: FrameSource, geom: GeometryConfig, cache_dir: str | Path | None) -> None:
+        self.source, self.geom = source, geom
+        self.cache = Path(cache_dir) / geometry_key(geom) if cache_dir else None
+        if self.cache:
+            self.cache.mkdir(parents=True, exist_ok=True)
+        self.memo: dict[int, tuple[dict[str, np.ndarray], np.ndarray]] = {}
+
+    def clean(self, i: int) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        if i in self.memo:
+            return self.memo[i]
+        path = self.cache / f"{self.source.key(i)}.npz" if self.cache else None
+        if path is not None and path.exists():
+            arrays, coarse = load_cached(path)
+        else:
+            geo = preprocess(self.source.load(i)[0], self.geom)
+            arrays, coarse = geo.as_arrays(), geo.coarse_xyz
+            if path is not None:
+                tmp = path.with_name(path.stem + ".tmp.npz")
+                geo.save(tmp)
+                os.replace(tmp, path)
+        if self.cache is None:
+            self.memo[i] = (arrays, coarse)
+        return arrays, coarse
+
+    def augmented(
+        self, i: int, rng: np.random.Generator, dropout: float, jitter: float
+    ) -> tuple[dict, np.ndarray, np.ndarray]:
+        """``augment`` of frame i; the geometry is recomputed, so targets stay exact for the new
+        coarse points."""
+        points, pose = self.source.load(i)
+        pts, new_pose = augment(points, pose, rng, dropout, jitter, self.geom.min_points)
+        geo = preprocess(pts, self.geom)
+        return geo.as_arrays(), geo.coarse_xyz, new_pose
+
+
+def scene_statistics(maker: SampleMaker, max_frames: int = 200) -> tuple[np.ndarray, float]:
+    """(scene centre = mean world position of coarse points, target scale = half the extent)."""
+    n = len(maker.source)
+    idx = np.linspace(0, n - 1, min(n, max_frames)).round().astype(int)
+    world = [world_targets(maker.clean(int(i))[1], maker.source.pose(int(i)), np.zeros(3)) for i in idx]
+    allw = np.concatenate(world)
+    centre = allw.mean(axis=0)
+    lo, hi = np.percentile(allw, [1, 99], axis=0)
+    return centre, float(max((hi - lo).max() / 2.0, 1.0))
+
+
+def l1_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """The paper's loss: per point the L1 norm of the coordinate error (metres), averaged."""
+    return (pred - target).abs().sum(dim=-1).mean()
+
+
+class Schedule(Protocol):
+    """What the learning-rate schedule reads from a training run's options."""
+
+    lr: float
+    warmup_steps: int
+    steps: int | None
+    minutes: float | None
+
+
+def budget_spent(opts: Schedule, step: int, elapsed_s: float) -> bool:
+    """Whether a run has used up its step or time budget (whichever is given)."""
+    return bool((opts.steps and step >= opts.steps) or (opts.minutes and elapsed_s >= 60.0 * opts.minutes))
+
+
+def lr_at(opts: Schedule, step: int, elapsed_s: float) -> float:
+    """Linear warm-up, then cosine decay over whichever budget (steps or minutes) runs out first."""
+    frac = 0.0
+    if opts.steps:
+        frac = max(frac, step / opts.steps)
+    if opts.minutes:
+        frac = max(frac, elapsed_s / (60.0 * opts.minutes))
+    warm = min(1.0, (step + 1) / max(opts.warmup_steps, 1))
+    return opts.lr * warm * 0.5 * (1.0 + math.cos(math.pi * min(frac, 1.0)))
+
+
+def _dist_info() -> tuple[int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    return world, rank
+
+
+def train(
+    source: FrameSource,
+    model_cfg: ModelConfig,
+    geom_cfg: GeometryConfig,
+    opts: TrainOptions,
+    out_dir: str | Path,
+    resume: bool = False,
+    on_step: Callable[[int, float, SoarNet], None] | None = None,
+) -> dict[str, Any]:
+    """Train (or continue) a model; writes ``out_dir/last.pt`` and ``out_dir/log.jsonl``."""
+    from tqdm import tqdm
+
+    if len(source) == 0:
+        raise ValueError("no training frames")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(opts.threads)
+    world, rank = _dist_info()
+    device = torch.device(
+        f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu"
+    )
+    if world > 1:
+        import torch.distributed as dist
+
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    maker = SampleMaker(source, geom_cfg, opts.cache_dir)
+
+    ckpt_path = out / "last.pt"
+    start_step, elapsed0, ckpt = 0, 0.0, None
+    if resume and ckpt_path.exists():
+        ckpt = load_checkpoint(ckpt_path)
+        if ckpt.model_config != model_cfg or ckpt.geometry_config != geom_cfg:
+            raise ValueError(
+                f"{ckpt_path} was trained with another configuration; drop --resume or change --out"
+            )
+        centre, scale = ckpt.scene_centre, ckpt.target_scale
+        start_step, elapsed0 = ckpt.step, float(ckpt.extra.get("elapsed_s", 0.0))
+    else:
+        centre, scale = scene_statistics(maker)
+    torch.manual_seed(opts.seed)
+    net = SoarNet(model_cfg, geom_cfg, scale).to(device)
+    if ckpt is not None:
+        net.load_state_dict(ckpt.state_dict)
+    optim = torch.optim.Adam(net.parameters(), lr=opts.lr)
+    if ckpt is not None and ckpt.optimizer:
+        optim.load_state_dict(ckpt.optimizer)
+    model: torch.nn.Module = net
+    if world > 1:
+        model = torch.nn.parallel.DistributedDataParallel(
+            net, device_ids=[device.index] if device.type == "cuda" else None
+        )
+
+    rng = np.random.default_rng([opts.seed, rank, start_step])
+    mine = np.arange(rank, len(source), world)  # each rank trains on its own share of frames
+    order: list[int] = []
+    log = (out / "log.jsonl").open("a") if rank == 0 else None
+    bar = tqdm(total=opts.steps, initial=start_step, disable=not opts.progress or rank != 0, unit="step")
+    step, t0, frames_done, last_loss = start_step, time.monotonic(), 0, float("nan")
+    model.train()
+    while True:
+        elapsed = elapsed0 + time.monotonic() - t0
+        if budget_spent(opts, step, elapsed):
+            break
+        lr = lr_at(opts, step, elapsed)
+        for g in optim.param_groups:
+            g["lr"] = lr
+        optim.zero_grad(set_to_none=True)
+        total = 0.0
+        for _ in range(opts.batch):
+            if not order:
+                order = list(rng.permutation(mine))
+            i = int(order.pop())
+            pose = source.pose(i)
+            if rng.random() < opts.augment:
+                arrays, coarse, pose = maker.augmented(i, rng, opts.dropout, opts.jitter)
+            else:
+                arrays, coarse = maker.clean(i)
+            target = torch.from_numpy(world_targets(coarse, pose, centre).astype(np.float32)).to(device)
+            loss = l1_loss(model(to_tensors(arrays, net.input_names, str(device))), target) / opts.batch
+            loss.backward()
+            total += float(loss.detach())
+        optim.step()
+        step += 1
+        frames_done += opts.batch
+        last_loss = total
+        fps = frames_done * world / max(time.monotonic() - t0, 1e-9)
+        bar.update(1)
+        bar.set_postfix(loss=f"{total:.2f}m", fps=f"{fps:.2f}", lr=f"{lr:.1e}")
+        if log is not None:
+            log.write(json.dumps({"step": step, "loss_m": total, "lr": lr, "frames_per_s": fps}) + "\n")
+        if on_step is not None:
+            on_step(step, total, net)
+        if rank == 0 and step % opts.ckpt_every == 0:
+            _save(
+                ckpt_path,
+                net,
+                model_cfg,
+                geom_cfg,
+                centre,
+                scale,
+                step,
+                optim,
+                opts,
+                elapsed0 + time.monotonic() - t0,
+            )
+    bar.close()
+    elapsed = elapsed0 + time.monotonic() - t0
+    if rank == 0:
+        _save(ckpt_path, net, model_cfg, geom_cfg, centre, scale, step, optim, opts, elapsed)
+        log.close()
+    if world > 1:
+        torch.distributed.destroy_process_group()
+    return {
+        "step": step,
+        "loss_m": last_loss,
+        "elapsed_s": elapsed,
+        "checkpoint": str(ckpt_path),
+        "frames_per_s": frames_done * world / max(elapsed - elapsed0, 1e-9),
+        "scene_centre": centre.tolist(),
+        "target_scale": scale,
+    }
+
+
+def _save(
+    path: Path,
+    net: SoarNet,
+    model_cfg: ModelConfig,
+    geom_cfg: GeometryConfig,
+    centre: np.ndarray,
+    scale: float,
+    step: int,
+    optim: torch.optim.Optimizer,
+    opts: TrainOptions,
+    elapsed: float,
+) -> None:
+    extra = {"elapsed_s": elapsed, "options": asdict(opts)}
+    save_checkpoint(
+        path,
+        Checkpoint(
+            model_cfg, geom_cfg, centre, scale, net.state_dict(), step, optim.state_dict(), None, extra
+        ),
+    )
