@@ -12,7 +12,7 @@ import pytest
 from soar.assets import demo_map_dir, demo_scans_dir, maps_store_dir
 from soar.data.sequence import open_sequence
 from soar.geometry.gravity import GravityPrior
-from soar.mappkg import list_versions, load_newest
+from soar.mappkg import list_versions, load_newest, open_map
 from soar.metrics import rotation_error, translation_error
 
 
@@ -76,3 +76,23 @@ def test_demo_map_localizes_its_scans(demo_map) -> None:
         assert own.gravity_source == "scan"
         assert own.success and translation_error(frame.pose, own.pose) < 5.0
         assert rotation_error(frame.pose, own.pose) < 5.0
+
+
+def test_a_stray_return_at_1e20_m_is_dropped_not_fatal() -> None:
+    """One garbage return far beyond the sensor's range leaves the answer as it was."""
+    model = open_map(demo_map_dir())
+    frame = open_sequence(demo_scans_dir())[0]
+    prior = GravityPrior(tuple(frame.gravity), 0.3)
+    clean = model.localize(frame.points, gravity=prior)
+    dirty = np.vstack([frame.points, [[1e20, 0.0, 0.0]]]).astype(np.float32)
+    res = model.localize(dirty, gravity=prior)
+    assert res.success and translation_error(clean.pose, res.pose) < 1e-6
+
+
+def test_the_voxelizer_refuses_coordinates_it_cannot_grid() -> None:
+    from soar_client.voxels import voxel_means
+
+    with pytest.raises(ValueError, match="too far out"):
+        voxel_means(np.array([[0.0, 0.0, 0.0], [1e20, 0.0, 0.0]]), 2.0)
+    means, counts, _ = voxel_means(np.array([[0.1, 0.1, 0.1], [0.3, 0.3, 0.3], [5.0, 0.0, 0.0]]), 1.0)
+    assert counts.tolist() == [2, 1] and np.allclose(means[0], [0.2, 0.2, 0.2])

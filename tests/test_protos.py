@@ -65,7 +65,7 @@ def test_staleness_check_notices_a_changed_proto(tmp_path: Path) -> None:
     shutil.copytree(ROOT / "protos", root / "protos")
     shutil.copytree(ROOT / "scripts", root / "scripts")
     proto = root / "protos" / "soar" / "v1" / "localization.proto"
-    proto.write_text(proto.read_text().replace("bytes payload = 1;", "bytes payload = 1;\n  uint32 crc = 99;"))
+    proto.write_text(proto.read_text().replace("bytes payload = 1;", "bytes payload = 1;\n  uint32 crc = 9;"))
     out = tmp_path / "out"
     env = dict(os.environ, PYTHON=sys.executable)
     subprocess.run(

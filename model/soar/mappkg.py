@@ -265,6 +265,29 @@ def check_points(points: Any, limits: dict[str, int]) -> np.ndarray:
     return arr
 
 
+# Returns farther than this are no LiDAR geometry (a sensor's useful range is at most a few hundred
+# metres); a map without a recorded sensor range crops here.
+FARTHEST_RETURN_M = 2_000.0
+
+
+def within_range(points: np.ndarray, max_range: float, min_points: int) -> np.ndarray:
+    """The returns within ``max_range`` of the sensor; the rest (a stray 1e20 m) are dropped.
+
+    The minimum count is checked again on what is left, before any voxel reduction.
+    """
+    r2 = np.einsum("ij,ij->i", points, points, dtype=np.float64)
+    keep = r2 <= max_range * max_range
+    if keep.all():
+        return points
+    n = int(keep.sum())
+    if n < min_points:
+        raise ValueError(
+            f"the scan has {n} points within {max_range:.0f} m of the sensor; "
+            f"this map needs at least {min_points}"
+        )
+    return points[keep]
+
+
 def _check_deadline(deadline: float | None, stage: str) -> None:
     if deadline is not None and time.monotonic() > deadline:
         raise DeadlineExceeded(f"deadline exceeded before {stage}")
@@ -336,6 +359,8 @@ class MapModel:
             raise MapError(f"{self.path}: bad cell-map parameters ({exc})") from None
         self.centre = np.asarray(self.manifest["scene_centre"], dtype=np.float64)
         self.limits = {**DEFAULT_LIMITS, **self.manifest["limits"]}
+        sensor_range = float(self.manifest.get("sensor", {}).get("max_range", 0.0) or 0.0)
+        self.max_range = min(sensor_range, FARTHEST_RETURN_M) if sensor_range > 0 else FARTHEST_RETURN_M
         # Confidence at or above which a pose is "localized" (the map build writes it).
         self.confidence_threshold = float(self.manifest.get("confidence_threshold", DEFAULT_THRESHOLD))
 
@@ -410,7 +435,7 @@ class MapModel:
         ``gravity`` is the client's prior (IMU). ``gravity_mode``: ``auto`` uses the prior, else the
         scan's own estimate; ``scan`` ignores the prior; ``none`` solves 6-DoF on the sensor's axes.
         """
-        pts = check_points(points, self.limits)
+        pts = within_range(check_points(points, self.limits), self.max_range, self.limits["min_points"])
         return self._localize_cells(pts, deadline, seed, gravity, gravity_mode)
 
     def _localize_cells(

@@ -28,6 +28,7 @@ import numpy as np
 
 from soar.geometry.gravity import levelling_rotation
 from soar.manifest_params import ManifestParams
+from soar_client.voxels import voxel_means
 
 DZ_EDGES = (0.5, 1.5, 3.0, 5.0, 8.0, 12.0)  # positive edges; mirrored: 11 bins over +-12 m
 DZ_STEP = 0.125  # lookup-table resolution of dz (m)
@@ -78,16 +79,13 @@ class ScanDescriptors:
 
 
 def voxel_centroids(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
-    """(centroids (V, 3) float64, member counts (V,)) of the occupied voxels, in key order."""
-    keys = np.floor(points / voxel).astype(np.int64)
-    keys -= keys.min(axis=0)
-    span = keys.max(axis=0) + 1
-    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
-    uniq, inv, counts = np.unique(flat, return_inverse=True, return_counts=True)
-    sums = np.zeros((len(uniq), 3))
-    for k in range(3):
-        sums[:, k] = np.bincount(inv, weights=points[:, k], minlength=len(uniq))
-    return sums / counts[:, None], counts
+    """(centroids (V, 3) float64, member counts (V,)) of the occupied voxels, in key order.
+
+    The one guarded voxelizer (``soar_client.voxels``), which the client's preparation, scan
+    gravity and refinement use too.
+    """
+    means, counts, _ = voxel_means(points, voxel)
+    return means, counts
 
 
 def _subsample(n: int, cap: int) -> np.ndarray | None:

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from soar_client.voxels import voxel_index
+
 SOURCES = ("request", "scan", "none")
 
 
@@ -96,9 +98,7 @@ def estimate_gravity(
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 10:
         raise ValueError("gravity estimation needs an (N, 3) scan with at least 10 points")
-    keys = np.floor(pts / cell).astype(np.int64)
-    _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inv = inv.reshape(-1)
+    _, inv, counts = voxel_index(pts, cell)
     m = len(counts)
     mean = np.zeros((m, 3))
     np.add.at(mean, inv, pts)
