@@ -25,6 +25,9 @@ from soar.geometry.gravity import GravityPrior
 from soar.geometry.surface import SurfaceLayer
 from soar.mappkg import MANIFEST_FILE, MapError, load_map, open_map, sha256_file
 
+# Builds a map or trains/exports a network: `make test-fast` leaves these out.
+pytestmark = pytest.mark.slow
+
 MAP_ID = "lab-cells"
 OPTS = CellBuildOptions(
     descriptors=DescriptorConfig(max_anchors=256, max_neighbours=1024),

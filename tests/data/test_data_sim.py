@@ -107,6 +107,7 @@ def test_flight_envelope() -> None:
         assert np.all(np.diff(stamps) > 0)
 
 
+@pytest.mark.slow
 def test_same_seed_gives_identical_bytes(tmp_path: Path) -> None:
     cfg = SynthConfig(scenes=("town",), seed=7, extent=80.0, frames=3)
     for run in ("a", "b"):

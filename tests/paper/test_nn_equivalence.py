@@ -21,6 +21,9 @@ from soar.paper.nn.loswatt import LoSWAtt, reference_forward
 from soar.paper.nn.model import SoarNet
 from soar.paper.nn.predict import to_tensors
 
+# Builds a map or trains/exports a network: `make test-fast` leaves these out.
+pytestmark = pytest.mark.slow
+
 torch.set_num_threads(1)
 
 

@@ -14,6 +14,9 @@ from soar.paper.nn.model import SoarNet
 from soar.paper.nn.predict import TorchPredictor, to_tensors
 from soar.paper.train import MemoryFrames, TrainOptions, train, world_targets
 
+# Builds a map or trains/exports a network: `make test-fast` leaves these out.
+pytestmark = pytest.mark.slow
+
 SMALL = {"init_dim": 32, "dims": (32, 48, 64), "heads": (2, 2, 4), "blocks": (1, 1, 1)}
 
 # one thread: the machine is shared and two threads oversubscribe it

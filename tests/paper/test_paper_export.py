@@ -19,6 +19,9 @@ from soar.paper.nn.config import named_config
 from soar.paper.nn.model import SoarNet
 from soar.testing import make_tiny_map
 
+# Builds a map or trains/exports a network: `make test-fast` leaves these out.
+pytestmark = pytest.mark.slow
+
 DEMO_CHECKPOINT = Path(__file__).resolve().parents[2] / "model" / "soar" / "assets" / "demo_checkpoint.pt"
 
 

@@ -37,11 +37,9 @@ RANSAC_6DOF = RansacParams(inlier_threshold=2.0, max_iterations=20_000, min_inli
 
 @dataclass
 class CellBuildOptions:
-    descriptors: DescriptorConfig = field(
-        default_factory=lambda: DescriptorConfig(max_anchors=768, max_neighbours=3072)
-    )
+    descriptors: DescriptorConfig = field(default_factory=DescriptorConfig)
     cell_size: float = 12.0
-    copies: int = 1
+    copies: int = 2  # descriptor passes: one clean, one augmented (`soar map build --augment-copies`)
     head: HeadConfig = field(default_factory=HeadConfig)
     training: HeadTraining = field(default_factory=HeadTraining)
     ransac4: Ransac4Params = field(default_factory=Ransac4Params)

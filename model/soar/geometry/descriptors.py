@@ -47,8 +47,9 @@ class DescriptorConfig(ManifestParams):
     radius: float = 55.0
     rings: int = 9
     low_radius: float = 30.0  # "height above the lowest neighbour" looks this far
-    max_anchors: int = 1024
-    max_neighbours: int = 4096
+    # The caps every map is built and served with (a manifest records its own).
+    max_anchors: int = 768
+    max_neighbours: int = 3072
     min_anchors: int = 8
 
     def __post_init__(self) -> None:
