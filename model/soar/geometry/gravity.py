@@ -91,7 +91,8 @@ def estimate_gravity(
     Points are binned into ``cell``-metre voxels; each voxel with enough points gets a plane
     fit (the smallest eigenvector of its scatter). Normals are oriented up (towards the
     sensor, which flies above what it sees) and those within ``max_tilt_deg`` of the current
-    estimate are averaged, weighted by flatness and point count; three rounds from the sensor's
+    estimate are averaged, weighted by their point count (flatness only selects: a patch is kept
+    when its smallest spread is under 5 % of the middle one); three rounds from the sensor's
     own z axis converge. The 1-sigma is the spread of the kept normals over sqrt(count), floored.
     Raises ValueError when the scan has no flat patches (nothing to level on).
     """

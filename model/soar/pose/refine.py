@@ -1,8 +1,10 @@
 """Point-to-plane refinement of a solved pose against a map's surface layer (numpy only).
 
 Gauss-Newton on r = n . (p - c) over the scan's voxel centroids, each matched to the
-surface voxel it falls in (or the nearest of its six face neighbours), with Cauchy weights
-so that points on what the map never saw (new cars, the far side of a roof) count little.
+surface voxel it falls in (or the nearest of its six face neighbours), weighted by that voxel's
+planarity times a Cauchy weight of the residual, so that points on what the map never saw (new
+cars, the far side of a roof) and on no clear plane count little. The match distance shrinks
+stage by stage (``RefineParams.stages``), a few iterations each.
 With gravity known the update is 4-DoF (yaw about the vertical + translation), otherwise
 6-DoF. Rotations are linearised about the matched points' centroid for conditioning.
 """
