@@ -118,3 +118,8 @@ def sensor_of(scene_dir: Path, seq: str) -> dict[str, Any]:
     sensor = json.loads(path.read_text())
     out = {k: sensor[k] for k in ("preset", "min_range", "max_range", "beams", "columns") if k in sensor}
     return out or sensor
+
+
+def split_list(text: str) -> list[str]:
+    """``"01, 02"`` -> ``["01", "02"]``."""
+    return [s.strip() for s in text.split(",") if s.strip()]

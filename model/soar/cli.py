@@ -14,7 +14,8 @@ import typer
 COMMAND_MODULES = (
     "soar.data.cli",  # soar data synth | stats
     "soar.cli_eval",  # soar eval
-    "soar.cli_map",  # soar localize | map build
+    "soar.cli_map",  # soar localize
+    "soar.mapbuild",  # soar map build
     "soar.paper.cli",  # soar paper train | build | export | eval (the paper network, optional)
     "soar_service.cli",  # soar serve
 )

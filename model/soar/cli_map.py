@@ -1,4 +1,4 @@
-"""`soar localize` and `soar map build`: from flights to a served map, and one scan against it."""
+"""`soar localize`: one scan against a map package, in process."""
 
 from __future__ import annotations
 
@@ -6,8 +6,6 @@ import json
 from pathlib import Path
 
 import typer
-
-map_app = typer.Typer(help="Build maps from training flights.", no_args_is_help=True)
 
 
 def localize_cmd(
@@ -82,8 +80,4 @@ def localize_cmd(
 
 
 def register(app: typer.Typer) -> None:
-    from soar.mapbuild import build_cmd
-
     app.command("localize")(localize_cmd)
-    map_app.command("build")(build_cmd)
-    app.add_typer(map_app, name="map")

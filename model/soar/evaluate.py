@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from soar import metrics
-from soar.mappkg import json_safe
+from soar.package import json_safe
 from soar.pose import Confidence
 
 # Where a cell map's levelling comes from in an evaluation: the data set's IMU (the ground truth's

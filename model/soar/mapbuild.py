@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Any
 
 import typer
 
+from soar.buildreport import report
+from soar.buildsteps import split_list
 
-def split_list(text: str) -> list[str]:
-    """``"01, 02"`` -> ``["01", "02"]``."""
-    return [s.strip() for s in text.split(",") if s.strip()]
+map_app = typer.Typer(help="Build maps from training flights.", no_args_is_help=True)
 
 
 def build_cmd(
@@ -33,7 +32,7 @@ def build_cmd(
     copies: int = typer.Option(2, "--augment-copies", help="Descriptor passes (clean + augmented)."),
 ) -> None:
     """Build a cell map from a scene's flights: train, export, calibrate and evaluate, in one command."""
-    from soar.mappkg import validate_map_id
+    from soar.package import validate_map_id
 
     store, map_id = out.parent, validate_map_id(out.name)
     _build_cells(
@@ -71,6 +70,7 @@ def _build_cells(
     from soar.cellmap.build import CellBuildOptions, build_cell_map
     from soar.cellmap.head import HeadTraining
     from soar.data.sequence import DatasetError
+    from soar.mappkg import load_map
 
     opts = CellBuildOptions(
         cell_size=cell_size,
@@ -82,7 +82,7 @@ def _build_cells(
     )
     try:
         path, summary, timings = build_cell_map(
-            scene, store, map_id, split_list(train_seqs), split_list(test_seqs), opts, work
+            scene, store, map_id, split_list(train_seqs), split_list(test_seqs), opts, work, load=load_map
         )
     except (ValueError, FileNotFoundError, DatasetError) as exc:
         typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
@@ -90,12 +90,7 @@ def _build_cells(
     report(path, summary, timings, time.perf_counter() - t0)
 
 
-def report(path: Path, summary: dict[str, Any], timings: dict[str, float], total: float) -> None:
-    if summary.get("sequences"):
-        from rich.console import Console
-
-        from soar.evaluate import results_table
-
-        Console(stderr=True).print(results_table(summary["sequences"], title=f"map {path.parent.name}"))
-    phases = ", ".join(f"{k} {v:.0f} s" for k, v in timings.items())
-    typer.echo(f"wrote {path} in {total:.0f} s ({phases})")
+def register(app: typer.Typer) -> None:
+    """Add `soar map build` to the root app."""
+    map_app.command("build")(build_cmd)
+    app.add_typer(map_app, name="map")

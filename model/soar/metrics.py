@@ -1,7 +1,7 @@
 """The paper's evaluation metrics and the confidence calibration metrics: pure numpy.
 
 Errors: translation ||t_gt - t_est|| in metres, rotation = angle of R_gt^T R_est in degrees (by
-atan2, see ``soar.pose.support.rotation_angle_deg``).
+atan2, see ``soar.rotations.rotation_angle_deg``).
 Per sequence: SR (5 m AND 5 degrees), Recall@1 at 5 m (translation only), RTE/RRE (mean errors over
 the successful frames), mean and median of both errors over the frames that got a pose. Rates are
 fractions.
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from soar.pose.support import rotation_angle_deg
+from soar.rotations import rotation_angle_deg
 
 SUCCESS_T_M = 5.0
 SUCCESS_R_DEG = 5.0

@@ -36,3 +36,18 @@ def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
             [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
         ]
     )
+
+
+def rotation_angle_deg(r: np.ndarray) -> np.ndarray:
+    """Rotation angle in degrees of rotation matrices (..., 3, 3).
+
+    atan2(2 sin, 2 cos) with 2 sin = ||vee(R - R^T)|| and 2 cos = trace - 1, not arccos of the
+    trace: near zero arccos turns a rounding error of 1e-16 in the trace into 1e-6 degrees (and
+    which rounding error depends on the CPU's BLAS kernel), atan2 keeps full precision everywhere.
+    """
+    r = np.asarray(r, dtype=np.float64)
+    skew = np.stack(
+        [r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]], axis=-1
+    )
+    two_cos = np.trace(r, axis1=-2, axis2=-1) - 1.0
+    return np.degrees(np.arctan2(np.linalg.norm(skew, axis=-1), two_cos))

@@ -11,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from soar.assets import demo_map_dir
-from soar.mappkg import list_versions, read_manifest, write_map_package
+from soar.package import list_versions, read_manifest, write_map_package
 
 TINY_LIMITS = {"min_points": 50, "max_points": 200_000}
 

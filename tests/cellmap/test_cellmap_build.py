@@ -44,7 +44,7 @@ def built(tmp_path_factory):
     root = tmp_path_factory.mktemp("cells")
     synth_scene("lab", root, SynthConfig(scenes=("lab",), extent=120.0, frames=12), sequences=("01", "03"))
     path, summary, timings = build_cell_map(
-        root / "lab", root / "store", MAP_ID, ["01"], ["03"], OPTS, root / "work"
+        root / "lab", root / "store", MAP_ID, ["01"], ["03"], OPTS, root / "work", load=load_map
     )
     return {"root": root, "path": path, "summary": summary, "timings": timings}
 

@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 
-from soar.geometry.voxelize import voxelize
 from soar.paper.geometry import (
     GeometryConfig,
     input_names,
@@ -14,6 +13,7 @@ from soar.paper.geometry import (
 )
 from soar.paper.geometry.pooling import pool
 from soar.paper.geometry.procedural import ProceduralScene
+from soar.paper.geometry.voxelize import voxelize
 
 
 def test_voxel_means_and_counts() -> None:

@@ -15,6 +15,7 @@ Phases (each with its progress bar and elapsed time):
 from __future__ import annotations
 
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -69,15 +70,21 @@ def build_cell_map(
     test_seqs: list[str],
     opts: CellBuildOptions,
     work: Path,
+    load: Callable[[Path], Any],
 ) -> tuple[Path, dict[str, Any], dict[str, float]]:
-    """Build, evaluate and write one map; returns (version dir, evaluation summary, phase timings)."""
+    """Build, evaluate and write one map; returns (version dir, evaluation summary, phase timings).
+
+    ``load`` opens the exported draft package as the service would (``soar.mappkg.load_map``):
+    calibration and evaluation run through it. It is passed in, not imported, so that map
+    building stays below the serving loader in the import layers.
+    """
     import torch
 
     from soar.buildsteps import Phase, flat_metrics, sensor_of
     from soar.cellmap.dataset import extract_rows
     from soar.data.sequence import open_sequence
     from soar.evaluate import run_evaluation
-    from soar.mappkg import write_map_package
+    from soar.package import write_map_package
 
     timings: dict[str, float] = {}
     work.mkdir(parents=True, exist_ok=True)
@@ -100,7 +107,8 @@ def build_cell_map(
                 training["surface"] = {"voxels": len(layer), "voxel_m": layer.voxel, "bytes": layer.nbytes()}
         with Phase(timings, "export"):
             sensor = sensor_of(scene, train_seqs[0])
-            model, draft = _export_draft(head, centre, rows, opts, map_id, sensor, training, extra, Path(tmp))
+            draft = _export_draft(head, centre, rows, opts, map_id, sensor, training, extra, Path(tmp))
+            model = load(draft)
         with Phase(timings, "calibrate"):
             conf4, conf6, calib = calibrate_cells(model, train_paths, opts)
         summary: dict[str, Any] = {"sequences": {}, "calibration": {}}
@@ -166,12 +174,12 @@ def _export_draft(
     training: dict[str, Any],
     extra: dict[str, Path],
     tmp: Path,
-) -> tuple[Any, Path]:
-    """ONNX export checked against torch on real descriptors, as a draft package: (loaded map, its dir)."""
+) -> Path:
+    """ONNX export checked against torch on real descriptors, as a draft package (its directory)."""
     import typer
 
     from soar.cellmap.export import export_head, parity
-    from soar.mappkg import load_map, write_map_package
+    from soar.package import write_map_package
 
     onnx_path = export_head(head, tmp / "model.onnx")
     par = parity(head, onnx_path, rows.features[: 4 * opts.descriptors.max_anchors])
@@ -184,7 +192,7 @@ def _export_draft(
     if extra:
         manifest["surface"] = SURFACE_FILE
     draft = write_map_package(tmp / "store", manifest, onnx_path, extra_files=extra)
-    return load_map(draft), draft
+    return draft
 
 
 SURFACE_FILE = "surface.npz"
@@ -210,7 +218,7 @@ def cell_manifest(
     from datetime import UTC, datetime
 
     from soar.cellmap.export import OPSET
-    from soar.mappkg import SCHEMA_VERSION
+    from soar.package import SCHEMA_VERSION
     from soar.pipeline import INPUT, OUTPUTS
     from soar.pose import Confidence
 

@@ -21,8 +21,8 @@ from typing import Any
 
 import typer
 
-from soar.buildsteps import Phase, flat_metrics, held_out_subsets, is_held_out, sensor_of
-from soar.mapbuild import report, split_list
+from soar.buildreport import report
+from soar.buildsteps import Phase, flat_metrics, held_out_subsets, is_held_out, sensor_of, split_list
 
 
 def training_frames(paths: list[Path], holdout_every: int) -> Any:
@@ -55,7 +55,7 @@ def package_checkpoint(
     """Phases export -> calibrate -> evaluate -> package for a loaded checkpoint."""
     from soar.data.sequence import open_sequence
     from soar.evaluate import evaluate_sequence, run_evaluation
-    from soar.mappkg import write_map_package
+    from soar.package import write_map_package
     from soar.paper.evaluate import correspondence_frame
     from soar.paper.export import export_map
     from soar.paper.maps import NetworkMap
@@ -139,7 +139,7 @@ def build_network(
     seed: int = typer.Option(0),
 ) -> None:
     """Train, export, calibrate and evaluate a map of the paper's network (GPU hours per scene)."""
-    from soar.mappkg import validate_map_id
+    from soar.package import validate_map_id
     from soar.paper.nn.checkpoint import load_checkpoint
     from soar.paper.nn.config import named_config
     from soar.paper.train import TrainOptions, train
@@ -192,7 +192,7 @@ def export_cmd(
     version: str = typer.Option(None, help="Version name (default: a UTC timestamp)."),
 ) -> None:
     """Export a network checkpoint to a map package (ONNX + manifest), with metrics when --data is given."""
-    from soar.mappkg import validate_map_id
+    from soar.package import validate_map_id
     from soar.paper.nn.checkpoint import load_checkpoint
 
     t0 = time.perf_counter()

@@ -89,7 +89,7 @@ def eval_command(
 
     from soar.data.sequence import DatasetError, open_sequence
     from soar.evaluate import results_table, run_evaluation
-    from soar.mappkg import MapError
+    from soar.package import MapError
     from soar.paper.evaluate import SOLVERS, correspondence_frame
     from soar.pose import RansacParams
 

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from soar.data.samples import synthetic_scan
-from soar.mappkg import SCHEMA_VERSION, new_version, write_map_package
+from soar.package import SCHEMA_VERSION, new_version, write_map_package
 from soar.paper.geometry import GeometryConfig, preprocess
 
 OPSET = 17

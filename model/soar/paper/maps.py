@@ -12,8 +12,9 @@ from typing import Any
 
 import numpy as np
 
-from soar.mappkg import DEFAULT_LIMITS, MapError, check_points, list_versions, open_session, read_manifest
+from soar.package import DEFAULT_LIMITS, MapError, list_versions, open_session, read_manifest
 from soar.paper.geometry import Correspondences, GeometryConfig, preprocess
+from soar.scan import check_points
 
 
 class NetworkMap:
