@@ -32,7 +32,8 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 
-# mypy on the light packages (soar_service, soar_client, soar.geometry, soar.pose): pyproject.toml
+# mypy on the light packages and the route (soar_service, soar_client, soar.geometry, soar.pose,
+# pipeline, mappkg, package, scan, evaluate, cellmap): pyproject.toml
 typecheck: $(STAMP)
 	$(VENV)/bin/mypy
 

@@ -46,6 +46,11 @@ class HeadTraining:
 
 
 class CellHead(nn.Module):
+    # Buffers (register_buffer), declared for the type checker.
+    feat_mean: torch.Tensor
+    feat_std: torch.Tensor
+    cell_ref: torch.Tensor
+
     def __init__(
         self,
         dim_in: int,
