@@ -129,22 +129,34 @@ def ring_descriptors(anchors: np.ndarray, neighbours: np.ndarray, cfg: Descripto
     origin = np.asarray(neighbours, dtype=np.float64).mean(axis=0)
     anchors = np.asarray(anchors, dtype=np.float64) - origin
     neighbours = np.asarray(neighbours, dtype=np.float64) - origin
-    a_n, nb = len(anchors), cfg.dz_bins
-    flat_table, n_r2, n_dz = _bin_table(float(cfg.radius), int(cfg.rings))
-    last = len(flat_table) - 1
-    bins = cfg.rings * nb
-    width_bins = bins + 1  # + the trash bin
-    # Sort both along the neighbours' long horizontal axis (rotation-covariant, so the exact prune
-    # below does not break the invariance).
+    hist, low = _pair_histograms(anchors, neighbours, cfg)
+    return _features(hist, low, cfg)
+
+
+def _long_axis_order(anchors: np.ndarray, neighbours: np.ndarray):
+    """Both sets sorted along the neighbours' long horizontal axis (rotation-covariant, so the exact
+    prune by the radius along it does not break the invariance): (anchor keys, anchor order,
+    sorted neighbour keys, sorted neighbours)."""
     centre = neighbours[:, :2].mean(axis=0)
     xy = neighbours[:, :2] - centre
     _, vecs = np.linalg.eigh(xy.T @ xy)
     axis = vecs[:, -1]
     n_key = xy @ axis
     n_order = np.argsort(n_key, kind="stable")
-    n_key, nbr = n_key[n_order], neighbours[n_order]
     a_key = (anchors[:, :2] - centre) @ axis
-    a_order = np.argsort(a_key, kind="stable")
+    return a_key, np.argsort(a_key, kind="stable"), n_key[n_order], neighbours[n_order]
+
+
+def _pair_histograms(
+    anchors: np.ndarray, neighbours: np.ndarray, cfg: DescriptorConfig
+) -> tuple[np.ndarray, np.ndarray]:
+    """(per-anchor counts (A, rings * dz_bins + 1) by table bin, the last the trash bin; height of
+    each anchor above its lowest neighbour within ``low_radius``), pairs formed in dense blocks."""
+    a_n, nb = len(anchors), cfg.dz_bins
+    flat_table, n_r2, n_dz = _bin_table(float(cfg.radius), int(cfg.rings))
+    last = len(flat_table) - 1
+    width_bins = cfg.rings * nb + 1  # + the trash bin
+    a_key, a_order, n_key, nbr = _long_axis_order(anchors, neighbours)
     hist = np.zeros((a_n, width_bins), dtype=np.float64)
     low = np.zeros(a_n)
     low2 = np.float32(cfg.low_radius**2)
@@ -180,7 +192,13 @@ def ring_descriptors(anchors: np.ndarray, neighbours: np.ndarray, cfg: Descripto
         b += (np.arange(len(rows), dtype=np.int32) * width_bins)[:, None]
         hist[rows] = np.bincount(b.reshape(-1), minlength=len(rows) * width_bins).reshape(len(rows), -1)
         i += step
-    hist = hist[:, :bins].reshape(a_n, cfg.rings, nb)
+    return hist, low
+
+
+def _features(hist: np.ndarray, low: np.ndarray, cfg: DescriptorConfig) -> np.ndarray:
+    """Pair counts -> the descriptor: per-ring dz shape, ring occupancy, height, share below."""
+    a_n, nb = len(hist), cfg.dz_bins
+    hist = hist[:, : cfg.rings * nb].reshape(a_n, cfg.rings, nb)
     ring_counts = hist.sum(axis=2)
     shape = hist / np.maximum(ring_counts, 1.0)[:, :, None]
     # Occupancy per ring relative to the ring's area in neighbour voxels, log-compressed.
