@@ -76,6 +76,33 @@ def _match(layer: SurfaceLayer, p: np.ndarray, max_d2: float) -> tuple[np.ndarra
     return ok, cand[ok, j[ok]]
 
 
+def _step(
+    layer: SurfaceLayer,
+    q: np.ndarray,
+    vox: np.ndarray,
+    r: np.ndarray,
+    t: np.ndarray,
+    cauchy: float,
+    four_dof: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One weighted Gauss-Newton step on the matched points q (world, relative to the centre):
+    (R', t', the rotation vector and the translation it applied)."""
+    n, c = layer.normal[vox].astype(np.float64), layer.centroid[vox].astype(np.float64)
+    res = np.einsum("ij,ij->i", n, q - c)
+    w = layer.planarity[vox] / (1.0 + (res / cauchy) ** 2)
+    m = (w[:, None] * q).sum(0) / max(w.sum(), 1e-9)
+    arm = q - m
+    jr = np.cross(arm, n)  # d r / d omega
+    jac = np.column_stack([jr[:, 2], n]) if four_dof else np.column_stack([jr, n])
+    h = jac.T @ (w[:, None] * jac) + 1e-6 * np.eye(jac.shape[1])
+    delta = -np.linalg.solve(h, jac.T @ (w * res))
+    omega = np.array([0.0, 0.0, delta[0]]) if four_dof else delta[:3]
+    dt = delta[-3:]
+    dr = _skew_apply(omega)
+    # p' = m + dR (p - m) + dt  =>  R' = dR R, t' = dR (t - m) + m + dt
+    return dr @ r, dr @ (t - m) + m + dt, omega, dt
+
+
 def refine_pose(
     src: np.ndarray,
     pose: np.ndarray,
@@ -106,21 +133,7 @@ def refine_pose(
         if len(matched) < params.min_matches:
             stats["refine_reason"] = 1.0
             return np.asarray(pose, dtype=np.float64), stats | {"refine_matches": float(len(matched))}
-        q, n, c = p[matched], layer.normal[vox].astype(np.float64), layer.centroid[vox].astype(np.float64)
-        res = np.einsum("ij,ij->i", n, q - c)
-        w = layer.planarity[vox] / (1.0 + (res / params.cauchy) ** 2)
-        m = (w[:, None] * q).sum(0) / max(w.sum(), 1e-9)
-        arm = q - m
-        jr = np.cross(arm, n)  # d r / d omega
-        jac = np.column_stack([jr[:, 2], n]) if four_dof else np.column_stack([jr, n])
-        h = jac.T @ (w[:, None] * jac) + 1e-6 * np.eye(jac.shape[1])
-        delta = -np.linalg.solve(h, jac.T @ (w * res))
-        omega = np.array([0.0, 0.0, delta[0]]) if four_dof else delta[:3]
-        dt = delta[-3:]
-        dr = _skew_apply(omega)
-        # p' = m + dR (p - m) + dt  =>  R' = dR R, t' = dR (t - m) + m + dt
-        r = dr @ r
-        t = dr @ (t - m) + m + dt
+        r, t, omega, dt = _step(layer, p[matched], vox, r, t, params.cauchy, four_dof)
         stats["refine_iterations"] += 1.0
         it += 1
         # Coarse stages only need to hand over within the next stage's reach; the last converges.
