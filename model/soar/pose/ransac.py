@@ -9,6 +9,7 @@ survivors fitted (batched SVD) and scored, and a least-squares refit on the inli
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -109,24 +110,22 @@ def validate(src, dst) -> tuple[np.ndarray, np.ndarray] | PoseResult:
     return src, dst
 
 
-def solve_pose(src, dst, params: RansacParams = RansacParams(), seed: int = 0) -> PoseResult:
-    """Pose (sensor -> world) from correspondences src (M, 3) sensor frame -> dst (M, 3) world.
+@dataclass
+class _Hypotheses:
+    """Every scored hypothesis of the sampling rounds (centred frames) and how many were drawn."""
 
-    Never raises on degenerate data (too few, NaN, collinear or coincident points, all outliers): the
-    result then has ``success`` False, the identity pose and ``stats["reason"]``. Deterministic per seed.
-    """
-    checked = validate(src, dst)
-    if isinstance(checked, PoseResult):
-        return checked
-    src, dst = checked
-    m = len(src)
-    # Centre both clouds in float64: conditions the fits and keeps large (UTM) world values exact.
-    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
-    sc, dc = src - mu_s, dst - mu_d
+    r: np.ndarray  # (H, 3, 3)
+    t: np.ndarray  # (H, 3)
+    counts: np.ndarray  # (H,) inliers
+    sse: np.ndarray  # (H,) squared error of the inliers
+    drawn: int
+
+
+def _sample_rounds(sc: np.ndarray, dc: np.ndarray, params: RansacParams, rng: np.random.Generator):
+    """Batched minimal samples, checked before scoring, until the adaptive stopping bound is met."""
+    m = len(sc)
     sc_t, dc_t = np.ascontiguousarray(sc.T, np.float32), np.ascontiguousarray(dc.T, np.float32)
     thr2 = params.inlier_threshold**2
-    rng = np.random.default_rng(seed)
-
     best = (0, math.inf)  # (count, sse), compared as Open3D does: more inliers, then lower error
     hyp_r, hyp_t, hyp_n, hyp_e = [], [], [], []
     done, needed, batch = 0, math.inf, MIN_BATCH
@@ -159,36 +158,61 @@ def solve_pose(src, dst, params: RansacParams = RansacParams(), seed: int = 0) -
         if (counts[i], -sse[i]) > (best[0], -best[1]):
             best = (int(counts[i]), float(sse[i]))
             needed = iterations_needed(best[0] / m, params.confidence)
-
-    stats: dict = {"iterations": float(done), "hypotheses_scored": float(sum(len(n) for n in hyp_n))}
     if not hyp_n:
-        return failure(m, "no sample passed the edge-length and distance checks", stats)
-    rs, ts, ns = np.concatenate(hyp_r), np.concatenate(hyp_t), np.concatenate(hyp_n)
-    ib = int(np.lexsort((np.concatenate(hyp_e), -ns))[0])  # most inliers, then lowest error
-    positions = ts + mu_d - np.einsum("bij,j->bi", rs, mu_s)  # sensor positions in the world
-    stats["runner_up_ratio"] = runner_up_ratio(ns, rs, positions, ib)
-    stats["hypothesis_inliers"] = float(ns[ib])
+        return None, done
+    cat = np.concatenate
+    return _Hypotheses(cat(hyp_r), cat(hyp_t), cat(hyp_n), cat(hyp_e), done), done
 
-    pose = np.eye(4)
-    pose[:3, :3], pose[:3, 3] = rs[ib], positions[ib]
+
+def _refit(pose: np.ndarray, src: np.ndarray, dst: np.ndarray, params: RansacParams, stats: dict):
+    """Least squares on the inliers beats the minimal sample: refits, each kept while it holds 98 %
+    of the most inliers any kept fit had (small losses must not add up). (pose, d2, mask)."""
+    thr2 = params.inlier_threshold**2
     d2 = _residuals2(pose, src, dst)
     mask = d2 < thr2
+    most = int(mask.sum())
     stats["refits"] = 0.0
-    # Least squares on the inliers beats the minimal sample; accept a refit unless it loses >2 % inliers.
     for _ in range(params.refit_rounds):
         if mask.sum() < SAMPLE_SIZE:
             break
         cand = kabsch(src[mask], dst[mask])
         cd2 = _residuals2(cand, src, dst)
         cmask = cd2 < thr2
-        if cmask.sum() < 0.98 * mask.sum():
+        if cmask.sum() < 0.98 * most:
             break
         stats["refits"] += 1.0
         same = np.array_equal(cmask, mask)
         pose, d2, mask = cand, cd2, cmask
+        most = max(most, int(mask.sum()))
         if same:
             break
+    return pose, d2, mask
 
+
+def solve_pose(src, dst, params: RansacParams = RansacParams(), seed: int = 0) -> PoseResult:
+    """Pose (sensor -> world) from correspondences src (M, 3) sensor frame -> dst (M, 3) world.
+
+    Never raises on degenerate data (too few, NaN, collinear or coincident points, all outliers): the
+    result then has ``success`` False, the identity pose and ``stats["reason"]``. Deterministic per seed.
+    """
+    checked = validate(src, dst)
+    if isinstance(checked, PoseResult):
+        return checked
+    src, dst = checked
+    m = len(src)
+    # Centre both clouds in float64: conditions the fits and keeps large (UTM) world values exact.
+    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
+    hyp, done = _sample_rounds(src - mu_s, dst - mu_d, params, np.random.default_rng(seed))
+    stats: dict = {"iterations": float(done), "hypotheses_scored": float(len(hyp.counts) if hyp else 0)}
+    if hyp is None:
+        return failure(m, "no sample passed the edge-length and distance checks", stats)
+    ib = int(np.lexsort((hyp.sse, -hyp.counts))[0])  # most inliers, then lowest error
+    positions = hyp.t + mu_d - np.einsum("bij,j->bi", hyp.r, mu_s)  # sensor positions in the world
+    stats["runner_up_ratio"] = runner_up_ratio(hyp.counts, hyp.r, positions, ib)
+    stats["hypothesis_inliers"] = float(hyp.counts[ib])
+    pose = np.eye(4)
+    pose[:3, :3], pose[:3, 3] = hyp.r[ib], positions[ib]
+    pose, d2, mask = _refit(pose, src, dst, params, stats)
     stats.update(support_stats(src, dst, mask, np.sqrt(d2), params.inlier_threshold))
     reason = judge(stats, params.min_inliers)
     if reason:
