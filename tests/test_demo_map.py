@@ -96,3 +96,27 @@ def test_the_voxelizer_refuses_coordinates_it_cannot_grid() -> None:
         voxel_means(np.array([[0.0, 0.0, 0.0], [1e20, 0.0, 0.0]]), 2.0)
     means, counts, _ = voxel_means(np.array([[0.1, 0.1, 0.1], [0.3, 0.3, 0.3], [5.0, 0.0, 0.0]]), 1.0)
     assert counts.tolist() == [2, 1] and np.allclose(means[0], [0.2, 0.2, 0.2])
+
+
+def test_the_deadline_is_checked_between_stages(monkeypatch) -> None:
+    """A deadline that passes during inference stops the request before the solver runs."""
+    from soar import pipeline as pipeline_module
+    from soar.pipeline import DeadlineExceeded
+
+    model = open_map(demo_map_dir())
+    frame = open_sequence(demo_scans_dir())[0]
+    pipeline = model.pipeline
+    clock = {"now": 0.0}  # a fake monotonic clock: inference "takes" ten seconds
+    monkeypatch.setattr(pipeline_module.time, "monotonic", lambda: clock["now"])
+    predict = pipeline.predict
+
+    def predict_for_ten_seconds(desc):
+        clock["now"] += 10.0
+        return predict(desc)
+
+    monkeypatch.setattr(pipeline, "predict", predict_for_ten_seconds)
+    prior = GravityPrior(tuple(frame.gravity), 0.3)
+    with pytest.raises(DeadlineExceeded, match="before pose solving"):
+        pipeline.localize(frame.points, prior, deadline=5.0)
+    clock["now"] = 0.0
+    assert pipeline.localize(frame.points, prior, deadline=50.0).result.success

@@ -9,7 +9,6 @@ evaluates it. The format's names are re-exported here for the service's convenie
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -34,6 +33,7 @@ from soar.package import (
     validate_map_id,
     write_map_package,
 )
+from soar.pipeline import CellPipeline, DeadlineExceeded, check_deadline
 from soar.pose.confidence import DEFAULT_THRESHOLD, status_for
 from soar.scan import FARTHEST_RETURN_M, check_points, within_range
 
@@ -68,10 +68,6 @@ __all__ = [
 ]
 
 
-class DeadlineExceeded(TimeoutError):
-    """The request's deadline passed; the remaining stages were not run."""
-
-
 # --- loading and localizing ---------------------------------------------------------------
 
 
@@ -99,18 +95,12 @@ class Localization:
     deskewed: bool = False
 
 
-def _check_deadline(deadline: float | None, stage: str) -> None:
-    if deadline is not None and time.monotonic() > deadline:
-        raise DeadlineExceeded(f"deadline exceeded before {stage}")
-
-
 class MapModel:
     """A loaded map: ONNX session + manifest. ``localize`` is the whole query pipeline."""
 
     def __init__(
         self, version_dir: Path, *, threads: int | None = None, verify: bool = True, optimize: bool = True
     ) -> None:
-        from soar.pipeline import CellPipeline
         from soar.pose import Confidence, RansacParams
 
         self.path = Path(version_dir)
@@ -216,9 +206,9 @@ class MapModel:
     def _localize_cells(
         self, pts: np.ndarray, deadline: float | None, seed: int, gravity: GravityPrior | None, mode: str
     ) -> Localization:
-        _check_deadline(deadline, "localization")
-        solved = self.pipeline.localize(pts, gravity, mode=mode, seed=seed)
-        _check_deadline(deadline, "the response")
+        check_deadline(deadline, "localization")
+        solved = self.pipeline.localize(pts, gravity, mode=mode, seed=seed, deadline=deadline)
+        check_deadline(deadline, "the response")
         res = solved.result
         confidence = self.pipeline.confidence(solved)
         return Localization(

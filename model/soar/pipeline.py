@@ -100,12 +100,22 @@ class CellPipeline:
         res = solve_pose(src, xyz.reshape(-1, 3), self.ransac6, seed=seed)
         return res, res.pose
 
-    def run_once(self, points: np.ndarray, down: np.ndarray | None, source: str, seed: int) -> Solved:
+    def run_once(
+        self,
+        points: np.ndarray,
+        down: np.ndarray | None,
+        source: str,
+        seed: int,
+        deadline: float | None = None,
+    ) -> Solved:
+        check_deadline(deadline, "the descriptors")
         t0 = time.perf_counter()
         desc = describe(points, down, self.descriptors)
         t1 = time.perf_counter()
+        check_deadline(deadline, "inference")
         xyz, prob = self.predict(desc)
         t2 = time.perf_counter()
+        check_deadline(deadline, "pose solving")
         res, pose = self.solve(desc, xyz, prob, down is not None, seed)
         t3 = time.perf_counter()
         timings = {
@@ -116,16 +126,24 @@ class CellPipeline:
         return Solved(res, pose, desc, source, timings, xyz)
 
     def localize(
-        self, points: np.ndarray, prior: GravityPrior | None = None, *, mode: str = "auto", seed: int = 0
+        self,
+        points: np.ndarray,
+        prior: GravityPrior | None = None,
+        *,
+        mode: str = "auto",
+        seed: int = 0,
+        deadline: float | None = None,
     ) -> Solved:
+        """The request's steps in order; ``deadline`` (time.monotonic()) is checked between them."""
         t0 = time.perf_counter()
         down, source = self.gravity(points, prior, mode)
         t_g = (time.perf_counter() - t0) * 1e3
-        out = self.run_once(points, down, source, seed)
+        out = self.run_once(points, down, source, seed, deadline)
         if source == "scan":
-            out = self._level_from_map(points, out, seed)
+            out = self._level_from_map(points, out, seed, deadline)
         out.timings["gravity_ms"] = t_g
         if out.result.success and self.surface is not None:
+            check_deadline(deadline, "refinement")
             t1 = time.perf_counter()
             out.pose, st = refine_pose(
                 points, out.pose, self.surface, self.centre, self.refine, four_dof=False
@@ -134,7 +152,7 @@ class CellPipeline:
             out.timings["refine_ms"] = (time.perf_counter() - t1) * 1e3
         return out
 
-    def _level_from_map(self, points: np.ndarray, first: Solved, seed: int) -> Solved:
+    def _level_from_map(self, points: np.ndarray, first: Solved, seed: int, deadline: float | None) -> Solved:
         """A scan levelled with its own estimate: let the map say where the vertical is.
 
         On hilly ground the estimate is off by several degrees (the terrain's slope), which the
@@ -149,14 +167,14 @@ class CellPipeline:
         used = first.descriptors.levelling.T @ own_down
         weak = not first.result.success or first.result.inlier_ratio < WEAK_INLIER_RATIO
         if weak and float(used @ own_down) < np.cos(np.radians(1.0)):
-            other = self.run_once(points, own_down, "scan", seed)
+            other = self.run_once(points, own_down, "scan", seed, deadline)
             out = _keep(other, out, other.result.num_inliers > out.result.num_inliers)
         if not out.result.success:
             return out
         refined = refit_gravity(out)
         if refined is None:
             return out
-        second = self.run_once(points, refined, "scan", seed)
+        second = self.run_once(points, refined, "scan", seed, deadline)
         better = second.result.success and second.result.num_inliers >= 0.9 * out.result.num_inliers
         return _keep(second, out, better)
 
@@ -165,6 +183,16 @@ class CellPipeline:
             return 0.0
         model = self.confidence6 if solved.gravity_source == "none" else self.confidence4
         return float(model.predict(solved.result.stats))
+
+
+class DeadlineExceeded(TimeoutError):
+    """The request's deadline passed; the remaining stages were not run."""
+
+
+def check_deadline(deadline: float | None, stage: str) -> None:
+    """Raise DeadlineExceeded when ``deadline`` (a time.monotonic() value) has passed."""
+    if deadline is not None and time.monotonic() > deadline:
+        raise DeadlineExceeded(f"deadline exceeded before {stage}")
 
 
 def _keep(new: Solved, old: Solved, take_new: bool) -> Solved:
