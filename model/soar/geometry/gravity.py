@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from soar_client.voxels import voxel_index
+
 SOURCES = ("request", "scan", "none")
 
 
@@ -89,16 +91,15 @@ def estimate_gravity(
     Points are binned into ``cell``-metre voxels; each voxel with enough points gets a plane
     fit (the smallest eigenvector of its scatter). Normals are oriented up (towards the
     sensor, which flies above what it sees) and those within ``max_tilt_deg`` of the current
-    estimate are averaged, weighted by flatness and point count; three rounds from the sensor's
+    estimate are averaged, weighted by their point count (flatness only selects: a patch is kept
+    when its smallest spread is under 5 % of the middle one); three rounds from the sensor's
     own z axis converge. The 1-sigma is the spread of the kept normals over sqrt(count), floored.
     Raises ValueError when the scan has no flat patches (nothing to level on).
     """
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 10:
         raise ValueError("gravity estimation needs an (N, 3) scan with at least 10 points")
-    keys = np.floor(pts / cell).astype(np.int64)
-    _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inv = inv.reshape(-1)
+    _, inv, counts = voxel_index(pts, cell)
     m = len(counts)
     mean = np.zeros((m, 3))
     np.add.at(mean, inv, pts)

@@ -4,11 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-
-def rotation_angle_deg(r: np.ndarray) -> np.ndarray:
-    """Rotation angle in degrees of rotation matrices (..., 3, 3)."""
-    cos = (np.trace(r, axis1=-2, axis2=-1) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+from soar.rotations import rotation_angle_deg
 
 
 def spread(points: np.ndarray) -> np.ndarray:
