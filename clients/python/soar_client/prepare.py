@@ -14,6 +14,7 @@ import numpy as np
 import soar_client.codec as codec
 from soar_client.codec import CodecError, SensorEncoder
 from soar_client.results import MapInfo
+from soar_client.voxels import voxel_index
 
 # Links slower than this get the most compact encoding at a higher zstd level: the extra
 # encode milliseconds are far fewer than the milliseconds the saved bytes take to send.
@@ -63,18 +64,10 @@ def voxel_mean_times(
     fired within a few microseconds, except where a voxel straddles the sweep's seam)."""
     if voxel <= 0.0 or len(points) == 0:
         return points.astype(np.float32, copy=False), times
-    cell = np.floor(points.astype(np.float64) / voxel).astype(np.int64)
-    cell -= cell.min(axis=0)
-    span = cell.max(axis=0) + 1
-    # One int64 key per voxel (mixed radix) is much faster to unique than rows.
-    if float(span[0]) * float(span[1]) * float(span[2]) < 2**62:
-        key = (cell[:, 0] * span[1] + cell[:, 1]) * span[2] + cell[:, 2]
-        _, first, inverse, counts = np.unique(key, return_index=True, return_inverse=True, return_counts=True)
-    else:
-        _, first, inverse, counts = np.unique(
-            cell, axis=0, return_index=True, return_inverse=True, return_counts=True
-        )
-    inverse = inverse.reshape(-1)
+    try:  # the one voxel grouping the server's steps use too
+        first, inverse, counts = voxel_index(points, voxel)
+    except ValueError as exc:
+        raise CodecError(str(exc)) from exc
     out = np.empty((len(counts), 3), dtype=np.float64)
     for axis in range(3):
         out[:, axis] = np.bincount(inverse, weights=points[:, axis], minlength=len(counts))
