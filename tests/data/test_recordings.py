@@ -111,3 +111,21 @@ def test_ouster_recording_as_a_sequence() -> None:
     one = read_frame(OUSTER / "OS-0-128-U1_v2.3.0_1024x10.pcap")
     assert one.organized is not None and one.organized.shape == (128, 1024, 3)
     assert one.times is not None and 0.09 < float(one.times.max()) < 0.1  # a 10 Hz sweep
+
+
+@pytest.mark.slow  # plots and overlap on a scene of four bags: about 5 s
+def test_data_stats_reads_a_scene_of_bags(tmp_path: Path) -> None:
+    from soar.data.statistics import run_stats
+
+    demo = open_sequence(demo_scans_dir())
+    scene = tmp_path / "bags" / "s1"
+    scene.mkdir(parents=True)
+    for name, idx in {"01": [0, 1], "02": [2, 3], "03": [4, 5], "04": [6, 7]}.items():
+        frames = [demo[i] for i in idx]
+        clouds = [(10.0 + i, f.points, None) for i, f in enumerate(frames)]
+        rosbag.write_bag(scene / f"{name}.mcap", clouds, body_poses=[f.pose for f in frames])
+    (scene / "scene.json").write_text(
+        json.dumps({"sequences": {"train": ["01", "02"], "test": ["03", "04"]}})
+    )
+    out = run_stats(tmp_path / "bags", [], tmp_path / "stats")
+    assert out["all"]["frames"] == 4 and (tmp_path / "stats" / "stats.json").is_file()
