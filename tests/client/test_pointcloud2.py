@@ -115,6 +115,13 @@ def test_lying_headers_are_refused(changes: dict, match: str) -> None:
         codec.decode_scan(_with(good, **changes), content_type=CT, max_points=1000)
 
 
+def test_a_small_payload_declaring_gigabytes_is_refused_before_allocating() -> None:
+    good = pointcloud2.encode(np.ones((100, 3), np.float32))
+    bomb = _with(good, height=40_000, width=10, point_step=4096, row_step=40_960)  # 1.6 GB
+    with pytest.raises(CodecError, match="bytes of data, more than"):
+        codec.decode_scan(bomb, content_type=CT)
+
+
 def test_bad_fields_and_bodies_are_refused() -> None:
     data = np.zeros(4 * 16, np.uint8).tobytes()
     for fields, match in [

@@ -15,6 +15,7 @@ it already has, fields and padding as they are. Layout (little-endian):
     24      ...   F fields: name length (u8), name (ASCII), offset (u32), datatype (u8, the
                   PointField constants: 1 INT8 .. 6 UINT32, 7 FLOAT32, 8 FLOAT64), count (u32)
     ...     ...   one zstd frame of the data, declaring its size: height * row_step bytes
+                  (at most 128 MiB)
 
 Fields ``x``, ``y``, ``z`` (FLOAT32 or FLOAT64) are required. The per-point time is the
 first field named ``t``, ``time``, ``timestamp``, ``offset_time`` or ``time_offset``:
@@ -42,6 +43,9 @@ _HEAD = struct.Struct("<4sBBHIIII")
 _FIELD_TAIL = struct.Struct("<IBI")
 MAX_FIELDS = 64
 MAX_POINT_STEP = 4096
+# The most a payload may inflate to: 400,000 points of 256 bytes with room to spare (a
+# driver's cloud is some 6 MB); a small payload declaring more is refused before allocating.
+MAX_DATA_BYTES = 128 * 1024 * 1024
 TIME_FIELDS = ("t", "time", "timestamp", "offset_time", "time_offset")
 # PointField datatypes -> numpy.
 DATATYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
@@ -157,6 +161,10 @@ def decode(payload: bytes, *, max_points: int, max_bytes: int) -> Any:
         raise CodecError(f"point_step {point_step} is not in [1, {MAX_POINT_STEP}]")
     if row_step < width * point_step or row_step > width * point_step + MAX_POINT_STEP:
         raise CodecError(f"row_step {row_step} does not fit {width} points of {point_step} bytes")
+    if height * row_step > MAX_DATA_BYTES:
+        raise CodecError(
+            f"PointCloud2 declares {height * row_step} bytes of data, more than {MAX_DATA_BYTES}"
+        )
     fields, body_at = _read_fields(payload, nfields)
     layout = _layout(fields, point_step)
     data = bits.decompress(bytes(payload[body_at:]), height * row_step)
