@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from soar_client import codec_bits as bits
-from soar_client import sensor_image
+from soar_client import range_coder, sensor_image
 from soar_client.codec_bits import CodecError
 from soar_client.sensor_image import SENSORS, SensorCache, SensorIntrinsics, UnknownSensorError  # noqa: F401
 
@@ -793,7 +793,7 @@ def encode_sensor_range(
     q[(~empty) & (q == 0)] = 1  # a real range that rounds to 0 would read as empty
     n = int((~empty).sum())
     flags = FLAG_INTRINSICS if send_intrinsics else 0
-    body = sensor_image.encode_ranges(q, empty, level)
+    body = range_coder.encode_ranges(q, empty, level)
     refl = b""
     if reflectivity is not None:
         f = np.asarray(reflectivity)
@@ -833,7 +833,7 @@ def _decode_sensor_range(payload: bytes, h: Header, sensors: SensorCache) -> Dec
             f"the payload declares {h.beams} x {h.columns}"
         )
     start = HEADER_BYTES + h.param_bytes
-    q = sensor_image.decode_ranges(
+    q = range_coder.decode_ranges(
         bytes(payload[start : start + h.range_bytes]), h.beams, h.columns, h.num_points
     )
     cells = np.flatnonzero(q)
