@@ -1,6 +1,6 @@
-"""REST content types of real sensors against a real uvicorn on loopback serving the demo
-map: a ROS PointCloud2 buffer (one forwarded from an MCAP bag the test writes) and a sensor
-range image (intrinsics once, then the id alone)."""
+"""Scan content types of real sensors against a real service on loopback serving the demo
+map: a ROS PointCloud2 buffer over REST (one forwarded from an MCAP bag the test writes) and
+a sensor range image (intrinsics once, then the id alone) over REST and gRPC."""
 
 from __future__ import annotations
 
@@ -24,11 +24,47 @@ URL = "/v1/maps/demo/localize"
 
 
 @pytest.fixture(scope="module")
-def http() -> Iterator[httpx.Client]:
+def service() -> Iterator[object]:
     with running_service(maps_store_dir(), preload=["demo"]) as svc:
         assert svc.registry.wait_ready(60)
-        with httpx.Client(base_url=svc.http_url, timeout=60) as client:
-            yield client
+        yield svc
+
+
+@pytest.fixture(scope="module")
+def http(service: object) -> Iterator[httpx.Client]:
+    with httpx.Client(base_url=service.http_url, timeout=60) as client:
+        yield client
+
+
+def test_sensor_range_over_grpc(service: object) -> None:
+    import grpc
+
+    from soar_client.proto import localization_pb2 as pb
+    from soar_client.proto import localization_pb2_grpc as pb_grpc
+
+    frame = open_sequence(demo_scans_dir())[0]
+    # A 16-beam spinner whose rays hold none of the demo's points: a stranger id first.
+    intr = SensorIntrinsics.from_beam_table(np.linspace(-30, 10, 16), np.zeros(16), 360)
+    ranges = np.zeros((16, 360))
+    ranges[:8] = 30.0
+    assert intr.sensor_id not in codec.SENSORS  # the in-process server has not seen it
+    enc = codec.SensorEncoder(intr)
+    first, second = enc.encode(ranges), enc.encode(ranges)
+    with grpc.insecure_channel(service.grpc_target) as channel:
+        stub = pb_grpc.LocalizationServiceStub(channel)
+
+        def call(payload: bytes) -> pb.LocalizeResponse:
+            return stub.Localize(pb.LocalizeRequest(map_id="demo", scan=pb.Scan(payload=payload)), timeout=60)
+
+        with pytest.raises(grpc.RpcError) as err:
+            call(second)  # the id before its intrinsics
+        assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        assert codec.is_unknown_sensor(err.value.details())
+        assert call(first).result.num_points == 8 * 360
+        assert call(second).result.num_points == 8 * 360  # now known by id
+        # The demo's own scan, as zstd-q with times, still localizes over the same call.
+        payload = codec.encode(frame.points, times=np.linspace(0, 0.1, len(frame.points)))
+        assert call(payload).result.success
 
 
 def test_a_bag_frame_forwarded_as_it_is_localizes(http: httpx.Client, tmp_path: Path) -> None:
