@@ -67,7 +67,28 @@ def test_sensor_range_over_grpc(service: object) -> None:
         assert call(payload).result.success
 
 
-def test_a_bag_frame_forwarded_as_it_is_localizes(http: httpx.Client, tmp_path: Path) -> None:
+def _bag_frame_over_grpc(service: object, rec: object, frames: list) -> None:
+    import grpc
+
+    from soar_client.proto import localization_pb2 as pb
+    from soar_client.proto import localization_pb2_grpc as pb_grpc
+
+    frame = rec.frame(1)  # type: ignore[attr-defined]
+    down = frame.gravity
+    req = pb.LocalizeRequest(
+        map_id="demo",
+        scan=pb.Scan(payload=codec.encode(frame.scan.points, times=frame.scan.times)),
+        gravity=pb.Gravity(down_x=down[0], down_y=down[1], down_z=down[2], sigma_deg=1.0),
+    )
+    with grpc.insecure_channel(service.grpc_target) as channel:  # type: ignore[attr-defined]
+        res = pb_grpc.LocalizationServiceStub(channel).Localize(req, timeout=60).result
+    assert res.success
+    assert np.linalg.norm(np.array([res.pose.tx, res.pose.ty, res.pose.tz]) - frames[1].pose[:3, 3]) < 5.0
+
+
+def test_a_bag_frame_localizes_over_grpc_and_rest(
+    service: object, http: httpx.Client, tmp_path: Path
+) -> None:
     pytest.importorskip("mcap_ros2")
     from soar_client import rosbag
 
@@ -80,6 +101,7 @@ def test_a_bag_frame_forwarded_as_it_is_localizes(http: httpx.Client, tmp_path: 
         imu=[(10.0 + 0.1 * i, f.gravity) for i, f in enumerate(frames)],
     )
     rec = rosbag.BagRecording(bag)
+    _bag_frame_over_grpc(service, rec, frames)
     payload = pointcloud2.from_message(rec.message(2))  # what a ROS 2 node would forward
     down = ",".join(f"{v:.6f}" for v in rec.gravity_at(rec.timestamps[2]))
     resp = http.post(
