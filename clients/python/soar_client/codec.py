@@ -15,6 +15,14 @@ A payload is a fixed 28-byte header, an encoding-specific parameter block and a 
   quantized to ``step``, with the beam elevations, the column azimuths and the mount
   rotation in the parameters. The body is an occupancy bitmap and the filled cells'
   ranges as second differences along each beam, byte-planed and zstd'd.
+- ``sensor-range``: a real sensor's organized scan as its range channel alone, rebuilt
+  through the sensor's own intrinsics (``soar_client.sensor_image``: per-beam directions
+  and origin offsets, encoder angle, pixel shift), which travel once and are then named
+  by a sensor id the decoder caches; the ranges are coded by ``soar_client.range_coder``.
+  Optional reflectivity and per-column times ride along.
+
+A ROS ``PointCloud2`` buffer is a content type of its own (``soar_client.pointcloud2``);
+``decode_scan`` reads both.
 
 Any encoding may carry a per-point time channel (``FLAG_TIMES``): seconds within the sweep
 as ticks of a stated step (1 us by default), in the decoded points' order, as second
