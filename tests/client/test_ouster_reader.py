@@ -83,3 +83,25 @@ def test_bad_recordings_are_clear_errors(tmp_path: Path) -> None:
     (tmp_path / "lonely.json").write_text("{}")
     with pytest.raises(RecordingError):
         OusterRecording(lonely)
+
+
+def test_current_metadata_layout_and_negative_pixel_shifts() -> None:
+    """Firmware 3's nested metadata (beam_intrinsics, lidar_data_format, ...), whose pixel
+    shifts go negative, gives the SDK's points too."""
+    pytest.importorskip("ouster.sdk")
+    import json
+
+    from ouster.sdk import core
+
+    from soar_client.ouster import intrinsics_of
+    from soar_client.sensor_image import SensorIntrinsics
+
+    text = (DATA / "OS-0-128_v3.0.1_1024x10.json").read_text()
+    info = core.SensorInfo(text)
+    ours = SensorIntrinsics.from_ouster(json.loads(text))
+    assert ours.sensor_id == intrinsics_of(info).sensor_id
+    assert ours.pixel_shift is not None and ours.pixel_shift.min() < 0
+    rng = np.random.default_rng(0).integers(500, 60_000, (128, 1024)).astype(np.uint32)  # mm
+    want = core.destagger(info, core.XYZLut(info, use_extrinsics=False)(rng))
+    got = ours.points(core.destagger(info, rng).reshape(-1) / 1000.0).reshape(128, 1024, 3)
+    assert np.abs(got - want).max() < 2e-5
