@@ -169,7 +169,8 @@ class BagRecording:
             raise RecordingError(f"{self.path}: cannot decode its messages ({exc})") from exc
 
     def _read_all_but_clouds(self) -> None:
-        topics = [t for t, s in self.topics.items() if s == TF]
+        # Only the static tree: /tf's moving frames (odom -> base_link) are no extrinsic.
+        topics = [t for t, s in self.topics.items() if s == TF and t.endswith("tf_static")]
         topics += [t for t in (self.imu_topic, self.pose_topic) if t]
         # The clouds' stamps and frame come from the same pass; their data is read per frame.
         for _, channel, message, msg in self._messages([*topics, self.cloud_topic]):
