@@ -99,6 +99,26 @@ def test_bad_bags_are_clear_errors(tmp_path: Path, bag: tuple[Path, list]) -> No
     assert read_frame(no_odom).points.shape == (10, 3)  # localizing needs no ground truth
 
 
+def test_a_bag_of_clouds_alone(tmp_path: Path) -> None:
+    """No /tf_static, IMU or poses: the frames still read, in the cloud's own frame."""
+    from mcap_ros2.writer import Writer
+
+    path = tmp_path / "clouds.mcap"
+    with path.open("wb") as f:
+        w = Writer(f)
+        schema = w.register_msgdef(rosbag.CLOUD, rosbag.MSGDEFS[rosbag.CLOUD])
+        for i in range(2):
+            msg = rosbag.cloud_message(np.full((5, 3), i + 1.0), None, 3.0 + i, "velodyne")
+            w.write_message("/velodyne_points", schema, msg, int((3 + i) * 1e9), int((3 + i) * 1e9))
+        w.finish()
+    bag = rosbag.BagRecording(path)
+    assert len(bag) == 2 and bag.lidar_frame == bag.body_frame == "velodyne"
+    np.testing.assert_allclose(bag.timestamps, [3.0, 4.0])
+    np.testing.assert_array_equal(bag.frame(1).scan.points, np.full((5, 3), 2.0, np.float32))
+    assert bag.poses() is None and bag.frame(0).gravity is None
+    np.testing.assert_array_equal(bag.extrinsic, np.eye(4))
+
+
 def test_ouster_recording_as_a_sequence() -> None:
     pytest.importorskip("ouster.sdk")
     seq = open_sequence(OUSTER / "OS-1-128_v2.3.0_1024x10_lb_n1.pcap")

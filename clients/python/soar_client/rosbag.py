@@ -19,6 +19,7 @@ Python), imported only when a bag is opened. What a bag gives:
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -89,6 +90,19 @@ def _transform(translation: Any, rotation: Any) -> np.ndarray:
 
 def _stamp(header: Any) -> float:
     return float(header.stamp.sec) + 1e-9 * float(header.stamp.nanosec)
+
+
+def _cdr_header(data: bytes) -> tuple[float, str]:
+    """(stamp s, frame_id) of a ROS 2 message that starts with a std_msgs/Header, read from
+    its CDR bytes: the 4-byte encapsulation, sec (int32), nanosec (uint32), frame_id (string)."""
+    if len(data) < 16 or data[0] != 0 or data[1] not in (0, 1):
+        raise RecordingError("a cloud message is not CDR-encoded")
+    order = "<" if data[1] == 1 else ">"
+    sec, nanosec, n = struct.unpack_from(order + "iII", data, 4)
+    if 16 + n > len(data):
+        raise RecordingError("a cloud message's header is truncated")
+    frame = bytes(data[16 : 16 + n]).rstrip(b"\0").decode("utf-8", errors="replace")
+    return float(sec) + 1e-9 * float(nanosec), frame
 
 
 @dataclass(frozen=True)
@@ -172,14 +186,10 @@ class BagRecording:
         # Only the static tree: /tf's moving frames (odom -> base_link) are no extrinsic.
         topics = [t for t, s in self.topics.items() if s == TF and t.endswith("tf_static")]
         topics += [t for t in (self.imu_topic, self.pose_topic) if t]
-        # The clouds' stamps and frame come from the same pass; their data is read per frame.
-        for _, channel, message, msg in self._messages([*topics, self.cloud_topic]):
+        self._index_clouds()
+        for _, channel, _, msg in self._messages(topics) if topics else ():
             topic = channel.topic
-            if topic == self.cloud_topic:
-                self._index.cloud_times.append(int(message.log_time))
-                self._index.cloud_stamps.append(_stamp(msg.header))
-                self._index.lidar_frame = self._index.lidar_frame or str(msg.header.frame_id)
-            elif self.topics[topic] == TF:
+            if self.topics[topic] == TF:
                 for tr in msg.transforms:
                     t = tr.transform
                     self._tf[str(tr.child_frame_id)] = (
@@ -202,6 +212,21 @@ class BagRecording:
                 self._poses.append((_stamp(msg.header), child, _transform(pose.position, pose.orientation)))
         if not self._index.cloud_times:
             raise RecordingError(f"{self.path}: no messages on {self.cloud_topic}")
+
+    def _index_clouds(self) -> None:
+        """Each cloud's log time, stamp and frame, from its CDR header alone: the clouds'
+        data (megabytes each) is decoded only when a frame is asked for."""
+        try:
+            with self.path.open("rb") as f:
+                for _, _, message in self._make_reader(f).iter_messages(topics=[self.cloud_topic]):
+                    stamp, frame = _cdr_header(message.data)
+                    self._index.cloud_times.append(int(message.log_time))
+                    self._index.cloud_stamps.append(stamp)
+                    self._index.lidar_frame = self._index.lidar_frame or frame
+        except RecordingError:
+            raise
+        except Exception as exc:
+            raise RecordingError(f"{self.path}: cannot read its {self.cloud_topic} messages ({exc})") from exc
 
     def _default_body(self) -> str:
         children = {c for _, c, _ in self._poses if c}
