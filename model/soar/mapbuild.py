@@ -125,9 +125,13 @@ def build_cmd(
     test_seqs: str = typer.Option("03,04", help="Test sequences for the metrics in the manifest."),
     config: str = typer.Option("cpu", help="Network configuration: cpu, cpu-ctx or paper."),
     minutes: float = typer.Option(
-        None, help="Training time budget (default: cells 4 min for the head, full 20 min)."
+        None,
+        help="cells: a safety cap on the head's training time (default 60 min; a build it cuts short "
+        "says so); full: the training time budget (default 20 min).",
     ),
-    steps: int = typer.Option(None, help="Training steps (with or instead of --minutes)."),
+    steps: int = typer.Option(
+        None, help="Training steps (cells: default 6000, the same on any machine; full: with --minutes)."
+    ),
     holdout_every: int = typer.Option(10, help="Hold out every k-th training frame for the confidence."),
     eval_every: int = typer.Option(1, help="Evaluate every n-th test frame."),
     work: Path = typer.Option(None, help="Checkpoints and reports (default runs/MAP_ID)."),
@@ -170,6 +174,7 @@ def build_cmd(
             train_seqs,
             test_seqs,
             minutes,
+            steps,
             cell_size,
             copies_cells,
             holdout_every,
@@ -225,6 +230,7 @@ def _build_cells(
     train_seqs: str,
     test_seqs: str,
     minutes: float | None,
+    steps: int | None,
     cell_size: float,
     copies: int,
     holdout_every: int,
@@ -234,13 +240,16 @@ def _build_cells(
     t0: float,
 ) -> None:
     from soar.cellmap.build import CellBuildOptions, build_cell_map
-    from soar.cellmap.head import HeadTraining
+    from soar.cellmap.head import DEFAULT_STEPS, HeadTraining
     from soar.data.sequence import DatasetError
 
+    training = HeadTraining(steps=DEFAULT_STEPS if steps is None else steps, seed=seed)
+    if minutes is not None:
+        training.max_minutes = minutes
     opts = CellBuildOptions(
         cell_size=cell_size,
         copies=copies,
-        training=HeadTraining(minutes=4.0 if minutes is None else minutes, seed=seed),
+        training=training,
         holdout_every=holdout_every,
         eval_every=eval_every,
         seed=seed,

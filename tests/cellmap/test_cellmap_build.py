@@ -29,7 +29,7 @@ MAP_ID = "lab-cells"
 OPTS = CellBuildOptions(
     descriptors=DescriptorConfig(max_anchors=256, max_neighbours=1024),
     head=HeadConfig(width=64, layers=2),
-    training=HeadTraining(minutes=0.05, max_epochs=20, warmup=10),
+    training=HeadTraining(steps=60, warmup=10),
     holdout_every=4,
     eval_every=3,
     calib_6dof_frames=2,
@@ -189,3 +189,28 @@ def test_a_manifest_naming_an_unlisted_surface_is_refused(built, tmp_path) -> No
     (version / MANIFEST_FILE).write_text(json.dumps(manifest))
     with pytest.raises(MapError, match="surface"):
         load_map(version)
+
+
+# --- reproducible builds ------------------------------------------------------------------------------
+
+
+def _onnx_weights(path):
+    import onnx
+    from onnx import numpy_helper
+
+    graph = onnx.load(str(path)).graph
+    return {t.name: numpy_helper.to_array(t) for t in graph.initializer}
+
+
+@pytest.mark.slow
+def test_the_same_flights_and_seed_build_the_same_head(built, tmp_path) -> None:
+    again, _, _ = build_cell_map(
+        built["root"] / "lab", tmp_path / "store", MAP_ID, ["01"], [], OPTS, tmp_path / "w"
+    )
+    first, second = _onnx_weights(built["path"] / "model.onnx"), _onnx_weights(again / "model.onnx")
+    assert first.keys() == second.keys() and len(first) > 4
+    for name, value in first.items():
+        np.testing.assert_allclose(second[name], value, rtol=1e-5, atol=1e-6, err_msg=name)
+    fit = json.loads((again / MANIFEST_FILE).read_text())["training"]["fit"]
+    assert fit["steps"] == fit["steps_planned"] == OPTS.training.steps and not fit["cut_short"]
+    assert fit["seed"] == OPTS.training.seed and fit["threads"] == OPTS.training.threads

@@ -66,8 +66,7 @@ def _trained_head(feats: np.ndarray, xyz: np.ndarray, top_k: int = 3):
     cfg = HeadConfig(width=32, layers=2, top_k=top_k)
     torch.manual_seed(0)
     head = CellHead(feats.shape[1], grid.num_classes, grid.ref, grid.size, mean, std, cfg)
-    # Bounded by epochs (70 steps), with wall-clock room to spare on a slow machine.
-    opts = HeadTraining(minutes=1.0, max_epochs=10, batch=128, warmup=10, threads=2)
+    opts = HeadTraining(steps=70, batch=128, warmup=10, threads=2)
     log = train_head(feats, classes, offsets, head, opts, progress=False)
     return head, grid, classes, log
 
@@ -104,6 +103,84 @@ def test_trained_head_offsets_land_inside_the_right_cell(trained) -> None:
     # Where the top cell is right, the offset brings the hypothesis within a few metres.
     err = np.linalg.norm(got[right, 0, :2] - xyz[:500][right, :2], axis=1)
     assert np.median(err) < 5.0
+
+
+def _fresh_head(feats, xyz, cfg: HeadConfig, seed: int = 0):
+    grid = CellGrid.fit(xyz, 12.0)
+    classes = grid.classify(xyz)
+    torch.manual_seed(seed)
+    head = CellHead(
+        feats.shape[1], grid.num_classes, grid.ref, grid.size, feats.mean(0), feats.std(0) + 1e-3, cfg
+    )
+    return head, classes, grid.offsets(xyz, classes)
+
+
+@pytest.mark.parametrize("cfg", [HeadConfig(width=32, layers=2), HeadConfig(width=32, layers=2, cell_dim=8)])
+def test_training_by_steps_is_reproducible_and_seeded(cfg: HeadConfig) -> None:
+    feats, xyz = _separable_rows(seed=3)
+    opts = HeadTraining(steps=30, batch=64, warmup=5, threads=2, seed=7, sampled_cells=5)
+    weights = []
+    for seed in (7, 7, 8):
+        head, classes, offsets = _fresh_head(feats, xyz, cfg, seed=seed)
+        log = train_head(
+            feats, classes, offsets, head, HeadTraining(**{**opts.to_dict(), "seed": seed}), progress=False
+        )
+        assert log["steps"] == 30 and not log["cut_short"] and log["seed"] == seed
+        weights.append({k: v.detach().clone() for k, v in head.state_dict().items()})
+    for key, value in weights[0].items():
+        torch.testing.assert_close(
+            weights[1][key], value, rtol=1e-6, atol=1e-7
+        )  # the same seed: the same head
+    moved = [
+        key for key, value in weights[0].items() if not torch.allclose(weights[2][key], value, atol=1e-4)
+    ]
+    assert moved  # another seed: another head
+
+
+def test_the_thread_count_is_restored_after_training() -> None:
+    feats, xyz = _separable_rows(cells=4, per_cell=20)
+    head, classes, offsets = _fresh_head(feats, xyz, HeadConfig(width=16, layers=1))
+    before = torch.get_num_threads()
+    train_head(
+        feats, classes, offsets, head, HeadTraining(steps=3, batch=16, warmup=1, threads=1), progress=False
+    )
+    assert torch.get_num_threads() == before and not torch.are_deterministic_algorithms_enabled()
+
+
+def test_the_time_cap_cuts_training_short_and_says_so() -> None:
+    feats, xyz = _separable_rows(cells=4, per_cell=20)
+    head, classes, offsets = _fresh_head(feats, xyz, HeadConfig(width=16, layers=1))
+    opts = HeadTraining(steps=10**7, max_minutes=1e-4, batch=16, warmup=1)  # 6 ms of a day's steps
+    with pytest.warns(RuntimeWarning, match="cap"):
+        log = train_head(feats, classes, offsets, head, opts, progress=False)
+    assert log["cut_short"] and 0 < log["steps"] < log["steps_planned"] == 10**7
+    with pytest.raises(ValueError, match="steps"):
+        train_head(feats, classes, offsets, head, HeadTraining(steps=0), progress=False)
+
+
+def test_sampled_softmax_on_cell_codes_learns_like_the_full_one() -> None:
+    feats, xyz = _separable_rows(cells=36, per_cell=40, seed=4)
+    cfg = HeadConfig(width=32, layers=2, cell_dim=16)
+    head, classes, offsets = _fresh_head(feats, xyz, cfg)
+    # 8 of 36 cells drawn per step besides the batch's own. Measured: top-1 0.94, top-3 0.99
+    # (every cell each step: 0.99 / 1.00 with width-wide rows).
+    log = train_head(
+        feats,
+        classes,
+        offsets,
+        head,
+        HeadTraining(steps=150, batch=128, warmup=10, sampled_cells=8),
+        progress=False,
+    )
+    assert log["sampled_cells"] == 8
+    noisy = feats + np.random.default_rng(1).normal(0, 0.3, feats.shape).astype(np.float32)
+    hit = topk_hit_rate(head, noisy, classes)
+    assert hit["top3"] > 0.95 and hit["top1"] > 0.85, hit
+    # Per cell: one code of 16 and a bias, not a classifier row and an embedding of the width.
+    per_cell = (
+        sum(p.numel() for n, p in head.named_parameters() if n in ("codes", "code_bias")) / head.num_cells
+    )
+    assert per_cell == 17
 
 
 def test_untrained_head_is_near_chance() -> None:

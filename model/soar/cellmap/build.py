@@ -133,6 +133,8 @@ def build_cell_map(
 def _train_cells(rows: Any, opts: CellBuildOptions) -> tuple[Any, np.ndarray, dict[str, Any]]:
     """World cells from the rows' scene coordinates and the head trained on them:
     (head, scene centre, the training record)."""
+    import torch
+
     from soar.cellmap.cells import CellGrid
     from soar.cellmap.head import CellHead, topk_hit_rate, train_head
 
@@ -142,8 +144,18 @@ def _train_cells(rows: Any, opts: CellBuildOptions) -> tuple[Any, np.ndarray, di
     classes = grid.classify(rel)
     offsets = grid.offsets(rel, classes)
     mean, std = rows.features.mean(axis=0), rows.features.std(axis=0) + 1e-3
+    torch.manual_seed(opts.training.seed)  # the initial weights: part of what the seed fixes
     head = CellHead(opts.descriptors.dim, grid.num_classes, grid.ref, grid.size, mean, std, opts.head)
     fit = train_head(rows.features, classes, offsets, head, opts.training)
+    if fit["cut_short"]:
+        import typer
+
+        typer.secho(
+            f"warning: the head trained {fit['steps']} of {fit['steps_planned']} steps before its "
+            f"{opts.training.max_minutes:g}-minute cap; the manifest records it (training.fit.cut_short)",
+            fg=typer.colors.YELLOW,
+            err=True,
+        )
     fit["train_hit"] = topk_hit_rate(head, rows.features[::10], classes[::10])
     record = {
         "method": METHOD,
@@ -153,6 +165,7 @@ def _train_cells(rows: Any, opts: CellBuildOptions) -> tuple[Any, np.ndarray, di
         "cells": grid.num_classes,
         "cell_size_m": grid.size,
         "head": opts.head.to_dict(),
+        "schedule": opts.training.to_dict(),
         "fit": fit,
     }
     return head, centre, record

@@ -12,7 +12,10 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field
+import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -26,26 +29,54 @@ class HeadConfig:
     layers: int = 4
     top_k: int = 3
     offset_weight: float = 1.0
+    # Numbers per cell code (0: a width-wide classifier row and embedding per cell); see CellHead.
+    cell_dim: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
 
+# Training steps of a default build. Idle-machine builds of the 320 m scenes (1,250-1,290 cells,
+# 553 k rows) trained 5,842-6,805 steps in the old 4-minute budget; docs/scale.md has the
+# measurement of held-out accuracy against steps behind this number.
+DEFAULT_STEPS = 6000
+
+
 @dataclass
 class HeadTraining:
-    minutes: float = 3.0
-    max_epochs: int = 40
+    """How the head trains: a fixed number of steps from a seed, so a build's result does not
+    depend on how busy its machine is. ``max_minutes`` is only a safety cap: a run it cuts
+    short is recorded as such (``cut_short``) and warned about."""
+
+    steps: int = DEFAULT_STEPS
+    max_minutes: float = 60.0
     batch: int = 1024
     lr: float = 2e-3
     weight_decay: float = 1e-4
     warmup: int = 200
+    # torch's thread count while training: fixed (not "all cores") so the same seed gives the
+    # same weights on a machine with more cores too.
     threads: int = 2
     seed: int = 0
     label_smoothing: float = 0.05
-    log: dict[str, Any] = field(default_factory=dict)
+    # Cells scored per step besides the batch's own (sampled softmax); 0 = every cell. Makes a
+    # step's cost independent of the number of cells (docs/scale.md).
+    sampled_cells: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
 
 
 class CellHead(nn.Module):
+    """Descriptor -> features (MLP) -> a score per cell and, per chosen cell, an offset.
+
+    Two layouts of the per-cell weights. ``cell_dim == 0``: a width-wide classifier row and a
+    width-wide embedding per cell (2 x width numbers a cell). ``cell_dim > 0``: one code of
+    ``cell_dim`` numbers (+ a bias) per cell, shared by the classifier (a score is the code's dot
+    product with the anchor's query) and by the offset branch (the code lifted to the width);
+    the per-cell cost falls by 2 x width / (cell_dim + 1).
+    """
+
     def __init__(
         self,
         dim_in: int,
@@ -62,40 +93,89 @@ class CellHead(nn.Module):
         self.register_buffer("feat_std", torch.as_tensor(feat_std, dtype=torch.float32))
         self.register_buffer("cell_ref", torch.as_tensor(cell_ref, dtype=torch.float32))
         self.cell_size = float(cell_size)
+        self.num_cells = int(num_cells)
         layers: list[nn.Module] = []
         d = dim_in
         for _ in range(cfg.layers):
             layers += [nn.Linear(d, cfg.width), nn.LayerNorm(cfg.width), nn.ReLU()]
             d = cfg.width
         self.body = nn.Sequential(*layers)
-        self.classify = nn.Linear(cfg.width, num_cells)
-        self.embed = nn.Embedding(num_cells, cfg.width)
-        nn.init.normal_(self.embed.weight, std=0.1)
+        if cfg.cell_dim > 0:
+            self.query = nn.Linear(cfg.width, cfg.cell_dim)
+            self.codes = nn.Parameter(torch.randn(num_cells, cfg.cell_dim) * 0.1)
+            self.code_bias = nn.Parameter(torch.zeros(num_cells))
+            self.lift = nn.Linear(cfg.cell_dim, cfg.width)
+        else:
+            self.classify = nn.Linear(cfg.width, num_cells)
+            self.embed = nn.Embedding(num_cells, cfg.width)
+            nn.init.normal_(self.embed.weight, std=0.1)
         self.offset = nn.Sequential(nn.Linear(cfg.width, cfg.width), nn.ReLU(), nn.Linear(cfg.width, 3))
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
         return self.body((x - self.feat_mean) / self.feat_std)
 
+    def cell_logits(self, h: torch.Tensor, cells: torch.Tensor | None = None) -> torch.Tensor:
+        """Scores (M, C) of every cell, or (M, len(cells)) of the given ones (sampled softmax)."""
+        if self.cfg.cell_dim > 0:
+            q = self.query(h)
+            if cells is None:
+                return q @ self.codes.T + self.code_bias
+            return q @ self.codes[cells].T + self.code_bias[cells]
+        if cells is None:
+            return self.classify(h)
+        return h @ self.classify.weight[cells].T + self.classify.bias[cells]
+
+    def cell_embedding(self, cells: torch.Tensor) -> torch.Tensor:
+        """(..., width) conditioning of the offset branch on each cell."""
+        if self.cfg.cell_dim > 0:
+            return self.lift(self.codes[cells])
+        return self.embed(cells)
+
     def offsets_for(self, h: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
         """Offsets (in cell sizes) for cells (..., ) given features h broadcastable to them."""
-        return self.offset(torch.relu(h + self.embed(cells)))
+        return self.offset(torch.relu(h + self.cell_embedding(cells)))
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(xyz (M, K, 3) relative to the scene centre, probabilities (M, K))."""
-        h = self.features(x)
-        prob = torch.softmax(self.classify(h), dim=-1)
-        p, cells = torch.topk(prob, self.cfg.top_k, dim=-1)
-        off = self.offsets_for(h[:, None, :], cells)
+        h = self.features(x)  # (M, width)
+        prob = torch.softmax(self.cell_logits(h), dim=-1)  # (M, C)
+        p, cells = torch.topk(prob, self.cfg.top_k, dim=-1)  # (M, K)
+        off = self.offsets_for(h[:, None, :], cells)  # (M, K, 3)
         xyz = self.cell_ref[cells] + off * self.cell_size
         return xyz, p
 
 
-def _lr_at(step: int, progress: float, warmup: int, lr: float) -> float:
-    """Linear warm-up over ``warmup`` steps, then a cosine over ``progress`` in [0, 1]."""
+def _lr_at(step: int, steps: int, warmup: int, lr: float) -> float:
+    """Linear warm-up over ``warmup`` steps, then a cosine down to 5 % at ``steps``."""
     if step < warmup:
         return lr * (step + 1) / warmup
-    frac = min(1.0, max(0.0, progress))
+    frac = min(1.0, (step - warmup) / max(1, steps - warmup))
     return lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * frac)))
+
+
+@contextmanager
+def _reproducible(threads: int) -> Iterator[None]:
+    """Fixed thread count and deterministic kernels while training; the caller's settings after."""
+    old_threads, old_det = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
+    torch.set_num_threads(threads)
+    torch.use_deterministic_algorithms(True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(old_det)
+        torch.set_num_threads(old_threads)
+
+
+def _batch_targets(
+    head: CellHead, h: torch.Tensor, y: torch.Tensor, sampled: int, gen: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(logits, targets) of one batch: over every cell, or over the batch's cells plus ``sampled``
+    uniformly drawn ones (sampled softmax: the step's cost no longer grows with the cells)."""
+    if sampled <= 0 or sampled >= head.num_cells:
+        return head.cell_logits(h), y
+    negatives = torch.randint(head.num_cells, (sampled,), generator=gen)
+    cells, inverse = torch.unique(torch.cat([y, negatives]), return_inverse=True)
+    return head.cell_logits(h, cells), inverse[: len(y)]
 
 
 def train_head(
@@ -108,14 +188,18 @@ def train_head(
 ) -> dict[str, Any]:
     """Train ``head`` in place on (features, true class, true offset) rows; returns a log.
 
-    The budget is wall-clock time and the cosine schedule runs on the elapsed share of it (or of
-    ``max_epochs``, whichever is further), so it ends when the time does however the machine's
-    speed changes on the way (a busy machine gives fewer steps, never a schedule cut short).
+    ``opts.steps`` steps, the cosine schedule over them, batches drawn from ``opts.seed``, on a
+    fixed thread count with deterministic kernels: the same rows and seed give the same
+    weights however busy the machine is. ``opts.max_minutes`` only guards against a run that
+    would never end; when it stops training early the log says ``cut_short`` and a warning
+    is printed.
     """
     from tqdm import tqdm
 
-    torch.manual_seed(opts.seed)
-    torch.set_num_threads(opts.threads)
+    if opts.steps < 1 or opts.max_minutes <= 0:
+        raise ValueError(
+            f"head training needs steps >= 1 and max_minutes > 0, got {opts.steps}, {opts.max_minutes}"
+        )
     x = torch.from_numpy(np.ascontiguousarray(features, dtype=np.float32))
     y = torch.from_numpy(np.ascontiguousarray(classes, dtype=np.int64))
     o = torch.from_numpy(np.ascontiguousarray(offsets, dtype=np.float32))
@@ -124,50 +208,60 @@ def train_head(
     opt = torch.optim.AdamW(head.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)
     ce = nn.CrossEntropyLoss(label_smoothing=opts.label_smoothing)
     gen = torch.Generator().manual_seed(opts.seed)
-    budget = opts.minutes * 60.0
-    cap = steps_per_epoch * opts.max_epochs
-    step, epoch = 0, 0
-    log: dict[str, Any] = {"rows": n, "epochs": 0, "steps": 0}
-    bar = tqdm(total=int(budget), desc="head", unit="s", disable=not progress, leave=False)
-    head.train()
-    t0 = time.perf_counter()
+    cap_s = opts.max_minutes * 60.0
+    step = 0
     loss_c = loss_o = torch.zeros(())
-    done = False
-    while not done:
-        perm = torch.randperm(n, generator=gen)
-        for b in range(steps_per_epoch):
-            idx = perm[b * opts.batch : (b + 1) * opts.batch]
-            frac = max(step / cap, (time.perf_counter() - t0) / budget)
-            for g in opt.param_groups:
-                g["lr"] = _lr_at(step, frac, opts.warmup, opts.lr)
-            h = head.features(x[idx])
-            loss_c = ce(head.classify(h), y[idx])
-            loss_o = (head.offsets_for(h, y[idx]) - o[idx]).abs().sum(dim=1).mean()
-            loss = loss_c + head.cfg.offset_weight * loss_o
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            step += 1
-            elapsed = time.perf_counter() - t0
-            if step % 50 == 0:
-                bar.n = min(int(elapsed), int(budget))
-                bar.set_postfix(step=step, ce=f"{loss_c.item():.2f}", off=f"{loss_o.item():.3f}")
-            if step >= cap or elapsed > budget:
-                done = True
-                break
-        epoch += 1
-    bar.close()
+    head.train()
+    with (
+        _reproducible(opts.threads),
+        tqdm(total=opts.steps, desc="head", unit="step", disable=not progress, leave=False) as bar,
+    ):
+        t0 = time.perf_counter()
+        while step < opts.steps and time.perf_counter() - t0 <= cap_s:
+            perm = torch.randperm(n, generator=gen)
+            for b in range(steps_per_epoch):
+                if step >= opts.steps or time.perf_counter() - t0 > cap_s:
+                    break
+                idx = perm[b * opts.batch : (b + 1) * opts.batch]
+                for g in opt.param_groups:
+                    g["lr"] = _lr_at(step, opts.steps, opts.warmup, opts.lr)
+                h = head.features(x[idx])
+                logits, target = _batch_targets(head, h, y[idx], opts.sampled_cells, gen)
+                loss_c = ce(logits, target)
+                loss_o = (head.offsets_for(h, y[idx]) - o[idx]).abs().sum(dim=1).mean()
+                loss = loss_c + head.cfg.offset_weight * loss_o
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                step += 1
+                if step % 50 == 0:
+                    bar.update(50)
+                    bar.set_postfix(ce=f"{loss_c.item():.2f}", off=f"{loss_o.item():.3f}")
+        seconds = time.perf_counter() - t0
     head.eval()
-    log.update(
-        {
-            "epochs": round(step / steps_per_epoch, 2),
-            "steps": step,
-            "seconds": time.perf_counter() - t0,
-            "final_ce": float(loss_c.item()),
-            "final_offset_l1": float(loss_o.item()),
-        }
-    )
-    return log
+    cut_short = step < opts.steps
+    if cut_short:
+        warnings.warn(
+            f"head training stopped by its {opts.max_minutes:g}-minute cap after {step} of {opts.steps} "
+            "steps: this map is not the one its seed defines (raise --max-minutes)",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    return {
+        "rows": n,
+        "epochs": round(step / steps_per_epoch, 2),
+        "steps": step,
+        "steps_planned": opts.steps,
+        "cut_short": cut_short,
+        "max_minutes": opts.max_minutes,
+        "seconds": seconds,
+        "steps_per_s": step / seconds if seconds > 0 else None,
+        "threads": opts.threads,
+        "seed": opts.seed,
+        "sampled_cells": opts.sampled_cells,
+        "final_ce": float(loss_c.item()),
+        "final_offset_l1": float(loss_o.item()),
+    }
 
 
 @torch.no_grad()
@@ -175,7 +269,7 @@ def topk_hit_rate(head: CellHead, features: np.ndarray, classes: np.ndarray) -> 
     """Share of rows whose true cell is the top-1 / among the top-k predictions."""
     head.eval()
     x = torch.from_numpy(np.ascontiguousarray(features, dtype=np.float32))
-    logits = head.classify(head.features(x))
+    logits = head.cell_logits(head.features(x))
     top = torch.topk(logits, head.cfg.top_k, dim=-1).indices.numpy()
     y = np.asarray(classes)
     return {
