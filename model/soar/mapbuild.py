@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -146,6 +147,17 @@ def build_cmd(
     copies_cells: int = typer.Option(
         2, "--augment-copies", help="cells: descriptor passes (clean + augmented)."
     ),
+    tile_size: float = typer.Option(
+        0.0, help="cells: build a tiled map of tiles this many metres wide (0: one map)."
+    ),
+    tile_overlap: float = typer.Option(100.0, help="cells, tiled: training reaches this far past a tile."),
+    workers: int = typer.Option(1, help="cells, tiled: tiles built at once (local processes)."),
+    tile_index: int = typer.Option(
+        None,
+        help="cells, tiled: build only this tile into --staging (one pod of an Indexed Job); the "
+        "caller that finds every tile staged assembles the map.",
+    ),
+    staging: Path = typer.Option(None, help="cells, tiled: where tiles are staged (default WORK/tiles)."),
     encoder: str = typer.Option(
         None, help="fast: encoder file (default: the shipped one), or random / random-xyz (baselines)."
     ),
@@ -166,6 +178,11 @@ def build_cmd(
     t0 = time.perf_counter()
     if method not in ("cells", "full", "fast"):
         raise typer.BadParameter(f"method must be cells, full or fast, got {method!r}")
+    if method == "cells" and (tile_size > 0 or tile_index is not None):
+        tiling = _Tiling(tile_size, tile_overlap, workers, tile_index, staging or work / "tiles")
+        opts = _cell_options(minutes, steps, cell_size, copies_cells, holdout_every, eval_every, seed)
+        _build_tiled(scene, store, map_id, _split(train_seqs), _split(test_seqs), opts, work, tiling, t0)
+        return
     if method == "cells":
         _build_cells(
             scene,
@@ -239,14 +256,37 @@ def _build_cells(
     work: Path,
     t0: float,
 ) -> None:
-    from soar.cellmap.build import CellBuildOptions, build_cell_map
-    from soar.cellmap.head import DEFAULT_STEPS, HeadTraining
+    from soar.cellmap.build import build_cell_map
     from soar.data.sequence import DatasetError
+
+    opts = _cell_options(minutes, steps, cell_size, copies, holdout_every, eval_every, seed)
+    try:
+        path, summary, timings = build_cell_map(
+            scene, store, map_id, _split(train_seqs), _split(test_seqs), opts, work
+        )
+    except (ValueError, FileNotFoundError, DatasetError) as exc:
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(2) from None
+    _report(path, summary, timings, time.perf_counter() - t0)
+
+
+def _cell_options(
+    minutes: float | None,
+    steps: int | None,
+    cell_size: float,
+    copies: int,
+    holdout_every: int,
+    eval_every: int,
+    seed: int,
+) -> Any:
+    """The cell route's options from the command line (one place for single and tiled maps)."""
+    from soar.cellmap.build import CellBuildOptions
+    from soar.cellmap.head import DEFAULT_STEPS, HeadTraining
 
     training = HeadTraining(steps=DEFAULT_STEPS if steps is None else steps, seed=seed)
     if minutes is not None:
         training.max_minutes = minutes
-    opts = CellBuildOptions(
+    return CellBuildOptions(
         cell_size=cell_size,
         copies=copies,
         training=training,
@@ -254,10 +294,74 @@ def _build_cells(
         eval_every=eval_every,
         seed=seed,
     )
+
+
+@dataclass
+class _Tiling:
+    size: float
+    overlap: float
+    workers: int
+    index: int | None
+    staging: Path
+
+
+def _build_tiled(
+    scene: Path,
+    store: Path,
+    map_id: str,
+    train_seqs: list[str],
+    test_seqs: list[str],
+    opts: Any,
+    work: Path,
+    tiling: _Tiling,
+    t0: float,
+) -> None:
+    """A tiled map: every tile here (``workers`` at a time), or one tile (``--tile-index``) and,
+    when it finds every tile staged, the assembly."""
+    from soar.cellmap import tilebuild
+    from soar.data.sequence import DatasetError
+
+    timings: dict[str, float] = {}
     try:
-        path, summary, timings = build_cell_map(
-            scene, store, map_id, _split(train_seqs), _split(test_seqs), opts, work
-        )
+        if tiling.size <= 0:
+            raise ValueError("--tile-index needs --tile-size")
+        tiles = tilebuild.plan_scene(scene, train_seqs, tiling.size, tiling.overlap)
+        tiling.staging.mkdir(parents=True, exist_ok=True)
+        if tiling.index is not None:
+            if not 0 <= tiling.index < len(tiles):
+                raise ValueError(
+                    f"--tile-index {tiling.index}: the plan has {len(tiles)} tiles (0-{len(tiles) - 1})"
+                )
+            with Phase(timings, f"tile {tiles[tiling.index].name}"):
+                tilebuild.build_tile(scene, tiles[tiling.index], map_id, train_seqs, opts, tiling.staging)
+            packages = [tilebuild.staged_tile(tiling.staging, t, map_id) for t in tiles]
+            missing = [t.name for t, p in zip(tiles, packages, strict=True) if p is None]
+            if missing or not tilebuild.claim_assembly(tiling.staging):
+                typer.echo(
+                    f"staged tile {tiles[tiling.index].name}; waiting for {missing or 'the assembler'}",
+                    err=True,
+                )
+                return
+        else:
+            typer.echo(f"{len(tiles)} tiles of {tiling.size:g} m, {tiling.workers} at a time", err=True)
+            with Phase(timings, "tiles"):
+                tilebuild.build_tiles(scene, tiles, map_id, train_seqs, opts, tiling.staging, tiling.workers)
+            packages = [tilebuild.staged_tile(tiling.staging, t, map_id) for t in tiles]
+        record = tilebuild.plan_record(tiles, tiling.size, tiling.overlap, tiling.workers)
+        record.update({"scene": scene.name, "sequences": train_seqs})
+        with Phase(timings, "assemble"):
+            path, summary = tilebuild.assemble(
+                store,
+                map_id,
+                tiles,
+                [p for p in packages if p is not None],
+                scene,
+                test_seqs,
+                opts,
+                work,
+                record,
+                timings,
+            )
     except (ValueError, FileNotFoundError, DatasetError) as exc:
         typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
         raise typer.Exit(2) from None

@@ -238,6 +238,8 @@ class Localization:
     # "global" (searched the whole map) or "tracking" (near a pose prior).
     mode: str = "global"
     deskewed: bool = False
+    # A tiled map's tiles searched, the one that answered first (empty for a single map).
+    tiles: tuple[str, ...] = ()
 
 
 def check_points(points: Any, limits: dict[str, int]) -> np.ndarray:
@@ -495,10 +497,17 @@ class MapModel:
 
 
 def load_map(version_dir: Path, **kwargs: Any) -> MapModel:
-    """Load and validate one map version; raises MapError with a clear message."""
+    """Load and validate one map version; raises MapError with a clear message.
+
+    A tiled map (manifest method ``tiles``) gives a ``soar.tiles.TiledMap``, which loads its
+    tiles on demand and answers like a ``MapModel``."""
     version_dir = Path(version_dir)
     if not version_dir.is_dir():
         raise MapError(f"{version_dir}: no such map version")
+    if read_manifest(version_dir).get("method") == "tiles":
+        from soar.tiles import TiledMap
+
+        return TiledMap(version_dir, **kwargs)  # type: ignore[return-value]
     return MapModel(version_dir, **kwargs)
 
 

@@ -50,16 +50,34 @@ class CellBuildOptions:
     calib_6dof_frames: int = 24
     surface_voxel: float = 1.0  # 0 = no surface layer (no refinement)
     seed: int = 0
+    # Only the frames flown over this box (xmin, ymin, xmax, ymax; world metres): a tile's build.
+    region: tuple[float, float, float, float] | None = None
 
 
-def _frames(paths: list[Path], holdout_every: int, held_out: bool) -> list[Any]:
+def _in_region(pose: np.ndarray, region: tuple[float, float, float, float] | None) -> bool:
+    if region is None:
+        return True
+    x, y = float(pose[0, 3]), float(pose[1, 3])
+    return region[0] <= x < region[2] and region[1] <= y < region[3]
+
+
+def _frames(
+    paths: list[Path],
+    holdout_every: int,
+    held_out: bool,
+    region: tuple[float, float, float, float] | None = None,
+) -> list[Any]:
     from soar.buildsteps import is_held_out
     from soar.data.sequence import open_sequence
 
     out = []
     for p in paths:
         seq = open_sequence(p)
-        out += [seq[i] for i in range(len(seq)) if is_held_out(i, holdout_every) == held_out]
+        out += [
+            seq[i]
+            for i in range(len(seq))
+            if is_held_out(i, holdout_every) == held_out and _in_region(seq.poses[i], region)
+        ]
     return out
 
 
@@ -86,7 +104,7 @@ def build_cell_map(
     torch.manual_seed(opts.seed)
     train_paths = [scene / s for s in train_seqs]
     with Phase(timings, "descriptors"):
-        frames = _frames(train_paths, opts.holdout_every, held_out=False)
+        frames = _frames(train_paths, opts.holdout_every, held_out=False, region=opts.region)
         if not frames:
             raise ValueError(f"no training frames in {[str(p) for p in train_paths]}")
         rows = extract_rows(frames, opts.descriptors, copies=opts.copies, seed=opts.seed)
@@ -296,7 +314,7 @@ def calibrate_cells(model: Any, train_paths: list[Path], opts: CellBuildOptions)
     from soar.evaluate import evaluate_frame
     from soar.pose import Confidence, solve_pose
 
-    held = _frames(train_paths, opts.holdout_every, held_out=True)
+    held = _frames(train_paths, opts.holdout_every, held_out=True, region=opts.region)
     report: dict[str, Any] = {}
     models = []
     for gravity, frames in (("imu", held), ("none", held[:: max(1, len(held) // opts.calib_6dof_frames)])):
