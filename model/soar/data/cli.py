@@ -16,7 +16,12 @@ def synth(
     seed: int = typer.Option(0, help="Seed: the same seed gives identical bytes."),
     preset: str = typer.Option("os1-32-512", help="Sensor preset: os1-128 or os1-32-512."),
     extent: float = typer.Option(320.0, help="Scene extent in metres (square)."),
-    frames: int = typer.Option(200, "--frames", help="Stored frames per sequence."),
+    frames: int = typer.Option(
+        None,
+        "--frames",
+        help="Stored frames per sequence (default: 200 at 320 m, more over larger scenes so the "
+        "flights cover them; soar.data.flights.coverage).",
+    ),
     rate: float = typer.Option(1.0, "--rate", help="Stored frames per second of flight."),
 ) -> None:
     """Generate scenes, UAV flights (01, 02 train; 03, 04 test) and simulated scans."""
@@ -31,6 +36,10 @@ def synth(
         raise typer.BadParameter(
             f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}", param_hint="--preset"
         )
+    if frames is None:
+        from soar.data.flights import coverage
+
+        frames = coverage(extent).frames
     try:
         cfg = SynthConfig(
             tuple(s.strip() for s in scenes.split(",") if s.strip()), seed, preset, extent, frames, rate

@@ -32,16 +32,57 @@ class FlightPlan:
     speed_mean: float
 
 
-def default_plans(rng: np.random.Generator) -> dict[str, FlightPlan]:
-    """Four sequences: 01/02 train, 03/04 test; tests cross the training routes at other angles/altitudes."""
+def default_plans(rng: np.random.Generator, extent: float = 320.0) -> dict[str, FlightPlan]:
+    """Four sequences: 01/02 train, 03/04 test; tests cross the training routes at other angles/altitudes.
+
+    Over a scene larger than the 320 m reference the drones fly faster (``coverage``)."""
     u = rng.uniform
     a = u(0, 180)
+    v = coverage(extent).speed_scale
     return {
-        "01": FlightPlan("lawnmower", a, u(55, 70), 0.0, u(45, 55), u(60, 70), 5.5),
-        "02": FlightPlan("loop", a + 90, 0.0, 0.0, u(65, 75), u(75, 85), 6.0),
-        "03": FlightPlan("lawnmower", a + u(30, 60), u(60, 80), u(15, 30), u(75, 85), u(45, 55), 5.0),
-        "04": FlightPlan("tour", a + u(100, 150), 0.0, 0.0, u(40, 50), u(70, 80), 6.5),
+        "01": FlightPlan("lawnmower", a, u(55, 70), 0.0, u(45, 55), u(60, 70), 5.5 * v),
+        "02": FlightPlan("loop", a + 90, 0.0, 0.0, u(65, 75), u(75, 85), 6.0 * v),
+        "03": FlightPlan("lawnmower", a + u(30, 60), u(60, 80), u(15, 30), u(75, 85), u(45, 55), 5.0 * v),
+        "04": FlightPlan("tour", a + u(100, 150), 0.0, 0.0, u(40, 50), u(70, 80), 6.5 * v),
     }
+
+
+# The benchmark's scenes: 320 m flown by 200 frames at 1 Hz. Its lawn-mower route (lanes ~62 m
+# apart over the scene less a 30 m margin) is ~1.34 km, of which 200 s at 5.5 m/s fly ~0.8.
+REFERENCE_EXTENT = 320.0
+REFERENCE_FRAMES = 200
+MEAN_LANE_SPACING = 62.5
+MAX_SPEED_SCALE = 2.0  # 11-13 m/s: a survey multirotor's cruise
+
+
+@dataclass(frozen=True)
+class Coverage:
+    """How flights over a scene of some extent cover it as the reference scene's do."""
+
+    extent: float
+    route_scale: float  # lawn-mower route length against the reference scene's
+    speed_scale: float  # drones fly this much faster ...
+    frames: int  # ... and this many frames per sequence at 1 Hz
+
+
+def _lawnmower_length(extent: float) -> float:
+    span = 2 * (extent / 2 - min(30.0, 0.3 * extent / 2))
+    return (span / MEAN_LANE_SPACING + 1) * span
+
+
+def coverage(extent: float) -> Coverage:
+    """Frames (at 1 Hz) and speed for flights that cover a scene of ``extent`` metres as 200 frames
+    cover 320 m: the lawn-mower route grows with the area (lanes stay a sensor swath apart), so the
+    flown distance must too; speed takes up to 2x of it, frames the rest. The reference scene
+    gets the reference plan unchanged (so its data stays byte-identical)."""
+    if not extent > 0:
+        raise ValueError(f"extent must be > 0, got {extent}")
+    ratio = _lawnmower_length(extent) / _lawnmower_length(REFERENCE_EXTENT)
+    if ratio <= 1.0:
+        return Coverage(extent, ratio, 1.0, REFERENCE_FRAMES)
+    speed = min(MAX_SPEED_SCALE, float(np.sqrt(ratio)))
+    frames = int(np.ceil(REFERENCE_FRAMES * ratio / speed))
+    return Coverage(extent, ratio, speed, frames)
 
 
 def _rot2(deg: float) -> np.ndarray:

@@ -110,7 +110,7 @@ def synth_scene(kind: str, out_root: Path, cfg: SynthConfig, on_frame=None, sequ
     (out / "scene.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
     sensor = preset(cfg.preset)
     sim = LidarSimulator(scene.vertices, scene.faces, sensor)
-    plans = default_plans(np.random.default_rng([cfg.seed, KINDS.index(kind), 1]))
+    plans = default_plans(np.random.default_rng([cfg.seed, KINDS.index(kind), 1]), cfg.extent)
     points = {
         seq: synth_sequence(scene, sensor, plans[seq], seq, out, cfg, sim, on_frame) for seq in sequences
     }
