@@ -82,9 +82,10 @@ def localize_cmd(
 
 
 def register(app: typer.Typer) -> None:
-    from soar.mapbuild import build_cmd, export_cmd
+    from soar.mapbuild import build_cmd, export_cmd, tiles_cmd
 
     app.command("localize")(localize_cmd)
     app.command("export")(export_cmd)
     map_app.command("build")(build_cmd)
+    map_app.command("tiles")(tiles_cmd)
     app.add_typer(map_app, name="map")

@@ -368,6 +368,31 @@ def _build_tiled(
     _report(path, summary, timings, time.perf_counter() - t0)
 
 
+def tiles_cmd(
+    scene: Path = typer.Option(..., "--scene", help="Scene directory."),
+    train_seqs: str = typer.Option("01,02", help="Training sequences."),
+    tile_size: float = typer.Option(500.0, help="Tile width in metres."),
+    tile_overlap: float = typer.Option(100.0, help="Training reaches this far past a tile."),
+) -> None:
+    """Print the tiles `soar map build --tile-size` would build (JSON): their count is an
+    Indexed Job's completions."""
+    import json
+
+    from soar.cellmap.tilebuild import flight_positions
+    from soar.data.sequence import DatasetError
+    from soar.tiles import plan_tiles
+
+    try:
+        xy = flight_positions(scene, _split(train_seqs))
+        tiles = plan_tiles(xy, tile_size, tile_overlap)
+    except (ValueError, DatasetError) as exc:
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(2) from None
+    frames = [int(t.contains(xy, t.margin).sum()) for t in tiles]
+    out = [dict(t.to_dict(), index=i, frames=n) for i, (t, n) in enumerate(zip(tiles, frames, strict=True))]
+    typer.echo(json.dumps({"tiles": len(tiles), "plan": out}, indent=2))
+
+
 def _fast_checkpoint(
     source: Any,
     encoder: str | None,

@@ -100,3 +100,31 @@ def test_a_query_with_a_prior_loads_only_its_tile(built) -> None:
     loc = model.localize(frame.points, gravity=gravity, pose_prior=Prior(x, y, 40.0, 0.1))
     assert model.loaded == [want] and loc.tiles == (want,)
     assert loc.pose.shape == (4, 4) and np.isfinite(loc.pose).all()
+
+
+def test_one_call_per_tile_stages_them_and_the_last_assembles(built, tmp_path) -> None:
+    """What the Indexed Job's pods run: `soar map build --tile-index i`, one call each."""
+    from typer.testing import CliRunner
+
+    from soar.cli import build_app
+
+    scene, app, runner = built["scene"], build_app(), CliRunner()
+    span = np.ptp(built["xy"], axis=0)
+    size = f"{0.6 * span.max():.1f}"
+    common = ["--scene", str(scene), "--train-seqs", "01", "--tile-size", size, "--tile-overlap", "2"]
+    planned = runner.invoke(app, ["map", "tiles", *common])
+    assert planned.exit_code == 0, planned.output
+    count = json.loads(planned.stdout)["tiles"]
+    assert count >= 2
+    store, staging = tmp_path / "maps", tmp_path / "maps" / ".staging" / "job-1"
+    build = ["map", "build", *common, "--test-seqs", "03", "--eval-every", "8", "--steps", "8"]
+    build += ["--out", str(store / "lab"), "--staging", str(staging), "--work", str(tmp_path / "w")]
+    for i in range(count):
+        res = runner.invoke(app, [*build, "--tile-index", str(i)])
+        assert res.exit_code == 0, res.output
+        assembled = [p for p in (store / "lab").glob("*") if not p.name.startswith(".")]
+        assert len(assembled) == (1 if i == count - 1 else 0)  # only the last call assembles
+    manifest = json.loads((assembled[0] / MANIFEST_FILE).read_text())
+    assert len(manifest["tiles"]) == count and manifest["training"]["tile_size_m"] == float(size)
+    bad = runner.invoke(app, [*build, "--tile-index", str(count)])
+    assert bad.exit_code == 2 and "tile-index" in bad.output

@@ -83,3 +83,17 @@ def test_a_running_replica_picks_up_built_versions(tmp_path):
         )
         publish(store, "town", "20270102T000000Z")
         wait_for(url, "20270102T000000Z")
+
+
+def test_job_builds_one_tile_per_pod_into_one_staging_area(mapbuild_job):
+    spec = mapbuild_job["spec"]
+    container = spec["template"]["spec"]["containers"][0]
+    script = container["args"][0]
+    assert '--tile-index "$JOB_COMPLETION_INDEX"' in script and "--tile-size" in script
+    # Every pod of one Job stages under the Job's name, inside the store (hidden: no map id).
+    env = {e["name"]: e for e in container["env"]}
+    assert env["BUILD_ID"]["valueFrom"]["fieldRef"]["fieldPath"] == (
+        "metadata.labels['batch.kubernetes.io/job-name']"
+    )
+    assert '--staging "/maps/.staging/$BUILD_ID"' in script
+    assert spec["completions"] == spec["parallelism"] == spec["maxFailedIndexes"]
