@@ -20,6 +20,7 @@ SOURCE_TO_PROTO = {
     "request": pb.GRAVITY_SOURCE_REQUEST,
     "scan": pb.GRAVITY_SOURCE_SCAN,
     "none": pb.GRAVITY_SOURCE_NONE,
+    "request_corrected": pb.GRAVITY_SOURCE_REQUEST_CORRECTED,
 }
 
 
@@ -41,8 +42,12 @@ def parse_gravity(down: object, sigma_deg: object = None) -> GravityPrior:
     if not isinstance(down, list | tuple) or len(down) != 3:
         raise invalid(f"gravity must be three numbers x, y, z (a down vector), got {down!r}")
     vec = tuple(_number(v, "gravity component") for v in down)
-    if math.sqrt(sum(v * v for v in vec)) < 1e-6:
+    if math.hypot(*vec) < 1e-6:  # hypot, not sqrt(sum of squares): 1e308 squared overflows
         raise invalid("gravity must not be the zero vector: it is a direction (pointing down)")
+    # Only the direction matters: scale by the largest component first, so that a vector of
+    # huge components (1e308, 1e308, 1e308) normalises to what it points at instead of 0/inf.
+    scale = max(abs(v) for v in vec)
+    vec = tuple(v / scale for v in vec)
     sigma = DEFAULT_SIGMA_DEG if sigma_deg is None else _number(sigma_deg, "gravity sigma_deg")
     if not 0.0 <= sigma <= 90.0:
         raise invalid(f"gravity sigma_deg must be in [0, 90] degrees, got {sigma:g}")

@@ -1,5 +1,5 @@
 """Two things grpcio does not do on its own: INVALID_ARGUMENT for a message that does not
-parse, and reflection under grpc.reflection.v1 beside v1alpha.
+parse, and reflection under grpc.reflection.v1 beside v1alpha (both for grpc.aio).
 
 - grpcio answers a request it cannot deserialize with INTERNAL ("Exception deserializing
   request!"), which reads as a server bug. `DecodeAsInvalidArgument` makes every method's
@@ -12,12 +12,14 @@ parse, and reflection under grpc.reflection.v1 beside v1alpha.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+import inspect
+from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Any
 
 import grpc
 from google.protobuf import descriptor_pb2, descriptor_pool
 from grpc_reflection.v1alpha import reflection, reflection_pb2
+from grpc_reflection.v1alpha._async import ReflectionServicer as AsyncReflectionServicer
 
 REFLECTION_V1 = "grpc.reflection.v1.ServerReflection"
 
@@ -44,33 +46,56 @@ def _tolerant(deserializer: Callable[[bytes], Any] | None) -> Callable[[bytes], 
 
 
 def _unary(behavior: Callable[..., Any]) -> Callable[..., Any]:
-    def run(request: Any, context: grpc.ServicerContext) -> Any:
+    if inspect.isasyncgenfunction(behavior):  # unary request, streamed responses
+
+        async def run_stream(request: Any, context: grpc.aio.ServicerContext) -> AsyncIterator[Any]:
+            if isinstance(request, Unparsable):
+                await context.abort(grpc.StatusCode.INVALID_ARGUMENT, request.message)
+            async for response in behavior(request, context):
+                yield response
+
+        return run_stream
+
+    async def run(request: Any, context: grpc.aio.ServicerContext) -> Any:
         if isinstance(request, Unparsable):
-            context.abort(grpc.StatusCode.INVALID_ARGUMENT, request.message)
-        return behavior(request, context)
+            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, request.message)
+        return await behavior(request, context)
 
     return run
 
 
 def _streaming(behavior: Callable[..., Any]) -> Callable[..., Any]:
-    def run(requests: Iterator[Any], context: grpc.ServicerContext) -> Any:
-        def checked() -> Iterator[Any]:
-            for request in requests:
+    def checked(requests: AsyncIterator[Any], context: grpc.aio.ServicerContext) -> AsyncIterator[Any]:
+        async def gen() -> AsyncIterator[Any]:
+            async for request in requests:
                 if isinstance(request, Unparsable):
                     # The stream cannot pair an unreadable message with a request id: end it.
-                    context.abort(grpc.StatusCode.INVALID_ARGUMENT, request.message)
+                    await context.abort(grpc.StatusCode.INVALID_ARGUMENT, request.message)
                 yield request
 
-        return behavior(checked(), context)
+        return gen()
+
+    if inspect.isasyncgenfunction(behavior):
+
+        async def run_stream(requests: AsyncIterator[Any], context: grpc.aio.ServicerContext) -> Any:
+            async for response in behavior(checked(requests, context), context):
+                yield response
+
+        return run_stream
+
+    async def run(requests: AsyncIterator[Any], context: grpc.aio.ServicerContext) -> Any:
+        return await behavior(checked(requests, context), context)
 
     return run
 
 
-class DecodeAsInvalidArgument(grpc.ServerInterceptor):
-    def intercept_service(
-        self, continuation: Callable[[grpc.HandlerCallDetails], Any], details: grpc.HandlerCallDetails
+class DecodeAsInvalidArgument(grpc.aio.ServerInterceptor):
+    async def intercept_service(
+        self,
+        continuation: Callable[[grpc.HandlerCallDetails], Awaitable[Any]],
+        details: grpc.HandlerCallDetails,
     ) -> Any:
-        handler = continuation(details)
+        handler = await continuation(details)
         if handler is None or not hasattr(handler, "_replace"):
             return handler
         wrap = _streaming if handler.request_streaming else _unary
@@ -105,11 +130,11 @@ def _register_v1_descriptor() -> None:
     pool.Add(proto)
 
 
-def enable_reflection(service_names: tuple[str, ...], server: grpc.Server) -> None:
-    """Reflection v1alpha and v1 over the same servicer; both list every name given."""
+def enable_reflection(service_names: tuple[str, ...], server: grpc.aio.Server) -> None:
+    """Reflection v1alpha and v1 over the same (asyncio) servicer; both list every name given."""
     _register_v1_descriptor()
     names = (*service_names, reflection.SERVICE_NAME, REFLECTION_V1)
-    servicer = reflection.ReflectionServicer(names)
+    servicer = AsyncReflectionServicer(names)
     method = grpc.stream_stream_rpc_method_handler(
         servicer.ServerReflectionInfo,
         request_deserializer=reflection_pb2.ServerReflectionRequest.FromString,

@@ -1,21 +1,27 @@
-"""The gRPC front end: LocalizationService, AdminService, per-map health and reflection.
+"""The gRPC front end on grpc.aio: LocalizationService, AdminService, per-map health, reflection.
 
-`create_grpc_server` builds and binds a server without starting it, so tests bind port 0.
+Every call is a coroutine on one event loop (its own thread, `GrpcRunner`), so an open
+LocalizeStream that sends nothing costs memory, not a thread: a fleet's idle streams never
+starve Health/Check or ListMaps. CPU work never runs on the loop: decoding and checking a
+scan go to a small decode pool, the map's work to the bounded AdmissionExecutor (whose
+refusals stay immediate), blocking registry calls to the loop's default executor.
+`create_grpc_server` builds and binds a server (inside a running loop) without starting it,
+so tests bind port 0.
 """
 
 from __future__ import annotations
 
-import functools
+import asyncio
 import logging
-import queue
 import threading
 import time
-from collections.abc import Iterator
-from concurrent.futures import Future, ThreadPoolExecutor
-from typing import Any
+from collections.abc import AsyncIterator, Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, TypeVar
 
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_health.v1._async import HealthServicer as AsyncHealthServicer
 
 from soar_client.proto import admin_pb2, admin_pb2_grpc
 from soar_client.proto import localization_pb2 as pb
@@ -27,9 +33,12 @@ from soar_service.gravity import from_proto as gravity_from_proto
 from soar_service.grpc_extras import DecodeAsInvalidArgument, enable_reflection
 from soar_service.localizer import Localizer, new_request_id
 from soar_service.metrics import ServiceMetrics
+from soar_service.priors import motion_from_proto, pose_prior_from_proto
 from soar_service.registry import MapRegistry, check_map_id
 from soar_service.results import LocalizeOutcome
 from soar_service.settings import Settings
+from soar_service.stream_limits import StreamLimits
+from soar_service.stream_track import StreamTrack
 
 log = logging.getLogger("soar_service.grpc")
 
@@ -37,38 +46,60 @@ LOCALIZATION_SERVICE = pb.DESCRIPTOR.services_by_name["LocalizationService"].ful
 ADMIN_SERVICE = admin_pb2.DESCRIPTOR.services_by_name["AdminService"].full_name
 MAP_HEALTH_PREFIX = "soar.map."
 MAPINFO_FIELDS = {f.name for f in pb.MapInfo.DESCRIPTOR.fields}
+T = TypeVar("T")
 
 
 def map_info(info: dict[str, Any]) -> pb.MapInfo:
-    return pb.MapInfo(**{k: v for k, v in info.items() if k in MAPINFO_FIELDS})
+    return pb.MapInfo(**{k: v for k, v in info.items() if k in MAPINFO_FIELDS and v is not None})
 
 
-def _abort(context: grpc.ServicerContext, err: ServiceError, request_id: str = "") -> None:
+async def _abort(context: grpc.aio.ServicerContext, err: ServiceError, request_id: str = "") -> None:
     trailing = [("x-request-id", request_id)] if request_id else []
     if err.retry_after_ms is not None:
         trailing.append(("retry-after-ms", str(err.retry_after_ms)))
-    if trailing:
-        context.set_trailing_metadata(tuple(trailing))
-    context.abort(err.grpc_code, err.message)
+    await context.abort(err.grpc_code, err.message, trailing_metadata=tuple(trailing))
+
+
+def _remaining(context: grpc.aio.ServicerContext) -> float | None:
+    try:
+        return context.time_remaining()
+    except Exception:  # no deadline on some transports
+        return None
 
 
 class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
-    def __init__(self, settings: Settings, localizer: Localizer, metrics: ServiceMetrics) -> None:
+    def __init__(
+        self,
+        settings: Settings,
+        localizer: Localizer,
+        metrics: ServiceMetrics,
+        decode_pool: ThreadPoolExecutor,
+        streams: StreamLimits,
+    ) -> None:
         self.settings = settings
         self.localizer = localizer
         self.registry = localizer.registry
         self.metrics = metrics
+        self.decode_pool = decode_pool
+        self.streams = streams
 
-    def _start(self, req: Any, request_id: str, remaining_s: float | None) -> tuple[Future, float]:
+    async def _off_loop(self, fn: Callable[..., T], *args: Any) -> T:
+        return await asyncio.get_running_loop().run_in_executor(self.decode_pool, fn, *args)
+
+    def _prepare(self, req: Any, request_id: str, deadline_at: float, track: StreamTrack | None):
+        """Check, decode and admit one request (runs in the decode pool): the job's future."""
         received = time.monotonic()
-        deadline_at = self.localizer.deadline_at(remaining_s)
         check_map_id(req.map_id)
         self.registry.require(req.map_id)
         gravity = gravity_from_proto(req)
+        prior, source = pose_prior_from_proto(req), "request"
+        if prior is None and track is not None:
+            prior, source = track.prior(received), "stream"
+        motion = motion_from_proto(req)
         t0 = time.monotonic()
-        points = self.localizer.decode_payload(req.scan.payload)
+        points = self.localizer.decode_payload(req.scan.payload, req.scan.content_type)
         decode_ms = 1000.0 * (time.monotonic() - t0)
-        fut = self.localizer.submit(
+        return self.localizer.submit(
             req.map_id,
             points,
             request_id=request_id,
@@ -77,12 +108,24 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
             decode_ms=decode_ms,
             received_at=received,
             gravity=gravity,
+            pose_prior=prior,
+            motion=motion,
+            prior_source=source,
         )
-        return fut, deadline_at
+
+    async def _localize(
+        self, req: Any, rid: str, remaining_s: float | None, track: StreamTrack | None = None
+    ) -> LocalizeOutcome:
+        deadline_at = self.localizer.deadline_at(remaining_s)
+        fut = await self._off_loop(self._prepare, req, rid, deadline_at, track)
+        outcome = await self.localizer.outcome(fut, deadline_at)
+        if track is not None:
+            track.update(outcome.status, outcome.pose)
+        return outcome
 
     def _record(
         self, transport: str, req: Any, rid: str, code: str, outcome: LocalizeOutcome | None, t0: float
-    ):
+    ) -> None:
         latency_ms = 1000.0 * (time.monotonic() - t0)
         self.metrics.observe(transport, req.map_id, code, outcome)
         log.info(
@@ -95,94 +138,133 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
                 "code": code,
                 "latency_ms": round(latency_ms, 2),
                 "transport": transport,
+                "mode": outcome.mode if outcome is not None else None,
             },
         )
 
-    def Localize(self, request: pb.LocalizeRequest, context: grpc.ServicerContext) -> pb.LocalizeResponse:
+    async def Localize(
+        self, request: pb.LocalizeRequest, context: grpc.aio.ServicerContext
+    ) -> pb.LocalizeResponse:
         t0 = time.monotonic()
         rid = request.request_id or new_request_id()
         code, outcome = "OK", None
         try:
-            fut, deadline_at = self._start(request, rid, context.time_remaining())
-            context.add_callback(fut.cancel)  # client gone: drop the job if it has not started
-            outcome = self.localizer.wait(fut, deadline_at)
+            outcome = await self._localize(request, rid, _remaining(context))
             context.set_trailing_metadata((("x-request-id", rid),))
             return pb.LocalizeResponse(result=outcome.to_proto())
         except ServiceError as err:
             code = err.code
-            _abort(context, err, rid)
+            await _abort(context, err, rid)
             raise  # not reached: abort raises
+        except asyncio.CancelledError:
+            code = "CANCELLED"
+            raise
         finally:
             self._record("grpc", request, rid, code, outcome, t0)
 
-    def LocalizeStream(
-        self, request_iterator: Iterator[pb.LocalizeStreamRequest], context: grpc.ServicerContext
-    ) -> Iterator[pb.LocalizeStreamResponse]:
-        out: queue.Queue[pb.LocalizeStreamResponse | tuple[str, int]] = queue.Queue()
-        slots = threading.Semaphore(self.settings.stream_concurrency)  # bounded work per stream
-
-        def answer(req: Any, rid: str, t0: float, fut: Future | None, err: ServiceError | None) -> None:
-            outcome = None
-            if fut is not None:
-                try:
-                    outcome = fut.result()
-                except ServiceError as exc:
-                    err = exc
-                except Exception as exc:  # cancelled or internal: still one answer per request
-                    err = ServiceError("INTERNAL", f"internal error: {type(exc).__name__}")
-            if outcome is not None:
-                out.put(pb.LocalizeStreamResponse(request_id=rid, result=outcome.to_proto()))
-                self._record("grpc-stream", req, rid, "OK", outcome, t0)
-            else:
-                assert err is not None
-                error = pb.Error(code=err.grpc_code.value[0], message=err.message)
-                out.put(pb.LocalizeStreamResponse(request_id=rid, error=error))
-                self._record("grpc-stream", req, rid, err.code, None, t0)
-            slots.release()
-
-        def reader() -> None:
-            sent = 0
-            try:
-                for req in request_iterator:
-                    slots.acquire()
-                    sent += 1
-                    t0 = time.monotonic()
-                    rid = req.request_id or new_request_id()
-                    try:
-                        fut, _ = self._start(req, rid, None)
-                    except ServiceError as err:
-                        answer(req, rid, t0, None, err)
-                        continue
-                    fut.add_done_callback(functools.partial(answer, req, rid, t0, err=None))
-            except Exception as exc:  # the client cancelled or the stream broke
-                log.debug("stream reader ended: %s", exc)
-            finally:
-                out.put(("done", sent))
-
-        threading.Thread(target=reader, name="soar-stream-reader", daemon=True).start()
-        answered, total = 0, None
-        while total is None or answered < total:
-            item = out.get()
-            if isinstance(item, tuple):
-                total = item[1]
-                continue
-            answered += 1
-            yield item
-
-    def ListMaps(self, request: pb.ListMapsRequest, context: grpc.ServicerContext) -> pb.ListMapsResponse:
-        maps = []
-        for map_id in self.registry.map_ids():
-            try:
-                maps.append(map_info(self.registry.info(map_id)))
-            except ServiceError:
-                continue  # removed while listing
-        return pb.ListMapsResponse(maps=maps)
-
-    def GetMap(self, request: pb.GetMapRequest, context: grpc.ServicerContext) -> pb.GetMapResponse:
+    async def LocalizeStream(
+        self, request_iterator: AsyncIterator[pb.LocalizeStreamRequest], context: grpc.aio.ServicerContext
+    ) -> AsyncIterator[pb.LocalizeStreamResponse]:
         try:
-            return pb.GetMapResponse(map=map_info(self.registry.info(request.map_id)))
+            slot = self.streams.open(context.peer())
+            slot.__enter__()
         except ServiceError as err:
-            _abort(context, err)
+            await _abort(context, err)
+            return
+        s = self.settings
+        track = StreamTrack(
+            speed_mps=s.track_speed_mps,
+            base_sigma_m=s.track_sigma_m,
+            yaw_rate_dps=s.track_yaw_rate_dps,
+            max_age_s=s.track_max_age_s,
+        )
+        out: asyncio.Queue[pb.LocalizeStreamResponse] = asyncio.Queue()
+        slots = asyncio.Semaphore(s.stream_concurrency)  # bounded work per stream
+        tasks: set[asyncio.Task] = set()
+        state: dict[str, Any] = {"sent": 0, "done": False, "error": None}
+        wake = asyncio.Event()
+
+        async def answer(req: Any) -> None:
+            t0 = time.monotonic()
+            rid = req.request_id or new_request_id()
+            try:
+                outcome = await self._localize(req, rid, None, track)
+                resp = pb.LocalizeStreamResponse(request_id=rid, result=outcome.to_proto())
+                self._record("grpc-stream", req, rid, "OK", outcome, t0)
+            except ServiceError as err:
+                error = pb.Error(code=err.grpc_code.value[0], message=err.message)
+                resp = pb.LocalizeStreamResponse(request_id=rid, error=error)
+                self._record("grpc-stream", req, rid, err.code, None, t0)
+            except Exception as exc:  # internal: still one answer per request
+                log.exception("stream request failed")
+                error = pb.Error(
+                    code=grpc.StatusCode.INTERNAL.value[0], message=f"internal error: {type(exc).__name__}"
+                )
+                resp = pb.LocalizeStreamResponse(request_id=rid, error=error)
+            finally:
+                slots.release()
+            await out.put(resp)
+
+        async def reader() -> None:
+            try:
+                async for req in request_iterator:
+                    await slots.acquire()
+                    state["sent"] += 1
+                    task = asyncio.create_task(answer(req))
+                    tasks.add(task)
+                    task.add_done_callback(tasks.discard)
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:  # an abort (unparsable message) or a broken stream
+                state["error"] = exc
+            finally:
+                state["done"] = True
+                wake.set()
+
+        read = asyncio.create_task(reader())
+        answered = 0
+        try:
+            while True:
+                if state["done"] and answered >= state["sent"] and out.empty():
+                    break
+                getter = asyncio.ensure_future(out.get())
+                waker = asyncio.ensure_future(wake.wait())
+                done, _ = await asyncio.wait({getter, waker}, return_when=asyncio.FIRST_COMPLETED)
+                waker.cancel()
+                if getter in done:
+                    answered += 1
+                    yield getter.result()
+                else:
+                    getter.cancel()
+                    wake.clear()
+            if state["error"] is not None and isinstance(state["error"], grpc.aio.AbortError):
+                raise state["error"]
+        finally:
+            read.cancel()
+            for task in list(tasks):
+                task.cancel()
+            slot.__exit__(None, None, None)
+
+    async def ListMaps(
+        self, request: pb.ListMapsRequest, context: grpc.aio.ServicerContext
+    ) -> pb.ListMapsResponse:
+        def collect() -> list[pb.MapInfo]:
+            maps = []
+            for map_id in self.registry.map_ids():
+                try:
+                    maps.append(map_info(self.registry.info(map_id)))
+                except ServiceError:
+                    continue  # removed while listing
+            return maps
+
+        return pb.ListMapsResponse(maps=await asyncio.to_thread(collect))
+
+    async def GetMap(self, request: pb.GetMapRequest, context: grpc.aio.ServicerContext) -> pb.GetMapResponse:
+        try:
+            info = await asyncio.to_thread(self.registry.info, request.map_id)
+            return pb.GetMapResponse(map=map_info(info))
+        except ServiceError as err:
+            await _abort(context, err)
             raise
 
 
@@ -191,66 +273,72 @@ class AdminServicer(admin_pb2_grpc.AdminServiceServicer):
         self.settings = settings
         self.registry = registry
 
-    def _auth(self, context: grpc.ServicerContext) -> None:
-        header = dict(context.invocation_metadata()).get("authorization")
+    def _auth(self, context: grpc.aio.ServicerContext) -> None:
+        header = dict(context.invocation_metadata() or ()).get("authorization")
         check_bearer(header, self.settings.admin_token)
 
-    def LoadMap(self, request: admin_pb2.LoadMapRequest, context: grpc.ServicerContext):
+    async def _call(self, context: grpc.aio.ServicerContext, fn: Callable[[], T]) -> T:
         try:
             self._auth(context)
-            info = self.registry.load(request.map_id, request.version or None)
-            return admin_pb2.LoadMapResponse(map=map_info(info))
+            return await asyncio.to_thread(fn)  # loading a map takes seconds: off the loop
         except ServiceError as err:
-            _abort(context, err)
+            await _abort(context, err)
             raise
 
-    def UnloadMap(self, request: admin_pb2.UnloadMapRequest, context: grpc.ServicerContext):
-        try:
-            self._auth(context)
-            return admin_pb2.UnloadMapResponse(was_loaded=self.registry.unload(request.map_id))
-        except ServiceError as err:
-            _abort(context, err)
-            raise
+    async def LoadMap(self, request: admin_pb2.LoadMapRequest, context: grpc.aio.ServicerContext):
+        info = await self._call(context, lambda: self.registry.load(request.map_id, request.version or None))
+        return admin_pb2.LoadMapResponse(map=map_info(info))
 
-    def ReloadMap(self, request: admin_pb2.ReloadMapRequest, context: grpc.ServicerContext):
-        try:
-            self._auth(context)
-            info, swapped, message = self.registry.reload(request.map_id)
-            return admin_pb2.ReloadMapResponse(map=map_info(info), swapped=swapped, message=message)
-        except ServiceError as err:
-            _abort(context, err)
-            raise
+    async def UnloadMap(self, request: admin_pb2.UnloadMapRequest, context: grpc.aio.ServicerContext):
+        was = await self._call(context, lambda: self.registry.unload(request.map_id))
+        return admin_pb2.UnloadMapResponse(was_loaded=was)
+
+    async def ReloadMap(self, request: admin_pb2.ReloadMapRequest, context: grpc.aio.ServicerContext):
+        info, swapped, message = await self._call(context, lambda: self.registry.reload(request.map_id))
+        return admin_pb2.ReloadMapResponse(map=map_info(info), swapped=swapped, message=message)
 
 
 class HealthReporter:
     """Keeps grpc.health.v1 in step with the registry: "" and the localization service follow
-    readiness; "soar.map.<id>" is SERVING while the map is loaded or loadable."""
+    readiness; "soar.map.<id>" is SERVING while the map is loaded or loadable.
 
-    def __init__(self, registry: MapRegistry) -> None:
-        self.servicer = health.HealthServicer(experimental_non_blocking=True)
+    The registry reports from its own threads; the asyncio health servicer lives on the
+    server's loop, so every change is handed to that loop."""
+
+    def __init__(self, registry: MapRegistry, loop: asyncio.AbstractEventLoop) -> None:
+        self.servicer = AsyncHealthServicer()
         self.registry = registry
+        self.loop = loop
         for name in ("", LOCALIZATION_SERVICE):
-            self.servicer.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
+            self._set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
         registry.add_listener(self.on_map)
         threading.Thread(target=self._follow_ready, name="soar-health", daemon=True).start()
+
+    def _set(self, name: str, status: int) -> None:
+        if self.loop.is_closed():
+            return
+        asyncio.run_coroutine_threadsafe(self.servicer.set(name, status), self.loop)
 
     def _follow_ready(self) -> None:
         ok = self.registry.wait_ready()
         status = health_pb2.HealthCheckResponse.SERVING if ok else health_pb2.HealthCheckResponse.NOT_SERVING
         for name in ("", LOCALIZATION_SERVICE):
-            self.servicer.set(name, status)
+            self._set(name, status)
 
     def on_map(self, map_id: str, state: str) -> None:
         name = MAP_HEALTH_PREFIX + map_id
         if state == "serving":
-            self.servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
+            self._set(name, health_pb2.HealthCheckResponse.SERVING)
         elif state == "not_serving":
-            self.servicer.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
+            self._set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
         else:
-            self.servicer.set(name, health_pb2.HealthCheckResponse.SERVICE_UNKNOWN)
+            self._set(name, health_pb2.HealthCheckResponse.SERVICE_UNKNOWN)
 
     def shutdown(self) -> None:
-        self.servicer.enter_graceful_shutdown()
+        """NOT_SERVING everywhere, now (callable from any thread)."""
+        if self.loop.is_closed():
+            return
+        asyncio.run_coroutine_threadsafe(self.servicer.enter_graceful_shutdown(), self.loop).result(5)
 
 
 def grpc_options(settings: Settings) -> list[tuple[str, int]]:
@@ -263,6 +351,9 @@ def grpc_options(settings: Settings) -> list[tuple[str, int]]:
         ("grpc.http2.min_ping_interval_without_data_ms", 10_000),
         ("grpc.http2.max_ping_strikes", 0),
         ("grpc.so_reuseport", 0),  # a second server on a taken port must fail, not share it
+        # HTTP/2 lets a connection open this many streams; the service's own per-connection
+        # limit (a clear RESOURCE_EXHAUSTED) sits below it, with room for unary calls.
+        ("grpc.max_concurrent_streams", settings.max_streams_per_connection + 100),
     ]
 
 
@@ -271,27 +362,91 @@ def create_grpc_server(
     registry: MapRegistry,
     executor: AdmissionExecutor,
     metrics: ServiceMetrics | None = None,
-) -> tuple[grpc.Server, int]:
-    """Build and bind (not start) the gRPC server; returns it with the bound port."""
+) -> tuple[grpc.aio.Server, int]:
+    """Build and bind (not start) the asyncio gRPC server; call it on the loop that will run it."""
+    loop = asyncio.get_running_loop()
     metrics = metrics or ServiceMetrics(registry)
-    # Handler threads only wait on the shared pool; enough of them that admission, not the
-    # gRPC thread pool, decides who waits (streams hold a thread each for their lifetime).
-    handlers = max(32, 4 * (settings.pool_size + settings.queue_size))
-    server = grpc.server(
-        ThreadPoolExecutor(max_workers=handlers, thread_name_prefix="soar-grpc"),
-        options=grpc_options(settings),
-        interceptors=[DecodeAsInvalidArgument()],
-    )
+    server = grpc.aio.server(options=grpc_options(settings), interceptors=[DecodeAsInvalidArgument()])
+    decode_pool = ThreadPoolExecutor(max_workers=settings.decode_threads, thread_name_prefix="soar-decode")
+    streams = StreamLimits(settings.max_streams, settings.max_streams_per_connection)
     localizer = Localizer(settings, registry, executor)
-    pb_grpc.add_LocalizationServiceServicer_to_server(
-        LocalizationServicer(settings, localizer, metrics), server
-    )
+    servicer = LocalizationServicer(settings, localizer, metrics, decode_pool, streams)
+    pb_grpc.add_LocalizationServiceServicer_to_server(servicer, server)
     admin_pb2_grpc.add_AdminServiceServicer_to_server(AdminServicer(settings, registry), server)
-    reporter = HealthReporter(registry)
+    reporter = HealthReporter(registry, loop)
     health_pb2_grpc.add_HealthServicer_to_server(reporter.servicer, server)
     enable_reflection((LOCALIZATION_SERVICE, ADMIN_SERVICE, health.SERVICE_NAME), server)
     port = server.add_insecure_port(f"{settings.host}:{settings.grpc_port}")
     if port == 0:
         raise OSError(f"cannot bind gRPC on {settings.host}:{settings.grpc_port}")
-    server.soar_health = reporter  # serve() marks shutdown with it
+    server.soar_health = reporter  # type: ignore[attr-defined]  # stop() marks shutdown with it
+    server.soar_streams = streams  # type: ignore[attr-defined]
+    server.soar_decode_pool = decode_pool  # type: ignore[attr-defined]
+    metrics.track_streams(streams)
     return server, port
+
+
+class GrpcRunner:
+    """The asyncio gRPC server on its own event loop thread, driven from synchronous code."""
+
+    def __init__(
+        self, settings: Settings, registry: MapRegistry, executor: AdmissionExecutor, metrics: ServiceMetrics
+    ) -> None:
+        self._args = (settings, registry, executor, metrics)
+        self.loop = asyncio.new_event_loop()
+        self.server: grpc.aio.Server | None = None
+        self.port: int | None = None
+        self._thread: threading.Thread | None = None
+
+    @property
+    def streams(self) -> StreamLimits:
+        return self.server.soar_streams  # type: ignore[union-attr]
+
+    def start(self) -> int:
+        started: threading.Event = threading.Event()
+        failure: list[BaseException] = []
+
+        async def main() -> None:
+            try:
+                self.server, self.port = create_grpc_server(*self._args)
+                await self.server.start()
+            except BaseException as exc:
+                failure.append(exc)
+                started.set()
+                return
+            started.set()
+            await self.server.wait_for_termination()
+
+        def run() -> None:
+            asyncio.set_event_loop(self.loop)
+            try:
+                self.loop.run_until_complete(main())
+            finally:
+                self.loop.run_until_complete(self.loop.shutdown_default_executor())
+                self.loop.close()
+
+        self._thread = threading.Thread(target=run, name="soar-grpc-loop", daemon=True)
+        self._thread.start()
+        if not started.wait(30):
+            raise RuntimeError("gRPC server did not start")
+        if failure:
+            self._thread.join(5)
+            raise failure[0]
+        assert self.port is not None
+        return self.port
+
+    def mark_shutdown(self) -> None:
+        if self.server is not None:
+            self.server.soar_health.shutdown()  # type: ignore[attr-defined]
+
+    def stop(self, grace: float) -> None:
+        """Stop accepting, give calls in flight `grace` seconds, then end the loop's thread."""
+        if self.server is None or self._thread is None:
+            return
+        fut = asyncio.run_coroutine_threadsafe(self.server.stop(grace), self.loop)
+        try:
+            fut.result(grace + 5)
+        except Exception:
+            log.exception("gRPC server stop failed")
+        self._thread.join(grace + 5)
+        self.server.soar_decode_pool.shutdown(wait=False)  # type: ignore[attr-defined]

@@ -11,19 +11,24 @@ points were sent.
 
 from __future__ import annotations
 
+import asyncio
+import inspect
 import logging
 import math
 import time
 import uuid
 from concurrent.futures import Future
+from typing import Any
 
 import numpy as np
 
 from soar.geometry.gravity import GravityPrior
 from soar.mappkg import DeadlineExceeded, MapError
+from soar.pose.tracking import PosePrior
 from soar_service import memory, scan_budget
 from soar_service.errors import ServiceError, deadline, invalid, unavailable
 from soar_service.executor import AdmissionExecutor
+from soar_service.priors import SweepMotion
 from soar_service.registry import MapRegistry, check_map_id
 from soar_service.results import LocalizeOutcome
 from soar_service.settings import Settings
@@ -44,6 +49,32 @@ FILE_CONTENT_TYPES = {
 FILE_FORMATS = ("pcd", "ply", "bin", "npy")
 
 
+SCAN_CONTENT_TYPE = "application/x-soar-scan"
+
+
+def _decode_content_type(codec: Any, payload: bytes, kind: str, max_points: int) -> np.ndarray:
+    """A payload of another content type, through the codec's decoder for it if it has one."""
+    decode = getattr(codec, "decode_content", None)
+    if decode is None:
+        raise invalid(f"unsupported scan content type {kind!r}: this server decodes {SCAN_CONTENT_TYPE} only")
+    try:
+        return decode(payload, kind, max_points=max_points)
+    except KeyError:
+        raise invalid(f"unsupported scan content type {kind!r}") from None
+
+
+def _accepted_kwargs(fn: Any, **optional: Any) -> dict[str, Any]:
+    """The optional arguments `fn` takes (a map model may not know motion or a pose prior yet:
+    the value stays with the request rather than failing it)."""
+    try:
+        params = inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return {}
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return {k: v for k, v in optional.items() if v is not None}
+    return {k: v for k, v in optional.items() if v is not None and k in params}
+
+
 def new_request_id() -> str:
     return uuid.uuid4().hex[:16]
 
@@ -55,14 +86,22 @@ class Localizer:
         self.executor = executor
 
     # ---- input -----------------------------------------------------------------------------
-    def decode_payload(self, payload: bytes) -> np.ndarray:
-        """Codec bytes -> checked (N, 3) float32; CodecError and friends become INVALID_ARGUMENT."""
+    def decode_payload(self, payload: bytes, content_type: str = "") -> np.ndarray:
+        """Codec bytes -> checked (N, 3) float32; CodecError and friends become INVALID_ARGUMENT.
+
+        `content_type` is the wire's Scan.content_type: empty or the codec's own type is the
+        codec payload; another type is handed to the codec when it knows it (its decoders are
+        the client's, one implementation for both ends) and refused when it does not."""
         from soar_client import codec
 
         if not payload:
             raise invalid("empty scan payload")
+        kind = (content_type or "").split(";")[0].strip().lower()
         try:
-            points = codec.decode(payload, max_points=self.settings.max_points)
+            if kind in ("", SCAN_CONTENT_TYPE):
+                points = codec.decode(payload, max_points=self.settings.max_points)
+            else:
+                points = _decode_content_type(codec, payload, kind, self.settings.max_points)
         except ValueError as exc:  # CodecError is a ValueError
             raise invalid(f"bad scan payload: {exc}") from exc
         return self.check_points(points)
@@ -121,8 +160,14 @@ class Localizer:
         decode_ms: float = 0.0,
         received_at: float | None = None,
         gravity: GravityPrior | None = None,
+        pose_prior: PosePrior | None = None,
+        motion: SweepMotion | None = None,
+        prior_source: str = "request",
     ) -> Future[LocalizeOutcome]:
-        """Admit the work for one scan (RESOURCE_EXHAUSTED now when full)."""
+        """Admit the work for one scan (RESOURCE_EXHAUSTED now when full).
+
+        `pose_prior` (the request's, or a stream's last fix) asks for tracking; `motion` is
+        the sweep's motion for deskewing; both reach the map only if it takes them."""
         check_map_id(map_id)
         self.registry.require(map_id)  # NOT_FOUND before taking a place in the queue
         received_at = received_at if received_at is not None else time.monotonic()
@@ -135,7 +180,8 @@ class Localizer:
                     t_red = time.perf_counter()
                     scan = scan_budget.bound(points, scan_budget.voxel_size_of(model), self.settings)
                     reduce_ms = 1000.0 * (time.perf_counter() - t_red)
-                    loc = model.localize(scan, deadline=deadline_at, gravity=gravity)
+                    extra = _accepted_kwargs(model.localize, pose_prior=pose_prior, motion=motion)
+                    loc = model.localize(scan, deadline=deadline_at, gravity=gravity, **extra)
             except ServiceError:
                 raise
             except DeadlineExceeded as exc:
@@ -166,9 +212,33 @@ class Localizer:
                 confidence=float(loc.confidence),
                 timings=timings,
                 gravity_source=str(getattr(loc, "gravity_source", "none")),
+                status=str(getattr(loc, "status", "localized" if loc.success else "failed")),
+                mode=str(getattr(loc, "mode", "global")),
+                deskewed=bool(getattr(loc, "deskewed", False)),
+                prior_source=prior_source if pose_prior is not None else "none",
             )
 
         return self.executor.submit(job, deadline_at)
+
+    async def outcome(self, future: Future[LocalizeOutcome], deadline_at: float) -> LocalizeOutcome:
+        """Await the outcome on the event loop until the deadline (then DEADLINE_EXCEEDED).
+
+        A caller that goes away (its task cancelled) cancels the job if it is still queued;
+        a job already running stops at its own deadline."""
+        wrapped = asyncio.wrap_future(future)
+        try:
+            return await asyncio.wait_for(wrapped, timeout=max(0.0, deadline_at - time.monotonic()))
+        except TimeoutError as exc:
+            future.cancel()
+            raise deadline("deadline exceeded") from exc
+        except asyncio.CancelledError:
+            future.cancel()
+            raise
+        except ServiceError:
+            raise
+        except Exception as exc:
+            log.exception("localization failed")
+            raise ServiceError("INTERNAL", f"internal error: {type(exc).__name__}") from exc
 
     def wait(self, future: Future[LocalizeOutcome], deadline_at: float) -> LocalizeOutcome:
         """Block until the outcome or the deadline (then DEADLINE_EXCEEDED; the job stops at

@@ -36,7 +36,14 @@ class ServiceMetrics:
         loaded.set_function(lambda: len(registry.loaded_ids()))
         mem = Gauge("soar_maps_memory_bytes", "Estimated memory of the loaded maps", registry=self.prom)
         mem.set_function(registry.memory_bytes)
+        self.open_streams = Gauge(
+            "soar_open_streams", "LocalizeStream calls open now (idle ones included)", registry=self.prom
+        )
         self._known = registry
+
+    def track_streams(self, streams: object) -> None:
+        """Report the gRPC server's open streams (a StreamLimits) on /metrics."""
+        self.open_streams.set_function(lambda: float(getattr(streams, "open_streams", 0)))
 
     def observe(self, transport: str, map_id: str, code: str, outcome: LocalizeOutcome | None) -> None:
         # Label only ids that name a map in the store, so random ids cannot grow the series.

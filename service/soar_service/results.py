@@ -11,7 +11,22 @@ from soar.rotations import matrix_to_quaternion as quaternion_wxyz
 from soar_client.proto import localization_pb2 as pb
 from soar_service.gravity import to_proto_source
 
-TIMING_KEYS = ("decode_ms", "preprocess_ms", "inference_ms", "solver_ms", "queue_ms", "total_ms")
+TIMING_KEYS = (
+    "decode_ms",
+    "preprocess_ms",
+    "inference_ms",
+    "solver_ms",
+    "queue_ms",
+    "total_ms",
+    "deskew_ms",
+    "refine_ms",
+)
+STATUS_TO_PROTO = {
+    "localized": pb.LOCALIZATION_STATUS_LOCALIZED,
+    "uncertain": pb.LOCALIZATION_STATUS_UNCERTAIN,
+    "failed": pb.LOCALIZATION_STATUS_FAILED,
+}
+MODE_TO_PROTO = {"global": pb.LOCALIZATION_MODE_GLOBAL, "tracking": pb.LOCALIZATION_MODE_TRACKING}
 
 
 @dataclass
@@ -27,7 +42,11 @@ class LocalizeOutcome:
     inlier_ratio: float
     confidence: float
     timings: dict[str, float] = field(default_factory=dict)
-    gravity_source: str = "none"  # "request", "scan" or "none": what levelled the scan
+    gravity_source: str = "none"  # "request", "scan", "request_corrected" or "none": what levelled the scan
+    status: str = "failed"  # "localized" | "uncertain" | "failed": what the caller acts on
+    mode: str = "global"  # "global" | "tracking": which search gave the pose
+    deskewed: bool = False
+    prior_source: str = "none"  # "request" | "stream" | "none": where the pose prior came from
 
     def to_proto(self) -> pb.LocalizeResult:
         q = quaternion_wxyz(self.pose[:3, :3])
@@ -54,6 +73,9 @@ class LocalizeOutcome:
             confidence=self.confidence,
             timings=pb.Timings(**{k: float(self.timings.get(k, 0.0)) for k in TIMING_KEYS}),
             gravity_source=to_proto_source(self.gravity_source),  # type: ignore[arg-type]
+            status=STATUS_TO_PROTO.get(self.status, pb.LOCALIZATION_STATUS_UNSPECIFIED),  # type: ignore[arg-type]
+            mode=MODE_TO_PROTO.get(self.mode, pb.LOCALIZATION_MODE_UNSPECIFIED),  # type: ignore[arg-type]
+            deskewed=self.deskewed,
         )
 
     def to_json(self) -> dict[str, Any]:
@@ -74,4 +96,7 @@ class LocalizeOutcome:
             "confidence": self.confidence,
             "timings": {k: float(self.timings.get(k, 0.0)) for k in TIMING_KEYS},
             "gravity_source": self.gravity_source,
+            "status": self.status,
+            "mode": self.mode,
+            "deskewed": self.deskewed,
         }

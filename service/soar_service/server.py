@@ -15,13 +15,12 @@ import socket
 import threading
 import time
 
-import grpc
 import uvicorn
 from fastapi import FastAPI
 
 from soar_service import memory
 from soar_service.executor import AdmissionExecutor
-from soar_service.grpc_server import create_grpc_server
+from soar_service.grpc_server import GrpcRunner
 from soar_service.http_protocol import protocol_for
 from soar_service.metrics import ServiceMetrics
 from soar_service.registry import MapRegistry
@@ -49,7 +48,7 @@ class Service:
         self.registry = build_registry(settings)
         self.executor = AdmissionExecutor(settings.pool_size, settings.queue_size)
         self.metrics = ServiceMetrics(self.registry)
-        self.grpc_server: grpc.Server | None = None
+        self.grpc: GrpcRunner | None = None
         self.grpc_port: int | None = None
         self.http_port: int | None = None
         self._uvicorn: uvicorn.Server | None = None
@@ -69,10 +68,8 @@ class Service:
     def start(self) -> None:
         s = self.settings
         if s.enable_grpc:
-            self.grpc_server, self.grpc_port = create_grpc_server(
-                s, self.registry, self.executor, self.metrics
-            )
-            self.grpc_server.start()
+            self.grpc = GrpcRunner(s, self.registry, self.executor, self.metrics)
+            self.grpc_port = self.grpc.start()
             log.info("gRPC listening on %s:%d", s.host, self.grpc_port)
         if s.enable_http:
             self.app = app = create_app(s, self.registry, self.executor, self.metrics)
@@ -111,19 +108,16 @@ class Service:
         log.info("shutting down: draining requests in flight (grace %.1f s)", grace)
         if self.app is not None:
             self.app.state.draining = True
-        if self.grpc_server is not None:
-            self.grpc_server.soar_health.shutdown()
+        if self.grpc is not None:
+            self.grpc.mark_shutdown()
         if self.settings.drain_delay_s > 0:
             # Still accepting and serving: the load balancer's next probe sees "draining"
             # and stops sending before the listeners close.
             time.sleep(self.settings.drain_delay_s)
-        waits = []
-        if self.grpc_server is not None:
-            waits.append(self.grpc_server.stop(grace))
         if self._uvicorn is not None:
-            self._uvicorn.should_exit = True
-        for event in waits:
-            event.wait(grace + 1)
+            self._uvicorn.should_exit = True  # uvicorn drains in its thread while gRPC drains here
+        if self.grpc is not None:
+            self.grpc.stop(grace)
         if self._http_thread is not None:
             self._http_thread.join(grace + 2)
         self.executor.shutdown(wait=True)

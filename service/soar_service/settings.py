@@ -43,6 +43,18 @@ class Settings(BaseSettings):
     queue_size: int = Field(8, ge=0)
     # Scans of one stream in flight at once.
     stream_concurrency: int = Field(2, ge=1)
+    # Open LocalizeStream calls: in total and per client connection. An idle stream costs
+    # memory (tens of kB), not a thread; past either limit a new stream is RESOURCE_EXHAUSTED.
+    max_streams: int = Field(4096, ge=1)
+    max_streams_per_connection: int = Field(1024, ge=1)
+    # Threads that decode and check scans off the gRPC event loop (the map's work has its pool).
+    decode_threads: int = Field(2, ge=1)
+    # A stream's own pose prior (its last LOCALIZED fix): sigma = track_sigma_m + speed x age,
+    # heading sigma 5 deg + yaw rate x age; older than track_max_age_s: none (global search).
+    track_sigma_m: float = Field(5.0, gt=0)
+    track_speed_mps: float = Field(20.0, ge=0)
+    track_yaw_rate_dps: float = Field(45.0, ge=0)
+    track_max_age_s: float = Field(10.0, ge=0)
     # Calls without a deadline get the default; longer client deadlines are cut to the max.
     default_deadline_s: float = Field(10.0, gt=0)
     max_deadline_s: float = Field(60.0, gt=0)
