@@ -178,11 +178,11 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
             yaw_rate_dps=s.track_yaw_rate_dps,
             max_age_s=s.track_max_age_s,
         )
-        out: asyncio.Queue[pb.LocalizeStreamResponse] = asyncio.Queue()
+        # Answers, and once the client's side ends, the number of requests it sent.
+        out: asyncio.Queue[pb.LocalizeStreamResponse | int] = asyncio.Queue()
         slots = asyncio.Semaphore(s.stream_concurrency)  # bounded work per stream
         tasks: set[asyncio.Task] = set()
-        state: dict[str, Any] = {"sent": 0, "done": False, "error": None}
-        wake = asyncio.Event()
+        failure: list[BaseException] = []
 
         async def answer(req: Any) -> None:
             t0 = time.monotonic()
@@ -197,48 +197,40 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
                 self._record("grpc-stream", req, rid, err.code, None, t0)
             except Exception as exc:  # internal: still one answer per request
                 log.exception("stream request failed")
-                error = pb.Error(
-                    code=grpc.StatusCode.INTERNAL.value[0], message=f"internal error: {type(exc).__name__}"
-                )
+                message = f"internal error: {type(exc).__name__}"
+                error = pb.Error(code=grpc.StatusCode.INTERNAL.value[0], message=message)
                 resp = pb.LocalizeStreamResponse(request_id=rid, error=error)
             finally:
                 slots.release()
-            await out.put(resp)
+            out.put_nowait(resp)
 
         async def reader() -> None:
+            sent = 0
             try:
                 async for req in request_iterator:
                     await slots.acquire()
-                    state["sent"] += 1
+                    sent += 1
                     task = asyncio.create_task(answer(req))
                     tasks.add(task)
                     task.add_done_callback(tasks.discard)
             except asyncio.CancelledError:
                 raise
             except Exception as exc:  # an abort (unparsable message) or a broken stream
-                state["error"] = exc
-            finally:
-                state["done"] = True
-                wake.set()
+                failure.append(exc)
+            out.put_nowait(sent)
 
         read = asyncio.create_task(reader())
-        answered = 0
+        answered, total = 0, None
         try:
-            while True:
-                if state["done"] and answered >= state["sent"] and out.empty():
-                    break
-                getter = asyncio.ensure_future(out.get())
-                waker = asyncio.ensure_future(wake.wait())
-                done, _ = await asyncio.wait({getter, waker}, return_when=asyncio.FIRST_COMPLETED)
-                waker.cancel()
-                if getter in done:
-                    answered += 1
-                    yield getter.result()
-                else:
-                    getter.cancel()
-                    wake.clear()
-            if state["error"] is not None and isinstance(state["error"], grpc.aio.AbortError):
-                raise state["error"]
+            while total is None or answered < total:
+                item = await out.get()
+                if isinstance(item, int):
+                    total = item
+                    continue
+                answered += 1
+                yield item
+            if failure and isinstance(failure[0], grpc.aio.AbortError):
+                raise failure[0]
         finally:
             read.cancel()
             for task in list(tasks):

@@ -415,6 +415,8 @@ class MapRegistry:
             "metrics": metrics,
             "min_points": int(limits.get("min_points", 0)),
             "max_points": int(limits.get("max_points", 0)),
+            "confidence_threshold": _threshold(manifest),
+            "tiles": max(1, len(manifest.get("tiles") or ())),
             "error": error,
         }
 
@@ -530,6 +532,14 @@ def _read_manifest(path: Path) -> dict[str, Any]:
         return data if isinstance(data, dict) else {}
     except (OSError, ValueError):
         return {}
+
+
+def _threshold(manifest: dict[str, Any]) -> float:
+    """The map's confidence threshold for LOCALIZED (as MapModel reads it)."""
+    from soar.pose.confidence import DEFAULT_THRESHOLD
+
+    value = manifest.get("confidence_threshold", DEFAULT_THRESHOLD)
+    return float(value) if _is_number(value) else DEFAULT_THRESHOLD
 
 
 def _is_number(value: object) -> bool:

@@ -19,9 +19,11 @@ class TimingsModel(BaseModel):
     decode_ms: float = 0.0
     preprocess_ms: float = 0.0
     inference_ms: float = 0.0
-    solver_ms: float = 0.0
+    solver_ms: float = Field(0.0, description="RANSAC and refinement (refine_ms is the latter's share)")
     queue_ms: float = 0.0
     total_ms: float = 0.0
+    deskew_ms: float = 0.0
+    refine_ms: float = Field(0.0, description="point-to-plane refinement, included in solver_ms")
 
 
 class LocalizeResponseModel(BaseModel):
@@ -55,8 +57,13 @@ class LocalizeResponseModel(BaseModel):
                         "solver_ms": 9.0,
                         "queue_ms": 0.1,
                         "total_ms": 90.0,
+                        "deskew_ms": 0.0,
+                        "refine_ms": 4.0,
                     },
                     "gravity_source": "request",
+                    "status": "localized",
+                    "mode": "global",
+                    "deskewed": False,
                 }
             ]
         }
@@ -65,7 +72,11 @@ class LocalizeResponseModel(BaseModel):
     request_id: str
     map_id: str
     map_version: str
-    success: bool = Field(description="false when no pose is supported; the pose is then the identity")
+    success: bool = Field(
+        description="true when a pose came back (status localized or uncertain); false when the solver "
+        "found no pose it could support (status failed: the pose is the identity, confidence 0). "
+        "Act on status, not on success alone: an uncertain pose is below the map's confidence threshold."
+    )
     pose: PoseModel
     num_points: int
     num_correspondences: int
@@ -73,9 +84,19 @@ class LocalizeResponseModel(BaseModel):
     inlier_ratio: float
     confidence: float = Field(description="calibrated probability that the pose is within 5 m and 5 degrees")
     timings: TimingsModel
-    gravity_source: Literal["request", "scan", "none"] = Field(
-        description="what levelled the scan: the request's prior, an estimate from the scan, or nothing"
+    gravity_source: Literal["request", "scan", "request_corrected", "none"] = Field(
+        description="what levelled the scan: the request's prior, an estimate from the scan, the prior "
+        "corrected by the map's vertical, or nothing"
     )
+    status: Literal["localized", "uncertain", "failed"] = Field(
+        description="what to act on: localized (confidence at or above the map's confidence_threshold), "
+        "uncertain (a pose below it: do not fly on it alone), failed (no pose)"
+    )
+    mode: Literal["global", "tracking"] = Field(
+        description="which search gave the pose: tracking (near the request's pose_prior or a stream's "
+        "last fix) or global (the whole map, also when tracking near a prior failed)"
+    )
+    deskewed: bool = Field(False, description="the scan was deskewed with per-point time and the motion")
 
 
 class MapInfoModel(BaseModel):
@@ -92,6 +113,8 @@ class MapInfoModel(BaseModel):
     metrics: dict[str, float]
     min_points: int
     max_points: int
+    confidence_threshold: float = Field(0.5, description="confidence at or above which a pose is localized")
+    tiles: int = Field(1, description="tiles of a tiled map (1 for a map built in one piece)")
     error: str | None = Field(None, description="why the map could not be loaded, if it could not")
 
     model_config = ConfigDict(populate_by_name=True, protected_namespaces=())

@@ -4,7 +4,10 @@ Accepted: the codec payload (application/x-soar-scan, or application/octet-strea
 `?format=`), a plain file (application/octet-stream + `?format=bin|pcd|ply|npy`, or
 application/x-pcd | x-ply | x-kitti-bin | x-npy), multipart upload (field `scan`, the format
 from the file name's suffix; no known suffix means a codec payload) and JSON
-`{"points": [[x, y, z], ...], "gravity": {"down": [x, y, z], "sigma_deg": 1.0}}`.
+`{"points": [[x, y, z], ...], "gravity": {"down": [x, y, z], "sigma_deg": 1.0},
+"pose_prior": {"position": [x, y, z], "sigma_m": 10.0}, "motion": {"angular": [..], "velocity": [..]}}`.
+Beside a binary body the priors come as query parameters or headers (`soar_service.gravity`,
+`soar_service.priors`); given twice (body and query, or query and header) is a 400.
 
 JSON is read strictly: every coordinate a JSON number (not a boolean or a string), each
 point exactly three of them, and any input that breaks the parser (nesting too deep, a
@@ -15,6 +18,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import AsyncGenerator
+from dataclasses import dataclass
 from pathlib import PurePath
 
 import numpy as np
@@ -24,7 +28,9 @@ from starlette.formparsers import MultiPartException, MultiPartParser
 from starlette.requests import ClientDisconnect, Request
 
 from soar.geometry.gravity import GravityPrior
+from soar.pose.tracking import PosePrior
 from soar_service import gravity as wire_gravity
+from soar_service import priors as wire_priors
 from soar_service.errors import ServiceError, invalid
 from soar_service.localizer import FILE_CONTENT_TYPES, FILE_FORMATS, Localizer
 
@@ -85,9 +91,33 @@ def _json_points(doc: dict) -> np.ndarray:
         raise invalid('"points" has a coordinate out of range') from None
 
 
-def _json_scan(body: bytes) -> tuple[np.ndarray, GravityPrior | None]:
+@dataclass
+class Priors:
+    """What a request says besides its points: gravity, a pose prior, the sweep's motion."""
+
+    gravity: GravityPrior | None = None
+    pose: PosePrior | None = None
+    motion: wire_priors.SweepMotion | None = None
+
+    def merged(self, outside: Priors) -> Priors:
+        """The body's priors with those beside it (query, headers); each may come once only."""
+        for name in ("gravity", "pose", "motion"):
+            if getattr(self, name) is not None and getattr(outside, name) is not None:
+                what = {"gravity": "gravity", "pose": "pose_prior", "motion": "motion"}[name]
+                raise invalid(f"{what} is given twice: in the JSON body and as a query parameter or header")
+        return Priors(
+            self.gravity or outside.gravity, self.pose or outside.pose, self.motion or outside.motion
+        )
+
+
+def _json_scan(body: bytes) -> tuple[np.ndarray, Priors]:
     doc = _json_doc(body)
-    return _json_points(doc), wire_gravity.from_json(doc.get("gravity"))
+    priors = Priors(
+        wire_gravity.from_json(doc.get("gravity")),
+        wire_priors.pose_prior_from_json(doc.get("pose_prior")),
+        wire_priors.motion_from_json(doc.get("motion")),
+    )
+    return _json_points(doc), priors
 
 
 def format_from_filename(name: str | None) -> str | None:
@@ -97,16 +127,26 @@ def format_from_filename(name: str | None) -> str | None:
 
 async def scan_from_request(
     request: Request, body: bytes, localizer: Localizer, fmt: str | None
-) -> tuple[np.ndarray, GravityPrior | None]:
-    """Points and the gravity prior the request carries (JSON body, or query and header)."""
+) -> tuple[np.ndarray, Priors]:
+    """Points and the priors the request carries (JSON body, or query and headers)."""
     ctype = (request.headers.get("content-type") or "").split(";")[0].strip().lower()
-    outside = _gravity_beside_body(request)
+    outside = _priors_beside_body(request)
     if ctype == "application/json":
         pts, inside = await run_in_threadpool(_json_scan, body)
-        if inside is not None and outside is not None:
-            raise invalid("gravity is given twice: in the JSON body and as a query parameter or X-Gravity")
-        return await run_in_threadpool(localizer.check_points, pts), inside or outside
+        return await run_in_threadpool(localizer.check_points, pts), inside.merged(outside)
     return await points_from_request(request, body, localizer, fmt), outside
+
+
+def _priors_beside_body(request: Request) -> Priors:
+    q, h = request.query_params, request.headers
+    query = wire_priors.pose_prior_from_text(
+        q.get("pose_prior"), q.get("pose_sigma_m"), q.get("pose_yaw_deg"), q.get("pose_yaw_sigma_deg")
+    )
+    header = wire_priors.pose_prior_from_header(h.get("x-pose-prior"))
+    if query is not None and header is not None:
+        raise invalid("pose_prior is given twice: as the pose_prior query parameter and as X-Pose-Prior")
+    motion = wire_priors.motion_from_header(h.get("x-sweep-motion"))
+    return Priors(_gravity_beside_body(request), query or header, motion)
 
 
 def _gravity_beside_body(request: Request) -> GravityPrior | None:
@@ -132,7 +172,7 @@ async def points_from_request(
     if ctype in FILE_CONTENT_TYPES:
         return await run_in_threadpool(localizer.decode_file, body, FILE_CONTENT_TYPES[ctype])
     if ctype == "application/json":
-        pts, _ = await run_in_threadpool(_json_scan, body)
+        pts, _unused = await run_in_threadpool(_json_scan, body)
         return await run_in_threadpool(localizer.check_points, pts)
     if ctype == "multipart/form-data":
         return await _multipart_points(request, body, localizer, fmt)

@@ -20,6 +20,7 @@ from soar_client.core import Action, Fail, Reconnect, StreamCore, UnaryRetry
 from soar_client.errors import from_rpc_error
 from soar_client.gravity import gravity_message
 from soar_client.options import ClientOptions
+from soar_client.priors import motion_message, pose_prior_message
 from soar_client.proto import localization_pb2 as pb
 from soar_client.proto import localization_pb2_grpc as pb_grpc
 from soar_client.results import LocalizeResult, MapInfo, StreamItem, map_from_proto, result_from_proto
@@ -103,8 +104,16 @@ class AsyncClient(ClientBase):
         gravity: Sequence[float] | None = None,
         roll_pitch_deg: Sequence[float] | None = None,
         gravity_sigma_deg: float = 1.0,
+        pose_prior: Sequence[float] | None = None,
+        pose_sigma_m: float | None = None,
+        pose_yaw_deg: float | None = None,
+        pose_yaw_sigma_deg: float | None = None,
+        angular_rate: Sequence[float] | None = None,
+        velocity: Sequence[float] | None = None,
     ) -> LocalizeResult:
         prior = gravity_message(gravity, roll_pitch_deg, gravity_sigma_deg)  # bad input fails here
+        near = pose_prior_message(pose_prior, pose_sigma_m, pose_yaw_deg, pose_yaw_sigma_deg)
+        motion = motion_message(angular_rate, velocity)
         info = await self.get_map(map_id, timeout=timeout) if prepare else None
         q = await asyncio.to_thread(self._prepare, points, info, encoding, bandwidth_kbps, prepare)
         req = pb.LocalizeRequest(
@@ -113,6 +122,8 @@ class AsyncClient(ClientBase):
             scan=pb.Scan(payload=q.payload),
             map_version=map_version,
             gravity=prior,
+            pose_prior=near,
+            motion=motion,
         )
         t0 = time.perf_counter()
         resp = await self._call(self._stub.Localize, req, timeout, map_id)
@@ -135,19 +146,34 @@ class AsyncClient(ClientBase):
         gravity: Sequence[float] | None = None,
         roll_pitch_deg: Sequence[float] | None = None,
         gravity_sigma_deg: float = 1.0,
+        pose_prior: Sequence[float] | None = None,
+        pose_sigma_m: float | None = None,
+        pose_yaw_deg: float | None = None,
+        pose_yaw_sigma_deg: float | None = None,
+        angular_rate: Sequence[float] | None = None,
+        velocity: Sequence[float] | None = None,
     ) -> AsyncIterator[StreamItem]:
         """As ``Client.localize_stream``: one answer per scan, resumed across link drops."""
         prior = gravity_message(gravity, roll_pitch_deg, gravity_sigma_deg)  # one prior for every scan
+        # The pose prior goes with the first scan only: after it the server tracks the stream's
+        # own fixes (a scan resent after a reconnect carries it again, harmlessly).
+        near = pose_prior_message(pose_prior, pose_sigma_m, pose_yaw_deg, pose_yaw_sigma_deg)
+        motion = motion_message(angular_rate, velocity)
+        first: list[str] = []
         info = await self.get_map(map_id, timeout=timeout) if prepare else None
 
         def build(rid: str, points: np.ndarray) -> tuple[pb.LocalizeStreamRequest, int]:
             q = self._prepare(points, info, encoding, bandwidth_kbps, prepare)
+            if not first:
+                first.append(rid)
             req = pb.LocalizeStreamRequest(
                 map_id=map_id,
                 request_id=rid,
                 scan=pb.Scan(payload=q.payload),
                 map_version=map_version,
                 gravity=prior,
+                pose_prior=near if rid == first[0] else None,
+                motion=motion,
             )
             return req, req.ByteSize()
 

@@ -1,7 +1,7 @@
 """``soar-client``: query a SOAR server from a shell (argparse, so the client stays light).
 
 soar-client [--target HOST:PORT] [--token T] maps
-soar-client localize --map ID SCAN [--json]
+soar-client localize --map ID SCAN [--gravity X,Y,Z] [--pose-prior X,Y,Z --pose-sigma-m S] [--json]
 soar-client stream --map ID DIR [--json]
 """
 
@@ -41,12 +41,46 @@ def _client(args: argparse.Namespace) -> Client:
 
 
 def _gravity_args(args: argparse.Namespace) -> dict[str, object]:
-    """--gravity x,y,z | --roll-pitch r,p [--gravity-sigma-deg s] -> the client's keywords."""
+    """--gravity x,y,z | --roll-pitch r,p [--gravity-sigma-deg s], --pose-prior x,y,z
+    --pose-sigma-m s [--pose-yaw-deg a [--pose-yaw-sigma-deg b]] -> the client's keywords."""
     return {
         "gravity": parse_numbers(args.gravity, 3, "--gravity") if args.gravity else None,
         "roll_pitch_deg": parse_numbers(args.roll_pitch, 2, "--roll-pitch") if args.roll_pitch else None,
         "gravity_sigma_deg": args.gravity_sigma_deg,
+        "pose_prior": parse_numbers(args.pose_prior, 3, "--pose-prior") if args.pose_prior else None,
+        "pose_sigma_m": args.pose_sigma_m if args.pose_prior else None,
+        "pose_yaw_deg": args.pose_yaw_deg,
+        "pose_yaw_sigma_deg": args.pose_yaw_sigma_deg,
     }
+
+
+# Flags whose value is a comma-separated list that may start with a minus sign.
+LIST_FLAGS = ("--gravity", "--roll-pitch", "--pose-prior", "--pose-yaw-deg")
+
+
+def glue_negative_values(argv: Sequence[str]) -> list[str]:
+    """`--gravity -0.07,0.00,-1.00` -> `--gravity=-0.07,0.00,-1.00`.
+
+    argparse reads a separate value that starts with "-" and is not a plain number as the
+    next option, so a down vector or roll with a negative first component was refused."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        nxt = argv[i + 1] if i + 1 < len(argv) else None
+        if (
+            arg in LIST_FLAGS
+            and nxt is not None
+            and len(nxt) > 1
+            and nxt[0] == "-"
+            and (nxt[1].isdigit() or nxt[1] == ".")
+        ):
+            out.append(f"{arg}={nxt}")
+            i += 2
+            continue
+        out.append(arg)
+        i += 1
+    return out
 
 
 def _read_scan(path: Path) -> np.ndarray:
@@ -92,7 +126,8 @@ def _print_result(res: LocalizeResult, out: TextIO) -> None:
     rows = [
         ["map", f"{res.map_id} @ {res.map_version}"],
         ["request", res.request_id],
-        ["success", "yes" if res.success else "no"],
+        ["status", res.status or ("localized" if res.success else "failed")],
+        ["mode", res.mode or "-"],
         ["translation (m)", f"{t[0]:.3f} {t[1]:.3f} {t[2]:.3f}"],
         ["quaternion (w x y z)", f"{q[0]:.5f} {q[1]:.5f} {q[2]:.5f} {q[3]:.5f}"],
         ["confidence", f"{res.confidence:.3f}"],
@@ -135,10 +170,13 @@ def summarize(items: Sequence[StreamItem], elapsed_s: float) -> dict[str, object
     lat = np.array([it.latency_ms for it in ok]) if ok else np.zeros(0)
     conf = [it.result.confidence for it in ok if it.result is not None]
     sent = int(sum(it.bytes_sent for it in items))
+    results = [it.result for it in ok if it.result is not None]
     return {
         "answered": len(items),
         "errors": len(items) - len(ok),
         "succeeded": len(succeeded),
+        "localized": sum(1 for r in results if r.localized),
+        "tracking": sum(1 for r in results if r.mode == "tracking"),
         "mean_confidence": float(np.mean(conf)) if conf else 0.0,
         "latency_p50_ms": float(np.percentile(lat, 50)) if lat.size else 0.0,
         "latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else 0.0,
@@ -290,6 +328,12 @@ def build_parser() -> argparse.ArgumentParser:
             "--roll-pitch", metavar="R,P", help="IMU gravity prior as roll,pitch in degrees (Z-Y-X attitude)"
         )
         q.add_argument("--gravity-sigma-deg", type=float, default=1.0, help="1-sigma of the prior, degrees")
+        q.add_argument(
+            "--pose-prior", metavar="X,Y,Z", help="rough sensor position in the map frame: track near it"
+        )
+        q.add_argument("--pose-sigma-m", type=float, default=20.0, help="1-sigma of --pose-prior, metres")
+        q.add_argument("--pose-yaw-deg", type=float, help="heading prior, degrees (with --pose-prior)")
+        q.add_argument("--pose-yaw-sigma-deg", type=float, help="1-sigma of the heading prior, degrees")
         q.add_argument("--json", action="store_true")
 
     lo = sub.add_parser("localize", help="localize one scan file (.pcd, .ply, KITTI .bin, .npy)")
@@ -308,7 +352,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = build_parser().parse_args(glue_negative_values(sys.argv[1:] if argv is None else argv))
     try:
         return int(args.fn(args))
     except (SoarError, CodecError, OSError, ValueError) as exc:

@@ -17,6 +17,7 @@ from soar_client.core import UnaryRetry
 from soar_client.errors import from_rpc_error
 from soar_client.gravity import gravity_message
 from soar_client.options import ClientOptions
+from soar_client.priors import motion_message, pose_prior_message
 from soar_client.proto import localization_pb2 as pb
 from soar_client.proto import localization_pb2_grpc as pb_grpc
 from soar_client.results import LocalizeResult, MapInfo, StreamItem, map_from_proto, result_from_proto
@@ -111,13 +112,25 @@ class Client(ClientBase):
         gravity: Sequence[float] | None = None,
         roll_pitch_deg: Sequence[float] | None = None,
         gravity_sigma_deg: float = 1.0,
+        pose_prior: Sequence[float] | None = None,
+        pose_sigma_m: float | None = None,
+        pose_yaw_deg: float | None = None,
+        pose_yaw_sigma_deg: float | None = None,
+        angular_rate: Sequence[float] | None = None,
+        velocity: Sequence[float] | None = None,
     ) -> LocalizeResult:
         """Localize one scan ((N, 3) or organized (B, C, 3) float metres, sensor frame).
 
         ``gravity`` is the IMU's down vector in the sensor frame, or give ``roll_pitch_deg``
         (roll, pitch of a Z-Y-X attitude) instead; ``gravity_sigma_deg`` is its 1-sigma.
-        Without either the server estimates gravity from the scan (``gravity_source``)."""
+        Without either the server estimates gravity from the scan (``gravity_source``).
+        ``pose_prior`` (x, y, z in the map frame, with ``pose_sigma_m`` and optionally
+        ``pose_yaw_deg`` / ``pose_yaw_sigma_deg``) asks the server to track near it (the
+        result's ``mode``); ``angular_rate`` (rad/s) and ``velocity`` (m/s) are the sweep's
+        motion in the sensor frame, for deskewing."""
         prior = gravity_message(gravity, roll_pitch_deg, gravity_sigma_deg)  # bad input fails here
+        near = pose_prior_message(pose_prior, pose_sigma_m, pose_yaw_deg, pose_yaw_sigma_deg)
+        motion = motion_message(angular_rate, velocity)
         info = self.get_map(map_id, timeout=timeout) if prepare else None
         q = self._prepare(points, info, encoding, bandwidth_kbps, prepare)
         req = pb.LocalizeRequest(
@@ -126,6 +139,8 @@ class Client(ClientBase):
             scan=pb.Scan(payload=q.payload),
             map_version=map_version,
             gravity=prior,
+            pose_prior=near,
+            motion=motion,
         )
         t0 = time.perf_counter()
         resp = self._call(self._stub.Localize, req, timeout, map_id)
@@ -148,6 +163,12 @@ class Client(ClientBase):
         gravity: Sequence[float] | None = None,
         roll_pitch_deg: Sequence[float] | None = None,
         gravity_sigma_deg: float = 1.0,
+        pose_prior: Sequence[float] | None = None,
+        pose_sigma_m: float | None = None,
+        pose_yaw_deg: float | None = None,
+        pose_yaw_sigma_deg: float | None = None,
+        angular_rate: Sequence[float] | None = None,
+        velocity: Sequence[float] | None = None,
     ) -> Iterator[StreamItem]:
         """Stream scans (arrays, or ``(request_id, points)`` pairs) and yield one answer per scan,
         in the order the answers arrive. When the link drops mid-stream, a new stream is opened
@@ -155,16 +176,25 @@ class Client(ClientBase):
         answer. ``window`` bounds the scans in flight; ``timeout`` is how long a sent scan
         may wait for its answer before the stream counts as stalled and reconnects."""
         prior = gravity_message(gravity, roll_pitch_deg, gravity_sigma_deg)  # one prior for every scan
+        # The pose prior goes with the first scan only: after it the server tracks the stream's
+        # own fixes (a scan resent after a reconnect carries it again, harmlessly).
+        near = pose_prior_message(pose_prior, pose_sigma_m, pose_yaw_deg, pose_yaw_sigma_deg)
+        motion = motion_message(angular_rate, velocity)
+        first: list[str] = []
         info = self.get_map(map_id, timeout=timeout) if prepare else None
 
         def build(rid: str, points: np.ndarray) -> tuple[pb.LocalizeStreamRequest, int]:
             q = self._prepare(points, info, encoding, bandwidth_kbps, prepare)
+            if not first:
+                first.append(rid)
             req = pb.LocalizeStreamRequest(
                 map_id=map_id,
                 request_id=rid,
                 scan=pb.Scan(payload=q.payload),
                 map_version=map_version,
                 gravity=prior,
+                pose_prior=near if rid == first[0] else None,
+                motion=motion,
             )
             return req, req.ByteSize()
 

@@ -20,6 +20,8 @@ class Timings:
     solver_ms: float = 0.0
     queue_ms: float = 0.0
     total_ms: float = 0.0
+    deskew_ms: float = 0.0
+    refine_ms: float = 0.0  # included in solver_ms
 
 
 @dataclass(frozen=True)
@@ -45,6 +47,17 @@ class LocalizeResult:
     # What levelled the scan: "request" (the prior sent), "scan" (estimated from the points),
     # "none" (not levelled); "" from a server that does not say.
     gravity_source: str = ""
+    # What to act on: "localized" (confidence at or above the map's threshold), "uncertain"
+    # (a pose below it: do not fly on it alone), "failed" (no pose); "" from an older server.
+    status: str = ""
+    # Which search gave the pose: "global" or "tracking" (near a pose prior); "" from an older server.
+    mode: str = ""
+    deskewed: bool = False
+
+    @property
+    def localized(self) -> bool:
+        """True only for a pose the map's threshold accepts (an older server: ``success``)."""
+        return self.status == "localized" if self.status else self.success
 
     def to_dict(self) -> dict:
         return {
@@ -65,6 +78,9 @@ class LocalizeResult:
             "encoding": self.encoding,
             "latency_ms": self.latency_ms,
             "gravity_source": self.gravity_source,
+            "status": self.status,
+            "mode": self.mode,
+            "deskewed": self.deskewed,
         }
 
 
@@ -100,6 +116,8 @@ class MapInfo:
     metrics: dict[str, float] = field(default_factory=dict)
     min_points: int = 0
     max_points: int = 0
+    confidence_threshold: float = 0.0  # at or above: "localized"; 0 from an older server
+    tiles: int = 1
 
 
 def quaternion_to_matrix(w: float, x: float, y: float, z: float) -> np.ndarray:
@@ -121,7 +139,14 @@ GRAVITY_SOURCES = {
     pb.GRAVITY_SOURCE_REQUEST: "request",
     pb.GRAVITY_SOURCE_SCAN: "scan",
     pb.GRAVITY_SOURCE_NONE: "none",
+    pb.GRAVITY_SOURCE_REQUEST_CORRECTED: "request_corrected",
 }
+STATUSES = {
+    pb.LOCALIZATION_STATUS_LOCALIZED: "localized",
+    pb.LOCALIZATION_STATUS_UNCERTAIN: "uncertain",
+    pb.LOCALIZATION_STATUS_FAILED: "failed",
+}
+MODES = {pb.LOCALIZATION_MODE_GLOBAL: "global", pb.LOCALIZATION_MODE_TRACKING: "tracking"}
 
 
 def result_from_proto(
@@ -151,12 +176,22 @@ def result_from_proto(
         inlier_ratio=msg.inlier_ratio,
         confidence=msg.confidence,
         timings=Timings(
-            tm.decode_ms, tm.preprocess_ms, tm.inference_ms, tm.solver_ms, tm.queue_ms, tm.total_ms
+            tm.decode_ms,
+            tm.preprocess_ms,
+            tm.inference_ms,
+            tm.solver_ms,
+            tm.queue_ms,
+            tm.total_ms,
+            tm.deskew_ms,
+            tm.refine_ms,
         ),
         bytes_sent=bytes_sent,
         encoding=encoding,
         latency_ms=latency_ms,
         gravity_source=GRAVITY_SOURCES.get(msg.gravity_source, ""),
+        status=STATUSES.get(msg.status, ""),
+        mode=MODES.get(msg.mode, ""),
+        deskewed=msg.deskewed,
     )
 
 
@@ -175,4 +210,6 @@ def map_from_proto(msg: pb.MapInfo) -> MapInfo:
         metrics=dict(msg.metrics),
         min_points=msg.min_points,
         max_points=msg.max_points,
+        confidence_threshold=msg.confidence_threshold,
+        tiles=max(1, msg.tiles),
     )

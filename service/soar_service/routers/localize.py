@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
 import logging
 import time
 from typing import Annotated
@@ -45,11 +44,28 @@ LOCALIZE_BODY = {
                             "type": "object",
                             "properties": {"down": {"type": "array"}, "sigma_deg": {"type": "number"}},
                         },
+                        "pose_prior": {
+                            "type": "object",
+                            "description": "rough sensor position in the map frame; asks for tracking",
+                            "properties": {
+                                "position": {"type": "array"},
+                                "sigma_m": {"type": "number", "exclusiveMinimum": 0},
+                                "yaw_deg": {"type": "number"},
+                                "yaw_sigma_deg": {"type": "number"},
+                            },
+                            "required": ["position", "sigma_m"],
+                        },
+                        "motion": {
+                            "type": "object",
+                            "description": "sweep motion (sensor frame): rad/s and m/s, for deskewing",
+                            "properties": {"angular": {"type": "array"}, "velocity": {"type": "array"}},
+                        },
                     },
                 },
                 "example": {
                     "points": [[1.0, 2.0, 0.5], [3.5, -1.0, 0.2], [10.0, 4.0, -2.0]],
                     "gravity": {"down": [0.0, 0.0, -1.0], "sigma_deg": 1.0},
+                    "pose_prior": {"position": [12.0, -3.0, 40.0], "sigma_m": 20.0},
                 },
             },
         },
@@ -84,6 +100,23 @@ async def localize(
     x_gravity: Annotated[
         str | None, Header(description="gravity prior as a header: x,y,z or x,y,z;sigma_deg")
     ] = None,
+    pose_prior: Annotated[
+        str | None,
+        Query(description="pose prior for binary bodies: sensor position x,y,z in the map frame"),
+    ] = None,
+    pose_sigma_m: Annotated[
+        float | None, Query(description="1-sigma of the pose prior, metres (> 0)")
+    ] = None,
+    pose_yaw_deg: Annotated[float | None, Query(description="heading prior, degrees (optional)")] = None,
+    pose_yaw_sigma_deg: Annotated[
+        float | None, Query(description="1-sigma of the heading prior, degrees (default 10)")
+    ] = None,
+    x_pose_prior: Annotated[
+        str | None, Header(description="pose prior as a header: x,y,z;sigma_m[;yaw_deg[;yaw_sigma_deg]]")
+    ] = None,
+    x_sweep_motion: Annotated[
+        str | None, Header(description="sweep motion: wx,wy,wz;vx,vy,vz (rad/s; m/s, sensor frame)")
+    ] = None,
     x_request_timeout_ms: Annotated[int | None, Header(description="deadline in milliseconds")] = None,
 ) -> JSONResponse:
     t0 = time.monotonic()
@@ -97,8 +130,8 @@ async def localize(
         registry.require(map_id)
         body = await read_body(request, settings.max_message_bytes)
         t_dec = time.monotonic()
-        # gravity, gravity_sigma_deg and x_gravity are read there, beside the body's own.
-        points, prior = await scan_from_request(request, body, localizer, format)
+        # The priors (gravity, pose, motion: query and headers above) are read there, beside the body's.
+        points, priors = await scan_from_request(request, body, localizer, format)
         decode_ms = 1000.0 * (time.monotonic() - t_dec)
         fut = localizer.submit(
             map_id,
@@ -108,21 +141,11 @@ async def localize(
             version=version,
             decode_ms=decode_ms,
             received_at=t0,
-            gravity=prior,
+            gravity=priors.gravity,
+            pose_prior=priors.pose,
+            motion=priors.motion,
         )
-        wrapped = asyncio.wrap_future(fut)
-        # asyncio.wait never cancels what it waits on; the job stops by its own deadline.
-        done, _ = await asyncio.wait({wrapped}, timeout=max(0.0, deadline_at - time.monotonic()))
-        if not done:
-            fut.cancel()
-            raise ServiceError("DEADLINE_EXCEEDED", "deadline exceeded")
-        try:
-            outcome = wrapped.result()
-        except ServiceError:
-            raise
-        except Exception as exc:
-            log.exception("localization failed")
-            raise ServiceError("INTERNAL", f"internal error: {type(exc).__name__}") from exc
+        outcome = await localizer.outcome(fut, deadline_at)
         return JSONResponse(outcome.to_json())
     except ServiceError as err:
         code = err.code
