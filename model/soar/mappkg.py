@@ -27,6 +27,7 @@ from soar_client.names import check_map_id, check_version, is_map_id, is_version
 
 if TYPE_CHECKING:
     from soar.geometry.gravity import GravityPrior
+    from soar.pose.tracking import PosePrior
 
 SCHEMA_VERSION = 1
 MODEL_FILE = "model.onnx"
@@ -419,18 +420,21 @@ class MapModel:
         seed: int = 0,
         gravity: GravityPrior | None = None,
         gravity_mode: str = "auto",
+        pose_prior: PosePrior | None = None,
     ) -> Localization:
         """Scan (sensor frame) -> pose in the map, with inlier ratio, confidence and timings.
 
         ``gravity`` is the client's prior (IMU). ``gravity_mode``: ``auto`` uses the prior, else the
         scan's own estimate; ``scan`` ignores the prior; ``none`` solves 6-DoF on the sensor's axes.
+        ``pose_prior`` (a cell map, levelled) searches near it first and the whole map when that
+        fails; ``Localization.mode`` says which.
         """
         from soar.geometry import preprocess
         from soar.pose import solve_pose
 
         pts = check_points(points, self.limits)
         if self.pipeline is not None:
-            return self._localize_cells(pts, deadline, seed, gravity, gravity_mode)
+            return self._localize_cells(pts, deadline, seed, gravity, gravity_mode, pose_prior)
         _check_deadline(deadline, "preprocessing")
         t0 = time.perf_counter()
         geo = preprocess(pts, self.geometry)
@@ -460,11 +464,17 @@ class MapModel:
         )
 
     def _localize_cells(
-        self, pts: np.ndarray, deadline: float | None, seed: int, gravity: GravityPrior | None, mode: str
+        self,
+        pts: np.ndarray,
+        deadline: float | None,
+        seed: int,
+        gravity: GravityPrior | None,
+        mode: str,
+        pose_prior: PosePrior | None = None,
     ) -> Localization:
         _check_deadline(deadline, "localization")
         assert self.pipeline is not None
-        solved = self.pipeline.localize(pts, gravity, mode=mode, seed=seed)
+        solved = self.pipeline.localize(pts, gravity, mode=mode, seed=seed, pose_prior=pose_prior)
         _check_deadline(deadline, "the response")
         res = solved.result
         confidence = self.pipeline.confidence(solved)
@@ -482,9 +492,11 @@ class MapModel:
                 + solved.timings.get("describe_ms", 0.0),
                 "inference_ms": solved.timings.get("inference_ms", 0.0),
                 "solver_ms": solved.timings.get("solver_ms", 0.0) + solved.timings.get("refine_ms", 0.0),
+                "refine_ms": solved.timings.get("refine_ms", 0.0),
             },
             stats=dict(res.stats),
             gravity_source=solved.gravity_source,
+            mode=solved.mode,
         )
 
     def warmup(self) -> None:

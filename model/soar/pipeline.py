@@ -26,6 +26,7 @@ from soar.geometry.surface import SurfaceLayer
 from soar.pose import Confidence, PoseResult, RansacParams, kabsch, solve_pose
 from soar.pose.ransac4 import Ransac4Params, solve_pose_4dof
 from soar.pose.refine import RefineParams, refine_pose
+from soar.pose.tracking import PosePrior, solve_near_prior
 
 INPUT = "descriptors"
 OUTPUTS = ("xyz", "prob")
@@ -44,6 +45,7 @@ class Solved:
     gravity_source: str
     timings: dict[str, float] = field(default_factory=dict)
     candidates: np.ndarray | None = None  # (M, K, 3) world candidates the solver chose from
+    mode: str = "global"  # "tracking": solved near a pose prior (soar.pose.tracking)
 
 
 class CellPipeline:
@@ -116,13 +118,24 @@ class CellPipeline:
         return Solved(res, pose, desc, source, timings, xyz)
 
     def localize(
-        self, points: np.ndarray, prior: GravityPrior | None = None, *, mode: str = "auto", seed: int = 0
+        self,
+        points: np.ndarray,
+        prior: GravityPrior | None = None,
+        *,
+        mode: str = "auto",
+        seed: int = 0,
+        pose_prior: PosePrior | None = None,
     ) -> Solved:
         t0 = time.perf_counter()
         down, source = self.gravity(points, prior, mode)
         t_g = (time.perf_counter() - t0) * 1e3
-        out = self.run_once(points, down, source, seed)
-        if source == "scan":
+        # Near a pose prior first (tracking); the whole map when that finds nothing it allows.
+        out = None
+        if pose_prior is not None and down is not None:
+            out = solve_near_prior(self, points, down, source, pose_prior, seed)
+        if out is None:
+            out = self.run_once(points, down, source, seed)
+        if source == "scan" and out.mode == "global":
             out = self._level_from_map(points, out, seed)
         out.timings["gravity_ms"] = t_g
         if out.result.success and self.surface is not None:

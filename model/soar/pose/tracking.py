@@ -4,17 +4,20 @@ A prior (a coarse GNSS fix, a ground station's estimate, a stream's last fix wid
 time since) bounds where the sensor can be. Every scan anchor at horizontal range r from
 the sensor then lies within r + gate of the prior's position (gate = a few sigma), or,
 with a yaw prior, near the prior's position plus the anchor rotated by that yaw. The
-head's candidates outside that region are dropped before the solver samples, so RANSAC
-draws from candidates near the prior only (fewer outliers: fewer rounds, and the right
-mode when the map repeats itself elsewhere). The solve is then checked against the prior:
-a pose outside the gate, or a failed solve, is no tracking answer and the caller runs the
-global search instead (``accept``).
+head's candidates outside that region get no sampling weight, so RANSAC draws its
+hypotheses from candidates near the prior only (fewer outliers, and the right mode when the
+map repeats itself elsewhere); scoring still counts every anchor and candidate, so inliers
+and confidence mean what they mean globally. The solve is then checked against the prior:
+a pose outside the gate, or a failed solve, is no tracking answer and the global search
+runs instead; the answer's mode says which gave the pose.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
@@ -59,6 +62,10 @@ class TrackingParams:
     vertical_slack_m: float = 5.0  # a candidate's height may miss the anchor's by this beyond the gate
     min_anchors: int = 12  # anchors left with a candidate near the prior, below: no tracking
     max_sigma_m: float = 500.0  # a prior this loose restricts nothing: search globally
+    # Anchors a tracking pass describes (the map's own count when lower). Near a prior fewer
+    # anchors suffice, and describing and the head cost in proportion to them; fewer inliers
+    # make the calibrated confidence lower, never higher (the safe side of the calibration).
+    max_anchors: int = 384
 
 
 def gate_m(prior: PosePrior, params: TrackingParams) -> float:
@@ -98,25 +105,62 @@ def restrict(
     weights: np.ndarray,
     prior: PosePrior,
     params: TrackingParams = TrackingParams(),
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
-    """(kept anchor indices, anchors, candidates, weights) near the prior, or None when too
-    few anchors keep a candidate there (or the prior is too loose to help): search globally."""
+) -> np.ndarray | None:
+    """The head's sampling weights (M, K) with every candidate outside the prior's region at
+    zero, or None when too few anchors keep one there (or the prior is too loose to help).
+
+    Only the sampling is restricted: every anchor and candidate still counts when a pose is
+    scored, so a tracking answer's inliers, ratio and confidence mean what a global one's do."""
     if prior.sigma_m > params.max_sigma_m:
         return None
     mask = near_prior(anchors, candidates, prior, params)
-    w = np.where(mask, np.asarray(weights, dtype=np.float64), 0.0)
-    keep = np.flatnonzero(mask.any(axis=1) & (w.sum(axis=1) > 0))
-    if len(keep) < params.min_anchors:
+    w = np.where(mask, np.clip(np.asarray(weights, dtype=np.float64), 0.0, None), 0.0)
+    if int((w.sum(axis=1) > 0).sum()) < params.min_anchors:
         return None
-    # A candidate outside the region is replaced by its anchor's best one inside it (with zero
-    # weight, so never drawn): the solver keeps its (M, K) shape, and an anchor counts once
-    # with its best candidate, so the copy adds no inlier that the original did not.
-    cand = np.asarray(candidates, dtype=np.float64)[keep].copy()
-    wk, mk = w[keep], mask[keep]
-    best = np.argmax(wk, axis=1)
-    inside = cand[np.arange(len(keep)), best]
-    cand[~mk] = np.broadcast_to(inside[:, None, :], cand.shape)[~mk]
-    return keep, np.asarray(anchors)[keep], cand, wk
+    return w
+
+
+def solve_near_prior(
+    pipeline: Any, points: np.ndarray, down: np.ndarray, source: str, prior: PosePrior, seed: int
+) -> Any:
+    """One pass of a cell pipeline that tries tracking first: a Solved with mode "tracking",
+    else the global solve of the same descriptors and head output (mode "global"), else None
+    when the scan gives no descriptors or the tracking pass described fewer anchors than the
+    global search needs.
+
+    describe -> predict -> restrict near the prior -> 4-DoF RANSAC; the tracking answer stands
+    only when the solve succeeds and lands where the prior allows. The global fallback reuses
+    the descriptors and the head's output (the costly steps), so a failed prior costs one
+    more RANSAC, not a second request."""
+    from soar.geometry.descriptors import describe
+    from soar.pipeline import Solved
+
+    params: TrackingParams = getattr(pipeline, "tracking", TrackingParams())
+    cfg = pipeline.descriptors
+    reduced = cfg.max_anchors > params.max_anchors
+    if reduced:
+        cfg = replace(cfg, max_anchors=params.max_anchors)
+    t0 = time.perf_counter()
+    try:
+        desc = describe(points, down, cfg)
+    except ValueError:
+        return None
+    t1 = time.perf_counter()
+    xyz, prob = pipeline.predict(desc)
+    t2 = time.perf_counter()
+    timings = {"describe_ms": (t1 - t0) * 1e3, "inference_ms": (t2 - t1) * 1e3}
+    weights = restrict(desc.anchors, xyz, prob, prior, params)
+    if weights is not None:
+        res, pose = pipeline.solve(desc, xyz, weights, True, seed)
+        timings["solver_ms"] = (time.perf_counter() - t2) * 1e3
+        if res.success and accept(pose[:3, 3], prior, params):
+            return Solved(res, pose, desc, source, timings, xyz, mode="tracking")
+    if reduced:  # the global search needs every anchor: the caller runs it afresh
+        return None
+    t3 = time.perf_counter()
+    res, pose = pipeline.solve(desc, xyz, prob, True, seed)
+    timings["solver_ms"] = timings.get("solver_ms", 0.0) + (time.perf_counter() - t3) * 1e3
+    return Solved(res, pose, desc, source, timings, xyz, mode="global")
 
 
 def accept(position: np.ndarray, prior: PosePrior, params: TrackingParams = TrackingParams()) -> bool:
