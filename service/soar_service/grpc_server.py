@@ -437,8 +437,9 @@ class GrpcRunner:
             return
         fut = asyncio.run_coroutine_threadsafe(self.server.stop(grace), self.loop)
         try:
-            fut.result(grace + 5)
-        except Exception:
-            log.exception("gRPC server stop failed")
-        self._thread.join(grace + 5)
+            fut.result(grace + 2)
+        except Exception:  # a stop that hangs must not hold the process: end the loop
+            log.exception("gRPC server did not stop within its grace; ending its event loop")
+            self.loop.call_soon_threadsafe(self.loop.stop)
+        self._thread.join(5)
         self.server.soar_decode_pool.shutdown(wait=False)  # type: ignore[attr-defined]

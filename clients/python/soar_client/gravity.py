@@ -46,7 +46,7 @@ def gravity_message(
         roll, pitch = _finite(roll_pitch_deg, 2, "roll_pitch_deg")
         down: tuple[float, ...] = down_from_roll_pitch(roll, pitch)
     else:
-        down = _finite(gravity or (), 3, "gravity")
+        down = _finite(gravity, 3, "gravity")  # an array is no bool: never `gravity or ()`
         if math.sqrt(sum(v * v for v in down)) < 1e-6:
             raise ValueError("gravity must not be the zero vector: it is a direction (pointing down)")
     sigma = float(sigma_deg)
