@@ -37,7 +37,7 @@ from soar_service.priors import motion_from_proto, pose_prior_from_proto
 from soar_service.registry import MapRegistry, check_map_id
 from soar_service.results import LocalizeOutcome
 from soar_service.settings import Settings
-from soar_service.stream_limits import StreamLimits
+from soar_service.stream_limits import InFlight, StreamLimits
 from soar_service.stream_track import StreamTrack
 
 log = logging.getLogger("soar_service.grpc")
@@ -75,6 +75,7 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
         metrics: ServiceMetrics,
         decode_pool: ThreadPoolExecutor,
         streams: StreamLimits,
+        inflight: InFlight,
     ) -> None:
         self.settings = settings
         self.localizer = localizer
@@ -82,6 +83,7 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
         self.metrics = metrics
         self.decode_pool = decode_pool
         self.streams = streams
+        self.inflight = inflight
 
     async def _off_loop(self, fn: Callable[..., T], *args: Any) -> T:
         return await asyncio.get_running_loop().run_in_executor(self.decode_pool, fn, *args)
@@ -149,7 +151,8 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
         rid = request.request_id or new_request_id()
         code, outcome = "OK", None
         try:
-            outcome = await self._localize(request, rid, _remaining(context))
+            with self.inflight:
+                outcome = await self._localize(request, rid, _remaining(context))
             context.set_trailing_metadata((("x-request-id", rid),))
             return pb.LocalizeResponse(result=outcome.to_proto())
         except ServiceError as err:
@@ -171,6 +174,7 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
         except ServiceError as err:
             await _abort(context, err)
             return
+        self.inflight.__enter__()
         s = self.settings
         track = StreamTrack(
             speed_mps=s.track_speed_mps,
@@ -236,6 +240,7 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
             for task in list(tasks):
                 task.cancel()
             slot.__exit__(None, None, None)
+            self.inflight.__exit__()
 
     async def ListMaps(
         self, request: pb.ListMapsRequest, context: grpc.aio.ServicerContext
@@ -362,7 +367,8 @@ def create_grpc_server(
     decode_pool = ThreadPoolExecutor(max_workers=settings.decode_threads, thread_name_prefix="soar-decode")
     streams = StreamLimits(settings.max_streams, settings.max_streams_per_connection)
     localizer = Localizer(settings, registry, executor)
-    servicer = LocalizationServicer(settings, localizer, metrics, decode_pool, streams)
+    inflight = InFlight()
+    servicer = LocalizationServicer(settings, localizer, metrics, decode_pool, streams, inflight)
     pb_grpc.add_LocalizationServiceServicer_to_server(servicer, server)
     admin_pb2_grpc.add_AdminServiceServicer_to_server(AdminServicer(settings, registry), server)
     reporter = HealthReporter(registry, loop)
@@ -373,6 +379,7 @@ def create_grpc_server(
         raise OSError(f"cannot bind gRPC on {settings.host}:{settings.grpc_port}")
     server.soar_health = reporter  # type: ignore[attr-defined]  # stop() marks shutdown with it
     server.soar_streams = streams  # type: ignore[attr-defined]
+    server.soar_inflight = inflight  # type: ignore[attr-defined]
     server.soar_decode_pool = decode_pool  # type: ignore[attr-defined]
     metrics.track_streams(streams)
     return server, port
@@ -386,6 +393,7 @@ class GrpcRunner:
     ) -> None:
         self._args = (settings, registry, executor, metrics)
         self.loop = asyncio.new_event_loop()
+        self._stopped = asyncio.Event()
         self.server: grpc.aio.Server | None = None
         self.port: int | None = None
         self._thread: threading.Thread | None = None
@@ -402,12 +410,13 @@ class GrpcRunner:
             try:
                 self.server, self.port = create_grpc_server(*self._args)
                 await self.server.start()
+                await self._settle()
             except BaseException as exc:
                 failure.append(exc)
                 started.set()
                 return
             started.set()
-            await self.server.wait_for_termination()
+            await self._stopped.wait()
 
         def run() -> None:
             asyncio.set_event_loop(self.loop)
@@ -427,19 +436,54 @@ class GrpcRunner:
         assert self.port is not None
         return self.port
 
+    async def _settle(self) -> None:
+        """One call to the server itself before start() returns. A grpc.aio server stopped
+        before it has served anything can wait forever for its shutdown to complete (seen
+        with grpcio 1.86 when a test stops it right after starting it); after one call it
+        stops at once."""
+        host = self._args[0].host
+        host = {"0.0.0.0": "127.0.0.1", "::": "::1", "": "127.0.0.1"}.get(host, host)
+        target = f"[{host}]:{self.port}" if ":" in host else f"{host}:{self.port}"
+        async with grpc.aio.insecure_channel(target) as channel:
+            stub = health_pb2_grpc.HealthStub(channel)
+            await stub.Check(health_pb2.HealthCheckRequest(service=LOCALIZATION_SERVICE), timeout=10)
+
     def mark_shutdown(self) -> None:
         if self.server is not None:
             self.server.soar_health.shutdown()  # type: ignore[attr-defined]
 
+    async def _shutdown(self, grace: float) -> None:
+        """server.stop(grace), then end the loop's main coroutine.
+
+        grpc.aio (1.86) stopped shortly after its first calls can miss the notice that its
+        shutdown completed and wait forever, though it has stopped accepting at once. So the
+        stop is awaited while calls of this server are still in flight (at most `grace`),
+        and half a second more once none are; past that the loop ends anyway."""
+        assert self.server is not None
+        inflight: InFlight = self.server.soar_inflight  # type: ignore[attr-defined]
+        stop = asyncio.ensure_future(self.server.stop(grace))
+        deadline = time.monotonic() + grace
+        idle_since: float | None = None
+        while not stop.done():
+            now = time.monotonic()
+            if inflight.calls > 0 and now < deadline:
+                idle_since = None
+            else:
+                idle_since = idle_since or now
+                if now - idle_since > 0.5:
+                    log.warning("gRPC server stopped accepting; not waiting for its shutdown notice")
+                    break
+            await asyncio.sleep(0.02)
+        self._stopped.set()
+
     def stop(self, grace: float) -> None:
         """Stop accepting, give calls in flight `grace` seconds, then end the loop's thread."""
-        if self.server is None or self._thread is None:
+        if self.server is None or self._thread is None or self.loop.is_closed():
             return
-        fut = asyncio.run_coroutine_threadsafe(self.server.stop(grace), self.loop)
+        fut = asyncio.run_coroutine_threadsafe(self._shutdown(grace), self.loop)
         try:
-            fut.result(grace + 2)
-        except Exception:  # a stop that hangs must not hold the process: end the loop
-            log.exception("gRPC server did not stop within its grace; ending its event loop")
-            self.loop.call_soon_threadsafe(self.loop.stop)
+            fut.result(grace + 5)
+        except Exception:
+            log.exception("gRPC server stop failed")
         self._thread.join(5)
         self.server.soar_decode_pool.shutdown(wait=False)  # type: ignore[attr-defined]

@@ -178,7 +178,12 @@ class Localizer:
             try:
                 with self.registry.lease(map_id, version or None) as model:
                     t_red = time.perf_counter()
-                    scan = scan_budget.bound(points, scan_budget.voxel_size_of(model), self.settings)
+                    scan = scan_budget.bound(
+                        points,
+                        scan_budget.voxel_size_of(model),
+                        self.settings,
+                        min_points=scan_budget.min_points_of(model),
+                    )
                     reduce_ms = 1000.0 * (time.perf_counter() - t_red)
                     extra = _accepted_kwargs(model.localize, pose_prior=pose_prior, motion=motion)
                     loc = model.localize(scan, deadline=deadline_at, gravity=gravity, **extra)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -106,6 +107,7 @@ class MapRegistry:
         self._preload_ids: list[str] = []
         self._preload_done = threading.Event()
         self._preload_ok = False
+        self.preload_failures: dict[str, str] = {}  # map id -> why its preload failed
         self._started = False
         self.evictions = 0
         self.loads = 0
@@ -238,7 +240,15 @@ class MapRegistry:
             raise ServiceError("OK", "no newer version")
         raise self._fail(entry, f"map {map_id!r} has no loadable version: " + "; ".join(reasons))
 
+    def public(self, message: str) -> str:
+        """A message with the store's absolute path taken out: callers (unauthenticated, on
+        GET /v1/maps) learn which file of which version is wrong, not the server's layout."""
+        for root in {str(self.store.resolve()), str(self.store)}:
+            message = message.replace(root.rstrip(os.sep) + os.sep, "")
+        return message
+
     def _fail(self, entry: _Entry, message: str) -> ServiceError:
+        message = self.public(message)
         entry.error = message
         if entry.model is None:
             self._notify(entry.map_id, "not_serving")
@@ -274,7 +284,8 @@ class MapRegistry:
             entry.bad_versions[version] = (sig, reason)
             reasons.append(f"{version}: {reason}")
             log.warning("map %s version %s failed validation, skipped: %s", map_id, version, reason)
-        entry.error = f"map {map_id!r} has no valid version: " + ("; ".join(reasons) or "none in the store")
+        why = "; ".join(reasons) or "none in the store"
+        entry.error = self.public(f"map {map_id!r} has no valid version: {why}")
         return False
 
     def _discover(self, map_id: str) -> None:
@@ -443,15 +454,17 @@ class MapRegistry:
             self._poller.start()
 
     def _preload(self) -> None:
-        ok = True
+        # A map that cannot load must not keep the replica unready forever (its pod would never
+        # serve the maps that work): it is reported (readiness body, per-map health, logs) and
+        # retried on demand; the replica goes ready with the others.
         for map_id in self._preload_ids:
             try:
                 with self.lease(map_id):
                     pass
             except ServiceError as exc:
-                ok = False
-                log.error("preload of map %s failed: %s", map_id, exc.message)
-        self._preload_ok = ok
+                self.preload_failures[map_id] = exc.message
+                log.error("preload of map %s failed (serving without it): %s", map_id, exc.message)
+        self._preload_ok = True
         self._preload_done.set()
 
     def wait_ready(self, timeout: float | None = None) -> bool:
@@ -521,9 +534,29 @@ def _package_problem(path: Path, map_id: str, version: str) -> str | None:
         digest = sha256_file(model)
         if digest != manifest["model"]["sha256"]:
             raise MapError(f"{model}: checksum mismatch (sha256 {digest[:12]}...): the model file is corrupt")
+        _check_graph(model)
     except (MapError, OSError, KeyError, TypeError) as exc:
         return str(exc) or type(exc).__name__
     return None
+
+
+def _check_graph(model: Path) -> None:
+    """MapError unless onnxruntime can build a session from the file.
+
+    A checksum only says the file is the one the manifest names; a package written from a
+    broken export has a matching checksum and a file no runtime can load. Building a session
+    (unoptimised, one thread, then dropped) before saying SERVING costs a fraction of a load."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    opts.intra_op_num_threads = 1
+    opts.log_severity_level = 4
+    try:
+        ort.InferenceSession(str(model), opts, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime raises its own types for unreadable graphs
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise MapError(f"{model}: onnxruntime cannot load the model ({first[:200]})") from None
 
 
 def _read_manifest(path: Path) -> dict[str, Any]:

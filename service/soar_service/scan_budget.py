@@ -37,12 +37,34 @@ def too_large(voxels: int, voxel: float, limit: int) -> ServiceError:
     )
 
 
-def bound(points: np.ndarray, voxel: float, settings: Settings) -> np.ndarray:
-    """(N, 3) float32 -> at most `settings.max_scan_voxels` points, one per occupied voxel."""
+def min_points_of(model: Any) -> int:
+    """The fewest points (after voxel reduction) the map accepts (0: no minimum known)."""
+    limits = getattr(model, "limits", None) or {}
+    try:
+        return max(0, int(limits.get("min_points", 0)))
+    except (TypeError, ValueError, AttributeError):
+        return 0
+
+
+def too_few(sent: int, voxels: int, voxel: float, needed: int) -> ServiceError:
+    return ServiceError(
+        "INVALID_ARGUMENT",
+        f"scan of {sent} points occupies only {voxels} voxel{'s' if voxels != 1 else ''} of {voxel:g} m; "
+        f"this map needs at least {needed} (points are counted after the reduction to one per voxel): "
+        "send a scan with more distinct points",
+    )
+
+
+def bound(points: np.ndarray, voxel: float, settings: Settings, min_points: int = 0) -> np.ndarray:
+    """(N, 3) float32 -> at most `settings.max_scan_voxels` points, one per occupied voxel;
+    fewer than `min_points` voxels is refused naming what was sent and what it reduced to."""
     limit = settings.max_scan_voxels
+    sent = len(points)
     if voxel > 0.0:
         # A scan the client already reduced comes back unchanged (one point per voxel).
         points = voxel_mean(points, voxel)
     if len(points) > limit:
         raise too_large(len(points), voxel, limit)
+    if len(points) < min_points:
+        raise too_few(sent, len(points), voxel, min_points)
     return np.ascontiguousarray(points, dtype=np.float32)

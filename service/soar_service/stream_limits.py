@@ -63,3 +63,21 @@ class StreamLimits:
             yield
         finally:
             self._release(peer)
+
+
+class InFlight:
+    """Calls being served now (unary localizations, streams, admin calls), so that a stop
+    knows when nothing is left to drain."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.calls = 0
+
+    def __enter__(self) -> InFlight:
+        with self._lock:
+            self.calls += 1
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        with self._lock:
+            self.calls -= 1

@@ -351,8 +351,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    """The command line as main() reads it (negative list values glued to their flags)."""
+    return build_parser().parse_args(glue_negative_values(sys.argv[1:] if argv is None else argv))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(glue_negative_values(sys.argv[1:] if argv is None else argv))
+    args = parse_args(argv)
     try:
         return int(args.fn(args))
     except (SoarError, CodecError, OSError, ValueError) as exc:

@@ -20,10 +20,12 @@ async def healthz() -> dict[str, str]:
 async def readyz(request: Request, registry: RegistryDep) -> JSONResponse:
     draining = request.app.state.draining
     ready = registry.ready and not draining
-    body = {
+    body: dict[str, object] = {
         "status": "ready" if ready else ("draining" if draining else "loading"),
         "loaded_maps": registry.loaded_ids(),
     }
+    if registry.preload_failures:  # ready without them; they answer UNAVAILABLE until fixed
+        body["failed_maps"] = dict(registry.preload_failures)
     return JSONResponse(body, status_code=200 if ready else 503)
 
 
