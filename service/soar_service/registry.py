@@ -29,6 +29,7 @@ from typing import Any
 
 from soar.mappkg import MapError, MapModel, list_versions, load_map, read_manifest, sha256_file
 from soar_client import names
+from soar_service import batching
 from soar_service.errors import ServiceError, invalid, not_found, unavailable
 
 log = logging.getLogger("soar_service.registry")
@@ -94,8 +95,12 @@ class MapRegistry:
         pinned: dict[str, str] | None = None,
         memory_budget_bytes: int = 2 << 30,
         reload_interval_s: float = 0.0,
+        head_batch_wait_ms: float = 0.0,
+        head_batch_callers: int = 0,
     ) -> None:
         self.store = Path(store)
+        self.head_batch_wait_ms = head_batch_wait_ms  # > 0: micro-batch the head (soar_service.batching)
+        self.head_batch_callers = head_batch_callers  # the worker pool's size: a window's most callers
         self.memory_budget_bytes = memory_budget_bytes
         self.reload_interval_s = reload_interval_s
         self._pins = dict(pinned or {})
@@ -218,6 +223,7 @@ class MapRegistry:
                 model = load_map(path)
                 check_version_name(model.manifest, version)
                 model.warmup()
+                batching.install(model, self.head_batch_wait_ms, self.head_batch_callers)
             except Exception as exc:  # any broken package must fail this map only
                 reason = str(exc) or type(exc).__name__
                 entry.bad_versions[version] = (sig, reason)

@@ -36,6 +36,8 @@ def build_registry(settings: Settings) -> MapRegistry:
         pinned=settings.pinned,
         memory_budget_bytes=int(settings.memory_budget_mb * 1024 * 1024),
         reload_interval_s=settings.reload_interval_s,
+        head_batch_wait_ms=settings.head_batch_wait_ms,
+        head_batch_callers=settings.pool_size,
     )
 
 

@@ -47,6 +47,8 @@ class Settings(BaseSettings):
     # memory (tens of kB), not a thread; past either limit a new stream is RESOURCE_EXHAUSTED.
     max_streams: int = Field(4096, ge=1)
     max_streams_per_connection: int = Field(1024, ge=1)
+    # Concurrent requests' head inputs wait up to this long to run as one ONNX batch (0: off).
+    head_batch_wait_ms: float = Field(2.0, ge=0)
     # Threads that decode and check scans off the gRPC event loop (the map's work has its pool).
     decode_threads: int = Field(2, ge=1)
     # A stream's own pose prior (its last LOCALIZED fix): sigma = track_sigma_m + speed x age,

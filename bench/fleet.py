@@ -1,0 +1,306 @@
+"""A fleet against one replica: global throughput and p99 at 16 concurrent clients, served
+tracking latency with a pose prior, and Health/Check + ListMaps with 1,000 idle streams open.
+Core splits (worker threads x onnxruntime threads, head micro-batching on/off) are measured
+side by side; the best is reported as the replica's. Writes bench/results/fleet.json.
+
+    .venv/bin/python bench/fleet.py                       # bundled demo map and scans
+    .venv/bin/python bench/fleet.py --seconds 20 --splits 2x1,1x2,2x1-nobatch
+
+The load generator runs on the same machine (its own CPU use is reported beside the figures:
+on a 2-core machine it takes cores from the replica). Takes: about 1 minute per split with the
+defaults, plus 1 minute for the idle streams and tracking.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import resource
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+
+import grpc
+import numpy as np
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+from soar.assets import demo_scans_dir, maps_store_dir
+from soar.data.sequence import open_sequence
+from soar_client.prepare import prepare_query
+from soar_client.proto import localization_pb2 as pb
+from soar_client.proto import localization_pb2_grpc as pb_grpc
+
+RESULTS = Path(__file__).resolve().parent / "results" / "fleet.json"
+OWN_CONNECTION = [("grpc.use_local_subchannel_pool", 1)]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _cpu_s(pid: int | None = None) -> float:
+    """User + system CPU seconds of a process (this one when pid is None)."""
+    if pid is None:
+        r = resource.getrusage(resource.RUSAGE_SELF)
+        return r.ru_utime + r.ru_stime
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+class Replica:
+    """`soar serve` as its own process on free loopback ports."""
+
+    def __init__(self, pool: int, ort_threads: int, batch_ms: float, log: Path, **env: str) -> None:
+        self.grpc_port, self.http_port = _free_port(), _free_port()
+        environ = dict(
+            os.environ,
+            SOAR_POOL_SIZE=str(pool),
+            SOAR_QUEUE_SIZE=str(4 * pool),
+            SOAR_ORT_THREADS=str(ort_threads),
+            SOAR_HEAD_BATCH_WAIT_MS=str(batch_ms),
+            SOAR_MAX_STREAMS_PER_CONNECTION="1024",
+            SOAR_DRAIN_DELAY_S="0",
+            **env,
+        )
+        cmd = [sys.executable, "-m", "soar.cli", "serve", "--grpc-port", str(self.grpc_port)]
+        cmd += ["--http-port", str(self.http_port), "--log-format", "text"]
+        self.log = open(log, "w")  # noqa: SIM115 - lives as long as the process
+        self.proc = subprocess.Popen(cmd, env=environ, stdout=self.log, stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"the replica exited with {self.proc.returncode}; see {log}")
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{self.http_port}/readyz", timeout=2) as r:
+                    if r.status == 200:
+                        return
+            except OSError:
+                time.sleep(0.3)
+        raise RuntimeError("the replica was not ready in 300 s")
+
+    @property
+    def target(self) -> str:
+        return f"127.0.0.1:{self.grpc_port}"
+
+    def stop(self) -> None:
+        self.proc.terminate()
+        try:
+            self.proc.wait(30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+        self.log.close()
+
+
+def _requests(prior_offset_m: float | None = None) -> list[tuple[pb.LocalizeRequest, np.ndarray]]:
+    """The bundled scans prepared as the client sends them, with their IMU gravity; with a
+    pose prior `prior_offset_m` from the truth (sigma the same) when given."""
+    from soar.mappkg import load_newest
+
+    model = load_newest(maps_store_dir(), "demo")
+    from soar_client.results import MapInfo
+
+    info = MapInfo(
+        "demo", model.version, (model.version,), True, True, model.voxel_size,
+        float(model.sensor.get("min_range", 0)), float(model.sensor.get("max_range", 0)), "cells", 0,
+    )  # fmt: skip
+    seq = open_sequence(demo_scans_dir())
+    out = []
+    for i in range(len(seq)):
+        f = seq[i]
+        q = prepare_query(f.points, info)
+        g = f.gravity
+        req = pb.LocalizeRequest(
+            map_id="demo",
+            scan=pb.Scan(payload=q.payload),
+            gravity=pb.Gravity(down_x=g[0], down_y=g[1], down_z=g[2], sigma_deg=f.gravity_sigma_deg),
+        )
+        if prior_offset_m is not None:
+            t = f.pose[:3, 3]
+            req.pose_prior.CopyFrom(
+                pb.PosePrior(x=t[0] + prior_offset_m, y=t[1], z=t[2], sigma_m=max(prior_offset_m, 5.0))
+            )
+        out.append((req, f.pose))
+    return out
+
+
+async def _load(target: str, reqs: list, clients: int, seconds: float) -> dict:
+    """`clients` closed-loop callers for `seconds`; a refused call waits its retry hint."""
+    lat: list[float] = []
+    modes: dict[int, int] = {}
+    refused = errors = 0
+    stop_at = time.monotonic() + seconds
+
+    async def one(k: int) -> None:
+        nonlocal refused, errors
+        async with grpc.aio.insecure_channel(target, options=OWN_CONNECTION) as ch:
+            stub = pb_grpc.LocalizationServiceStub(ch)
+            i = k
+            while time.monotonic() < stop_at:
+                req, _ = reqs[i % len(reqs)]
+                i += 1
+                t0 = time.perf_counter()
+                try:
+                    resp = await stub.Localize(req, timeout=30)
+                    lat.append(1000 * (time.perf_counter() - t0))
+                    modes[resp.result.mode] = modes.get(resp.result.mode, 0) + 1
+                except grpc.aio.AioRpcError as err:
+                    if err.code() == grpc.StatusCode.RESOURCE_EXHAUSTED:
+                        refused += 1
+                        hint = dict(err.trailing_metadata() or ()).get("retry-after-ms", "50")
+                        await asyncio.sleep(int(hint) / 1000)
+                    else:
+                        errors += 1
+
+    await asyncio.gather(*(one(k) for k in range(clients)))
+    arr = np.array(lat) if lat else np.zeros(1)
+    return {
+        "clients": clients,
+        "seconds": seconds,
+        "answered": len(lat),
+        "loc_per_s": len(lat) / seconds,
+        "p50_ms": float(np.percentile(arr, 50)),
+        "p99_ms": float(np.percentile(arr, 99)),
+        "refused": refused,
+        "errors": errors,
+        "tracking_share": modes.get(pb.LOCALIZATION_MODE_TRACKING, 0) / max(1, len(lat)),
+    }
+
+
+def measure(replica: Replica, reqs: list, clients: int, seconds: float) -> dict:
+    cpu0, srv0, t0 = _cpu_s(), _cpu_s(replica.proc.pid), time.monotonic()
+    out = asyncio.run(_load(replica.target, reqs, clients, seconds))
+    wall = time.monotonic() - t0
+    out["load_generator_cpu_cores"] = (_cpu_s() - cpu0) / wall
+    out["replica_cpu_cores"] = (_cpu_s(replica.proc.pid) - srv0) / wall
+    return out
+
+
+async def _idle_streams(target: str, n: int, probes: int) -> dict:
+    channels = [grpc.aio.insecure_channel(target, options=OWN_CONNECTION) for _ in range(4)]
+    calls = [pb_grpc.LocalizationServiceStub(channels[i % 4]).LocalizeStream() for i in range(n)]
+    await asyncio.sleep(3.0)  # every stream open on the server (its metric says so too)
+    health_ms, list_ms = [], []
+    async with grpc.aio.insecure_channel(target, options=OWN_CONNECTION) as probe:
+        health = health_pb2_grpc.HealthStub(probe)
+        stub = pb_grpc.LocalizationServiceStub(probe)
+        for _ in range(probes):
+            t0 = time.perf_counter()
+            await health.Check(health_pb2.HealthCheckRequest(), timeout=5)
+            t1 = time.perf_counter()
+            await stub.ListMaps(pb.ListMapsRequest(), timeout=5)
+            health_ms.append(1000 * (t1 - t0))
+            list_ms.append(1000 * (time.perf_counter() - t1))
+            await asyncio.sleep(0.05)
+    for c in calls:
+        c.cancel()
+    for ch in channels:
+        await ch.close()
+    return {
+        "idle_streams": n,
+        "health_p50_ms": float(np.median(health_ms)),
+        "health_max_ms": float(np.max(health_ms)),
+        "list_maps_p50_ms": float(np.median(list_ms)),
+        "list_maps_max_ms": float(np.max(list_ms)),
+    }
+
+
+def _open_streams_metric(replica: Replica) -> float:
+    text = urllib.request.urlopen(f"http://127.0.0.1:{replica.http_port}/metrics", timeout=5).read().decode()
+    for line in text.splitlines():
+        if line.startswith("soar_open_streams "):
+            return float(line.split()[1])
+    return float("nan")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seconds", type=float, default=20.0, help="load per measurement")
+    ap.add_argument("--clients", type=int, default=16)
+    ap.add_argument(
+        "--splits", default="2x1,1x2,2x1-nobatch", help="WORKERSxORT_THREADS[-nobatch], comma-separated"
+    )
+    ap.add_argument("--idle-streams", type=int, default=1000)
+    args = ap.parse_args()
+    logs = Path(tempfile.mkdtemp(prefix="soar-fleet-"))
+    global_reqs, tracking_reqs = _requests(None), _requests(10.0)
+    splits = []
+    for spec in args.splits.split(","):
+        workers, _, rest = spec.partition("x")
+        ort, _, flag = rest.partition("-")
+        batch_ms = 0.0 if flag == "nobatch" else 2.0
+        rep = Replica(int(workers), int(ort), batch_ms, logs / f"{spec}.log")
+        try:
+            row = {"split": spec, "workers": int(workers), "ort_threads": int(ort), "head_batch_ms": batch_ms}
+            row["global"] = measure(rep, global_reqs, args.clients, args.seconds)
+            row["tracking"] = measure(rep, tracking_reqs, args.clients, args.seconds)
+            print(json.dumps(row), flush=True)
+            splits.append(row)
+        finally:
+            rep.stop()
+    best = max(splits, key=lambda r: r["global"]["loc_per_s"])
+    w, o = best["workers"], best["ort_threads"]
+    rep = Replica(w, o, best["head_batch_ms"], logs / "served.log")
+    try:
+        single = measure(rep, tracking_reqs, 1, args.seconds / 2)
+        single_global = measure(rep, global_reqs, 1, args.seconds / 2)
+        idle = asyncio.run(_idle_streams(rep.target, args.idle_streams, 20))
+    finally:
+        rep.stop()
+    rep2 = Replica(w, o, best["head_batch_ms"], logs / "streams.log")
+    try:
+
+        async def held() -> float:
+            chans = [grpc.aio.insecure_channel(rep2.target, options=OWN_CONNECTION) for _ in range(4)]
+            calls = [
+                pb_grpc.LocalizationServiceStub(chans[i % 4]).LocalizeStream()
+                for i in range(args.idle_streams)
+            ]
+            await asyncio.sleep(3.0)
+            seen = await asyncio.to_thread(_open_streams_metric, rep2)
+            for c in calls:
+                c.cancel()
+            for ch in chans:
+                await ch.close()
+            return seen
+
+        open_seen = asyncio.run(held())
+    finally:
+        rep2.stop()
+    result = {
+        "throughput_per_replica": best["global"]["loc_per_s"],
+        "p99_ms_at_16": best["global"]["p99_ms"],
+        "tracking_throughput_at_16": best["tracking"]["loc_per_s"],
+        "tracking_p50_ms": single["p50_ms"],
+        "global_p50_ms_one_client": single_global["p50_ms"],
+        "idle_streams_tested": args.idle_streams,
+        "idle_streams_seen_open": open_seen,
+        "health_ms_with_idle_streams": idle["health_p50_ms"],
+        "idle": idle,
+        "best_split": best["split"],
+        "splits": splits,
+        "tracking_one_client": single,
+        "global_one_client": single_global,
+        "load_generator_cpu_cores": best["global"]["load_generator_cpu_cores"],
+        "goals": {"throughput_per_replica": 40.0, "p99_ms_at_16": 250.0, "tracking_p50_ms_served": 15.0},
+        "machine": (
+            f"{os.cpu_count()} cores; measured on a busy shared machine (other jobs running), with the "
+            "load generator on the same cores: not an idle-machine figure"
+        ),
+        "command": "python bench/fleet.py " + " ".join(sys.argv[1:]),
+        "scans": "bundled demo scans (os1-32-512, town/03), IMU gravity; tracking prior 10 m off, sigma 10 m",
+    }
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(result, indent=2) + "\n")
+    print(json.dumps({k: v for k, v in result.items() if not isinstance(v, dict | list)}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
