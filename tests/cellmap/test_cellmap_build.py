@@ -25,6 +25,9 @@ from soar.geometry.gravity import GravityPrior
 from soar.geometry.surface import SurfaceLayer
 from soar.mappkg import MANIFEST_FILE, MapError, load_map, open_map, sha256_file
 
+# Builds a map or trains/exports a network: `make test-fast` leaves these out.
+pytestmark = pytest.mark.slow
+
 MAP_ID = "lab-cells"
 OPTS = CellBuildOptions(
     descriptors=DescriptorConfig(max_anchors=256, max_neighbours=1024),
@@ -41,7 +44,7 @@ def built(tmp_path_factory):
     root = tmp_path_factory.mktemp("cells")
     synth_scene("lab", root, SynthConfig(scenes=("lab",), extent=120.0, frames=12), sequences=("01", "03"))
     path, summary, timings = build_cell_map(
-        root / "lab", root / "store", MAP_ID, ["01"], ["03"], OPTS, root / "work"
+        root / "lab", root / "store", MAP_ID, ["01"], ["03"], OPTS, root / "work", load=load_map
     )
     return {"root": root, "path": path, "summary": summary, "timings": timings}
 

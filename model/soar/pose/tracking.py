@@ -121,7 +121,13 @@ def restrict(
 
 
 def solve_near_prior(
-    pipeline: Any, points: np.ndarray, down: np.ndarray, source: str, prior: PosePrior, seed: int
+    pipeline: Any,
+    points: np.ndarray,
+    down: np.ndarray,
+    source: str,
+    prior: PosePrior,
+    seed: int,
+    deadline: float | None = None,
 ) -> Any:
     """One pass of a cell pipeline that tries tracking first: a Solved with mode "tracking",
     else the global solve of the same descriptors and head output (mode "global"), else None
@@ -133,21 +139,24 @@ def solve_near_prior(
     the descriptors and the head's output (the costly steps), so a failed prior costs one
     more RANSAC, not a second request."""
     from soar.geometry.descriptors import describe
-    from soar.pipeline import Solved
+    from soar.pipeline import Solved, check_deadline
 
     params: TrackingParams = getattr(pipeline, "tracking", TrackingParams())
     cfg = pipeline.descriptors
     reduced = cfg.max_anchors > params.max_anchors
     if reduced:
         cfg = replace(cfg, max_anchors=params.max_anchors)
+    check_deadline(deadline, "the descriptors")
     t0 = time.perf_counter()
     try:
         desc = describe(points, down, cfg)
     except ValueError:
         return None
     t1 = time.perf_counter()
+    check_deadline(deadline, "inference")
     xyz, prob = pipeline.predict(desc)
     t2 = time.perf_counter()
+    check_deadline(deadline, "pose solving")
     timings = {"describe_ms": (t1 - t0) * 1e3, "inference_ms": (t2 - t1) * 1e3}
     weights = restrict(desc.anchors, xyz, prob, prior, params)
     if weights is not None:
