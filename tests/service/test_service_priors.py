@@ -5,6 +5,7 @@ a stream supplies its last fix by itself, and every answer says its status and m
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Iterator
 from typing import Any
 
@@ -146,7 +147,18 @@ def test_stream_uses_its_last_fix_as_the_prior(service: Any, stub: Any) -> None:
         answers += list(stub.LocalizeStream(iter([req]), timeout=60))
     assert service.spy.seen[0].get("pose_prior") is None  # a new stream knows nothing yet
     service.spy.seen.clear()
-    answers = list(stub.LocalizeStream(_paced(reqs), timeout=60))
+    answered = [threading.Event() for _ in reqs]
+
+    def paced() -> Iterator[Any]:
+        for i, req in enumerate(reqs):
+            if i:
+                assert answered[i - 1].wait(60)  # the answer (so the fix) comes before the next scan
+            yield req
+
+    answers = []
+    for a in stub.LocalizeStream(paced(), timeout=120):
+        answered[len(answers)].set()
+        answers.append(a)
     assert [a.request_id for a in answers] == ["s0", "s1", "s2"]
     priors = [seen.get("pose_prior") for seen in service.spy.seen]
     assert priors[0] is None
@@ -155,14 +167,6 @@ def test_stream_uses_its_last_fix_as_the_prior(service: Any, stub: Any) -> None:
         assert p.sigma_m >= service.settings.track_sigma_m
         assert p.yaw_deg is not None and math.isclose(p.yaw_deg, 90.0, abs_tol=1e-9)
     assert answers[1].result.mode == pb.LOCALIZATION_MODE_TRACKING
-
-
-def _paced(reqs: list[Any]) -> Iterator[Any]:
-    import time
-
-    for req in reqs:
-        yield req
-        time.sleep(0.8)  # the answer (and so the fix) comes before the next scan
 
 
 def test_rest_pose_prior_by_query_header_and_json(service: Any, http: httpx.Client) -> None:
