@@ -21,4 +21,10 @@ data:
   SOAR_RELOAD_INTERVAL_S: "30"
   SOAR_LOG_FORMAT: "json"
   SOAR_SHUTDOWN_GRACE_S: "20"
+  # /readyz 503 while still serving, after preStop: the router's 1 s checks see it first.
+  SOAR_DRAIN_DELAY_S: "5"
+  # Open LocalizeStream calls (each costs memory, not a thread); past them RESOURCE_EXHAUSTED.
+  SOAR_MAX_STREAMS: "4096"
+  SOAR_MAX_STREAMS_PER_CONNECTION: "1024"
+  SOAR_HEAD_BATCH_WAIT_MS: "2"
   SOAR_ORT_THREADS: "1"       # one inference thread per worker: pool_size workers use pool_size cores

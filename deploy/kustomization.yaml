@@ -7,15 +7,18 @@ resources:
   - pvc.yaml
   - statefulset.yaml
   - service.yaml
+  - service-external.yaml
   - router.yaml
   - pdb.yaml
   - hpa.yaml
 configMapGenerator:
   - name: soar-router
     files: [haproxy.cfg]
-# Pinned versions; a release bumps them here.
+# Pinned versions, the one place that names them: a release sets the registry (newName)
+# and the tag, or the digest (`digest: sha256:...`, which wins over the tag), here only.
 images:
   - name: soar
+    newName: soar
     newTag: 0.1.0
   - name: haproxy
     newName: docker.io/library/haproxy

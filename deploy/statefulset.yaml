@@ -9,7 +9,9 @@ metadata:
   labels: {app: soar}
 spec:
   serviceName: soar            # the headless Service that gives each pod its DNS name
-  replicas: 3                  # the HPA (hpa.yaml) moves this between 3 and 6
+  # No `replicas`: the HPA (hpa.yaml, 3 to 6) owns the count. With a value here every
+  # `kubectl apply` would reset it and the HPA would scale again (the ring moving twice).
+  # The first apply creates one pod and the HPA raises it to minReplicas within a minute.
   podManagementPolicy: Parallel  # pods are interchangeable: start and stop them all at once
   selector:
     matchLabels: {app: soar}
@@ -21,8 +23,9 @@ spec:
         prometheus.io/port: "8080"
         prometheus.io/path: /metrics
     spec:
-      # preStop (10 s) + SOAR_SHUTDOWN_GRACE_S (20 s) + slack: SIGKILL never cuts a drain short.
-      terminationGracePeriodSeconds: 40
+      # preStop (10 s) + SOAR_DRAIN_DELAY_S (5 s) + SOAR_SHUTDOWN_GRACE_S (20 s) + 10 s for
+      # the process to stop its pools and exit: SIGKILL never cuts a drain short.
+      terminationGracePeriodSeconds: 45
       automountServiceAccountToken: false
       enableServiceLinks: false
       securityContext:

@@ -41,6 +41,21 @@ class ServiceMetrics:
         )
         self._known = registry
 
+    def track_executor(self, executor: object) -> None:
+        """The replica's load as the HPA can scale on it: admitted jobs per worker (1.0 = every
+        worker busy, above 1 = a queue), and the refusals so far."""
+        pool = max(1, int(getattr(executor, "pool_size", 1)))
+        load = Gauge(
+            "soar_worker_load",
+            "Localizations admitted (running + queued) per worker; 1 = every worker busy",
+            registry=self.prom,
+        )
+        load.set_function(lambda: getattr(executor, "in_flight", 0) / pool)
+        refused = Gauge(
+            "soar_refused_total", "Localizations refused at once (pool and queue full)", registry=self.prom
+        )
+        refused.set_function(lambda: float(getattr(executor, "refused", 0)))
+
     def track_streams(self, streams: object) -> None:
         """Report the gRPC server's open streams (a StreamLimits) on /metrics."""
         self.open_streams.set_function(lambda: float(getattr(streams, "open_streams", 0)))

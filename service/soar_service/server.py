@@ -50,6 +50,7 @@ class Service:
         self.registry = build_registry(settings)
         self.executor = AdmissionExecutor(settings.pool_size, settings.queue_size)
         self.metrics = ServiceMetrics(self.registry)
+        self.metrics.track_executor(self.executor)
         self.grpc: GrpcRunner | None = None
         self.grpc_port: int | None = None
         self.http_port: int | None = None

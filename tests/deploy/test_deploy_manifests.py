@@ -82,8 +82,11 @@ def test_replicas_probe_grpc_and_http_and_drain(rendered):
     assert c["startupProbe"]["grpc"]["port"] == 50051
     assert c["readinessProbe"]["httpGet"]["path"] == "/readyz"
     sleep = int(c["lifecycle"]["preStop"]["exec"]["command"][-1])
-    grace = float(one(rendered, "ConfigMap", "soar-config")["data"]["SOAR_SHUTDOWN_GRACE_S"])
-    assert spec["terminationGracePeriodSeconds"] > sleep + grace
+    cfg = one(rendered, "ConfigMap", "soar-config")["data"]
+    grace = float(cfg["SOAR_SHUTDOWN_GRACE_S"]) + float(cfg["SOAR_DRAIN_DELAY_S"])
+    assert spec["terminationGracePeriodSeconds"] >= sleep + grace + 5  # and a margin to exit
+    # The HPA owns the replica count: a count here would reset it on every apply.
+    assert "replicas" not in sts["spec"]
     keys = {t["topologyKey"] for t in spec["topologySpreadConstraints"]}
     assert keys == {"kubernetes.io/hostname", "topology.kubernetes.io/zone"}
 
@@ -122,3 +125,15 @@ def test_selectors_find_their_pods(rendered):
     headless = one(rendered, "Service", sts["spec"]["serviceName"])
     assert headless["spec"]["clusterIP"] == "None"
     assert hpa["spec"]["metrics"][0]["resource"]["name"] == "cpu"
+
+
+def test_entries_from_outside(rendered):
+    ext = one(rendered, "Service", "soar-external")
+    assert ext["spec"]["type"] == "LoadBalancer" and ext["spec"]["selector"] == {"app": "soar-router"}
+    import yaml
+
+    docs = [d for d in yaml.safe_load_all((DEPLOY / "gateway-example.yaml").read_text()) if d]
+    kinds = {d["kind"]: d for d in docs}
+    assert {"Gateway", "GRPCRoute", "HTTPRoute"} <= set(kinds)
+    backends = [b for r in kinds["GRPCRoute"]["spec"]["rules"] for b in r["backendRefs"]]
+    assert backends == [{"name": "soar-router", "port": 50051}]

@@ -59,3 +59,51 @@ def test_config_loads(tmp_path):
     )
     assert out.returncode == 0, out.stdout + out.stderr
     assert "WARNING" not in out.stdout + out.stderr
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.skipif(shutil.which("haproxy") is None, reason="haproxy is not installed")
+def test_router_errors_are_the_json_error_body(tmp_path):
+    """413 from the router itself and 503 with no replica up: the service's error body."""
+    import json
+    import time
+
+    import httpx
+
+    http = _free_port()
+    env = dict(
+        os.environ,
+        SOAR_ROUTER_STATS_SOCKET=str(tmp_path / "s.sock"),
+        SOAR_ROUTER_PIDFILE=str(tmp_path / "p"),
+        SOAR_ROUTER_HEALTH_BIND=f"127.0.0.1:{_free_port()}",
+        SOAR_ROUTER_HTTP_BIND=f"127.0.0.1:{http}",
+        SOAR_ROUTER_GRPC_BIND=f"127.0.0.1:{_free_port()}",
+    )
+    for name in env_vars():
+        env.setdefault(name, f"127.0.0.1:{_free_port()}")  # replicas that are not there
+    proc = subprocess.Popen(["haproxy", "-db", "-f", str(DEPLOY / "haproxy.cfg")], env=env)
+    try:
+        url = f"http://127.0.0.1:{http}/v1/maps/demo/localize"
+        for _ in range(100):
+            try:
+                r = httpx.post(url, content=b"x" * (4194304 + 1), timeout=5)
+                break
+            except httpx.TransportError:
+                time.sleep(0.05)
+        assert r.status_code == 413
+        err = json.loads(r.text)["error"]
+        assert err["code"] == "PAYLOAD_TOO_LARGE" and err["http_status"] == 413 and err["request_id"]
+        r = httpx.post(url, content=b"x", headers={"X-Request-Id": "abc"}, timeout=10)
+        assert r.status_code == 503 and r.headers["content-type"] == "application/json"
+        err = r.json()["error"]
+        assert err == {**err, "code": "UNAVAILABLE", "http_status": 503, "request_id": "abc"}
+    finally:
+        proc.terminate()
+        proc.wait(10)

@@ -110,6 +110,9 @@ def test_maps_health_ready_metrics(http: httpx.Client) -> None:
         "soar_inlier_ratio",
         "soar_loaded_maps",
         "process_resident_memory_bytes",
+        "soar_worker_load",
+        "soar_refused_total",
+        "soar_open_streams",
     ):
         assert name in text
     assert 'soar_requests_total{code="OK",map_id="tiny",transport="rest"}' in text
