@@ -36,7 +36,29 @@ class ServiceMetrics:
         loaded.set_function(lambda: len(registry.loaded_ids()))
         mem = Gauge("soar_maps_memory_bytes", "Estimated memory of the loaded maps", registry=self.prom)
         mem.set_function(registry.memory_bytes)
+        self.open_streams = Gauge(
+            "soar_open_streams", "LocalizeStream calls open now (idle ones included)", registry=self.prom
+        )
         self._known = registry
+
+    def track_executor(self, executor: object) -> None:
+        """The replica's load as the HPA can scale on it: admitted jobs per worker (1.0 = every
+        worker busy, above 1 = a queue), and the refusals so far."""
+        pool = max(1, int(getattr(executor, "pool_size", 1)))
+        load = Gauge(
+            "soar_worker_load",
+            "Localizations admitted (running + queued) per worker; 1 = every worker busy",
+            registry=self.prom,
+        )
+        load.set_function(lambda: getattr(executor, "in_flight", 0) / pool)
+        refused = Gauge(
+            "soar_refused_total", "Localizations refused at once (pool and queue full)", registry=self.prom
+        )
+        refused.set_function(lambda: float(getattr(executor, "refused", 0)))
+
+    def track_streams(self, streams: object) -> None:
+        """Report the gRPC server's open streams (a StreamLimits) on /metrics."""
+        self.open_streams.set_function(lambda: float(getattr(streams, "open_streams", 0)))
 
     def observe(self, transport: str, map_id: str, code: str, outcome: LocalizeOutcome | None) -> None:
         # Label only ids that name a map in the store, so random ids cannot grow the series.

@@ -1,0 +1,179 @@
+"""Tracking: localizing near a pose prior instead of over the whole map.
+
+A prior (a coarse GNSS fix, a ground station's estimate, a stream's last fix widened by the
+time since) bounds where the sensor can be. Every scan anchor at horizontal range r from
+the sensor then lies within r + gate of the prior's position (gate = a few sigma), or,
+with a yaw prior, near the prior's position plus the anchor rotated by that yaw. The
+head's candidates outside that region get no sampling weight, so RANSAC draws its
+hypotheses from candidates near the prior only (fewer outliers, and the right mode when the
+map repeats itself elsewhere); scoring still counts every anchor and candidate, so inliers
+and confidence mean what they mean globally. The solve is then checked against the prior:
+a pose outside the gate, or a failed solve, is no tracking answer and the global search
+runs instead; the answer's mode says which gave the pose.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+DEFAULT_YAW_SIGMA_DEG = 10.0
+
+
+@dataclass(frozen=True)
+class PosePrior:
+    """A rough sensor position in the map frame with its 1-sigma; optionally a yaw (degrees,
+    counter-clockwise about the map's vertical from its x axis) with its 1-sigma."""
+
+    position: tuple[float, float, float]
+    sigma_m: float
+    yaw_deg: float | None = None
+    yaw_sigma_deg: float = DEFAULT_YAW_SIGMA_DEG
+
+    def __post_init__(self) -> None:
+        p = tuple(float(v) for v in self.position)
+        if len(p) != 3 or not all(math.isfinite(v) for v in p):
+            raise ValueError("pose prior position must be three finite numbers")
+        if not (math.isfinite(self.sigma_m) and self.sigma_m > 0):
+            raise ValueError(f"pose prior sigma_m must be a positive number of metres, got {self.sigma_m}")
+        if self.yaw_deg is not None and not math.isfinite(self.yaw_deg):
+            raise ValueError("pose prior yaw_deg must be finite")
+        if not (math.isfinite(self.yaw_sigma_deg) and 0 < self.yaw_sigma_deg <= 180):
+            raise ValueError(f"pose prior yaw_sigma_deg must be in (0, 180], got {self.yaw_sigma_deg}")
+        object.__setattr__(self, "position", p)
+
+    @property
+    def xyz(self) -> np.ndarray:
+        return np.asarray(self.position, dtype=np.float64)
+
+    def widened(self, extra_m: float) -> PosePrior:
+        """The same prior with its sigma grown by ``extra_m`` (time since the fix times a speed)."""
+        return PosePrior(self.position, self.sigma_m + max(0.0, extra_m), self.yaw_deg, self.yaw_sigma_deg)
+
+
+@dataclass(frozen=True)
+class TrackingParams:
+    gate_sigmas: float = 3.0  # the region a prior allows: this many sigma around it
+    min_gate_m: float = 10.0  # never narrower (the head's cells and offsets are metres-coarse)
+    vertical_slack_m: float = 5.0  # a candidate's height may miss the anchor's by this beyond the gate
+    min_anchors: int = 12  # anchors left with a candidate near the prior, below: no tracking
+    max_sigma_m: float = 500.0  # a prior this loose restricts nothing: search globally
+    # Anchors a tracking pass describes (the map's own count when lower). Near a prior fewer
+    # anchors suffice, and describing and the head cost in proportion to them; fewer inliers
+    # make the calibrated confidence lower, never higher (the safe side of the calibration).
+    max_anchors: int = 384
+
+
+def gate_m(prior: PosePrior, params: TrackingParams) -> float:
+    return max(params.min_gate_m, params.gate_sigmas * prior.sigma_m)
+
+
+def near_prior(
+    anchors: np.ndarray, candidates: np.ndarray, prior: PosePrior, params: TrackingParams = TrackingParams()
+) -> np.ndarray:
+    """(M, K) mask of the candidates a prior allows.
+
+    ``anchors`` (M, 3) are levelled sensor-frame points (gravity along -z), ``candidates``
+    (M, K, 3) their world positions from the head."""
+    gate = gate_m(prior, params)
+    a = np.asarray(anchors, dtype=np.float64)
+    c = np.asarray(candidates, dtype=np.float64)
+    p = prior.xyz
+    reach = np.hypot(a[:, 0], a[:, 1])  # (M,) how far from the sensor each anchor is
+    if prior.yaw_deg is None:
+        centre = np.broadcast_to(p[:2], (len(a), 2))
+        radius = gate + reach
+    else:
+        yaw = math.radians(prior.yaw_deg)
+        cy, sy = math.cos(yaw), math.sin(yaw)
+        centre = p[:2] + np.column_stack([cy * a[:, 0] - sy * a[:, 1], sy * a[:, 0] + cy * a[:, 1]])
+        # A yaw error of 3 sigma moves an anchor at range r by up to 2 r sin(1.5 sigma).
+        swing = 2.0 * np.sin(min(math.pi / 2, math.radians(1.5 * params.gate_sigmas * prior.yaw_sigma_deg)))
+        radius = gate + reach * swing
+    horizontal = np.hypot(c[..., 0] - centre[:, None, 0], c[..., 1] - centre[:, None, 1])
+    vertical = np.abs(c[..., 2] - (p[2] + a[:, None, 2]))
+    return (horizontal <= radius[:, None]) & (vertical <= gate + params.vertical_slack_m)
+
+
+def restrict(
+    anchors: np.ndarray,
+    candidates: np.ndarray,
+    weights: np.ndarray,
+    prior: PosePrior,
+    params: TrackingParams = TrackingParams(),
+) -> np.ndarray | None:
+    """The head's sampling weights (M, K) with every candidate outside the prior's region at
+    zero, or None when too few anchors keep one there (or the prior is too loose to help).
+
+    Only the sampling is restricted: every anchor and candidate still counts when a pose is
+    scored, so a tracking answer's inliers, ratio and confidence mean what a global one's do."""
+    if prior.sigma_m > params.max_sigma_m:
+        return None
+    mask = near_prior(anchors, candidates, prior, params)
+    w = np.where(mask, np.clip(np.asarray(weights, dtype=np.float64), 0.0, None), 0.0)
+    if int((w.sum(axis=1) > 0).sum()) < params.min_anchors:
+        return None
+    return w
+
+
+def solve_near_prior(
+    pipeline: Any,
+    points: np.ndarray,
+    down: np.ndarray,
+    source: str,
+    prior: PosePrior,
+    seed: int,
+    deadline: float | None = None,
+) -> Any:
+    """One pass of a cell pipeline that tries tracking first: a Solved with mode "tracking",
+    else the global solve of the same descriptors and head output (mode "global"), else None
+    when the scan gives no descriptors or the tracking pass described fewer anchors than the
+    global search needs.
+
+    describe -> predict -> restrict near the prior -> 4-DoF RANSAC; the tracking answer stands
+    only when the solve succeeds and lands where the prior allows. The global fallback reuses
+    the descriptors and the head's output (the costly steps), so a failed prior costs one
+    more RANSAC, not a second request."""
+    from soar.geometry.descriptors import describe
+    from soar.pipeline import Solved, check_deadline
+
+    params: TrackingParams = getattr(pipeline, "tracking", TrackingParams())
+    cfg = pipeline.descriptors
+    reduced = cfg.max_anchors > params.max_anchors
+    if reduced:
+        cfg = replace(cfg, max_anchors=params.max_anchors)
+    check_deadline(deadline, "the descriptors")
+    t0 = time.perf_counter()
+    try:
+        desc = describe(points, down, cfg)
+    except ValueError:
+        return None
+    t1 = time.perf_counter()
+    check_deadline(deadline, "inference")
+    xyz, prob = pipeline.predict(desc)
+    t2 = time.perf_counter()
+    check_deadline(deadline, "pose solving")
+    timings = {"describe_ms": (t1 - t0) * 1e3, "inference_ms": (t2 - t1) * 1e3}
+    weights = restrict(desc.anchors, xyz, prob, prior, params)
+    if weights is not None:
+        res, pose = pipeline.solve(desc, xyz, weights, True, seed)
+        timings["solver_ms"] = (time.perf_counter() - t2) * 1e3
+        if res.success and accept(pose[:3, 3], prior, params):
+            return Solved(res, pose, desc, source, timings, xyz, mode="tracking")
+    if reduced:  # the global search needs every anchor: the caller runs it afresh
+        return None
+    t3 = time.perf_counter()
+    res, pose = pipeline.solve(desc, xyz, prob, True, seed)
+    timings["solver_ms"] = timings.get("solver_ms", 0.0) + (time.perf_counter() - t3) * 1e3
+    return Solved(res, pose, desc, source, timings, xyz, mode="global")
+
+
+def accept(position: np.ndarray, prior: PosePrior, params: TrackingParams = TrackingParams()) -> bool:
+    """Whether a solved sensor position is one the prior allows (else: run the global search)."""
+    d = np.asarray(position, dtype=np.float64)[:3] - prior.xyz
+    gate = gate_m(prior, params)
+    return bool(math.hypot(d[0], d[1]) <= gate and abs(d[2]) <= gate + params.vertical_slack_m)
