@@ -52,17 +52,6 @@ FILE_FORMATS = ("pcd", "ply", "bin", "npy")
 SCAN_CONTENT_TYPE = "application/x-soar-scan"
 
 
-def _decode_content_type(codec: Any, payload: bytes, kind: str, max_points: int) -> np.ndarray:
-    """A payload of another content type, through the codec's decoder for it if it has one."""
-    decode = getattr(codec, "decode_content", None)
-    if decode is None:
-        raise invalid(f"unsupported scan content type {kind!r}: this server decodes {SCAN_CONTENT_TYPE} only")
-    try:
-        return decode(payload, kind, max_points=max_points)
-    except KeyError:
-        raise invalid(f"unsupported scan content type {kind!r}") from None
-
-
 def _accepted_kwargs(fn: Any, **optional: Any) -> dict[str, Any]:
     """The optional arguments `fn` takes (a map model may not know motion or a pose prior yet:
     the value stays with the request rather than failing it)."""
@@ -87,24 +76,22 @@ class Localizer:
 
     # ---- input -----------------------------------------------------------------------------
     def decode_payload(self, payload: bytes, content_type: str = "") -> np.ndarray:
-        """Codec bytes -> checked (N, 3) float32; CodecError and friends become INVALID_ARGUMENT.
+        """Scan bytes -> checked (N, 3) float32; CodecError and friends become INVALID_ARGUMENT.
 
-        `content_type` is the wire's Scan.content_type: empty or the codec's own type is the
-        codec payload; another type is handed to the codec when it knows it (its decoders are
-        the client's, one implementation for both ends) and refused when it does not."""
+        `content_type` is the wire's Scan.content_type (REST: the body's Content-Type): empty
+        is the codec payload. `soar_client.codec.decode_scan` reads every accepted type, the
+        one implementation for client and server."""
         from soar_client import codec
 
         if not payload:
             raise invalid("empty scan payload")
-        kind = (content_type or "").split(";")[0].strip().lower()
         try:
-            if kind in ("", SCAN_CONTENT_TYPE):
-                points = codec.decode(payload, max_points=self.settings.max_points)
-            else:
-                points = _decode_content_type(codec, payload, kind, self.settings.max_points)
+            scan = codec.decode_scan(
+                payload, content_type=content_type or None, max_points=self.settings.max_points
+            )
         except ValueError as exc:  # CodecError is a ValueError
             raise invalid(f"bad scan payload: {exc}") from exc
-        return self.check_points(points)
+        return self.check_points(scan.points)
 
     def decode_file(self, data: bytes, fmt: str) -> np.ndarray:
         from soar_client import pointfiles

@@ -63,9 +63,20 @@ def _known_bad(entry: _Entry, version: str, signature: tuple[int, ...]) -> str |
 
 
 def _version_signature(path: Path) -> tuple[int, ...]:
-    """Changes whenever the files of a version change: a failed version is retried then."""
+    """Changes whenever any file of a version changes: a failed version is retried then.
+
+    Every file the manifest lists counts (the model, a cell map's surface layer, a tiled map's
+    tiles index), not only the manifest and the model: a repaired surface.npz must be retried.
+    """
+    names = ["manifest.json", "model.onnx"]
+    try:
+        manifest = json.loads((path / "manifest.json").read_text())
+        listed = sorted(map(str, manifest.get("files", {})))
+        names += [str(manifest.get("model", {}).get("file", "")), *listed]
+    except (OSError, ValueError, AttributeError, TypeError):
+        pass  # an unreadable manifest: its own stat (below) is the signature
     sig: list[int] = []
-    for name in ("manifest.json", "model.onnx"):
+    for name in dict.fromkeys(n for n in names if n):
         try:
             st = (path / name).stat()
             sig += [st.st_mtime_ns, st.st_size]

@@ -177,3 +177,18 @@ def test_corrupt_map_is_not_serving_at_discovery(built: dict[str, Path], tmp_pat
         assert states["late"] == "not_serving"
     finally:
         reg.stop()
+
+
+def test_a_version_signature_covers_every_listed_file(tmp_path: Path) -> None:
+    """A repaired surface layer changes the signature, so a version that failed is retried."""
+    import os
+
+    from soar.testing import make_tiny_map
+    from soar_service.registry import _version_signature
+
+    version = make_tiny_map(tmp_path, "sig")
+    before = _version_signature(version)
+    surface = version / "surface.npz"
+    st = surface.stat()
+    os.utime(surface, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))
+    assert _version_signature(version) != before
