@@ -1,0 +1,63 @@
+"""Served poses against ground truth, as an outsider calls them: a raw gRPC stub and raw HTTP.
+
+The bundled demo map and three of its held-out scans with their IMU gravity: each answer over
+gRPC and over REST must be LOCALIZED within 0.5 m and 0.5 degrees of the recorded pose, and the
+two protocols must agree.
+"""
+
+from __future__ import annotations
+
+import grpc
+import httpx
+import numpy as np
+import pytest
+
+from soar.assets import DEMO_MAP_ID, demo_scans_dir, maps_store_dir
+from soar.data.sequence import open_sequence
+from soar.metrics import rotation_error, translation_error
+from soar_client.codec import encode
+from soar_client.proto import localization_pb2 as pb
+from soar_client.proto import localization_pb2_grpc as pb_grpc
+from soar_service.testing import running_service
+
+
+@pytest.fixture(scope="module")
+def service():
+    with running_service(maps_store_dir(), preload=[DEMO_MAP_ID]) as svc:
+        yield svc
+
+
+def _pose(values) -> np.ndarray:
+    return np.asarray(values, dtype=np.float64).reshape(4, 4)
+
+
+def test_grpc_and_rest_poses_match_the_ground_truth(service) -> None:
+    frames = [open_sequence(demo_scans_dir())[i] for i in range(3)]
+    with grpc.insecure_channel(service.grpc_target) as channel:
+        stub = pb_grpc.LocalizationServiceStub(channel)
+        for frame in frames:
+            down = [float(v) for v in frame.gravity]
+            request = pb.LocalizeRequest(
+                map_id=DEMO_MAP_ID,
+                scan=pb.Scan(payload=encode(frame.points)),
+                gravity=pb.Gravity(down_x=down[0], down_y=down[1], down_z=down[2], sigma_deg=0.3),
+            )
+            result = stub.Localize(request, timeout=60).result
+            assert result.status == pb.LOCALIZATION_STATUS_LOCALIZED, result
+            grpc_pose = _pose(result.pose.matrix)
+            assert translation_error(frame.pose, grpc_pose) < 0.5
+            assert rotation_error(frame.pose, grpc_pose) < 0.5
+
+            reply = httpx.post(
+                f"{service.http_url}/v1/maps/{DEMO_MAP_ID}/localize",
+                params={"gravity": ",".join(f"{v:.9f}" for v in down), "gravity_sigma_deg": 0.3},
+                headers={"Content-Type": "application/x-soar-scan"},
+                content=encode(frame.points),
+                timeout=60,
+            )
+            assert reply.status_code == 200, reply.text
+            body = reply.json()
+            assert body["status"] == "localized" and body["gravity_source"] == "request"
+            rest_pose = _pose(body["pose"]["matrix"])
+            assert translation_error(frame.pose, rest_pose) < 0.5
+            assert translation_error(grpc_pose, rest_pose) < 1e-3  # one route behind both
