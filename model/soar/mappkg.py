@@ -39,6 +39,7 @@ from soar.scan import FARTHEST_RETURN_M, check_points, within_range
 
 if TYPE_CHECKING:
     from soar.geometry.gravity import GravityPrior
+    from soar.pose.tracking import PosePrior
 
 __all__ = [
     "DEFAULT_LIMITS",
@@ -93,6 +94,8 @@ class Localization:
     # "global" (searched the whole map) or "tracking" (near a pose prior).
     mode: str = "global"
     deskewed: bool = False
+    # A tiled map's tiles searched, the one that answered first (empty for a single map).
+    tiles: tuple[str, ...] = ()
 
 
 class MapModel:
@@ -194,20 +197,31 @@ class MapModel:
         seed: int = 0,
         gravity: GravityPrior | None = None,
         gravity_mode: str = "auto",
+        pose_prior: PosePrior | None = None,
     ) -> Localization:
         """Scan (sensor frame) -> pose in the map, with inlier ratio, confidence and timings.
 
         ``gravity`` is the client's prior (IMU). ``gravity_mode``: ``auto`` uses the prior, else the
         scan's own estimate; ``scan`` ignores the prior; ``none`` solves 6-DoF on the sensor's axes.
+        ``pose_prior`` (levelled scans) searches near it first and the whole map when that fails;
+        ``Localization.mode`` says which.
         """
         pts = within_range(check_points(points, self.limits), self.max_range, self.limits["min_points"])
-        return self._localize_cells(pts, deadline, seed, gravity, gravity_mode)
+        return self._localize_cells(pts, deadline, seed, gravity, gravity_mode, pose_prior)
 
     def _localize_cells(
-        self, pts: np.ndarray, deadline: float | None, seed: int, gravity: GravityPrior | None, mode: str
+        self,
+        pts: np.ndarray,
+        deadline: float | None,
+        seed: int,
+        gravity: GravityPrior | None,
+        mode: str,
+        pose_prior: PosePrior | None = None,
     ) -> Localization:
         check_deadline(deadline, "localization")
-        solved = self.pipeline.localize(pts, gravity, mode=mode, seed=seed, deadline=deadline)
+        solved = self.pipeline.localize(
+            pts, gravity, mode=mode, seed=seed, deadline=deadline, pose_prior=pose_prior
+        )
         check_deadline(deadline, "the response")
         res = solved.result
         confidence = self.pipeline.confidence(solved)
@@ -225,9 +239,11 @@ class MapModel:
                 + solved.timings.get("describe_ms", 0.0),
                 "inference_ms": solved.timings.get("inference_ms", 0.0),
                 "solver_ms": solved.timings.get("solver_ms", 0.0) + solved.timings.get("refine_ms", 0.0),
+                "refine_ms": solved.timings.get("refine_ms", 0.0),
             },
             stats=dict(res.stats),
             gravity_source=solved.gravity_source,
+            mode=solved.mode,
         )
 
     def warmup(self) -> None:
@@ -238,10 +254,17 @@ class MapModel:
 
 
 def load_map(version_dir: Path, **kwargs: Any) -> MapModel:
-    """Load and validate one map version; raises MapError with a clear message."""
+    """Load and validate one map version; raises MapError with a clear message.
+
+    A tiled map (manifest method ``tiles``) gives a ``soar.tiles.TiledMap``, which loads its
+    tiles on demand and answers like a ``MapModel``."""
     version_dir = Path(version_dir)
     if not version_dir.is_dir():
         raise MapError(f"{version_dir}: no such map version")
+    if read_manifest(version_dir).get("method") == "tiles":
+        from soar.tiles import TiledMap
+
+        return TiledMap(version_dir, **kwargs)  # type: ignore[return-value]
     return MapModel(version_dir, **kwargs)
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -28,6 +29,7 @@ from typing import Any
 
 from soar.mappkg import MapError, MapModel, list_versions, load_map, read_manifest, sha256_file
 from soar_client import names
+from soar_service import batching
 from soar_service.errors import ServiceError, invalid, not_found, unavailable
 
 log = logging.getLogger("soar_service.registry")
@@ -61,9 +63,20 @@ def _known_bad(entry: _Entry, version: str, signature: tuple[int, ...]) -> str |
 
 
 def _version_signature(path: Path) -> tuple[int, ...]:
-    """Changes whenever the files of a version change: a failed version is retried then."""
+    """Changes whenever any file of a version changes: a failed version is retried then.
+
+    Every file the manifest lists counts (the model, a cell map's surface layer, a tiled map's
+    tiles index), not only the manifest and the model: a repaired surface.npz must be retried.
+    """
+    names = ["manifest.json", "model.onnx"]
+    try:
+        manifest = json.loads((path / "manifest.json").read_text())
+        listed = sorted(map(str, manifest.get("files", {})))
+        names += [str(manifest.get("model", {}).get("file", "")), *listed]
+    except (OSError, ValueError, AttributeError, TypeError):
+        pass  # an unreadable manifest: its own stat (below) is the signature
     sig: list[int] = []
-    for name in ("manifest.json", "model.onnx"):
+    for name in dict.fromkeys(n for n in names if n):
         try:
             st = (path / name).stat()
             sig += [st.st_mtime_ns, st.st_size]
@@ -93,8 +106,12 @@ class MapRegistry:
         pinned: dict[str, str] | None = None,
         memory_budget_bytes: int = 2 << 30,
         reload_interval_s: float = 0.0,
+        head_batch_wait_ms: float = 0.0,
+        head_batch_callers: int = 0,
     ) -> None:
         self.store = Path(store)
+        self.head_batch_wait_ms = head_batch_wait_ms  # > 0: micro-batch the head (soar_service.batching)
+        self.head_batch_callers = head_batch_callers  # the worker pool's size: a window's most callers
         self.memory_budget_bytes = memory_budget_bytes
         self.reload_interval_s = reload_interval_s
         self._pins = dict(pinned or {})
@@ -106,6 +123,7 @@ class MapRegistry:
         self._preload_ids: list[str] = []
         self._preload_done = threading.Event()
         self._preload_ok = False
+        self.preload_failures: dict[str, str] = {}  # map id -> why its preload failed
         self._started = False
         self.evictions = 0
         self.loads = 0
@@ -216,6 +234,7 @@ class MapRegistry:
                 model = load_map(path)
                 check_version_name(model.manifest, version)
                 model.warmup()
+                batching.install(model, self.head_batch_wait_ms, self.head_batch_callers)
             except Exception as exc:  # any broken package must fail this map only
                 reason = str(exc) or type(exc).__name__
                 entry.bad_versions[version] = (sig, reason)
@@ -238,7 +257,15 @@ class MapRegistry:
             raise ServiceError("OK", "no newer version")
         raise self._fail(entry, f"map {map_id!r} has no loadable version: " + "; ".join(reasons))
 
+    def public(self, message: str) -> str:
+        """A message with the store's absolute path taken out: callers (unauthenticated, on
+        GET /v1/maps) learn which file of which version is wrong, not the server's layout."""
+        for root in {str(self.store.resolve()), str(self.store)}:
+            message = message.replace(root.rstrip(os.sep) + os.sep, "")
+        return message
+
     def _fail(self, entry: _Entry, message: str) -> ServiceError:
+        message = self.public(message)
         entry.error = message
         if entry.model is None:
             self._notify(entry.map_id, "not_serving")
@@ -274,7 +301,8 @@ class MapRegistry:
             entry.bad_versions[version] = (sig, reason)
             reasons.append(f"{version}: {reason}")
             log.warning("map %s version %s failed validation, skipped: %s", map_id, version, reason)
-        entry.error = f"map {map_id!r} has no valid version: " + ("; ".join(reasons) or "none in the store")
+        why = "; ".join(reasons) or "none in the store"
+        entry.error = self.public(f"map {map_id!r} has no valid version: {why}")
         return False
 
     def _discover(self, map_id: str) -> None:
@@ -415,6 +443,8 @@ class MapRegistry:
             "metrics": metrics,
             "min_points": int(limits.get("min_points", 0)),
             "max_points": int(limits.get("max_points", 0)),
+            "confidence_threshold": _threshold(manifest),
+            "tiles": max(1, len(manifest.get("tiles") or ())),
             "error": error,
         }
 
@@ -441,15 +471,17 @@ class MapRegistry:
             self._poller.start()
 
     def _preload(self) -> None:
-        ok = True
+        # A map that cannot load must not keep the replica unready forever (its pod would never
+        # serve the maps that work): it is reported (readiness body, per-map health, logs) and
+        # retried on demand; the replica goes ready with the others.
         for map_id in self._preload_ids:
             try:
                 with self.lease(map_id):
                     pass
             except ServiceError as exc:
-                ok = False
-                log.error("preload of map %s failed: %s", map_id, exc.message)
-        self._preload_ok = ok
+                self.preload_failures[map_id] = exc.message
+                log.error("preload of map %s failed (serving without it): %s", map_id, exc.message)
+        self._preload_ok = True
         self._preload_done.set()
 
     def wait_ready(self, timeout: float | None = None) -> bool:
@@ -519,9 +551,29 @@ def _package_problem(path: Path, map_id: str, version: str) -> str | None:
         digest = sha256_file(model)
         if digest != manifest["model"]["sha256"]:
             raise MapError(f"{model}: checksum mismatch (sha256 {digest[:12]}...): the model file is corrupt")
+        _check_graph(model)
     except (MapError, OSError, KeyError, TypeError) as exc:
         return str(exc) or type(exc).__name__
     return None
+
+
+def _check_graph(model: Path) -> None:
+    """MapError unless onnxruntime can build a session from the file.
+
+    A checksum only says the file is the one the manifest names; a package written from a
+    broken export has a matching checksum and a file no runtime can load. Building a session
+    (unoptimised, one thread, then dropped) before saying SERVING costs a fraction of a load."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    opts.intra_op_num_threads = 1
+    opts.log_severity_level = 4
+    try:
+        ort.InferenceSession(str(model), opts, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime raises its own types for unreadable graphs
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise MapError(f"{model}: onnxruntime cannot load the model ({first[:200]})") from None
 
 
 def _read_manifest(path: Path) -> dict[str, Any]:
@@ -530,6 +582,14 @@ def _read_manifest(path: Path) -> dict[str, Any]:
         return data if isinstance(data, dict) else {}
     except (OSError, ValueError):
         return {}
+
+
+def _threshold(manifest: dict[str, Any]) -> float:
+    """The map's confidence threshold for LOCALIZED (as MapModel reads it)."""
+    from soar.pose.confidence import DEFAULT_THRESHOLD
+
+    value = manifest.get("confidence_threshold", DEFAULT_THRESHOLD)
+    return float(value) if _is_number(value) else DEFAULT_THRESHOLD
 
 
 def _is_number(value: object) -> bool:
