@@ -40,21 +40,6 @@ SCAN_CONTENT_TYPE = "application/x-soar-scan"
 ROS_CONTENT_TYPE = "application/x-ros-pointcloud2+zstd"
 
 
-def _ros_points(body: bytes, localizer: Localizer) -> np.ndarray:
-    """A PointCloud2 payload -> checked points; malformed or too large is INVALID_ARGUMENT."""
-    from soar_client import codec
-
-    if not body:
-        raise invalid("empty scan payload")
-    try:
-        scan = codec.decode_scan(
-            body, content_type=ROS_CONTENT_TYPE, max_points=localizer.settings.max_points
-        )
-    except ValueError as exc:  # CodecError is a ValueError
-        raise invalid(f"bad PointCloud2 payload: {exc}") from exc
-    return localizer.check_points(scan.points)
-
-
 async def read_body(request: Request, limit: int) -> bytes:
     """The whole body, refused with 413 as soon as it is known to pass `limit` bytes."""
     declared = request.headers.get("content-length")
@@ -185,8 +170,8 @@ async def points_from_request(
         raise invalid(f"unknown format {fmt!r}: expected one of {', '.join(FILE_FORMATS)}")
     if ctype == SCAN_CONTENT_TYPE or (ctype == "application/octet-stream" and fmt is None):
         return await run_in_threadpool(localizer.decode_payload, body)
-    if ctype == ROS_CONTENT_TYPE:
-        return await run_in_threadpool(_ros_points, body, localizer)
+    if ctype == ROS_CONTENT_TYPE:  # the decoder gRPC's Scan.content_type reaches too
+        return await run_in_threadpool(localizer.decode_payload, body, ROS_CONTENT_TYPE)
     if ctype == "application/octet-stream" and fmt is not None:
         return await run_in_threadpool(localizer.decode_file, body, fmt)
     if ctype in FILE_CONTENT_TYPES:

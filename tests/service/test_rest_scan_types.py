@@ -127,7 +127,7 @@ def test_pointcloud2_payload(http: httpx.Client) -> None:
     assert resp.status_code == 200, resp.text
     assert resp.json()["num_points"] == len(pts)
     bad = http.post(URL, content=payload[:40], headers={"Content-Type": codec.ROS_CONTENT_TYPE})
-    assert "PointCloud2" in _error(bad)["message"]
+    assert "bad scan payload" in _error(bad)["message"]
 
 
 def test_sensor_range_intrinsics_once_then_by_id(http: httpx.Client) -> None:
