@@ -86,6 +86,20 @@ def _bag_frame_over_grpc(service: object, rec: object, frames: list) -> None:
     assert np.linalg.norm(np.array([res.pose.tx, res.pose.ty, res.pose.tz]) - frames[1].pose[:3, 3]) < 5.0
 
 
+def _pointcloud2_over_grpc(service: object, payload: bytes, frame: object) -> None:
+    import grpc
+
+    from soar_client.proto import localization_pb2 as pb
+    from soar_client.proto import localization_pb2_grpc as pb_grpc
+
+    scan = pb.Scan(payload=payload, content_type=codec.ROS_CONTENT_TYPE)
+    with grpc.insecure_channel(service.grpc_target) as channel:  # type: ignore[attr-defined]
+        res = pb_grpc.LocalizationServiceStub(channel).Localize(
+            pb.LocalizeRequest(map_id="demo", scan=scan), timeout=60
+        )
+    assert res.result.num_points == len(frame.points)  # type: ignore[attr-defined]
+
+
 def test_a_bag_frame_localizes_over_grpc_and_rest(
     service: object, http: httpx.Client, tmp_path: Path
 ) -> None:
@@ -103,6 +117,7 @@ def test_a_bag_frame_localizes_over_grpc_and_rest(
     rec = rosbag.BagRecording(bag)
     _bag_frame_over_grpc(service, rec, frames)
     payload = pointcloud2.from_message(rec.message(2))  # what a ROS 2 node would forward
+    _pointcloud2_over_grpc(service, payload, frames[2])
     down = ",".join(f"{v:.6f}" for v in rec.gravity_at(rec.timestamps[2]))
     resp = http.post(
         URL, content=payload, headers={"Content-Type": codec.ROS_CONTENT_TYPE, "X-Gravity": down}
