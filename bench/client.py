@@ -240,6 +240,7 @@ def _real_recording(rec: OusterRecording, name: str, repeats: int) -> dict:
         payload = codec.encode_sensor_range(f.ranges, intr, step=step, send_intrinsics=send, **kw)
         return Prepared(payload, "sensor-range", codec.peek_header(payload, max_points=2**32).num_points)
 
+    step = codec.DEFAULT_SENSOR_STEP  # 1.99 cm: every point within 1 cm
     warm = codec.SensorEncoder(intr)
     warm.encode(f.ranges)
     variants: dict[str, Callable[[], Prepared]] = {
@@ -248,10 +249,10 @@ def _real_recording(rec: OusterRecording, name: str, repeats: int) -> dict:
         "range-image (fixed angles)": lambda: prepare_query(
             grid, None, encoding="range-image", prepare=False
         ),
-        "sensor-range 2 cm": lambda: sensor_payload(0.02),
-        "sensor-range 2 cm, with intrinsics": lambda: sensor_payload(0.02, send=True),
-        "sensor-range 2 cm + column times": lambda: sensor_payload(0.02, column_times=f.column_times),
-        "sensor-range 2 cm + reflectivity": lambda: sensor_payload(0.02, reflectivity=f.reflectivity),
+        "sensor-range": lambda: sensor_payload(step),
+        "sensor-range, with intrinsics": lambda: sensor_payload(step, send=True),
+        "sensor-range + column times": lambda: sensor_payload(step, column_times=f.column_times),
+        "sensor-range + reflectivity": lambda: sensor_payload(step, reflectivity=f.reflectivity),
         "sensor-range 1 cm": lambda: sensor_payload(0.01),
         "prepared+zstd-q": lambda: prepare_query(points, REAL_INFO, encoding="zstd-q"),
         "prepared+auto (no intrinsics)": lambda: prepare_query(grid, REAL_INFO),

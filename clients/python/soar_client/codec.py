@@ -80,7 +80,9 @@ _KNOWN_FLAGS = (
 )
 # sensor-range parameters: sensor id, beams, columns, range body bytes, reflectivity bytes.
 _SR_PARAMS = struct.Struct("<QIIII")
-DEFAULT_SENSOR_STEP = 0.02  # 2 cm range steps: every point within 1 cm, >= 20x on an OS1-128
+# Range steps just under 2 cm: every point within 1 cm of the sensor's own (half a step, plus
+# float32 rounding), >= 20x against float32 on an OS1-128 frame.
+DEFAULT_SENSOR_STEP = 0.0199
 
 # The time channel's descriptor, first in the parameters when FLAG_TIMES is set: the time
 # step (seconds per tick) and the byte length of the time body, which ends the payload.
