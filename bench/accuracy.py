@@ -2,7 +2,7 @@
 
     python bench/accuracy.py --minutes 60 [--scenes town,road] [--ablation-scene town]
 
-For each (method, scene): `soar.paper.train` on sequences 01 and 02 within the stated wall-clock
+For each (method, scene): `soar_paper.train` on sequences 01 and 02 within the stated wall-clock
 budget, then `soar.evaluate` on 03 and 04 with the paper's RANSAC. Methods: `soar` (the
 default network), and on one scene the ablations `xyz` (raw xyz input) and `softmax`
 (softmax in the first layer). Resumable: a finished (method, scene) in the results file is
@@ -38,12 +38,13 @@ ABLATIONS = {"soar": {}, "xyz": {"xyz_input": True}, "softmax": {"first_softmax"
 
 
 def run_one(method: str, scene: Path, args: argparse.Namespace, work: Path) -> dict:
+    from soar_paper.evaluate import correspondence_frame
+    from soar_paper.nn.config import named_config
+    from soar_paper.nn.predict import TorchPredictor
+    from soar_paper.train import SequenceFrames, TrainOptions, train
+
     from soar.data.sequence import open_sequence
     from soar.evaluate import evaluate_sequence
-    from soar.paper.evaluate import correspondence_frame
-    from soar.paper.nn.config import named_config
-    from soar.paper.nn.predict import TorchPredictor
-    from soar.paper.train import SequenceFrames, TrainOptions, train
 
     model_cfg, geom_cfg = named_config(args.config, **ABLATIONS[method])
     source = SequenceFrames([scene / "01", scene / "02"])

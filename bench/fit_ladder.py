@@ -20,13 +20,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
-from soar.paper.geometry import preprocess
-from soar.paper.geometry.procedural import ProceduralScene
-from soar.paper.nn.config import named_config
-from soar.paper.nn.model import SoarNet
-from soar.paper.nn.predict import to_tensors
-from soar.paper.train import l1_loss, world_targets
+from soar_paper.geometry import preprocess
+from soar_paper.geometry.procedural import ProceduralScene
+from soar_paper.nn.config import named_config
+from soar_paper.nn.model import SoarNet
+from soar_paper.nn.predict import to_tensors
+from soar_paper.train import l1_loss, world_targets
 
 GOAL_M = 0.5
 METHODS = {

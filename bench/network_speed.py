@@ -22,12 +22,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
-from soar.paper.export import export_onnx
-from soar.paper.geometry import preprocess
-from soar.paper.nn.config import named_config
-from soar.paper.nn.model import SoarNet
-from soar.paper.nn.predict import to_tensors
+from soar_paper.export import export_onnx
+from soar_paper.geometry import preprocess
+from soar_paper.nn.config import named_config
+from soar_paper.nn.model import SoarNet
+from soar_paper.nn.predict import to_tensors
 
 RESULTS = Path(__file__).resolve().parent / "results" / "network_speed.json"
 
@@ -39,7 +38,7 @@ def reduced_scans(count: int) -> list[np.ndarray]:
 
         seq = open_sequence(path)
         return [seq[i].points for i in range(0, len(seq), max(1, len(seq) // count))][:count]
-    from soar.paper.geometry.procedural import ProceduralScene
+    from soar_paper.geometry.procedural import ProceduralScene
 
     sc, rng = ProceduralScene.make(seed=0), np.random.default_rng(0)
     return [sc.scan(rng)[0] for _ in range(count)]

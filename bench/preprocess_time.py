@@ -17,10 +17,9 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-from soar.paper.geometry import preprocess
-from soar.paper.geometry.procedural import ProceduralScene
-from soar.paper.nn.config import named_config
+from soar_paper.geometry import preprocess
+from soar_paper.geometry.procedural import ProceduralScene
+from soar_paper.nn.config import named_config
 
 
 def simulated_scans() -> tuple[dict[str, np.ndarray], str]:

@@ -58,7 +58,7 @@ def _frames(seqs: list, n: int) -> list:
 
 
 def _simulate(frame, geometry_cfg, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, float]:
-    from soar.paper.geometry import preprocess
+    from soar_paper.geometry import preprocess
 
     src = np.asarray(preprocess(frame.points, geometry_cfg).coarse_xyz, dtype=np.float64)
     pose = frame.pose
@@ -89,17 +89,16 @@ def main() -> None:
     predictor = None
     if ARGS.checkpoint is not None:
         import torch
-
-        from soar.paper.nn.predict import TorchPredictor
+        from soar_paper.nn.predict import TorchPredictor
 
         torch.set_num_threads(ARGS.threads)
         predictor, source = TorchPredictor(ARGS.checkpoint), f"network ({ARGS.checkpoint})"
     elif ARGS.map is not None:
-        from soar.paper.maps import open_network_map
+        from soar_paper.maps import open_network_map
 
         predictor, source = open_network_map(ARGS.map), f"network ({ARGS.map})"
     else:
-        from soar.paper.geometry import GeometryConfig
+        from soar_paper.geometry import GeometryConfig
 
         geometry_cfg, source = GeometryConfig(), "simulated"
 

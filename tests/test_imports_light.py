@@ -20,7 +20,7 @@ def test_imports_without_torch(module: str) -> None:
 
 
 def test_the_served_route_never_imports_the_paper_network() -> None:
-    """Loading the demo map and localizing a scan through it, as the service does: no soar.paper."""
+    """Loading the demo map and localizing a scan through it, as the service does: no soar_paper."""
     code = (
         "import sys\n"
         "import soar_service.server, soar_service.rest_app\n"
@@ -28,7 +28,7 @@ def test_the_served_route_never_imports_the_paper_network() -> None:
         "from soar.mappkg import open_map\n"
         "from soar.warmup import synthetic_scan\n"
         "open_map(demo_map_dir()).localize(synthetic_scan(4000, seed=0))\n"
-        "bad = sorted(m for m in sys.modules if m.startswith('soar.paper') or m in ('torch', 'open3d'))\n"
+        "bad = sorted(m for m in sys.modules if m.startswith('soar_paper') or m in ('torch', 'open3d'))\n"
         "assert not bad, f'imported {bad}'\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)

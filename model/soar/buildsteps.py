@@ -1,7 +1,7 @@
 """Steps every map build shares: frame selection with held-out frames, the phase timer that
 prints progress, the manifest's metrics and its sensor record.
 
-``soar.mapbuild`` (the command), ``soar.cellmap.build`` and ``soar.paper.build`` import these;
+``soar.mapbuild`` (the command), ``soar.cellmap.build`` and ``soar_paper.build`` import these;
 nothing here imports a build, so the builds form no import cycle.
 """
 

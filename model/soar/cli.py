@@ -16,7 +16,7 @@ COMMAND_MODULES = (
     "soar.cli_eval",  # soar eval
     "soar.cli_map",  # soar localize
     "soar.mapbuild",  # soar map build
-    "soar.paper.cli",  # soar paper train | build | export | eval (the paper network, optional)
+    "soar_paper.cli",  # soar paper train | build | export | eval (the paper network, optional)
     "soar_service.cli",  # soar serve
 )
 

@@ -3,7 +3,7 @@
 A frame is localized by ``MapModel.localize``, the very call the service makes, with the
 frame's gravity as the evaluation asks (``frame_prior``). Sequences are anything with ``len``
 and ``seq[i]`` giving ``.points``, ``.pose``, ``.timestamp`` (and a ``.name``). Another route
-(the paper network's, in ``soar.paper``) passes its own ``frame_fn`` and reuses the rest.
+(the paper network's, in ``soar_paper``) passes its own ``frame_fn`` and reuses the rest.
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 Runs ``soar.cellmap.build`` (descriptors -> head -> surface layer -> export -> calibrate ->
 evaluate -> package), each phase with its progress line and elapsed time; with
 ``--tile-size``, a tiled map (``soar.cellmap.tilebuild``). The paper network's build is
-``soar paper build`` (``soar.paper.build``).
+``soar paper build`` (``soar_paper.build``).
 """
 
 from __future__ import annotations

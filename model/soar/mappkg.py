@@ -3,7 +3,7 @@
 ``MapModel`` is one map version (``soar.package`` is the format): its ONNX head and surface
 layer behind ``soar.pipeline.CellPipeline``, the steps that map building and evaluation run
 too. It serves cell maps (manifest schema 2; schema 1 cell maps still load). A package of the
-paper's network is refused with a message naming the optional ``soar.paper`` route that
+paper's network is refused with a message naming the optional ``soar_paper`` route that
 evaluates it. The format's names are re-exported here for the service's convenience.
 """
 

@@ -54,6 +54,5 @@ class StreamTrack:
             return
         pose = np.asarray(pose, dtype=np.float64)
         heading = math.degrees(math.atan2(pose[1, 0], pose[0, 0]))  # the sensor's x axis in the map
-        self.fix = Fix(
-            tuple(float(v) for v in pose[:3, 3]), heading, time.monotonic() if now is None else now
-        )
+        x, y, z = (float(v) for v in pose[:3, 3])
+        self.fix = Fix((x, y, z), heading, time.monotonic() if now is None else now)

@@ -13,13 +13,12 @@ import math
 
 import pytest
 import torch
-
-from soar.paper.export import synthetic_scan
-from soar.paper.geometry import preprocess, window_mask
-from soar.paper.nn.config import named_config
-from soar.paper.nn.loswatt import LoSWAtt, reference_forward
-from soar.paper.nn.model import SoarNet
-from soar.paper.nn.predict import to_tensors
+from soar_paper.export import synthetic_scan
+from soar_paper.geometry import preprocess, window_mask
+from soar_paper.nn.config import named_config
+from soar_paper.nn.loswatt import LoSWAtt, reference_forward
+from soar_paper.nn.model import SoarNet
+from soar_paper.nn.predict import to_tensors
 
 # Builds a map or trains/exports a network: `make test-fast` leaves these out.
 pytestmark = pytest.mark.slow

@@ -7,12 +7,11 @@ features are compared per coarse point, matched by position after undoing the ro
 import numpy as np
 import pytest
 import torch
-
-from soar.paper.geometry import preprocess
-from soar.paper.geometry.procedural import ProceduralScene
-from soar.paper.nn.config import named_config
-from soar.paper.nn.model import SoarNet
-from soar.paper.nn.predict import to_tensors
+from soar_paper.geometry import preprocess
+from soar_paper.geometry.procedural import ProceduralScene
+from soar_paper.nn.config import named_config
+from soar_paper.nn.model import SoarNet
+from soar_paper.nn.predict import to_tensors
 
 # Builds a map or trains/exports a network: `make test-fast` leaves these out.
 pytestmark = pytest.mark.slow

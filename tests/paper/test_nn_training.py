@@ -5,14 +5,13 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
-
-from soar.paper.geometry import preprocess
-from soar.paper.geometry.procedural import ProceduralScene
-from soar.paper.nn.checkpoint import load_checkpoint
-from soar.paper.nn.config import named_config
-from soar.paper.nn.model import SoarNet
-from soar.paper.nn.predict import TorchPredictor, to_tensors
-from soar.paper.train import MemoryFrames, TrainOptions, train, world_targets
+from soar_paper.geometry import preprocess
+from soar_paper.geometry.procedural import ProceduralScene
+from soar_paper.nn.checkpoint import load_checkpoint
+from soar_paper.nn.config import named_config
+from soar_paper.nn.model import SoarNet
+from soar_paper.nn.predict import TorchPredictor, to_tensors
+from soar_paper.train import MemoryFrames, TrainOptions, train, world_targets
 
 # Builds a map or trains/exports a network: `make test-fast` leaves these out.
 pytestmark = pytest.mark.slow

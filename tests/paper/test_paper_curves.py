@@ -4,8 +4,7 @@ import itertools
 
 import numpy as np
 import pytest
-
-from soar.paper.geometry import hilbert_encode, morton_encode, order_code, sort_order
+from soar_paper.geometry import hilbert_encode, morton_encode, order_code, sort_order
 
 
 def full_grid(bits: int) -> np.ndarray:

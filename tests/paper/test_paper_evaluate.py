@@ -5,11 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from soar_paper.evaluate import correspondence_frame
 from test_evaluate import GroundTruthPredictor, _write_sequence
 
 from soar.data.sequence import open_sequence
 from soar.evaluate import evaluate_sequence
-from soar.paper.evaluate import correspondence_frame
 
 
 def test_own_solver_through_the_shared_evaluation(tmp_path: Path) -> None:

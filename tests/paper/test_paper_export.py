@@ -6,14 +6,14 @@ from pathlib import Path
 
 import pytest
 import torch
+from soar_paper.export import export_onnx, onnx_parity, synthetic_scan
+from soar_paper.geometry import preprocess
+from soar_paper.nn.checkpoint import load_checkpoint
+from soar_paper.nn.config import named_config
+from soar_paper.nn.model import SoarNet
 
 from soar.assets import demo_scans_dir
 from soar.data.sequence import open_sequence
-from soar.paper.export import export_onnx, onnx_parity, synthetic_scan
-from soar.paper.geometry import preprocess
-from soar.paper.nn.checkpoint import load_checkpoint
-from soar.paper.nn.config import named_config
-from soar.paper.nn.model import SoarNet
 
 # Builds a map or trains/exports a network: `make test-fast` leaves these out.
 pytestmark = pytest.mark.slow

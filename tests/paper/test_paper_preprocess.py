@@ -2,8 +2,7 @@
 
 import numpy as np
 import pytest
-
-from soar.paper.geometry import (
+from soar_paper.geometry import (
     GeometryConfig,
     input_names,
     load_cached,
@@ -11,9 +10,9 @@ from soar.paper.geometry import (
     window_mask,
     window_tokens,
 )
-from soar.paper.geometry.pooling import pool
-from soar.paper.geometry.procedural import ProceduralScene
-from soar.paper.geometry.voxelize import voxelize
+from soar_paper.geometry.pooling import pool
+from soar_paper.geometry.procedural import ProceduralScene
+from soar_paper.geometry.voxelize import voxelize
 
 
 def test_voxel_means_and_counts() -> None:

@@ -46,6 +46,7 @@ def gravity_message(
         roll, pitch = _finite(roll_pitch_deg, 2, "roll_pitch_deg")
         down: tuple[float, ...] = down_from_roll_pitch(roll, pitch)
     else:
+        assert gravity is not None  # returned above when both are None
         down = _finite(gravity, 3, "gravity")  # an array is no bool: never `gravity or ()`
         if math.sqrt(sum(v * v for v in down)) < 1e-6:
             raise ValueError("gravity must not be the zero vector: it is a direction (pointing down)")

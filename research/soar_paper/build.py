@@ -2,7 +2,7 @@
 
 Phases (each with its progress line and elapsed time):
   1. train     the whole network on the training sequences, every ``holdout_every``-th frame
-               held out (``soar.paper.train``; GPU hours per scene, nothing useful in CPU minutes)
+               held out (``soar_paper.train``; GPU hours per scene, nothing useful in CPU minutes)
   2. export    ONNX + parity check against torch
   3. calibrate fit the confidence on the held-out training frames, through the exported map
   4. evaluate  the paper's metrics on the test sequences, through the exported map
@@ -26,8 +26,8 @@ from soar.buildsteps import Phase, flat_metrics, held_out_subsets, is_held_out, 
 
 
 def training_frames(paths: list[Path], holdout_every: int) -> Any:
-    """The training sequences' frames without the held-out ones (a ``soar.paper.train`` frame source)."""
-    from soar.paper.train import SequenceFrames  # torch: imported only when a build runs
+    """The training sequences' frames without the held-out ones (a ``soar_paper.train`` frame source)."""
+    from soar_paper.train import SequenceFrames  # torch: imported only when a build runs
 
     frames = SequenceFrames(paths)
     frames.index = [(s, i) for s, i in frames.index if not is_held_out(i, holdout_every)]
@@ -56,10 +56,10 @@ def package_checkpoint(
     from soar.data.sequence import open_sequence
     from soar.evaluate import evaluate_sequence, run_evaluation
     from soar.package import write_map_package
-    from soar.paper.evaluate import correspondence_frame
-    from soar.paper.export import export_map
-    from soar.paper.maps import NetworkMap
     from soar.pose import Confidence, RansacParams
+    from soar_paper.evaluate import correspondence_frame
+    from soar_paper.export import export_map
+    from soar_paper.maps import NetworkMap
 
     net = ckpt.build_model()
     sensor = {}
@@ -140,9 +140,9 @@ def build_network(
 ) -> None:
     """Train, export, calibrate and evaluate a map of the paper's network (GPU hours per scene)."""
     from soar.package import validate_map_id
-    from soar.paper.nn.checkpoint import load_checkpoint
-    from soar.paper.nn.config import named_config
-    from soar.paper.train import TrainOptions, train
+    from soar_paper.nn.checkpoint import load_checkpoint
+    from soar_paper.nn.config import named_config
+    from soar_paper.train import TrainOptions, train
 
     store, map_id = out.parent, validate_map_id(out.name)
     work = work or Path("runs") / map_id
@@ -193,7 +193,7 @@ def export_cmd(
 ) -> None:
     """Export a network checkpoint to a map package (ONNX + manifest), with metrics when --data is given."""
     from soar.package import validate_map_id
-    from soar.paper.nn.checkpoint import load_checkpoint
+    from soar_paper.nn.checkpoint import load_checkpoint
 
     t0 = time.perf_counter()
     ckpt = load_checkpoint(checkpoint)

@@ -15,9 +15,24 @@ paper_app = typer.Typer(
 )
 
 
+@paper_app.callback()
+def _needs_the_extra() -> None:
+    """Every `soar paper` command trains or runs the network: without torch, say which extra."""
+    import importlib.util
+
+    missing = [m for m in ("torch", "onnx") if importlib.util.find_spec(m) is None]
+    if missing:
+        typer.secho(
+            f"error: the paper network needs {', '.join(missing)}: pip install 'soar[paper]'",
+            fg=typer.colors.RED,
+            err=True,
+        )
+        raise typer.Exit(2)
+
+
 def register(app: typer.Typer) -> None:
     """Add `soar paper` and its commands to the root app."""
-    from soar.paper.build import build_network, export_cmd
+    from soar_paper.build import build_network, export_cmd
 
     paper_app.command("build")(build_network)
     paper_app.command("export")(export_cmd)
@@ -46,9 +61,9 @@ def register(app: typer.Typer) -> None:
         cache: Path | None = typer.Option(None, help="Preprocessing cache (default OUT/cache)"),
     ) -> None:
         """Train on DATA/<seq> for each training sequence (DistributedDataParallel under torchrun)."""
-        from soar.paper.nn.config import named_config
-        from soar.paper.train import SequenceFrames, TrainOptions
-        from soar.paper.train import train as run_training
+        from soar_paper.nn.config import named_config
+        from soar_paper.train import SequenceFrames, TrainOptions
+        from soar_paper.train import train as run_training
 
         seqs = [s.strip() for s in train_seqs.split(",") if s.strip()]
         paths = [data / s for s in seqs]
@@ -90,8 +105,8 @@ def eval_command(
     from soar.data.sequence import DatasetError, open_sequence
     from soar.evaluate import results_table, run_evaluation
     from soar.package import MapError
-    from soar.paper.evaluate import SOLVERS, correspondence_frame
     from soar.pose import RansacParams
+    from soar_paper.evaluate import SOLVERS, correspondence_frame
 
     if solver not in SOLVERS:
         raise typer.BadParameter(f"--solver must be one of {SOLVERS}, got {solver!r}")
@@ -108,14 +123,14 @@ def eval_command(
             raise typer.BadParameter(f"{checkpoint}: no such checkpoint file")
         import torch
 
-        from soar.paper.nn.predict import TorchPredictor
+        from soar_paper.nn.predict import TorchPredictor
 
         torch.set_num_threads(threads)
         predictor: object = TorchPredictor(checkpoint)
         meta = {"checkpoint": str(checkpoint)}
     else:
-        from soar.paper.maps import open_network_map
         from soar.pose import Confidence
+        from soar_paper.maps import open_network_map
 
         try:
             net_map = open_network_map(map_dir)

@@ -7,11 +7,11 @@ from pathlib import Path
 
 import numpy as np
 
-from soar.paper.geometry.config import GeometryConfig
-from soar.paper.geometry.curves import order_code, sort_order
-from soar.paper.geometry.pooling import pool
-from soar.paper.geometry.voxelize import voxelize
-from soar.paper.geometry.windows import window_tokens
+from soar_paper.geometry.config import GeometryConfig
+from soar_paper.geometry.curves import order_code, sort_order
+from soar_paper.geometry.pooling import pool
+from soar_paper.geometry.voxelize import voxelize
+from soar_paper.geometry.windows import window_tokens
 
 
 @dataclass

@@ -10,9 +10,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from soar.paper.geometry import GeometryConfig
-from soar.paper.nn.config import ModelConfig
-from soar.paper.nn.model import SoarNet
+from soar_paper.geometry import GeometryConfig
+from soar_paper.nn.config import ModelConfig
+from soar_paper.nn.model import SoarNet
 
 FORMAT = "soar-checkpoint"
 VERSION = 1

@@ -10,9 +10,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from soar.paper.geometry import GeometryConfig, input_names
-from soar.paper.nn.config import ModelConfig
-from soar.paper.nn.loswatt import LoSWAtt
+from soar_paper.geometry import GeometryConfig, input_names
+from soar_paper.nn.config import ModelConfig
+from soar_paper.nn.loswatt import LoSWAtt
 
 
 def mlp(dim: int, ratio: int) -> nn.Sequential:

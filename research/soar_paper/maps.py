@@ -1,7 +1,7 @@
 """A map package of the paper's network, for evaluation (never served).
 
 The package format is ``soar.mappkg``'s; the network's graph takes the token geometry of
-``soar.paper.geometry.preprocess`` and answers per-token scene coordinates, which
+``soar_paper.geometry.preprocess`` and answers per-token scene coordinates, which
 ``soar.pose.solve_pose`` (or the Open3D reference) turns into a pose.
 """
 
@@ -13,8 +13,8 @@ from typing import Any
 import numpy as np
 
 from soar.package import DEFAULT_LIMITS, MapError, list_versions, open_session, read_manifest
-from soar.paper.geometry import Correspondences, GeometryConfig, preprocess
 from soar.scan import check_points
+from soar_paper.geometry import Correspondences, GeometryConfig, preprocess
 
 
 class NetworkMap:

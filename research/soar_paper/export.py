@@ -18,7 +18,7 @@ import torch
 
 from soar.data.samples import synthetic_scan
 from soar.package import SCHEMA_VERSION, new_version, write_map_package
-from soar.paper.geometry import GeometryConfig, preprocess
+from soar_paper.geometry import GeometryConfig, preprocess
 
 OPSET = 17
 __all__ = ["export_map", "export_onnx", "onnx_parity", "synthetic_scan"]

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from soar.paper.geometry import Correspondences, FrameGeometry, preprocess
-from soar.paper.nn.checkpoint import Checkpoint, load_checkpoint
+from soar_paper.geometry import Correspondences, FrameGeometry, preprocess
+from soar_paper.nn.checkpoint import Checkpoint, load_checkpoint
 
 
 def to_tensors(

@@ -21,11 +21,11 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from soar.paper.geometry import GeometryConfig, load_cached, preprocess
-from soar.paper.nn.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
-from soar.paper.nn.config import ModelConfig
-from soar.paper.nn.model import SoarNet
-from soar.paper.nn.predict import to_tensors
+from soar_paper.geometry import GeometryConfig, load_cached, preprocess
+from soar_paper.nn.checkpoint import Checkpoint, load_checkpoint, save_checkpoint
+from soar_paper.nn.config import ModelConfig
+from soar_paper.nn.model import SoarNet
+from soar_paper.nn.predict import to_tensors
 
 
 class FrameSource(Protocol):

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 from typing import Any
 
-from soar.paper.geometry import GeometryConfig
+from soar_paper.geometry import GeometryConfig
 
 FORMS = ("soar", "literal")
 

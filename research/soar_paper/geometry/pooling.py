@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from soar.paper.geometry.voxelize import group_cells, scatter_mean
+from soar_paper.geometry.voxelize import group_cells, scatter_mean
 
 
 @dataclass
