@@ -13,6 +13,8 @@ COPY clients/python /src/clients/python
 COPY pyproject.toml README.md /src/
 COPY model /src/model
 COPY service /src/service
+# The paper network (soar_paper) ships in the same distribution; its torch is behind an extra.
+COPY research /src/research
 RUN pip wheel --no-deps --wheel-dir /wheels ./clients/python .
 
 # ---- the service ------------------------------------------------------------------------
