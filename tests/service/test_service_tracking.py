@@ -52,3 +52,21 @@ def test_unary_prior_tracks_and_a_stream_tracks_its_own_fixes(service: Any) -> N
         )
     modes = [it.result.mode for it in items if it.result is not None]
     assert modes == ["global", "tracking"]
+
+
+@pytest.mark.slow
+def test_replay_streams_a_recording_and_writes_its_plot(service: Any, tmp_path: Any, capsys: Any) -> None:
+    import json
+
+    from soar_client.cli import main
+
+    plot = tmp_path / "replay.png"
+    argv = ["--target", service.grpc_target, "--timeout", "60", "replay", str(demo_scans_dir())]
+    code = main([*argv, "--map", "demo", "--rate", "max", "--plot", str(plot), "--json"])
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert code == 0
+    rows, summary = lines[:-1], lines[-1]["summary"]
+    assert len(rows) == 8 and all(r["status"] == "localized" and r["error_m"] < 0.5 for r in rows)
+    assert summary["scans"] == 8 and summary["success_rate"] == 1.0 and summary["latency_p50_ms"] > 0
+    assert sum(summary["modes"].values()) == 8
+    assert plot.stat().st_size > 1000 and summary["plot"] == str(plot)

@@ -24,7 +24,7 @@ from soar_client.priors import motion_message, pose_prior_message
 from soar_client.proto import localization_pb2 as pb
 from soar_client.proto import localization_pb2_grpc as pb_grpc
 from soar_client.results import LocalizeResult, MapInfo, StreamItem, map_from_proto, result_from_proto
-from soar_client.stream import ScanInput, split_scan
+from soar_client.stream import ScanInput, scan_gravity, split_scan
 
 _POLL_S = 0.05
 
@@ -162,7 +162,8 @@ class AsyncClient(ClientBase):
         first: list[str] = []
         info = await self.get_map(map_id, timeout=timeout) if prepare else None
 
-        def build(rid: str, points: np.ndarray) -> tuple[pb.LocalizeStreamRequest, int]:
+        def build(rid: str, scan: Any) -> tuple[pb.LocalizeStreamRequest, int]:
+            points, gravity_here = scan_gravity(scan, prior)
             q = self._prepare(points, info, encoding, bandwidth_kbps, prepare)
             if not first:
                 first.append(rid)
@@ -171,7 +172,7 @@ class AsyncClient(ClientBase):
                 request_id=rid,
                 scan=pb.Scan(payload=q.payload),
                 map_version=map_version,
-                gravity=prior,
+                gravity=gravity_here,
                 pose_prior=near if rid == first[0] else None,
                 motion=motion,
             )

@@ -3,6 +3,7 @@
 soar-client [--target HOST:PORT] [--token T] maps
 soar-client localize --map ID SCAN [--gravity X,Y,Z] [--pose-prior X,Y,Z --pose-sigma-m S] [--json]
 soar-client stream --map ID DIR [--json]
+soar-client replay RECORDING --map ID [--rate 1|max] [--plot PNG]
 """
 
 from __future__ import annotations
@@ -287,6 +288,49 @@ def cmd_stream(args: argparse.Namespace) -> int:
     return 0 if summary["errors"] == 0 else 3
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    from soar_client import replay
+
+    scans = replay.read_native(Path(args.recording))
+    rate = None if args.rate == "max" else float(args.rate)
+    if rate is not None and rate <= 0:
+        raise SoarError("--rate must be a positive speed-up or 'max'")
+    truth = {s.name: s.pose for s in scans}
+    items: dict[str, StreamItem] = {}
+    rows = []
+    names = {s.name for s in scans}
+
+    def source() -> Iterator[tuple[str, np.ndarray, object]]:
+        # Paced by the recording's timestamps; each scan with its own IMU gravity.
+        for _, s in zip(replay.paced(scans, rate), scans, strict=True):
+            yield s.name, s.points, (s.gravity, s.gravity_sigma_deg) if s.gravity else None
+
+    out = sys.stdout
+    if not args.json:
+        out.write(f"{'scan':>12}  {'status':<10} {'mode':<8} {'error':>8}    {'latency':>8}\n")
+    t0 = time.monotonic()
+    with _client(args) as c:
+        for it in c.localize_stream(args.map, source(), window=args.window):
+            if it.request_id not in names:
+                continue
+            items[it.request_id] = it
+            row = replay.row_for(it, truth.get(it.request_id))
+            rows.append(row)
+            if args.json:
+                out.write(json.dumps(row.__dict__) + "\n")
+            else:
+                replay.print_row(row, out)
+    summary = replay.summary(rows, time.monotonic() - t0)
+    plot = Path(args.plot) if args.plot else Path(args.recording).resolve().name + "-replay.png"
+    drawn = replay.plot_trajectory(scans, items, Path(plot))
+    summary["plot"] = str(plot) if drawn else "not drawn (matplotlib is not installed)"
+    if args.json:
+        out.write(json.dumps({"summary": summary}) + "\n")
+    else:
+        _table([[k, f"{v:.3f}" if isinstance(v, float) else v] for k, v in summary.items()], out)
+    return 0 if all(r.status != "error" for r in rows) else 3
+
+
 # ---------------------------------------------------------------- parser
 
 
@@ -348,6 +392,17 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--rate", type=float, default=0.0, help="pace the scans at this many per second")
     st.add_argument("--quiet", action="store_true", help="no progress bar")
     st.set_defaults(fn=cmd_stream)
+
+    rp = sub.add_parser(
+        "replay", help="stream a recorded flight with its IMU gravity: live table, plot, summary"
+    )
+    rp.add_argument("recording", help="native recording folder (scans/, poses.txt, imu.txt)")
+    rp.add_argument("--map", required=True, help="map id")
+    rp.add_argument("--rate", default="1", help="1 = the recording's own pace, 2 = twice as fast, max")
+    rp.add_argument("--window", type=int, default=2, help="scans in flight")
+    rp.add_argument("--plot", help="trajectory PNG (default: <recording>-replay.png here)")
+    rp.add_argument("--json", action="store_true", help="one JSON line per scan, then the summary")
+    rp.set_defaults(fn=cmd_replay)
     return p
 
 

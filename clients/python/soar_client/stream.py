@@ -25,15 +25,33 @@ from soar_client.codec import CodecError
 from soar_client.core import Fail, Reconnect, StreamCore
 from soar_client.results import StreamItem
 
-ScanInput = np.ndarray | tuple[str, np.ndarray]
+# A scan: its points, (request_id, points), or (request_id, points, gravity) where gravity is
+# this scan's own IMU down vector (or (down, sigma_deg)), replacing the stream's one prior.
+ScanInput = np.ndarray | tuple[str, np.ndarray] | tuple[str, np.ndarray, Any]
 _POLL_S = 0.05
 
 
-def split_scan(item: ScanInput, counter: Iterator[int], prefix: str) -> tuple[str, np.ndarray]:
-    """A scan as given -> (request_id, points); bare arrays get ``<prefix>-<n>``."""
+def split_scan(item: ScanInput, counter: Iterator[int], prefix: str) -> tuple[str, Any]:
+    """A scan as given -> (request_id, points or (points, gravity)); bare arrays get ``<prefix>-<n>``."""
     if isinstance(item, tuple) and len(item) == 2 and isinstance(item[0], str):
         return item[0], item[1]
+    if isinstance(item, tuple) and len(item) == 3 and isinstance(item[0], str):
+        return item[0], (item[1], item[2])
     return f"{prefix}-{next(counter)}", item
+
+
+def scan_gravity(scan: Any, default: Any) -> tuple[np.ndarray, Any]:
+    """(points, the Gravity message for this scan): its own when it brings one, else `default`."""
+    from soar_client.gravity import gravity_message
+
+    if isinstance(scan, tuple):
+        points, g = scan
+        if g is None:
+            return points, default
+        if len(g) == 2 and not isinstance(g[0], int | float):
+            return points, gravity_message(g[0], None, g[1])
+        return points, gravity_message(g)
+    return scan, default
 
 
 class ResumableStream:
