@@ -377,10 +377,10 @@ def create_grpc_server(
     port = server.add_insecure_port(f"{settings.host}:{settings.grpc_port}")
     if port == 0:
         raise OSError(f"cannot bind gRPC on {settings.host}:{settings.grpc_port}")
-    server.soar_health = reporter  # type: ignore[attr-defined]  # stop() marks shutdown with it
-    server.soar_streams = streams  # type: ignore[attr-defined]
-    server.soar_inflight = inflight  # type: ignore[attr-defined]
-    server.soar_decode_pool = decode_pool  # type: ignore[attr-defined]
+    server.soar_health = reporter  # stop() marks shutdown with it
+    server.soar_streams = streams
+    server.soar_inflight = inflight
+    server.soar_decode_pool = decode_pool
     metrics.track_streams(streams)
     return server, port
 
@@ -450,7 +450,7 @@ class GrpcRunner:
 
     def mark_shutdown(self) -> None:
         if self.server is not None:
-            self.server.soar_health.shutdown()  # type: ignore[attr-defined]
+            self.server.soar_health.shutdown()
 
     async def _shutdown(self, grace: float) -> None:
         """server.stop(grace), then end the loop's main coroutine.
@@ -460,7 +460,7 @@ class GrpcRunner:
         stop is awaited while calls of this server are still in flight (at most `grace`),
         and half a second more once none are; past that the loop ends anyway."""
         assert self.server is not None
-        inflight: InFlight = self.server.soar_inflight  # type: ignore[attr-defined]
+        inflight: InFlight = self.server.soar_inflight
         stop = asyncio.ensure_future(self.server.stop(grace))
         deadline = time.monotonic() + grace
         idle_since: float | None = None
@@ -486,4 +486,4 @@ class GrpcRunner:
         except Exception:
             log.exception("gRPC server stop failed")
         self._thread.join(5)
-        self.server.soar_decode_pool.shutdown(wait=False)  # type: ignore[attr-defined]
+        self.server.soar_decode_pool.shutdown(wait=False)

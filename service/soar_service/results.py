@@ -73,8 +73,8 @@ class LocalizeOutcome:
             confidence=self.confidence,
             timings=pb.Timings(**{k: float(self.timings.get(k, 0.0)) for k in TIMING_KEYS}),
             gravity_source=to_proto_source(self.gravity_source),  # type: ignore[arg-type]
-            status=STATUS_TO_PROTO.get(self.status, pb.LOCALIZATION_STATUS_UNSPECIFIED),  # type: ignore[arg-type]
-            mode=MODE_TO_PROTO.get(self.mode, pb.LOCALIZATION_MODE_UNSPECIFIED),  # type: ignore[arg-type]
+            status=STATUS_TO_PROTO.get(self.status, pb.LOCALIZATION_STATUS_UNSPECIFIED),
+            mode=MODE_TO_PROTO.get(self.mode, pb.LOCALIZATION_MODE_UNSPECIFIED),
             deskewed=self.deskewed,
         )
 

@@ -54,6 +54,5 @@ class StreamTrack:
             return
         pose = np.asarray(pose, dtype=np.float64)
         heading = math.degrees(math.atan2(pose[1, 0], pose[0, 0]))  # the sensor's x axis in the map
-        self.fix = Fix(
-            tuple(float(v) for v in pose[:3, 3]), heading, time.monotonic() if now is None else now
-        )
+        at = time.monotonic() if now is None else now
+        self.fix = Fix((float(pose[0, 3]), float(pose[1, 3]), float(pose[2, 3])), heading, at)

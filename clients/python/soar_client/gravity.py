@@ -21,7 +21,7 @@ def down_from_roll_pitch(roll_deg: float, pitch_deg: float) -> tuple[float, floa
     return (math.sin(p), -math.sin(r) * math.cos(p), -math.cos(r) * math.cos(p))
 
 
-def _finite(values: Sequence[float | str], n: int, what: str) -> tuple[float, ...]:
+def _finite(values: Sequence[float] | Sequence[str], n: int, what: str) -> tuple[float, ...]:
     try:
         out = tuple(float(v) for v in values)
     except (TypeError, ValueError):
@@ -46,6 +46,7 @@ def gravity_message(
         roll, pitch = _finite(roll_pitch_deg, 2, "roll_pitch_deg")
         down: tuple[float, ...] = down_from_roll_pitch(roll, pitch)
     else:
+        assert gravity is not None
         down = _finite(gravity, 3, "gravity")  # an array is no bool: never `gravity or ()`
         if math.sqrt(sum(v * v for v in down)) < 1e-6:
             raise ValueError("gravity must not be the zero vector: it is a direction (pointing down)")
