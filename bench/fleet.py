@@ -220,6 +220,37 @@ def _open_streams_metric(replica: Replica) -> float:
     return float("nan")
 
 
+def in_process(repeats: int = 3) -> dict:
+    """MapModel.localize in this process on the bundled scans: global, and tracking with a
+    prior 10 m off (sigma 10 m); the median over scans and repeats (first call per scan not timed)."""
+    from soar.geometry.gravity import GravityPrior
+    from soar.mappkg import load_newest
+    from soar.pose.tracking import PosePrior
+
+    model = load_newest(maps_store_dir(), "demo")
+    seq = open_sequence(demo_scans_dir())
+    times: dict[str, list[float]] = {"global": [], "tracking": []}
+    modes = []
+    for i in range(len(seq)):
+        f = seq[i]
+        g = GravityPrior(tuple(f.gravity), f.gravity_sigma_deg)
+        t = f.pose[:3, 3]
+        prior = PosePrior((t[0] + 10.0, t[1], t[2]), 10.0)
+        for name, kwargs in (("global", {}), ("tracking", {"pose_prior": prior})):
+            model.localize(f.points, gravity=g, **kwargs)
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                loc = model.localize(f.points, gravity=g, **kwargs)
+                times[name].append(1000 * (time.perf_counter() - t0))
+                if name == "tracking":
+                    modes.append(loc.mode)
+    return {
+        "global_p50_ms_in_process": float(np.median(times["global"])),
+        "tracking_p50_ms_in_process": float(np.median(times["tracking"])),
+        "tracking_share_in_process": modes.count("tracking") / max(1, len(modes)),
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="load per measurement")
@@ -228,7 +259,17 @@ def main() -> None:
         "--splits", default="2x1,1x2,2x1-nobatch", help="WORKERSxORT_THREADS[-nobatch], comma-separated"
     )
     ap.add_argument("--idle-streams", type=int, default=1000)
+    ap.add_argument(
+        "--in-process-only", action="store_true", help="only the in-process timings, added to the JSON"
+    )
     args = ap.parse_args()
+    if args.in_process_only:
+        result = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {}
+        result.update(in_process())
+        result["command_in_process"] = "python bench/fleet.py --in-process-only"
+        RESULTS.write_text(json.dumps(result, indent=2) + "\n")
+        print(json.dumps({k: v for k, v in result.items() if "in_process" in k}, indent=2))
+        return
     logs = Path(tempfile.mkdtemp(prefix="soar-fleet-"))
     global_reqs, tracking_reqs = _requests(None), _requests(10.0)
     splits = []
@@ -275,6 +316,7 @@ def main() -> None:
     finally:
         rep2.stop()
     result = {
+        **in_process(),
         "throughput_per_replica": best["global"]["loc_per_s"],
         "p99_ms_at_16": best["global"]["p99_ms"],
         "tracking_throughput_at_16": best["tracking"]["loc_per_s"],
