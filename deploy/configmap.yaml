@@ -10,8 +10,8 @@ data:
   SOAR_HTTP_PORT: "8080"
   SOAR_MAP_STORE: "/maps"
   SOAR_PRELOAD: ""            # e.g. "demo,campus"; lazy loading serves the rest on first use
-  # Counted in the registry's estimate per map (75.6 MB for the demo map, 90 MB of RSS
-  # measured): about 20 maps. The pod's memory limit in statefulset.yaml is sized from it.
+  # Counted in the registry's estimate per map (82 MB for the demo map; 23-45 MiB of RSS
+  # measured): about 19 maps. The pod's memory limit in statefulset.yaml is sized from it.
   SOAR_MEMORY_BUDGET_MB: "1536"
   SOAR_POOL_SIZE: "2"
   SOAR_QUEUE_SIZE: "8"

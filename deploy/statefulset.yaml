@@ -82,14 +82,17 @@ spec:
             preStop:
               exec:
                 command: ["sleep", "10"]
-          # Measured with deploy/measure_memory.py (docs/deploy.md): 80 MiB for the process,
-          # 90 MiB per loaded demo map, up to 1050 MiB per request in flight (a scan at the
-          # 60,000-voxel limit). 80 + 20 maps x 90 + 2 workers x 1050 = 3,980 MiB, +15 %.
+          # Measured with deploy/measure_memory.py --maps 4 (docs/deploy.md), on the grpc.aio
+          # server: 123 MiB for the process, 45 MiB for the first demo map and 23 MiB for each
+          # next one (the registry estimates 82 MB each), 10 MiB per request in flight for a
+          # scan at the 60,000-voxel limit (peak 256 MiB with two of them on top of 4 maps).
+          # 123 + 1536 MB budget x 45/82 (about 19 maps) + 2 workers x 64 (six times the
+          # measured request, for scans unlike the probe's) = 1,094 MiB, +40 %: 1536Mi.
           # Memory request = limit: the pod is never the first one evicted under pressure.
           # No CPU limit: throttling would only add latency; SOAR_POOL_SIZE bounds the work.
           resources:
-            requests: {cpu: "2", memory: 4608Mi}
-            limits: {memory: 4608Mi}
+            requests: {cpu: "2", memory: 1536Mi}
+            limits: {memory: 1536Mi}
           volumeMounts:
             - {name: maps, mountPath: /maps, readOnly: true}
             - {name: tmp, mountPath: /tmp}

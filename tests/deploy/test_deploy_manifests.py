@@ -94,7 +94,7 @@ def test_replicas_probe_grpc_and_http_and_drain(rendered):
 def test_replica_memory_covers_its_budget(rendered):
     """The memory limit holds the process, the map budget and every worker's request at
     once, with the numbers deploy/measure_memory.py measured (docs/deploy.md)."""
-    base_mib, rss_per_estimated_mb, request_mib = 80, 90 / 75.6, 1050
+    base_mib, rss_per_estimated_mb, request_mib = 123, 45 / 82, 64
     cfg = one(rendered, "ConfigMap", "soar-config")["data"]
     c = one(rendered, "StatefulSet", "soar")["spec"]["template"]["spec"]["containers"][0]
     limit = c["resources"]["limits"]["memory"]
