@@ -70,3 +70,28 @@ def test_replay_streams_a_recording_and_writes_its_plot(service: Any, tmp_path: 
     assert summary["scans"] == 8 and summary["success_rate"] == 1.0 and summary["latency_p50_ms"] > 0
     assert sum(summary["modes"].values()) == 8
     assert plot.stat().st_size > 1000 and summary["plot"] == str(plot)
+
+
+@pytest.mark.slow
+def test_async_client_sends_the_prior_and_per_scan_gravity(service: Any) -> None:
+    import asyncio
+
+    from soar_client import AsyncClient
+
+    seq = open_sequence(demo_scans_dir())
+    a, b = seq[0], seq[1]
+
+    async def run() -> tuple[Any, list[Any]]:
+        async with AsyncClient(service.grpc_target, timeout=60) as client:
+            near = await client.localize(
+                "demo", a.points, gravity=a.gravity, pose_prior=a.pose[:3, 3] + 15.0, pose_sigma_m=15
+            )
+            scans = [("a", a.points, (a.gravity, 0.3)), ("b", b.points, b.gravity)]
+            items = [it async for it in client.localize_stream("demo", scans, window=1)]
+        return near, items
+
+    near, items = asyncio.run(run())
+    assert near.mode == "tracking" and np.linalg.norm(near.translation - a.pose[:3, 3]) < 0.5
+    by_id = {it.request_id: it.result for it in items}
+    assert by_id["a"].gravity_source == by_id["b"].gravity_source == "request"
+    assert np.linalg.norm(by_id["b"].translation - b.pose[:3, 3]) < 0.5
