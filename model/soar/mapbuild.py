@@ -1,19 +1,22 @@
-"""`soar map build`: from training flights to an evaluated, servable cell map.
+"""`soar map build` and `soar map tiles`: from training flights to an evaluated, servable cell map.
 
 Runs ``soar.cellmap.build`` (descriptors -> head -> surface layer -> export -> calibrate ->
-evaluate -> package), each phase with its progress line and elapsed time. The paper network's
-build is ``soar paper build`` (``soar.paper.build``).
+evaluate -> package), each phase with its progress line and elapsed time; with
+``--tile-size``, a tiled map (``soar.cellmap.tilebuild``). The paper network's build is
+``soar paper build`` (``soar.paper.build``).
 """
 
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import typer
 
 from soar.buildreport import report
-from soar.buildsteps import split_list
+from soar.buildsteps import Phase, split_list
 
 map_app = typer.Typer(help="Build maps from training flights.", no_args_is_help=True)
 
@@ -23,66 +26,62 @@ def build_cmd(
     out: Path = typer.Option(..., "--out", help="Where the map goes: STORE/MAP_ID."),
     train_seqs: str = typer.Option("01,02", help="Training sequences."),
     test_seqs: str = typer.Option("03,04", help="Test sequences for the metrics in the manifest."),
-    minutes: float = typer.Option(None, help="Head training time budget (default 4 min)."),
+    minutes: float = typer.Option(
+        None,
+        help="A safety cap on the head's training time (default 60 min; a build it cuts short says so).",
+    ),
+    steps: int = typer.Option(None, help="Head training steps (default 6000, the same on any machine)."),
     holdout_every: int = typer.Option(10, help="Hold out every k-th training frame for the confidence."),
     eval_every: int = typer.Option(1, help="Evaluate every n-th test frame."),
     work: Path = typer.Option(None, help="Reports (default runs/MAP_ID)."),
     seed: int = typer.Option(0),
     cell_size: float = typer.Option(12.0, help="World cell size in metres."),
     copies: int = typer.Option(2, "--augment-copies", help="Descriptor passes (clean + augmented)."),
+    tile_size: float = typer.Option(
+        0.0, help="Build a tiled map of tiles this many metres wide (0: one map)."
+    ),
+    tile_overlap: float = typer.Option(100.0, help="Tiled: training reaches this far past a tile."),
+    workers: int = typer.Option(1, help="Tiled: tiles built at once (local processes)."),
+    tile_index: int = typer.Option(
+        None,
+        help="Tiled: build only this tile into --staging (one pod of an Indexed Job); the caller that "
+        "finds every tile staged assembles the map.",
+    ),
+    staging: Path = typer.Option(None, help="Tiled: where tiles are staged (default WORK/tiles)."),
 ) -> None:
     """Build a cell map from a scene's flights: train, export, calibrate and evaluate, in one command."""
     from soar.package import validate_map_id
 
     store, map_id = out.parent, validate_map_id(out.name)
-    _build_cells(
-        scene,
-        store,
-        map_id,
-        train_seqs,
-        test_seqs,
-        minutes,
-        cell_size,
-        copies,
-        holdout_every,
-        eval_every,
-        seed,
-        work or Path("runs") / map_id,
-        time.perf_counter(),
-    )
+    work = work or Path("runs") / map_id
+    t0 = time.perf_counter()
+    opts = _cell_options(minutes, steps, cell_size, copies, holdout_every, eval_every, seed)
+    if tile_size > 0 or tile_index is not None:
+        tiling = _Tiling(tile_size, tile_overlap, workers, tile_index, staging or work / "tiles")
+        _build_tiled(
+            scene, store, map_id, split_list(train_seqs), split_list(test_seqs), opts, work, tiling, t0
+        )
+        return
+    _build_cells(scene, store, map_id, split_list(train_seqs), split_list(test_seqs), opts, work, t0)
 
 
 def _build_cells(
     scene: Path,
     store: Path,
     map_id: str,
-    train_seqs: str,
-    test_seqs: str,
-    minutes: float | None,
-    cell_size: float,
-    copies: int,
-    holdout_every: int,
-    eval_every: int,
-    seed: int,
+    train_seqs: list[str],
+    test_seqs: list[str],
+    opts: Any,
     work: Path,
     t0: float,
 ) -> None:
-    from soar.cellmap.build import CellBuildOptions, build_cell_map
-    from soar.cellmap.head import HeadTraining
+    from soar.cellmap.build import build_cell_map
     from soar.data.sequence import DatasetError
     from soar.mappkg import load_map
 
-    opts = CellBuildOptions(
-        cell_size=cell_size,
-        copies=copies,
-        training=HeadTraining(minutes=4.0 if minutes is None else minutes, seed=seed),
-        holdout_every=holdout_every,
-        eval_every=eval_every,
-        seed=seed,
-    )
     try:
         path, summary, timings = build_cell_map(
-            scene, store, map_id, split_list(train_seqs), split_list(test_seqs), opts, work, load=load_map
+            scene, store, map_id, train_seqs, test_seqs, opts, work, load=load_map
         )
     except (ValueError, FileNotFoundError, DatasetError) as exc:
         typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
@@ -90,7 +89,137 @@ def _build_cells(
     report(path, summary, timings, time.perf_counter() - t0)
 
 
+def _cell_options(
+    minutes: float | None,
+    steps: int | None,
+    cell_size: float,
+    copies: int,
+    holdout_every: int,
+    eval_every: int,
+    seed: int,
+) -> Any:
+    """The cell route's options from the command line (one place for single and tiled maps)."""
+    from soar.cellmap.build import CellBuildOptions
+    from soar.cellmap.head import DEFAULT_STEPS, HeadTraining
+
+    training = HeadTraining(steps=DEFAULT_STEPS if steps is None else steps, seed=seed)
+    if minutes is not None:
+        training.max_minutes = minutes
+    return CellBuildOptions(
+        cell_size=cell_size,
+        copies=copies,
+        training=training,
+        holdout_every=holdout_every,
+        eval_every=eval_every,
+        seed=seed,
+    )
+
+
+@dataclass
+class _Tiling:
+    size: float
+    overlap: float
+    workers: int
+    index: int | None
+    staging: Path
+
+
+def _build_tiled(
+    scene: Path,
+    store: Path,
+    map_id: str,
+    train_seqs: list[str],
+    test_seqs: list[str],
+    opts: Any,
+    work: Path,
+    tiling: _Tiling,
+    t0: float,
+) -> None:
+    """A tiled map: every tile here (``workers`` at a time), or one tile (``--tile-index``) and,
+    when it finds every tile staged, the assembly."""
+    from soar.cellmap import tilebuild
+    from soar.data.sequence import DatasetError
+    from soar.mappkg import load_map
+
+    timings: dict[str, float] = {}
+    try:
+        if tiling.size <= 0:
+            raise ValueError("--tile-index needs --tile-size")
+        tiles = tilebuild.plan_scene(scene, train_seqs, tiling.size, tiling.overlap)
+        tiling.staging.mkdir(parents=True, exist_ok=True)
+        if tiling.index is not None:
+            if not 0 <= tiling.index < len(tiles):
+                raise ValueError(
+                    f"--tile-index {tiling.index}: the plan has {len(tiles)} tiles (0-{len(tiles) - 1})"
+                )
+            with Phase(timings, f"tile {tiles[tiling.index].name}"):
+                tilebuild.build_tile(
+                    scene, tiles[tiling.index], map_id, train_seqs, opts, tiling.staging, load_map
+                )
+            packages = [tilebuild.staged_tile(tiling.staging, t, map_id) for t in tiles]
+            missing = [t.name for t, p in zip(tiles, packages, strict=True) if p is None]
+            if missing or not tilebuild.claim_assembly(tiling.staging):
+                typer.echo(
+                    f"staged tile {tiles[tiling.index].name}; waiting for {missing or 'the assembler'}",
+                    err=True,
+                )
+                return
+        else:
+            typer.echo(f"{len(tiles)} tiles of {tiling.size:g} m, {tiling.workers} at a time", err=True)
+            with Phase(timings, "tiles"):
+                tilebuild.build_tiles(
+                    scene, tiles, map_id, train_seqs, opts, tiling.staging, load_map, tiling.workers
+                )
+            packages = [tilebuild.staged_tile(tiling.staging, t, map_id) for t in tiles]
+        record = tilebuild.plan_record(tiles, tiling.size, tiling.overlap, tiling.workers)
+        record.update({"scene": scene.name, "sequences": train_seqs})
+        with Phase(timings, "assemble"):
+            path, summary = tilebuild.assemble(
+                store,
+                map_id,
+                tiles,
+                [p for p in packages if p is not None],
+                scene,
+                test_seqs,
+                opts,
+                work,
+                record,
+                timings,
+                load_map,
+            )
+    except (ValueError, FileNotFoundError, DatasetError) as exc:
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(2) from None
+    report(path, summary, timings, time.perf_counter() - t0)
+
+
+def tiles_cmd(
+    scene: Path = typer.Option(..., "--scene", help="Scene directory."),
+    train_seqs: str = typer.Option("01,02", help="Training sequences."),
+    tile_size: float = typer.Option(500.0, help="Tile width in metres."),
+    tile_overlap: float = typer.Option(100.0, help="Training reaches this far past a tile."),
+) -> None:
+    """Print the tiles `soar map build --tile-size` would build (JSON): their count is an
+    Indexed Job's completions."""
+    import json
+
+    from soar.cellmap.tilebuild import flight_positions
+    from soar.data.sequence import DatasetError
+    from soar.tiles import plan_tiles
+
+    try:
+        xy = flight_positions(scene, split_list(train_seqs))
+        tiles = plan_tiles(xy, tile_size, tile_overlap)
+    except (ValueError, DatasetError) as exc:
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(2) from None
+    frames = [int(t.contains(xy, t.margin).sum()) for t in tiles]
+    out = [dict(t.to_dict(), index=i, frames=n) for i, (t, n) in enumerate(zip(tiles, frames, strict=True))]
+    typer.echo(json.dumps({"tiles": len(tiles), "plan": out}, indent=2))
+
+
 def register(app: typer.Typer) -> None:
-    """Add `soar map build` to the root app."""
+    """Add `soar map build` and `soar map tiles` to the root app."""
     map_app.command("build")(build_cmd)
+    map_app.command("tiles")(tiles_cmd)
     app.add_typer(map_app, name="map")

@@ -49,16 +49,34 @@ class CellBuildOptions:
     calib_6dof_frames: int = 24
     surface_voxel: float = 1.0  # 0 = no surface layer (no refinement)
     seed: int = 0
+    # Only the frames flown over this box (xmin, ymin, xmax, ymax; world metres): a tile's build.
+    region: tuple[float, float, float, float] | None = None
 
 
-def _frames(paths: list[Path], holdout_every: int, held_out: bool) -> list[Any]:
+def _in_region(pose: np.ndarray, region: tuple[float, float, float, float] | None) -> bool:
+    if region is None:
+        return True
+    x, y = float(pose[0, 3]), float(pose[1, 3])
+    return region[0] <= x < region[2] and region[1] <= y < region[3]
+
+
+def _frames(
+    paths: list[Path],
+    holdout_every: int,
+    held_out: bool,
+    region: tuple[float, float, float, float] | None = None,
+) -> list[Any]:
     from soar.buildsteps import is_held_out
     from soar.data.sequence import open_sequence
 
     out = []
     for p in paths:
         seq = open_sequence(p)
-        out += [seq[i] for i in range(len(seq)) if is_held_out(i, holdout_every) == held_out]
+        out += [
+            seq[i]
+            for i in range(len(seq))
+            if is_held_out(i, holdout_every) == held_out and _in_region(seq.poses[i], region)
+        ]
     return out
 
 
@@ -91,7 +109,7 @@ def build_cell_map(
     torch.manual_seed(opts.seed)
     train_paths = [scene / s for s in train_seqs]
     with Phase(timings, "descriptors"):
-        frames = _frames(train_paths, opts.holdout_every, held_out=False)
+        frames = _frames(train_paths, opts.holdout_every, held_out=False, region=opts.region)
         if not frames:
             raise ValueError(f"no training frames in {[str(p) for p in train_paths]}")
         rows = extract_rows(frames, opts.descriptors, copies=opts.copies, seed=opts.seed)
@@ -139,6 +157,8 @@ def build_cell_map(
 def _train_cells(rows: Any, opts: CellBuildOptions) -> tuple[Any, np.ndarray, dict[str, Any]]:
     """World cells from the rows' scene coordinates and the head trained on them:
     (head, scene centre, the training record)."""
+    import torch
+
     from soar.cellmap.cells import CellGrid
     from soar.cellmap.head import CellHead, topk_hit_rate, train_head
 
@@ -148,8 +168,18 @@ def _train_cells(rows: Any, opts: CellBuildOptions) -> tuple[Any, np.ndarray, di
     classes = grid.classify(rel)
     offsets = grid.offsets(rel, classes)
     mean, std = rows.features.mean(axis=0), rows.features.std(axis=0) + 1e-3
+    torch.manual_seed(opts.training.seed)  # the initial weights: part of what the seed fixes
     head = CellHead(opts.descriptors.dim, grid.num_classes, grid.ref, grid.size, mean, std, opts.head)
     fit = train_head(rows.features, classes, offsets, head, opts.training)
+    if fit["cut_short"]:
+        import typer
+
+        typer.secho(
+            f"warning: the head trained {fit['steps']} of {fit['steps_planned']} steps before its "
+            f"{opts.training.max_minutes:g}-minute cap; the manifest records it (training.fit.cut_short)",
+            fg=typer.colors.YELLOW,
+            err=True,
+        )
     fit["train_hit"] = topk_hit_rate(head, rows.features[::10], classes[::10])
     record = {
         "method": METHOD,
@@ -159,6 +189,7 @@ def _train_cells(rows: Any, opts: CellBuildOptions) -> tuple[Any, np.ndarray, di
         "cells": grid.num_classes,
         "cell_size_m": grid.size,
         "head": opts.head.to_dict(),
+        "schedule": opts.training.to_dict(),
         "fit": fit,
     }
     return head, centre, record
@@ -289,7 +320,7 @@ def calibrate_cells(model: Any, train_paths: list[Path], opts: CellBuildOptions)
     from soar.evaluate import evaluate_frame
     from soar.pose import Confidence
 
-    held = _frames(train_paths, opts.holdout_every, held_out=True)
+    held = _frames(train_paths, opts.holdout_every, held_out=True, region=opts.region)
     report: dict[str, Any] = {}
     models = []
     for gravity, frames in (("imu", held), ("none", held[:: max(1, len(held) // opts.calib_6dof_frames)])):
