@@ -1,10 +1,11 @@
 """A fleet against one replica: global throughput and p99 at 16 concurrent clients, served
 tracking latency with a pose prior, and Health/Check + ListMaps with 1,000 idle streams open.
-Core splits (worker threads x onnxruntime threads, head micro-batching on/off) are measured
-side by side; the best is reported as the replica's. Writes bench/results/fleet.json.
+Core splits (worker threads x onnxruntime threads, head micro-batching on/off, one process
+or two sharing the cores) are measured side by side; the best is reported as the replica's.
+Writes bench/results/fleet.json.
 
     .venv/bin/python bench/fleet.py                       # bundled demo map and scans
-    .venv/bin/python bench/fleet.py --seconds 20 --splits 2x1,1x2,2x1-nobatch
+    .venv/bin/python bench/fleet.py --seconds 20 --splits 2x1,1x2,2x1-nobatch,2*1x1
 
 The load generator runs on the same machine (its own CPU use is reported beside the figures:
 on a 2-core machine it takes cores from the replica). Takes: about 1 minute per split with the
@@ -131,7 +132,7 @@ def _requests(prior_offset_m: float | None = None) -> list[tuple[pb.LocalizeRequ
     return out
 
 
-async def _load(target: str, reqs: list, clients: int, seconds: float) -> dict:
+async def _load(targets: list[str], reqs: list, clients: int, seconds: float) -> dict:
     """`clients` closed-loop callers for `seconds`; a refused call waits its retry hint."""
     lat: list[float] = []
     modes: dict[int, int] = {}
@@ -140,7 +141,7 @@ async def _load(target: str, reqs: list, clients: int, seconds: float) -> dict:
 
     async def one(k: int) -> None:
         nonlocal refused, errors
-        async with grpc.aio.insecure_channel(target, options=OWN_CONNECTION) as ch:
+        async with grpc.aio.insecure_channel(targets[k % len(targets)], options=OWN_CONNECTION) as ch:
             stub = pb_grpc.LocalizationServiceStub(ch)
             i = k
             while time.monotonic() < stop_at:
@@ -174,12 +175,19 @@ async def _load(target: str, reqs: list, clients: int, seconds: float) -> dict:
     }
 
 
-def measure(replica: Replica, reqs: list, clients: int, seconds: float) -> dict:
-    cpu0, srv0, t0 = _cpu_s(), _cpu_s(replica.proc.pid), time.monotonic()
-    out = asyncio.run(_load(replica.target, reqs, clients, seconds))
+def measure(replica: Replica | list[Replica], reqs: list, clients: int, seconds: float) -> dict:
+    """Closed-loop load on one replica, or on several processes sharing the cores (clients
+    spread over them, as SO_REUSEPORT or a local balancer would)."""
+    reps = replica if isinstance(replica, list) else [replica]
+
+    def served_cpu() -> float:
+        return sum(_cpu_s(r.proc.pid) for r in reps)
+
+    cpu0, srv0, t0 = _cpu_s(), served_cpu(), time.monotonic()
+    out = asyncio.run(_load([r.target for r in reps], reqs, clients, seconds))
     wall = time.monotonic() - t0
     out["load_generator_cpu_cores"] = (_cpu_s() - cpu0) / wall
-    out["replica_cpu_cores"] = (_cpu_s(replica.proc.pid) - srv0) / wall
+    out["replica_cpu_cores"] = (served_cpu() - srv0) / wall
     return out
 
 
@@ -256,7 +264,9 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=20.0, help="load per measurement")
     ap.add_argument("--clients", type=int, default=16)
     ap.add_argument(
-        "--splits", default="2x1,1x2,2x1-nobatch", help="WORKERSxORT_THREADS[-nobatch], comma-separated"
+        "--splits",
+        default="2x1,1x2,2x1-nobatch,2*1x1",
+        help="[PROCESSES*]WORKERSxORT_THREADS[-nobatch], comma-separated",
     )
     ap.add_argument("--idle-streams", type=int, default=1000)
     ap.add_argument(
@@ -274,28 +284,34 @@ def main() -> None:
     global_reqs, tracking_reqs = _requests(None), _requests(10.0)
     splits = []
     for spec in args.splits.split(","):
-        workers, _, rest = spec.partition("x")
+        procs, _, rest = spec.rpartition("*")  # "2*1x1": two processes of 1 worker x 1 thread
+        workers, _, rest = rest.partition("x")
         ort, _, flag = rest.partition("-")
         batch_ms = 0.0 if flag == "nobatch" else 2.0
-        rep = Replica(int(workers), int(ort), batch_ms, logs / f"{spec}.log")
+        n = int(procs or 1)
+        reps = [Replica(int(workers), int(ort), batch_ms, logs / f"{spec}-{i}.log") for i in range(n)]
         try:
-            row = {"split": spec, "workers": int(workers), "ort_threads": int(ort), "head_batch_ms": batch_ms}
-            row["global"] = measure(rep, global_reqs, args.clients, args.seconds)
-            row["tracking"] = measure(rep, tracking_reqs, args.clients, args.seconds)
+            row = {"split": spec, "processes": n, "workers": int(workers), "ort_threads": int(ort)}
+            row["head_batch_ms"] = batch_ms
+            row["global"] = measure(reps, global_reqs, args.clients, args.seconds)
+            row["tracking"] = measure(reps, tracking_reqs, args.clients, args.seconds)
             print(json.dumps(row), flush=True)
             splits.append(row)
         finally:
-            rep.stop()
+            for rep in reps:
+                rep.stop()
     best = max(splits, key=lambda r: r["global"]["loc_per_s"])
-    w, o = best["workers"], best["ort_threads"]
-    rep = Replica(w, o, best["head_batch_ms"], logs / "served.log")
+    single_process = [r for r in splits if r["processes"] == 1] or splits
+    best_one = max(single_process, key=lambda r: r["global"]["loc_per_s"])
+    w, o = best_one["workers"], best_one["ort_threads"]
+    rep = Replica(w, o, best_one["head_batch_ms"], logs / "served.log")
     try:
         single = measure(rep, tracking_reqs, 1, args.seconds / 2)
         single_global = measure(rep, global_reqs, 1, args.seconds / 2)
         idle = asyncio.run(_idle_streams(rep.target, args.idle_streams, 20))
     finally:
         rep.stop()
-    rep2 = Replica(w, o, best["head_batch_ms"], logs / "streams.log")
+    rep2 = Replica(w, o, best_one["head_batch_ms"], logs / "streams.log")
     try:
 
         async def held() -> float:
