@@ -12,6 +12,7 @@ so tests bind port 0.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import threading
 import time
@@ -168,13 +169,13 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
     async def LocalizeStream(
         self, request_iterator: AsyncIterator[pb.LocalizeStreamRequest], context: grpc.aio.ServicerContext
     ) -> AsyncIterator[pb.LocalizeStreamResponse]:
+        held = contextlib.ExitStack()  # this stream's slot and its place among calls in flight
         try:
-            slot = self.streams.open(context.peer())
-            slot.__enter__()
+            held.enter_context(self.streams.open(context.peer()))
         except ServiceError as err:
             await _abort(context, err)
             return
-        self.inflight.__enter__()
+        held.enter_context(self.inflight)
         s = self.settings
         track = StreamTrack(
             speed_mps=s.track_speed_mps,
@@ -239,8 +240,7 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
             read.cancel()
             for task in list(tasks):
                 task.cancel()
-            slot.__exit__(None, None, None)
-            self.inflight.__exit__()
+            held.close()
 
     async def ListMaps(
         self, request: pb.ListMapsRequest, context: grpc.aio.ServicerContext
