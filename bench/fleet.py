@@ -188,6 +188,8 @@ def measure(replica: Replica | list[Replica], reqs: list, clients: int, seconds:
     wall = time.monotonic() - t0
     out["load_generator_cpu_cores"] = (_cpu_s() - cpu0) / wall
     out["replica_cpu_cores"] = (served_cpu() - srv0) / wall
+    # On a shared machine the replica gets what the others leave: per core it got, too.
+    out["loc_per_replica_core"] = out["loc_per_s"] / max(out["replica_cpu_cores"], 1e-9)
     return out
 
 
