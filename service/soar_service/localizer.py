@@ -49,9 +49,6 @@ FILE_CONTENT_TYPES = {
 FILE_FORMATS = ("pcd", "ply", "bin", "npy")
 
 
-SCAN_CONTENT_TYPE = "application/x-soar-scan"
-
-
 def _accepted_kwargs(fn: Any, **optional: Any) -> dict[str, Any]:
     """The optional arguments `fn` takes (a map model may not know motion or a pose prior yet:
     the value stays with the request rather than failing it)."""

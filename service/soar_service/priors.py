@@ -11,7 +11,6 @@ Every form ends in `parse_pose_prior` / `parse_motion`, so all refuse the same b
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -158,16 +157,3 @@ def motion_from_header(value: str | None) -> SweepMotion | None:
         _floats(angular.strip(), "motion angular component"),
         _floats(velocity.strip(), "motion velocity component"),
     )
-
-
-def pose_prior_to_json(prior: PosePrior | None) -> dict[str, Any] | None:
-    if prior is None:
-        return None
-    out: dict[str, Any] = {"position": list(prior.position), "sigma_m": prior.sigma_m}
-    if prior.yaw_deg is not None:
-        out.update(yaw_deg=prior.yaw_deg, yaw_sigma_deg=prior.yaw_sigma_deg)
-    return out
-
-
-def finite(*values: float) -> bool:
-    return all(math.isfinite(v) for v in values)
