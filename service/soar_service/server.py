@@ -9,9 +9,12 @@ requests, then the pool.
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import signal
 import socket
+import sys
 import threading
 import time
 
@@ -157,3 +160,15 @@ def serve(settings: Settings) -> None:
         stop.wait()
     finally:
         service.stop()
+    exit_now()
+
+
+def exit_now(code: int = 0) -> None:
+    """Leave at once after a drained stop. Interpreter teardown would wait seconds more (gRPC
+    core with client connections still open, thread pools joined) for work that is already
+    done, and a pod's termination grace is counted to the process's exit, not its log line."""
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):  # a closed or broken pipe: nothing to flush
+            stream.flush()
+    os._exit(code)

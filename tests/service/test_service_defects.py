@@ -96,3 +96,56 @@ def test_a_garbage_model_with_a_matching_checksum_is_not_serving_at_discovery(st
         info = httpx.get(f"{svc.http_url}/v1/maps/garbage", timeout=10).json()
         assert "onnxruntime cannot load" in info["error"]
         assert _health(svc.grpc_target, "soar.map.tiny") == health_pb2.HealthCheckResponse.SERVING
+
+
+@pytest.mark.slow
+def test_the_process_exits_right_after_it_logs_stopped(store: Path) -> None:
+    """With a client's idle stream open at SIGTERM, `soar serve` took 2-7 s after "stopped"
+    to exit (interpreter teardown waiting on gRPC core and thread pools)."""
+    import os
+    import signal
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    import grpc
+
+    from soar_client.proto import localization_pb2_grpc as pb_grpc
+
+    def free() -> int:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            return s.getsockname()[1]
+
+    gport, hport = free(), free()
+    env = dict(os.environ, SOAR_DRAIN_DELAY_S="0.5", SOAR_SHUTDOWN_GRACE_S="10", SOAR_MAP_STORE=str(store))
+    cmd = [sys.executable, "-m", "soar.cli", "serve", "--grpc-port", str(gport), "--http-port", str(hport)]
+    proc = subprocess.Popen(
+        [*cmd, "--log-format", "text"], env=env, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True
+    )
+    try:
+        for _ in range(300):
+            try:
+                if httpx.get(f"http://127.0.0.1:{hport}/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                time.sleep(0.2)
+        with grpc.insecure_channel(f"127.0.0.1:{gport}") as ch:
+            idle = pb_grpc.LocalizationServiceStub(ch).LocalizeStream(iter(lambda: time.sleep(60), 1))
+            time.sleep(1.0)
+            proc.send_signal(signal.SIGTERM)
+            stopped = None
+            assert proc.stderr is not None
+            for line in proc.stderr:
+                if "stopped" in line:
+                    stopped = time.monotonic()
+                    break
+            assert stopped is not None
+            proc.wait(30)
+            gap = time.monotonic() - stopped
+            idle.cancel()
+        assert proc.returncode == 0 and gap < 1.5, gap
+    finally:
+        if proc.poll() is None:
+            proc.kill()
