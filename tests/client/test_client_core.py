@@ -153,3 +153,25 @@ def test_options_are_frozen_and_checked_once() -> None:
             ClientOptions(**bad)
     assert ClientOptions.of(opts, retries=1).timeout == 2.0
     assert ClientOptions(retries=None).stream_retries == 3 and ClientOptions(retries=0).stream_retries == 0
+
+
+def test_a_stream_cut_by_its_transport_resumes_a_server_internal_error_fails() -> None:
+    """grpc-core ends a stream whose link resets with INTERNAL; that is a broken link, not a verdict."""
+    import grpc
+
+    from soar_client.link import is_transport_reset
+
+    class _Err(grpc.RpcError):
+        def __init__(self, code, details):
+            self._c, self._d = code, details
+
+        def code(self):
+            return self._c
+
+        def details(self):
+            return self._d
+
+    assert is_transport_reset(_Err(grpc.StatusCode.INTERNAL, "Internal error from Core"))
+    assert is_transport_reset(_Err(grpc.StatusCode.INTERNAL, "Received RST_STREAM with error code 2"))
+    assert not is_transport_reset(_Err(grpc.StatusCode.INTERNAL, "the map's graph failed"))
+    assert not is_transport_reset(_Err(grpc.StatusCode.INVALID_ARGUMENT, "Internal error from Core"))

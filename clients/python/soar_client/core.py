@@ -19,7 +19,7 @@ from typing import Any
 import grpc
 
 from soar_client.errors import BadScanError, SoarError, UnavailableError, from_rpc_error, from_status_number
-from soar_client.link import Backoff, is_retryable, retry_delay
+from soar_client.link import Backoff, is_retryable, is_transport_reset, retry_delay
 from soar_client.options import ClientOptions
 from soar_client.results import StreamItem, result_from_proto
 
@@ -173,7 +173,8 @@ class StreamCore:
             if self.input_done and not self._unanswered:
                 return CONTINUE  # done; what is left to yield is local
             return self._broken(UnavailableError("UNAVAILABLE: stream ended with scans unanswered"))
-        if is_retryable(error.code()):
+        if is_retryable(error.code()) or is_transport_reset(error):
+            # Resending is safe: answers are paired by request id and the unanswered ones resent.
             return self._broken(from_rpc_error(error))
         return Fail(from_rpc_error(error))
 

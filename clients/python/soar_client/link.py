@@ -73,6 +73,18 @@ def is_retryable(code: grpc.StatusCode | None) -> bool:
     return code == grpc.StatusCode.UNAVAILABLE
 
 
+# What grpc-core reports when the transport under a stream breaks (a reset connection, an
+# RST_STREAM): INTERNAL by the HTTP/2 mapping, though no server answered anything.
+TRANSPORT_RESETS = ("Internal error from Core", "RST_STREAM")
+
+
+def is_transport_reset(error: grpc.RpcError) -> bool:
+    """A stream ended by its link rather than by a server (INTERNAL from the transport itself)."""
+    code = error.code() if hasattr(error, "code") else None
+    details = (error.details() if hasattr(error, "details") else "") or ""
+    return code == grpc.StatusCode.INTERNAL and any(s in details for s in TRANSPORT_RESETS)
+
+
 def retry_delay(
     attempt: int, elapsed_s: float, *, retries: int | None, budget_s: float, backoff: Backoff
 ) -> float | None:
