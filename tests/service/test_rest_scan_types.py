@@ -165,3 +165,26 @@ def test_sensor_range_intrinsics_once_then_by_id(http: httpx.Client) -> None:
         resp = http.post(URL, content=payload, headers=head)
         assert resp.status_code == 200, resp.text
         assert resp.json()["num_points"] == int((ranges > 0).sum())
+
+
+def test_replay_streams_an_mcap_bag(service: object, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    pytest.importorskip("mcap_ros2")
+    import json
+
+    from soar_client import rosbag
+    from soar_client.cli import main
+
+    demo = open_sequence(demo_scans_dir())
+    frames = [demo[i] for i in range(3)]
+    bag = rosbag.write_bag(
+        tmp_path / "flight.mcap",
+        [(100.0 + 0.5 * i, f.points, None) for i, f in enumerate(frames)],
+        body_poses=[f.pose for f in frames],
+        imu=[(100.0 + 0.5 * i, f.gravity) for i, f in enumerate(frames)],
+    )
+    argv = ["--target", service.grpc_target, "--timeout", "60", "replay", str(bag), "--map", "demo"]  # type: ignore[attr-defined]
+    code = main([*argv, "--rate", "max", "--plot", str(tmp_path / "p.png"), "--json"])
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert code == 0, lines
+    rows = lines[:-1]
+    assert len(rows) == 3 and all(r["status"] == "localized" and r["error_m"] < 0.5 for r in rows)

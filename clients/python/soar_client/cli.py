@@ -291,7 +291,7 @@ def cmd_stream(args: argparse.Namespace) -> int:
 def cmd_replay(args: argparse.Namespace) -> int:
     from soar_client import replay
 
-    scans = replay.read_native(Path(args.recording))
+    scans = replay.read_recording(Path(args.recording))
     rate = None if args.rate == "max" else float(args.rate)
     if rate is not None and rate <= 0:
         raise SoarError("--rate must be a positive speed-up or 'max'")
@@ -396,7 +396,10 @@ def build_parser() -> argparse.ArgumentParser:
     rp = sub.add_parser(
         "replay", help="stream a recorded flight with its IMU gravity: live table, plot, summary"
     )
-    rp.add_argument("recording", help="native recording folder (scans/, poses.txt, imu.txt)")
+    rp.add_argument(
+        "recording",
+        help="native recording folder (scans/, poses.txt, imu.txt), ROS 2 .mcap or Ouster .pcap/.osf",
+    )
     rp.add_argument("--map", required=True, help="map id")
     rp.add_argument("--rate", default="1", help="1 = the recording's own pace, 2 = twice as fast, max")
     rp.add_argument("--window", type=int, default=2, help="scans in flight")

@@ -68,6 +68,42 @@ def read_native(folder: Path) -> list[RecordedScan]:
     return out
 
 
+def read_recording(path: Path) -> list[RecordedScan]:
+    """A native folder (``read_native``), a ROS 2 ``.mcap`` bag or an Ouster ``.pcap``/``.osf``
+    (the client's optional readers: ground truth from the bag's odometry, or from the
+    recording's ``<stem>_poses_kitti.txt``; gravity from their IMU)."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if path.is_dir():
+        return read_native(path)
+    if suffix == ".mcap":
+        from soar_client.rosbag import BagRecording
+
+        bag = BagRecording(path)
+        poses = bag.poses()
+        scans = []
+        for f in bag.frames():
+            g = None if f.gravity is None else (float(f.gravity[0]), float(f.gravity[1]), float(f.gravity[2]))
+            pose = None if poses is None else poses[f.index]
+            scans.append(RecordedScan(f"{f.index:06d}", f.timestamp, f.scan.points, pose, g))
+        return scans
+    if suffix in (".pcap", ".osf"):
+        from soar_client.ouster import OusterRecording
+
+        truth = path.with_name(path.stem + "_poses_kitti.txt")
+        table = np.loadtxt(truth, ndmin=2) if truth.is_file() else None
+        scans = []
+        for f in OusterRecording(path).frames():
+            pose = None
+            if table is not None and f.index < len(table) and table.shape[1] == 12:
+                pose = np.eye(4)
+                pose[:3, :4] = table[f.index].reshape(3, 4)
+            g = None if f.gravity is None else (float(f.gravity[0]), float(f.gravity[1]), float(f.gravity[2]))
+            scans.append(RecordedScan(f"{f.index:06d}", f.timestamp, f.points(), pose, g))
+        return scans
+    raise ValueError(f"{path}: not a recording (a native folder, .mcap, .pcap or .osf)")
+
+
 def paced(
     scans: Sequence[RecordedScan], rate: float | None, clock=None, sleep=None
 ) -> Iterator[tuple[str, np.ndarray]]:
