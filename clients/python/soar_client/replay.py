@@ -82,10 +82,10 @@ def read_recording(path: Path) -> list[RecordedScan]:
         bag = BagRecording(path)
         poses = bag.poses()
         scans = []
-        for f in bag.frames():
-            g = None if f.gravity is None else (float(f.gravity[0]), float(f.gravity[1]), float(f.gravity[2]))
-            pose = None if poses is None else poses[f.index]
-            scans.append(RecordedScan(f"{f.index:06d}", f.timestamp, f.scan.points, pose, g))
+        for b in bag.frames():
+            g = None if b.gravity is None else (float(b.gravity[0]), float(b.gravity[1]), float(b.gravity[2]))
+            pose = None if poses is None else poses[b.index]
+            scans.append(RecordedScan(f"{b.index:06d}", b.timestamp, b.scan.points, pose, g))
         return scans
     if suffix in (".pcap", ".osf"):
         from soar_client.ouster import OusterRecording
