@@ -105,3 +105,15 @@ def test_current_metadata_layout_and_negative_pixel_shifts() -> None:
     want = core.destagger(info, core.XYZLut(info, use_extrinsics=False)(rng))
     got = ours.points(core.destagger(info, rng).reshape(-1) / 1000.0).reshape(128, 1024, 3)
     assert np.abs(got - want).max() < 2e-5
+
+
+def test_replay_reads_an_ouster_recording_with_its_ground_truth() -> None:
+    pytest.importorskip("ouster.sdk")
+    from soar_client.replay import read_recording
+
+    scans = read_recording(DATA / f"{PCAPS[0]}.pcap")
+    assert len(scans) == 1 and scans[0].name == "000000"
+    assert scans[0].pose is not None and np.allclose(scans[0].pose, np.eye(4))  # <stem>_poses_kitti.txt
+    assert scans[0].gravity is not None and len(scans[0].points) == 107_647
+    with pytest.raises(ValueError, match="not a recording"):
+        read_recording(DATA / "README.md")
