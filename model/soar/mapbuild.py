@@ -147,6 +147,12 @@ def build_cmd(
     copies_cells: int = typer.Option(
         2, "--augment-copies", help="cells: descriptor passes (clean + augmented)."
     ),
+    cell_dim: int = typer.Option(
+        0, help="cells: numbers per cell code (0: a classifier row and an embedding of the width per cell)."
+    ),
+    sampled_cells: int = typer.Option(
+        0, help="cells: cells scored per training step besides the batch's own (0: every cell)."
+    ),
     tile_size: float = typer.Option(
         0.0, help="cells: build a tiled map of tiles this many metres wide (0: one map)."
     ),
@@ -181,6 +187,7 @@ def build_cmd(
     if method == "cells" and (tile_size > 0 or tile_index is not None):
         tiling = _Tiling(tile_size, tile_overlap, workers, tile_index, staging or work / "tiles")
         opts = _cell_options(minutes, steps, cell_size, copies_cells, holdout_every, eval_every, seed)
+        _head_layout(opts, cell_dim, sampled_cells)
         _build_tiled(scene, store, map_id, _split(train_seqs), _split(test_seqs), opts, work, tiling, t0)
         return
     if method == "cells":
@@ -199,6 +206,7 @@ def build_cmd(
             seed,
             work,
             t0,
+            (cell_dim, sampled_cells),
         )
         return
     minutes = 20.0 if minutes is None else minutes
@@ -255,11 +263,13 @@ def _build_cells(
     seed: int,
     work: Path,
     t0: float,
+    layout: tuple[int, int] = (0, 0),
 ) -> None:
     from soar.cellmap.build import build_cell_map
     from soar.data.sequence import DatasetError
 
     opts = _cell_options(minutes, steps, cell_size, copies, holdout_every, eval_every, seed)
+    _head_layout(opts, *layout)
     try:
         path, summary, timings = build_cell_map(
             scene, store, map_id, _split(train_seqs), _split(test_seqs), opts, work
@@ -294,6 +304,13 @@ def _cell_options(
         eval_every=eval_every,
         seed=seed,
     )
+
+
+def _head_layout(opts: Any, cell_dim: int, sampled_cells: int) -> None:
+    if cell_dim < 0 or sampled_cells < 0:
+        raise typer.BadParameter("--cell-dim and --sampled-cells must be >= 0")
+    opts.head.cell_dim = cell_dim
+    opts.training.sampled_cells = sampled_cells
 
 
 @dataclass
