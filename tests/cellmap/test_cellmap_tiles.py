@@ -56,11 +56,21 @@ def built(tmp_path_factory):
         Tile("b", (cut, float(lo[1]), float(hi[0]), float(hi[1])), 2.0),
     ]
     staging = root / "staging"
-    packages = tilebuild.build_tiles(scene, tiles, "lab-tiled", ["01"], OPTS, staging, workers=2)
+    packages = tilebuild.build_tiles(scene, tiles, "lab-tiled", ["01"], OPTS, staging, load_map, workers=2)
     record = tilebuild.plan_record(tiles, 0.0, 2.0, 2)
     timings: dict[str, float] = {}
     path, _ = tilebuild.assemble(
-        root / "store", "lab-tiled", tiles, packages, scene, ["03"], OPTS, root / "work", record, timings
+        root / "store",
+        "lab-tiled",
+        tiles,
+        packages,
+        scene,
+        ["03"],
+        OPTS,
+        root / "work",
+        record,
+        timings,
+        load_map,
     )
     return {"root": root, "scene": scene, "tiles": tiles, "packages": packages, "path": path, "xy": xy}
 

@@ -77,6 +77,11 @@ class CellHead(nn.Module):
     the per-cell cost falls by 2 x width / (cell_dim + 1).
     """
 
+    # Buffers (register_buffer), declared for the type checker.
+    feat_mean: torch.Tensor
+    feat_std: torch.Tensor
+    cell_ref: torch.Tensor
+
     def __init__(
         self,
         dim_in: int,

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from multiprocessing import get_context
@@ -43,26 +44,36 @@ def plan_scene(scene: Path, train_seqs: list[str], size: float, overlap: float) 
 
 
 def build_tile(
-    scene: Path, tile: Tile, map_id: str, train_seqs: list[str], opts: CellBuildOptions, staging: Path
+    scene: Path,
+    tile: Tile,
+    map_id: str,
+    train_seqs: list[str],
+    opts: CellBuildOptions,
+    staging: Path,
+    load: Callable[..., Any],
 ) -> Path:
-    """One tile's cell map, staged under ``staging/<tile>``; returns its version directory."""
+    """One tile's cell map, staged under ``staging/<tile>``; returns its version directory.
+
+    ``load`` is the serving loader (``soar.mappkg.load_map``), passed in as to ``build_cell_map``."""
     from soar.cellmap.build import build_cell_map
 
     tile_opts = replace(opts, region=tile.trained_bounds)
     work = staging / ".work" / tile.name
-    path, _, _ = build_cell_map(scene, staging / tile.name, map_id, train_seqs, [], tile_opts, work)
+    path, _, _ = build_cell_map(
+        scene, staging / tile.name, map_id, train_seqs, [], tile_opts, work, load=load
+    )
     return path
 
 
 def staged_tile(staging: Path, tile: Tile, map_id: str) -> Path | None:
     """The newest staged version of a tile, or None."""
-    from soar.mappkg import list_versions
+    from soar.package import list_versions
 
     versions = list_versions(staging / tile.name, map_id)
     return staging / tile.name / map_id / versions[-1] if versions else None
 
 
-def _build_one(args: tuple[Path, Tile, str, list[str], CellBuildOptions, Path]) -> Path:
+def _build_one(args: tuple[Path, Tile, str, list[str], CellBuildOptions, Path, Callable[..., Any]]) -> Path:
     return build_tile(*args)
 
 
@@ -73,10 +84,11 @@ def build_tiles(
     train_seqs: list[str],
     opts: CellBuildOptions,
     staging: Path,
+    load: Callable[..., Any],
     workers: int = 1,
 ) -> list[Path]:
     """Every tile, ``workers`` at a time in separate processes (spawned: torch and fork mix badly)."""
-    jobs = [(scene, t, map_id, train_seqs, opts, staging) for t in tiles]
+    jobs = [(scene, t, map_id, train_seqs, opts, staging, load) for t in tiles]
     if workers <= 1 or len(jobs) == 1:
         return [_build_one(j) for j in jobs]
     with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
@@ -94,12 +106,13 @@ def assemble(
     work: Path,
     record: dict[str, Any],
     timings: dict[str, float],
+    load: Callable[..., Any],
 ) -> tuple[Path, dict[str, Any]]:
     """The staged tiles as one map: drafted, evaluated on the test flights, written to the store."""
     from soar.buildsteps import Phase, flat_metrics
     from soar.data.sequence import open_sequence
     from soar.evaluate import run_evaluation
-    from soar.mappkg import SCHEMA_VERSION, load_map, read_manifest
+    from soar.package import SCHEMA_VERSION, read_manifest
     from soar.tiles import write_tiled_package
 
     first = read_manifest(packages[0])
@@ -116,7 +129,7 @@ def assemble(
         draft = write_tiled_package(Path(tmp), manifest, zip(tiles, packages, strict=True))
         if scene is not None and test_seqs:
             with Phase(timings, "evaluate"):
-                model = load_map(draft, cache_size=len(tiles))
+                model = load(draft, cache_size=len(tiles))
                 seqs = [open_sequence(scene / s) for s in test_seqs]
                 summary = run_evaluation(model, seqs, work / "eval", every=opts.eval_every, gravity="imu")
         manifest["metrics"] = flat_metrics(summary) if summary["sequences"] else {}
