@@ -25,7 +25,6 @@ import math
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -36,14 +35,6 @@ RESULTS = ROOT / "bench" / "results" / "scale.json"
 PLOT = ROOT / "docs" / "scale.png"
 SOAR = [sys.executable, "-m", "soar.cli"]
 SEED = 4242
-
-
-@dataclass
-class Prior:
-    x: float
-    y: float
-    z: float
-    sigma_m: float
 
 
 def _load() -> dict[str, Any]:
@@ -82,6 +73,7 @@ def with_prior(version: Path, scene: Path, seqs: list[str], every: int, sigma: f
     from soar.evaluate import frame_prior
     from soar.mappkg import load_map
     from soar.metrics import is_success, rotation_error, translation_error
+    from soar.pose.tracking import PosePrior
 
     model = load_map(version)
     rng = np.random.default_rng(0)
@@ -93,7 +85,7 @@ def with_prior(version: Path, scene: Path, seqs: list[str], every: int, sigma: f
             frame = seq[i]
             gravity, mode = frame_prior(frame, "imu")
             dx, dy = rng.normal(0, sigma, 2)
-            prior = Prior(frame.pose[0, 3] + dx, frame.pose[1, 3] + dy, frame.pose[2, 3], sigma)
+            prior = PosePrior((frame.pose[0, 3] + dx, frame.pose[1, 3] + dy, frame.pose[2, 3]), sigma)
             t0 = time.perf_counter()
             loc = model.localize(frame.points, gravity=gravity, gravity_mode=mode, pose_prior=prior)
             ms.append((time.perf_counter() - t0) * 1e3)

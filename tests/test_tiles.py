@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -16,15 +15,8 @@ from soar.assets import demo_map_dir, demo_scans_dir
 from soar.data.sequence import open_sequence
 from soar.geometry.gravity import GravityPrior
 from soar.mappkg import MANIFEST_FILE, MapError, list_versions, load_map, open_map, read_manifest
+from soar.pose.tracking import PosePrior
 from soar.tiles import INDEX_FILE, Tile, TiledMap, plan_tiles, write_tiled_package
-
-
-@dataclass
-class Prior:
-    x: float
-    y: float
-    z: float
-    sigma_m: float
 
 
 def _demo() -> Path:
@@ -105,18 +97,16 @@ def test_open_map_gives_a_tiled_map_that_loads_nothing_yet(tiled) -> None:
 
 def test_a_prior_picks_its_tile_and_loads_only_that_one(tiled) -> None:
     model = load_map(tiled)
-    assert model.select(Prior(-100.0, 0.0, 50.0, 10.0)) == ["west"]
-    assert model.select(Prior(5.0, 0.0, 50.0, 10.0)) == ["east", "west"]  # 3 sigma reaches across
-    assert model.select(Prior(900.0, 0.0, 50.0, 10.0)) == ["east"]  # off the map: the nearest
+    assert model.select(PosePrior((-100.0, 0.0, 50.0), 10.0)) == ["west"]
+    assert model.select(PosePrior((5.0, 0.0, 50.0), 10.0)) == ["east", "west"]  # 3 sigma reaches across
+    assert model.select(PosePrior((900.0, 0.0, 50.0), 10.0)) == ["east"]  # off the map: the nearest
     assert model.select(None) == ["west", "east"]
-    with pytest.raises(ValueError, match="prior"):
-        model.select(Prior(float("nan"), 0.0, 0.0, 10.0))
     seq = open_sequence(demo_scans_dir())
     frame = seq[0]
     gravity = GravityPrior(tuple(frame.gravity), frame.gravity_sigma_deg)
     x, y = frame.pose[0, 3], frame.pose[1, 3]
     side = "west" if x < 0 else "east"
-    loc = model.localize(frame.points, gravity=gravity, pose_prior=Prior(x, y, 50.0, 5.0))
+    loc = model.localize(frame.points, gravity=gravity, pose_prior=PosePrior((x, y, 50.0), 5.0))
     assert model.loaded == [side] and loc.tiles == (side,)
     assert loc.success and np.linalg.norm(loc.pose[:3, 3] - frame.pose[:3, 3]) < 5.0
     assert "tiles_ms" in loc.timings

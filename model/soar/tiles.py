@@ -10,8 +10,9 @@ A tiled package (``MAP_STORE/<map_id>/<version>/``) holds
 A tile's ``bounds`` ([xmin, ymin, xmax, ymax], world metres) is the area it answers for; it
 was trained on the flights within ``margin`` metres around it, so neighbours overlap and a
 scan near a border finds its geometry in either tile. Tiles load lazily and leave a bounded
-cache by least-recent use. A query with a position prior tries the tiles within 3 sigma of
-it (the nearest one if none); without one, every tile, keeping the best answer.
+cache by least-recent use. A query with a pose prior (``soar.pose.tracking.PosePrior``)
+tries the tiles within 3 sigma of its position (the nearest one if none); without one, every
+tile, keeping the best answer.
 
 numpy only (onnxruntime through ``soar.mappkg``): the service imports this.
 """
@@ -28,7 +29,7 @@ from collections import OrderedDict
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
@@ -44,6 +45,7 @@ from soar.mappkg import (
     validate_manifest,
     validate_map_id,
 )
+from soar.pose.tracking import PosePrior
 from soar_client.names import check_version
 
 METHOD = "tiles"
@@ -51,15 +53,6 @@ INDEX_FILE = "tiles.json"
 TILES_DIR = "tiles"
 PRIOR_SIGMAS = 3.0  # a tile is searched when its bounds come within this many sigma of the prior
 DEFAULT_CACHE = 4  # tiles held loaded at once (SOAR_TILE_CACHE)
-
-
-class PositionPrior(Protocol):
-    """What a query's pose prior must offer (the wire's PosePrior has these fields)."""
-
-    x: float
-    y: float
-    z: float
-    sigma_m: float
 
 
 @dataclass(frozen=True)
@@ -328,26 +321,26 @@ class TiledMap:
             self._cache.popitem(last=False)
         return model
 
-    def select(self, pose_prior: PositionPrior | None = None) -> list[str]:
+    def select(self, pose_prior: PosePrior | None = None) -> list[str]:
         """The tiles a query searches: near the prior (nearest first), else all of them."""
         if pose_prior is None:
             return [t.name for t in self.tiles]
-        x, y, sigma = float(pose_prior.x), float(pose_prior.y), float(pose_prior.sigma_m)
-        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(sigma) and sigma >= 0):
-            raise ValueError("the pose prior needs finite x, y and a sigma_m >= 0")
+        x, y = (float(v) for v in pose_prior.position[:2])  # PosePrior checks them finite
+        sigma = float(pose_prior.sigma_m)
         dist = sorted((t.distance(x, y), t.name) for t in self.tiles)
         near = [name for d, name in dist if d <= PRIOR_SIGMAS * sigma]
         return near or [dist[0][1]]
 
-    def localize(self, points: np.ndarray, *, pose_prior: PositionPrior | None = None, **kwargs: Any) -> Any:
+    def localize(self, points: np.ndarray, *, pose_prior: PosePrior | None = None, **kwargs: Any) -> Any:
         """The best answer of the selected tiles (success, then confidence, then inliers).
 
-        ``kwargs`` go to each tile's ``MapModel.localize`` (deadline, seed, gravity ...)."""
+        The prior also goes to each tile (it searches near it first); ``kwargs`` too (deadline,
+        seed, gravity ...)."""
         t0 = time.perf_counter()
         names = self.select(pose_prior)
         best, best_key = None, None
         for name in names:
-            loc = self.tile(name).localize(points, **kwargs)
+            loc = self.tile(name).localize(points, pose_prior=pose_prior, **kwargs)
             key = (bool(loc.success), float(loc.confidence), int(loc.num_inliers))
             if best_key is None or key > best_key:
                 best, best_key, answered = loc, key, name

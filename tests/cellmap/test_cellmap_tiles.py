@@ -5,7 +5,6 @@ not asserted (tests/test_tiles.py localizes through tiles of the demo map)."""
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -21,6 +20,7 @@ from soar.data.synth import SynthConfig, synth_scene
 from soar.geometry.descriptors import DescriptorConfig
 from soar.geometry.gravity import GravityPrior
 from soar.mappkg import MANIFEST_FILE, load_map, read_manifest, sha256_file
+from soar.pose.tracking import PosePrior
 from soar.tiles import Tile, TiledMap
 
 pytestmark = pytest.mark.slow
@@ -33,14 +33,6 @@ OPTS = CellBuildOptions(
     eval_every=6,
     calib_6dof_frames=1,
 )
-
-
-@dataclass
-class Prior:
-    x: float
-    y: float
-    z: float
-    sigma_m: float
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +99,7 @@ def test_a_query_with_a_prior_loads_only_its_tile(built) -> None:
     x, y = float(frame.pose[0, 3]), float(frame.pose[1, 3])
     want = next(t.name for t in built["tiles"] if t.contains(np.array([[x, y]]))[0] and t.distance(x, y) == 0)
     gravity = GravityPrior(tuple(frame.gravity), frame.gravity_sigma_deg)
-    loc = model.localize(frame.points, gravity=gravity, pose_prior=Prior(x, y, 40.0, 0.1))
+    loc = model.localize(frame.points, gravity=gravity, pose_prior=PosePrior((x, y, 40.0), 0.1))
     assert model.loaded == [want] and loc.tiles == (want,)
     assert loc.pose.shape == (4, 4) and np.isfinite(loc.pose).all()
 
