@@ -191,6 +191,28 @@ def plot(results: dict[str, Any]) -> None:
     print(f"wrote {PLOT}")
 
 
+def table(results: dict[str, Any]) -> str:
+    """The results as a Markdown table (docs/scale.md)."""
+    head = "| scene | tiles | head | steps | build s | MB | flight | prior | SR | median (m / deg) | p50 ms |"
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    rows = sorted(results.get("scenes", {}).items(), key=lambda kv: (kv[1]["extent_m"], kv[1]["tiles"]))
+    for _, r in rows:
+        steps = r["steps"] if isinstance(r["steps"], int) else f"{min(r['steps'])}-{max(r['steps'])} per tile"
+        layout = f"codes {r['head']['cell_dim']}" if r["head"].get("cell_dim") else "rows"
+        runs = [("none", r["sequences"])]
+        if "sequences_prior" in r:
+            runs.append((f"{r['prior_sigma_m']:g} m", r["sequences_prior"]))
+        for prior, seqs in runs:
+            for name, s in sorted(seqs.items()):
+                med = "-" if s["median_t_m"] is None else f"{s['median_t_m']:.3f} / {s['median_r_deg']:.3f}"
+                lines.append(
+                    f"| {r['extent_m']:g} m | {r['tiles']} | {layout} | {steps} | {r['build_s']:.0f} | "
+                    f"{r['model_mb']:.1f} | {name} | {prior} | {100 * s['sr']:.0f} % | {med} | "
+                    f"{s['query_p50_ms']:.0f} |"
+                )
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--extents", default="320,640")
@@ -208,10 +230,14 @@ def main() -> None:
     ap.add_argument("--work", default="/tmp/soar-scale-runs")
     ap.add_argument("--force", action="store_true")
     ap.add_argument("--plot", action="store_true", help="only draw docs/scale.png from the results")
+    ap.add_argument("--table", action="store_true", help="only print the results as Markdown")
     args = ap.parse_args()
     results = _load()
     if args.plot:
         plot(results)
+        return
+    if args.table:
+        print(table(results))
         return
     scenes = results.setdefault("scenes", {})
     for extent in [float(e) for e in args.extents.split(",")]:
