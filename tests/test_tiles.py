@@ -116,7 +116,7 @@ def test_without_a_prior_every_tile_is_searched_and_the_cache_is_bounded(tiled) 
     model = load_map(tiled, cache_size=1)
     frame = open_sequence(demo_scans_dir())[0]
     gravity = GravityPrior(tuple(frame.gravity), frame.gravity_sigma_deg)
-    loc = model.localize(frame.points, gravity=gravity)
+    loc = model.localize(frame.points, gravity=gravity, motion=object())  # what a tile does not take: dropped
     assert sorted(loc.tiles) == ["east", "west"] and loc.success
     assert len(model.loaded) == 1 and model.loads == 2
     model.tile("west")

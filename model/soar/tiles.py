@@ -19,6 +19,7 @@ numpy only (onnxruntime through ``soar.mappkg``): the service imports this.
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
 import os
@@ -340,7 +341,12 @@ class TiledMap:
         names = self.select(pose_prior)
         best, best_key = None, None
         for name in names:
-            loc = self.tile(name).localize(points, pose_prior=pose_prior, **kwargs)
+            model = self.tile(name)
+            # The service hands over what it has (motion, ...) to a model that takes **kwargs;
+            # a tile gets the arguments its own localize takes, as the service would give it.
+            accepted = inspect.signature(model.localize).parameters
+            args = {k: v for k, v in kwargs.items() if k in accepted}
+            loc = model.localize(points, pose_prior=pose_prior, **args)
             key = (bool(loc.success), float(loc.confidence), int(loc.num_inliers))
             if best_key is None or key > best_key:
                 best, best_key, answered = loc, key, name
