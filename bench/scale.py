@@ -164,27 +164,27 @@ def plot(results: dict[str, Any]) -> None:
     import matplotlib.pyplot as plt
 
     rows = sorted(results["scenes"].values(), key=lambda r: r["extent_m"])
-    area = [r["area_km2"] for r in rows]
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
-    series = [
-        ("build time (s)", [r["build_s"] for r in rows]),
-        ("package (MB)", [r["model_mb"] for r in rows]),
-        (
-            "query p50 (ms)",
-            [float(np.mean([s["query_p50_ms"] for s in r["sequences"].values()])) for r in rows],
-        ),
-    ]
-    for ax, (label, values) in zip(axes, series, strict=True):
-        ax.plot(area, values, "o-")
-        for r, v in zip(rows, values, strict=True):
-            ax.annotate(
-                f"{r['extent_m']:g} m" + (f", {r['tiles']} tiles" if r["tiles"] > 1 else ""),
-                (r["area_km2"], v),
-            )
+
+    def query_ms(r: dict[str, Any]) -> float:
+        return float(np.mean([s["query_p50_ms"] for s in r["sequences"].values()]))
+
+    metrics = [("build time (s)", lambda r: r["build_s"]), ("package (MB)", lambda r: r["model_mb"])]
+    metrics.append(("query p50, no prior (ms)", query_ms))
+    for ax, (label, value) in zip(axes, metrics, strict=True):
+        for tiled, style in ((False, "o-"), (True, "s--")):
+            part = [r for r in rows if (r["tiles"] > 1) == tiled]
+            if part:
+                name = "tiled" if tiled else "one map"
+                ax.plot([r["area_km2"] for r in part], [value(r) for r in part], style, label=name)
+                for r in part:
+                    note = f"{r['extent_m']:g} m" + (f", {r['tiles']} tiles" if tiled else "")
+                    ax.annotate(note, (r["area_km2"], value(r)))
         ax.set_xlabel("area (km²)")
         ax.set_ylabel(label)
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
+    axes[0].legend(loc="lower right")
     fig.suptitle("town scenes, seed 4242; 2 shared CPU cores (python bench/scale.py)")
     fig.tight_layout()
     fig.savefig(PLOT, dpi=110)
