@@ -153,3 +153,17 @@ def test_a_tiled_map_needs_distinct_tiles(tmp_path) -> None:
     with pytest.raises(ValueError, match="at least one"):
         _write(tmp_path / "s", [])
     assert not any((tmp_path / "s" / "tiled-demo").iterdir())  # nothing half-written left
+
+
+def test_the_service_registry_serves_a_tiled_map_under_one_id(tiled) -> None:
+    from soar_service.registry import MapRegistry
+
+    registry = MapRegistry(tiled.parent.parent)
+    frame = open_sequence(demo_scans_dir())[0]
+    gravity = GravityPrior(tuple(frame.gravity), frame.gravity_sigma_deg)
+    with registry.lease("tiled-demo") as model:
+        assert isinstance(model, TiledMap) and model.version == tiled.name
+        loc = model.localize(
+            frame.points, gravity=gravity, pose_prior=PosePrior(tuple(frame.pose[:3, 3]), 5.0)
+        )
+    assert loc.success and loc.status == "localized" and loc.mode == "tracking" and len(loc.tiles) == 1
