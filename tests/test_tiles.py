@@ -14,9 +14,9 @@ import pytest
 from soar.assets import demo_map_dir, demo_scans_dir
 from soar.data.sequence import open_sequence
 from soar.geometry.gravity import GravityPrior
-from soar.mappkg import MANIFEST_FILE, MapError, list_versions, load_map, open_map, read_manifest
+from soar.mappkg import MANIFEST_FILE, MapError, TiledMap, list_versions, load_map, open_map, read_manifest
 from soar.pose.tracking import PosePrior
-from soar.tiles import INDEX_FILE, Tile, TiledMap, plan_tiles, write_tiled_package
+from soar.tiles import INDEX_FILE, Tile, plan_tiles, write_tiled_package
 
 
 def _demo() -> Path:

@@ -9,6 +9,11 @@ evaluates it. The format's names are re-exported here for the service's convenie
 
 from __future__ import annotations
 
+import inspect
+import json
+import os
+import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -35,7 +40,9 @@ from soar.package import (
 )
 from soar.pipeline import CellPipeline, DeadlineExceeded, check_deadline
 from soar.pose.confidence import DEFAULT_THRESHOLD, status_for
+from soar.pose.tracking import PosePrior
 from soar.scan import FARTHEST_RETURN_M, check_points, within_range
+from soar.tiles import DEFAULT_CACHE, INDEX_FILE, METHOD, PRIOR_SIGMAS, TILES_DIR, Tile
 
 if TYPE_CHECKING:
     from soar.geometry.gravity import GravityPrior
@@ -51,6 +58,7 @@ __all__ = [
     "Localization",
     "MapError",
     "MapModel",
+    "TiledMap",
     "check_points",
     "json_safe",
     "list_map_ids",
@@ -256,14 +264,12 @@ class MapModel:
 def load_map(version_dir: Path, **kwargs: Any) -> MapModel:
     """Load and validate one map version; raises MapError with a clear message.
 
-    A tiled map (manifest method ``tiles``) gives a ``soar.tiles.TiledMap``, which loads its
+    A tiled map (manifest method ``tiles``) gives a ``TiledMap``, which loads its
     tiles on demand and answers like a ``MapModel``."""
     version_dir = Path(version_dir)
     if not version_dir.is_dir():
         raise MapError(f"{version_dir}: no such map version")
     if read_manifest(version_dir).get("method") == "tiles":
-        from soar.tiles import TiledMap
-
         return TiledMap(version_dir, **kwargs)  # type: ignore[return-value]
     return MapModel(version_dir, **kwargs)
 
@@ -290,3 +296,155 @@ def open_map(path: Path, **kwargs: Any) -> MapModel:
         return load_newest(path.parent, path.name, **kwargs)
     except ValueError as exc:  # a directory name that is no map id
         raise MapError(f"{path}: neither a map version (no {MANIFEST_FILE}) nor a map ({exc})") from None
+
+
+# --- tiled maps --------------------------------------------------------------------------
+
+
+class TiledMap:
+    """A loaded tiled map: the tile index, and tiles loaded on demand into an LRU cache.
+
+    Offers what the service and evaluation read of a ``MapModel`` (map id, version, sensor,
+    limits, metrics, memory, ``localize``), so a store serves it under one map id."""
+
+    method = METHOD
+
+    def __init__(
+        self, version_dir: Path, *, cache_size: int | None = None, verify: bool = True, **tile_kwargs: Any
+    ) -> None:
+        self.path = Path(version_dir)
+        self.manifest = read_manifest(self.path)
+        if self.manifest.get("method") != METHOD:
+            raise MapError(f"{self.path}: not a tiled map")
+        index = self.path / INDEX_FILE
+        if not index.is_file():
+            raise MapError(f"{self.path}: the tile index {INDEX_FILE} is missing")
+        if verify and sha256_file(index) != self.manifest["model"]["sha256"]:
+            raise MapError(f"{index}: checksum mismatch: the tile index is corrupt")
+        try:
+            listed = json.loads(index.read_text())
+            self.tiles = [Tile(e["name"], tuple(e["bounds"]), float(e.get("margin", 0.0))) for e in listed]
+        except (ValueError, KeyError, TypeError) as exc:
+            raise MapError(f"{index}: bad tile index ({exc})") from None
+        if listed != self.manifest.get("tiles"):
+            raise MapError(f"{self.path}: the manifest's tiles differ from {INDEX_FILE}")
+        if not self.tiles:
+            raise MapError(f"{self.path}: a tiled map without tiles")
+        self.entries = {e["name"]: e for e in listed}
+        for e in listed:
+            if Path(e["dir"]).parts != (TILES_DIR, e["name"]):
+                raise MapError(f"{self.path}: tile {e['name']!r} has a bad directory {e['dir']!r}")
+        env = int(os.environ.get("SOAR_TILE_CACHE", DEFAULT_CACHE))
+        self.cache_size = max(1, cache_size if cache_size is not None else env)
+        self.verify = verify
+        self.tile_kwargs = tile_kwargs
+        self._cache: OrderedDict[str, MapModel] = OrderedDict()
+        self.loads = 0  # tiles loaded so far (evictions make a tile load again)
+        self.limits = dict(self.manifest["limits"])
+        self.centre = np.asarray(self.manifest["scene_centre"], dtype=np.float64)
+        self.confidence_threshold = float(self.manifest.get("confidence_threshold", 0.5))
+
+    # -- what the service reads ---------------------------------------------------------------------
+    @property
+    def map_id(self) -> str:
+        return self.manifest["map_id"]
+
+    @property
+    def version(self) -> str:
+        return self.manifest["version"]
+
+    @property
+    def voxel_size(self) -> float:
+        return float(self.manifest["geometry"]["voxel_size"])
+
+    @property
+    def sensor(self) -> dict[str, Any]:
+        return self.manifest["sensor"]
+
+    @property
+    def metrics(self) -> dict[str, float]:
+        return {k: float(v) for k, v in self.manifest["metrics"].items() if isinstance(v, int | float)}
+
+    @property
+    def config_name(self) -> str:
+        return METHOD
+
+    @property
+    def model_bytes(self) -> int:
+        return int(sum(e["bytes"] for e in self.entries.values()))
+
+    def memory_bytes(self) -> int:
+        """Resident estimate: the largest tiles the cache can hold at once, as ``MapModel`` counts one."""
+        sizes = sorted((int(e["bytes"]) for e in self.entries.values()), reverse=True)
+        return int(sum(3 * s + 64 * 1024 * 1024 for s in sizes[: self.cache_size]))
+
+    @property
+    def loaded(self) -> list[str]:
+        """Names of the tiles in the cache, least recently used first."""
+        return list(self._cache)
+
+    @property
+    def pipeline(self) -> Any:
+        """A cell pipeline (evaluation asks whether this is a cell map): the newest tile's."""
+        name = next(reversed(self._cache)) if self._cache else self.tiles[0].name
+        return self.tile(name).pipeline
+
+    # -- tiles -----------------------------------------------------------------------------------
+    def tile(self, name: str) -> MapModel:
+        """The tile's loaded map, loading it (and evicting the least recently used) if needed."""
+        if name in self._cache:
+            self._cache.move_to_end(name)
+            return self._cache[name]
+        entry = self.entries.get(name)
+        if entry is None:
+            raise KeyError(f"map {self.map_id!r} has no tile {name!r}")
+        tile_dir = self.path / entry["dir"]
+        if self.verify:
+            digest = sha256_file(tile_dir / MANIFEST_FILE) if (tile_dir / MANIFEST_FILE).is_file() else None
+            if digest != entry["sha256"].get(MANIFEST_FILE):
+                raise MapError(f"{tile_dir}: tile manifest missing or its checksum differs from the index")
+        model = load_map(tile_dir, verify=self.verify, **self.tile_kwargs)
+        self.loads += 1
+        self._cache[name] = model
+        while len(self._cache) > self.cache_size:
+            self._cache.popitem(last=False)
+        return model
+
+    def select(self, pose_prior: PosePrior | None = None) -> list[str]:
+        """The tiles a query searches: near the prior (nearest first), else all of them."""
+        if pose_prior is None:
+            return [t.name for t in self.tiles]
+        x, y = (float(v) for v in pose_prior.position[:2])  # PosePrior checks them finite
+        sigma = float(pose_prior.sigma_m)
+        dist = sorted((t.distance(x, y), t.name) for t in self.tiles)
+        near = [name for d, name in dist if d <= PRIOR_SIGMAS * sigma]
+        return near or [dist[0][1]]
+
+    def localize(self, points: np.ndarray, *, pose_prior: PosePrior | None = None, **kwargs: Any) -> Any:
+        """The best answer of the selected tiles (success, then confidence, then inliers).
+
+        The prior also goes to each tile (it searches near it first); ``kwargs`` too (deadline,
+        seed, gravity ...)."""
+        t0 = time.perf_counter()
+        names = self.select(pose_prior)
+        best, best_key = None, None
+        for name in names:
+            model = self.tile(name)
+            # The service hands over what it has (motion, ...) to a model that takes **kwargs;
+            # a tile gets the arguments its own localize takes, as the service would give it.
+            accepted = inspect.signature(model.localize).parameters
+            args = {k: v for k, v in kwargs.items() if k in accepted}
+            loc = model.localize(points, pose_prior=pose_prior, **args)
+            key = (bool(loc.success), float(loc.confidence), int(loc.num_inliers))
+            if best_key is None or key > best_key:
+                best, best_key, answered = loc, key, name
+        assert best is not None
+        best.tiles = (answered, *(n for n in names if n != answered))
+        best.timings = dict(best.timings, tiles_ms=(time.perf_counter() - t0) * 1e3)
+        return best
+
+    def predict(self, points: np.ndarray) -> Any:
+        raise MapError("a tiled map answers whole queries (localize), not raw correspondences")
+
+    def warmup(self) -> None:
+        self.tile(self.tiles[0].name).warmup()

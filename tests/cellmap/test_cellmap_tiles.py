@@ -19,9 +19,9 @@ from soar.data.sequence import open_sequence
 from soar.data.synth import SynthConfig, synth_scene
 from soar.geometry.descriptors import DescriptorConfig
 from soar.geometry.gravity import GravityPrior
-from soar.mappkg import MANIFEST_FILE, load_map, read_manifest, sha256_file
+from soar.mappkg import MANIFEST_FILE, TiledMap, load_map, read_manifest, sha256_file
 from soar.pose.tracking import PosePrior
-from soar.tiles import Tile, TiledMap
+from soar.tiles import Tile
 
 pytestmark = pytest.mark.slow
 
