@@ -37,6 +37,12 @@ def build_cmd(
     seed: int = typer.Option(0),
     cell_size: float = typer.Option(12.0, help="World cell size in metres."),
     copies: int = typer.Option(2, "--augment-copies", help="Descriptor passes (clean + augmented)."),
+    cell_dim: int = typer.Option(
+        0, help="Numbers per cell code (0: a classifier row and an embedding of the width per cell)."
+    ),
+    sampled_cells: int = typer.Option(
+        0, help="Cells scored per training step besides the batch's own (0: every cell)."
+    ),
     tile_size: float = typer.Option(
         0.0, help="Build a tiled map of tiles this many metres wide (0: one map)."
     ),
@@ -56,6 +62,7 @@ def build_cmd(
     work = work or Path("runs") / map_id
     t0 = time.perf_counter()
     opts = _cell_options(minutes, steps, cell_size, copies, holdout_every, eval_every, seed)
+    _head_layout(opts, cell_dim, sampled_cells)
     if tile_size > 0 or tile_index is not None:
         tiling = _Tiling(tile_size, tile_overlap, workers, tile_index, staging or work / "tiles")
         _build_tiled(
@@ -113,6 +120,14 @@ def _cell_options(
         eval_every=eval_every,
         seed=seed,
     )
+
+
+def _head_layout(opts: Any, cell_dim: int, sampled_cells: int) -> None:
+    """The head's per-cell layout (docs/scale.md): cell codes and sampled softmax, off by default."""
+    if cell_dim < 0 or sampled_cells < 0:
+        raise typer.BadParameter("--cell-dim and --sampled-cells must be >= 0")
+    opts.head.cell_dim = cell_dim
+    opts.training.sampled_cells = sampled_cells
 
 
 @dataclass
