@@ -27,6 +27,10 @@ class Frame:
     # degrees, where the data set records an attitude; None where it does not.
     gravity: np.ndarray | None = None
     gravity_sigma_deg: float = 1.0
+    # Per-point time (N,) in seconds from the sweep's start, and the sweep motion the drone
+    # reported (soar.geometry.deskew.SweepMotion), where the data set records them.
+    times: np.ndarray | None = None
+    motion: object | None = None
 
 
 class Sequence:
@@ -41,6 +45,8 @@ class Sequence:
     sensor: dict
     gravity: np.ndarray | None = None
     gravity_sigma_deg: float = 1.0
+    gravity_sigmas: np.ndarray | None = None  # per frame, where the data set records it
+    motion: np.ndarray | None = None  # (F, 6) wx wy wz vx vy vz
 
     def __len__(self) -> int:
         return len(self.poses)
@@ -48,13 +54,29 @@ class Sequence:
     def load_points(self, i: int) -> np.ndarray:
         raise NotImplementedError
 
+    def load_times(self, i: int) -> np.ndarray | None:
+        return None
+
     def __getitem__(self, i: int) -> Frame:
         if not -len(self) <= i < len(self):
             raise IndexError(f"frame {i} out of range for {len(self)} frames")
         i %= len(self)
         g = None if self.gravity is None else self.gravity[i]
+        sigma = self.gravity_sigma_deg if self.gravity_sigmas is None else float(self.gravity_sigmas[i])
+        motion = None
+        if self.motion is not None:
+            from soar.geometry.deskew import SweepMotion
+
+            motion = SweepMotion(tuple(self.motion[i, :3]), tuple(self.motion[i, 3:]))
         return Frame(
-            self.load_points(i), self.poses[i], float(self.timestamps[i]), i, g, self.gravity_sigma_deg
+            self.load_points(i),
+            self.poses[i],
+            float(self.timestamps[i]),
+            i,
+            g,
+            sigma,
+            self.load_times(i),
+            motion,
         )
 
     def __iter__(self) -> Iterator[Frame]:

@@ -18,6 +18,29 @@ def synth(
     extent: float = typer.Option(320.0, help="Scene extent in metres (square)."),
     frames: int = typer.Option(200, "--frames", help="Stored frames per sequence."),
     rate: float = typer.Option(1.0, "--rate", help="Stored frames per second of flight."),
+    realism: str = typer.Option(
+        "plain", "--realism", help="Realism preset of the test flights (docs/realism.md), e.g. imu-bias-2."
+    ),
+    imu_bias: float = typer.Option(None, "--imu-bias", help="Test flights: IMU tilt bias in degrees (0-5)."),
+    imu_noise: float = typer.Option(0.1, "--imu-noise", help="With --imu-bias: per-frame noise (deg)."),
+    imu_spikes: float = typer.Option(
+        0.0, "--imu-spikes", help="With --imu-bias: spike size in manoeuvres (deg)."
+    ),
+    imu_sigma: str = typer.Option(
+        "overconfident",
+        "--imu-sigma",
+        help="With --imu-bias: reported sigma, honest or overconfident (0.3 deg).",
+    ),
+    motion: str = typer.Option(None, "--motion", help="Test flights: sweep motion none, mild or strong."),
+    changes: str = typer.Option(None, "--changes", help="Test flights: world change none, mild or strong."),
+    change_seed: int = typer.Option(None, "--change-seed", help="Seed of the world change."),
+    test_sensor: str = typer.Option(None, "--test-sensor", help="Test flights: another sensor preset."),
+    altitude: str = typer.Option(None, "--altitude", help="Test flights: altitude band LOW-HIGH in metres."),
+    sequences: str = typer.Option("01,02,03,04", "--sequences", help="Which sequences to write."),
+    survey: Path = typer.Option(
+        None, "--survey", help="A real airborne LiDAR tile (LAS/LAZ/PLY/PCD): the scene is its DSM mesh."
+    ),
+    survey_units: str = typer.Option("auto", "--survey-units", help="Survey units: auto, m or ft."),
 ) -> None:
     """Generate scenes, UAV flights (01, 02 train; 03, 04 test) and simulated scans."""
     import time
@@ -31,28 +54,75 @@ def synth(
         raise typer.BadParameter(
             f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}", param_hint="--preset"
         )
-    try:
-        cfg = SynthConfig(
-            tuple(s.strip() for s in scenes.split(",") if s.strip()), seed, preset, extent, frames, rate
+    seqs = tuple(s.strip() for s in sequences.split(",") if s.strip())
+    if not seqs or set(seqs) - set(TRAIN + TEST):
+        raise typer.BadParameter(
+            f"sequences must be among {', '.join(TRAIN + TEST)}", param_hint="--sequences"
         )
+    try:
+        real = _realism(realism, imu_bias, imu_noise, imu_spikes, imu_sigma, motion, changes, change_seed,
+                        test_sensor, altitude)  # fmt: skip
+        kinds = tuple(s.strip() for s in scenes.split(",") if s.strip())
+        if survey is not None:
+            kinds = ()
+        cfg = SynthConfig(kinds, seed, preset, extent, frames, rate, real)
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
     t0 = time.perf_counter()
-    seqs = TRAIN + TEST
-    for kind in cfg.scenes:
-        with tqdm(total=len(seqs) * cfg.frames, desc=f"{kind:>6}", unit="frame") as bar:
+    jobs: list = list(cfg.scenes)
+    if survey is not None:
+        jobs = [survey]
+    for kind in jobs:
+        name = kind if isinstance(kind, str) else "survey"
+        with tqdm(total=len(seqs) * cfg.frames, desc=f"{name:>6}", unit="frame") as bar:
             try:
-                summary = synth_scene(kind, out, cfg, on_frame=bar.update)
-            except ValueError as exc:
+                if isinstance(kind, str):
+                    summary = synth_scene(kind, out, cfg, on_frame=bar.update, sequences=seqs)
+                else:
+                    from soar.data.survey import synth_survey
+
+                    summary = synth_survey(
+                        kind, out, cfg, units=survey_units, on_frame=bar.update, sequences=seqs
+                    )
+            except (ValueError, OSError) as exc:
                 raise typer.BadParameter(str(exc)) from exc
         pts = summary["points"]
         typer.echo(
-            f"{kind}: {summary['triangles']} triangles, "
+            f"{summary['scene']}: {summary['triangles']} triangles, "
             + ", ".join(f"{s} {pts[s] / cfg.frames:.0f} pts/frame" for s in seqs)
         )
     typer.echo(
-        f"wrote {len(cfg.scenes)} scenes x {len(seqs)} sequences to {out} in {time.perf_counter() - t0:.1f} s"
+        f"wrote {len(jobs)} scenes x {len(seqs)} sequences to {out} in {time.perf_counter() - t0:.1f} s"
     )
+
+
+def _realism(
+    name, imu_bias, imu_noise, imu_spikes, imu_sigma, motion, changes, change_seed, test_sensor, altitude
+):
+    """A realism preset with the flags given on top of it."""
+    from soar.data.imu import ImuError
+    from soar.data.realism import preset
+
+    over: dict = {}
+    if imu_bias is not None:
+        over["imu"] = ImuError(bias_deg=imu_bias, noise_deg=imu_noise, spike_deg=imu_spikes, sigma=imu_sigma)
+    if motion is not None:
+        over["motion"] = motion
+    if changes is not None:
+        over["changes"] = changes
+    if change_seed is not None:
+        over["change_seed"] = change_seed
+    if test_sensor is not None:
+        over["test_sensor"] = test_sensor
+    if altitude is not None:
+        try:
+            lo, hi = (float(v) for v in altitude.split("-"))
+        except ValueError:
+            raise ValueError(
+                f"--altitude must be LOW-HIGH in metres, e.g. 100-150, got {altitude!r}"
+            ) from None
+        over["altitude"] = (lo, hi)
+    return preset(name, **over)
 
 
 @data_app.command("stats")

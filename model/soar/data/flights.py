@@ -189,6 +189,7 @@ def fly(
     frames: int,
     rate_hz: float,
     margin: float = 30.0,
+    alt_range: tuple[float, float] = (40.0, 85.0),
 ) -> tuple[np.ndarray, np.ndarray]:
     """Body->world poses (frames, 4, 4) float64 and timestamps (frames,) of one flight."""
     if frames < 1 or rate_hz <= 0:
@@ -209,7 +210,7 @@ def fly(
     t = np.arange(n) * DT
     ramp = plan.alt_start + (plan.alt_end - plan.alt_start) * np.clip(t / duration, 0, 1)
     step = rng.uniform(-8, 8) * (1 / (1 + np.exp(-(t - rng.uniform(0.3, 0.7) * duration) / 6)))
-    alt = np.clip(ramp + step + 3.0 * _smooth_noise(rng, n, 200), 40.0, 85.0)
+    alt = np.clip(ramp + step + 3.0 * _smooth_noise(rng, n, 200), *alt_range)
     alt = _lowpass(alt, 2.0)
     pos = np.column_stack([xy, ground_ref + alt])
     vel = np.gradient(pos, DT, axis=0)

@@ -1,8 +1,11 @@
 """LiDAR simulation by ray casting against a scene mesh (open3d RaycastingScene).
 
-A frame is one full revolution at a single pose (motion during the 50 ms sweep is ignored).
-Returns outside [min_range, max_range] and dropped beams are removed; the survivors get
-Gaussian range noise along their ray.
+``scan`` / ``scan_batch``: a frame is one full revolution at a single pose (the plain
+benchmark). ``scan_sweep``: every ray fires at its own time within the sweep while the sensor
+moves (soar.geometry.deskew's motion model) and the points come back as the sensor gives
+them, each in the sensor frame of its own time, with that time; rosette sensors go through
+it too. Returns outside [min_range, max_range] and dropped beams are removed; the survivors
+get Gaussian range noise along their ray.
 """
 
 from __future__ import annotations
@@ -75,6 +78,31 @@ class LidarSimulator:
             else:
                 out.append(pts)
         return out
+
+    def scan_sweep(
+        self, pose: np.ndarray, rng: np.random.Generator, frame: int = 0, motion=None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(points (N, 3) float32, per-point time (N,) float32 s) of one sweep starting at ``pose``
+        (sensor -> world at time 0), moving by ``motion`` (a SweepMotion; None = still)."""
+        from soar.geometry.deskew import sweep_poses
+
+        s = self.sensor
+        dirs, times = s.rays(frame)
+        pose = np.asarray(pose, dtype=np.float64)
+        if motion is None:
+            world_dirs = dirs @ pose[:3, :3].T
+            origins = np.broadcast_to(pose[:3, 3], dirs.shape)
+        else:
+            rot, trans = sweep_poses(times, motion)
+            world_dirs = np.einsum("ij,njk,nk->ni", pose[:3, :3], rot, dirs)
+            origins = trans @ pose[:3, :3].T + pose[:3, 3]
+        rays = np.concatenate([origins, world_dirs], axis=-1).astype(np.float32)
+        r = self._scene.cast_rays(self._o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
+        noise = rng.normal(0.0, s.range_noise, r.shape) if s.range_noise > 0 else 0.0
+        kept = rng.random(r.shape) >= s.dropout
+        idx = np.flatnonzero(np.isfinite(r) & (r >= s.min_range) & (r <= s.max_range) & kept)
+        pts = (dirs[idx] * (r + noise)[idx, None]).astype(np.float32)
+        return pts, times[idx].astype(np.float32)
 
     def distance_to_surface(self, points_world: np.ndarray) -> np.ndarray:
         """Unsigned distance of world points to the mesh (used to check pose conventions)."""

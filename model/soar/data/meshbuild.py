@@ -10,17 +10,36 @@ import numpy as np
 
 
 class MeshBuilder:
-    """Accumulates (vertices, faces) parts; `build()` returns float64 vertices and int32 faces."""
+    """Accumulates (vertices, faces) parts; `build()` returns float64 vertices and int32 faces.
+
+    Parts belong to objects: `begin(tag)` starts a new object ("building", "vehicle", "tree",
+    ...) and every later `add` is one of its parts, so a changed world (soar.data.changes) can
+    move, remove or reshape whole objects. Tagging never changes the mesh itself.
+    """
 
     def __init__(self) -> None:
         self._verts: list[np.ndarray] = []
         self._faces: list[np.ndarray] = []
         self._count = 0
+        self._face_object: list[int] = []  # per part: the object it belongs to
+        self.objects: list[tuple[str, int]] = [("misc", -1)]  # (tag, group) per object id
+
+    def begin(self, tag: str, group: int | None = None) -> int:
+        """Start an object; `group` ties objects together (a tree's trunk and crown). Returns its id."""
+        self.objects.append((tag, len(self.objects) if group is None else group))
+        return len(self.objects) - 1
 
     def add(self, vertices: np.ndarray, faces: np.ndarray) -> None:
         self._verts.append(np.asarray(vertices, dtype=np.float64).reshape(-1, 3))
         self._faces.append(np.asarray(faces, dtype=np.int64).reshape(-1, 3) + self._count)
         self._count += len(self._verts[-1])
+        self._face_object.append(len(self.objects) - 1)
+
+    def face_objects(self) -> np.ndarray:
+        """(T,) int32: the object id of every face of `build()`."""
+        if not self._faces:
+            return np.zeros(0, np.int32)
+        return np.repeat(np.array(self._face_object, np.int32), [len(f) for f in self._faces])
 
     @property
     def num_triangles(self) -> int:

@@ -5,6 +5,9 @@
 <seq>/poses.txt     timestamp_s + 12 values of the 3x4 sensor->world matrix per line
 <seq>/scans/NNNNNN.bin   float32 little-endian x, y, z
 <seq>/imu.txt       optional: timestamp_s, gravity gx gy gz (unit, down, sensor frame), sigma_deg
+<seq>/times/NNNNNN.bin   optional: float32 per-point time (s from the sweep's start), one per point
+<seq>/motion.txt    optional: timestamp_s, angular rate wx wy wz (rad/s), velocity vx vy vz (m/s),
+                    sensor frame at the sweep's start (what the drone reports with a scan)
 ```
 """
 
@@ -53,8 +56,27 @@ def parse_poses(text: str, source: str) -> tuple[np.ndarray, np.ndarray]:
 
 def read_imu(path: Path, frames: int) -> tuple[np.ndarray | None, float]:
     """(gravity (F, 3) unit vectors, median sigma in degrees) from imu.txt; (None, 1.0) if absent."""
+    g, sigmas = read_imu_frames(path, frames)
+    return g, float(np.median(sigmas)) if sigmas is not None else 1.0
+
+
+def read_motion(path: Path, frames: int) -> np.ndarray | None:
+    """(F, 6) sweep motion (wx wy wz vx vy vz) from motion.txt; None if absent."""
     if not path.is_file():
-        return None, 1.0
+        return None
+    try:
+        table = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except ValueError as exc:
+        raise DatasetError(f"{path}: {exc}") from exc
+    if table.shape != (frames, 7) or not np.isfinite(table).all():
+        raise DatasetError(f"{path}: expected {frames} rows of 7 finite values, got {table.shape}")
+    return table[:, 1:]
+
+
+def read_imu_frames(path: Path, frames: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(gravity (F, 3) unit vectors, per-frame sigma (F,) degrees) from imu.txt; Nones if absent."""
+    if not path.is_file():
+        return None, None
     try:
         table = np.loadtxt(path, dtype=np.float64, ndmin=2)
     except ValueError as exc:
@@ -65,7 +87,7 @@ def read_imu(path: Path, frames: int) -> tuple[np.ndarray | None, float]:
     norm = np.linalg.norm(g, axis=1, keepdims=True)
     if (norm < 1e-6).any():
         raise DatasetError(f"{path}: a zero gravity vector")
-    return g / norm, float(np.median(table[:, 4]))
+    return g / norm, table[:, 4].copy()
 
 
 class SequenceWriter:
@@ -78,6 +100,7 @@ class SequenceWriter:
         self._poses: list[np.ndarray] = []
         self._stamps: list[float] = []
         self._gravity: list[tuple[np.ndarray, float]] = []
+        self._motion: list[np.ndarray] = []
 
     def add(
         self,
@@ -85,12 +108,24 @@ class SequenceWriter:
         pose: np.ndarray,
         timestamp: float,
         gravity: tuple[np.ndarray, float] | None = None,
+        times: np.ndarray | None = None,
+        motion: np.ndarray | None = None,
     ) -> None:
-        """One frame; ``gravity`` = (IMU gravity direction in the sensor frame, its 1-sigma in degrees)."""
+        """One frame; ``gravity`` = (IMU gravity direction in the sensor frame, its 1-sigma in degrees);
+        ``times`` = per-point time (s); ``motion`` = the reported sweep motion (wx wy wz vx vy vz)."""
         pts = np.asarray(points, dtype="<f4")
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise ValueError(f"points must be (N, 3), got {pts.shape}")
-        (self.path / "scans" / f"{len(self._poses):06d}.bin").write_bytes(pts.tobytes())
+        name = f"{len(self._poses):06d}.bin"
+        (self.path / "scans" / name).write_bytes(pts.tobytes())
+        if times is not None:
+            t = np.asarray(times, dtype="<f4").reshape(-1)
+            if len(t) != len(pts):
+                raise ValueError(f"{len(t)} per-point times for {len(pts)} points")
+            (self.path / "times").mkdir(exist_ok=True)
+            (self.path / "times" / name).write_bytes(t.tobytes())
+        if motion is not None:
+            self._motion.append(np.asarray(motion, dtype=np.float64).reshape(6))
         self._poses.append(np.asarray(pose, dtype=np.float64))
         self._stamps.append(float(timestamp))
         if gravity is not None:
@@ -107,6 +142,14 @@ class SequenceWriter:
                 for t, (g, s) in zip(self._stamps, self._gravity, strict=True)
             ]
             (self.path / "imu.txt").write_text("".join(rows))
+        if self._motion:
+            if len(self._motion) != len(self._poses):
+                raise ValueError("sweep motion must be given for every frame or for none")
+            rows = [
+                f"{t:.9f} " + " ".join(f"{x:.9f}" for x in m) + "\n"
+                for t, m in zip(self._stamps, self._motion, strict=True)
+            ]
+            (self.path / "motion.txt").write_text("".join(rows))
 
     def __enter__(self) -> SequenceWriter:
         return self
@@ -128,7 +171,11 @@ class NativeSequence(Sequence):
         self._files = sorted((self.path / "scans").glob("*.bin"))
         if len(self._files) != len(self.poses):
             raise DatasetError(f"{self.path}: {len(self._files)} scans but {len(self.poses)} poses")
-        self.gravity, self.gravity_sigma_deg = read_imu(self.path / "imu.txt", len(self.poses))
+        self.gravity, self.gravity_sigmas = read_imu_frames(self.path / "imu.txt", len(self.poses))
+        if self.gravity_sigmas is not None:
+            self.gravity_sigma_deg = float(np.median(self.gravity_sigmas))
+        self.motion = read_motion(self.path / "motion.txt", len(self.poses))
+        self._has_times = (self.path / "times").is_dir()
         sensor_file = self.path / "sensor.json"
         try:
             self.sensor = json.loads(sensor_file.read_text()) if sensor_file.exists() else {}
@@ -142,3 +189,11 @@ class NativeSequence(Sequence):
                 f"{self._files[i]}: {len(data)} bytes is not a whole number of xyz float32 points"
             )
         return np.frombuffer(data, dtype="<f4").reshape(-1, 3).copy()
+
+    def load_times(self, i: int) -> np.ndarray | None:
+        if not self._has_times:
+            return None
+        path = self.path / "times" / self._files[i].name
+        if not path.is_file():
+            raise DatasetError(f"{path}: missing (the sequence stores per-point times)")
+        return np.frombuffer(path.read_bytes(), dtype="<f4").copy()

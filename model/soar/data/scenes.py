@@ -43,6 +43,10 @@ class Scene:
     ground_ys: np.ndarray
     ground_z: np.ndarray  # (len(ys), len(xs))
     params: dict = field(default_factory=dict)
+    # Object of every face and (tag, group) per object id (MeshBuilder.begin): what a changed
+    # world moves, removes or reshapes. Empty for meshes without objects (a survey's DSM).
+    face_object: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    objects: list = field(default_factory=list)
 
     def ground_height(self, xy: np.ndarray) -> np.ndarray:
         """Terrain height (bilinear) at (N, 2) positions, clamped to the grid."""
@@ -191,6 +195,7 @@ def _add_kerbs(builder: mb.MeshBuilder, road: Road, height_fn) -> None:
     d = np.gradient(xy, axis=0)
     d /= np.linalg.norm(d, axis=1, keepdims=True) + 1e-12
     n = np.column_stack([-d[:, 1], d[:, 0]])
+    builder.begin("kerb")
     for side in (-1.0, 1.0):
         edge = xy + side * n * (road.half_width + 0.15)
         z = (road.heights if road.heights is not None else height_fn(edge)) - 0.12
@@ -222,6 +227,7 @@ def _add_building(builder, layout, rng, height_fn, size_range, height_range, roo
     if not layout.free(x, y, radius):
         return False
     layout.take(x, y, radius)
+    builder.begin("building")
     parts = [(x, y, length, width, yaw)]
     if lshape:
         # A wing at one end, perpendicular to the main block.
@@ -261,8 +267,11 @@ def _add_tree(builder, layout, rng, height_fn, x, y, conifer_p) -> bool:
     layout.take(x, y, crown_r * 0.7)
     g = float(height_fn(np.array([[x, y]]))[0])
     h = rng.uniform(5, 16)
+    trunk = builder.begin("trunk")
     builder.add(*mb.cylinder(x, y, 0.25, g - 0.3, g + h * 0.45, sides=5))
-    if rng.random() < conifer_p:
+    conifer = rng.random() < conifer_p
+    builder.begin("conifer" if conifer else "crown", group=trunk)
+    if conifer:
         builder.add(*mb.cone(x, y, crown_r * 0.8, g + h * 0.25, g + h, sides=7))
     else:
         rz = h * 0.35
@@ -305,6 +314,7 @@ def _add_car(builder, rng, x, y, yaw, z) -> None:
     length = rng.uniform(4.0, 5.2) if rng.random() < 0.85 else rng.uniform(7, 12)  # cars, some vans/trucks
     width = 1.8 if length < 6 else 2.5
     body = 0.8 if length < 6 else 2.5
+    builder.begin("vehicle")
     builder.add(*mb.box(x, y, length, width, yaw, z + 0.3, z + 0.3 + body))
     if length < 6:
         builder.add(*mb.box(x, y, length * 0.5, width * 0.9, yaw, z + 1.1, z + 1.5))
@@ -335,6 +345,7 @@ def _poles_along(builder, rng, road: Road, height_fn, spacing: float, height: fl
     seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
     s = np.concatenate([[0], np.cumsum(seg)])
     side = rng.choice([-1, 1])
+    builder.begin("pole")
     for dist in np.arange(rng.uniform(0, spacing), s[-1], spacing * rng.uniform(0.8, 1.2)):
         k = min(np.searchsorted(s, dist) - 1, len(seg) - 1)
         k = max(k, 0)
@@ -353,6 +364,7 @@ def _walls(builder, layout, rng, height_fn, count: int) -> None:
             continue
         yaw = rng.uniform(0, np.pi)
         g = height_fn(mb.footprint_corners(x, y, length, 0.3, yaw))
+        builder.begin("wall")
         builder.add(
             *mb.box(x, y, length, 0.3, yaw, float(g.min()) - 0.3, float(g.max()) + rng.uniform(1.2, 2.5))
         )
@@ -442,6 +454,7 @@ def _highway_profiles(rng, roads: list[Road], height_fn, builder: mb.MeshBuilder
     span = int(np.ceil((hw1.half_width + 14) / seg))
     lo, hi = max(k - span, 0), min(k + span + 1, len(hw0.xy))
     deck = np.column_stack([hw0.xy[lo:hi], hw0.heights[lo:hi] - 0.12])
+    builder.begin("bridge")
     builder.add(*mb.ribbon(deck, hw0.half_width + 0.5, 1.2))
     for j in range(lo, hi, 4):  # pillars
         builder.add(
@@ -496,6 +509,7 @@ def build_scene(kind: str, seed: int = 0, extent: float = 320.0, name: str | Non
         for r in roads:
             r.heights = _road_profile(r, raw_height)
     gz = _carve_roads(gx, gy, gz, roads)
+    builder.begin("ground")
     builder.add(*mb.grid_mesh(xs, xs, gz))
 
     def height_fn(xy):
@@ -521,4 +535,7 @@ def build_scene(kind: str, seed: int = 0, extent: float = 320.0, name: str | Non
     verts, faces = builder.build()
     params = {k: (list(v) if isinstance(v, tuple) else v) for k, v in p.items()}
     params.update(grid_step=GRID_STEP, pad=pad, buildings_placed=placed, roads=len(roads))
-    return Scene(name or kind, kind, seed, extent, verts, faces, xs, xs, gz, params)
+    return Scene(
+        name or kind, kind, seed, extent, verts, faces, xs, xs, gz, params,
+        builder.face_objects(), list(builder.objects),
+    )  # fmt: skip

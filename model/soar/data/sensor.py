@@ -33,9 +33,18 @@ def rot_z(a: float) -> np.ndarray:
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
+PATTERNS = ("spinning", "rosette")
+# Fields added after the first presets: left out of `to_dict` at their defaults, so the
+# plain benchmark's sensor.json stays byte for byte what it was.
+_NEW_FIELDS = {"pattern": "spinning", "fov_circle_deg": 70.4}
+
+
 @dataclass(frozen=True)
 class SensorConfig:
-    """A spinning LiDAR: beams evenly spaced over the vertical FOV, columns over 360 degrees."""
+    """A LiDAR. ``spinning``: beams evenly spaced over the vertical FOV, columns over 360 degrees,
+    one column at a time through the revolution. ``rosette`` (Livox Avia-type solid state): a
+    non-repetitive rosette of ``columns`` returns per frame over a circular field of view of
+    ``fov_circle_deg`` about the LiDAR's z axis, traced by two counter-rotating prisms."""
 
     preset: str = "os1-32-512"
     beams: int = 32
@@ -52,8 +61,14 @@ class SensorConfig:
     mount_tilt_deg: float = 90.0
     mount_yaw_deg: float = 0.0
     mount_offset: tuple[float, float, float] = field(default=(0.15, 0.0, -0.25))
+    pattern: str = "spinning"
+    fov_circle_deg: float = 70.4  # rosette only
 
     def __post_init__(self) -> None:
+        if self.pattern not in PATTERNS:
+            raise ValueError(f"pattern must be one of {PATTERNS}, got {self.pattern!r}")
+        if not 0 < self.fov_circle_deg < 180:
+            raise ValueError("fov_circle_deg must be in (0, 180)")
         if self.beams < 1 or self.columns < 1:
             raise ValueError("beams and columns must be positive")
         if not -90 <= self.fov_down_deg < self.fov_up_deg <= 90:
@@ -96,8 +111,30 @@ class SensorConfig:
             raise ValueError(f"frame must be 'lidar' or 'sensor', not {frame!r}")
         return d @ self.mount_rotation.T
 
+    def rays(self, frame: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """(directions (N, 3) in the sensor frame, firing time (N,) in seconds from the sweep's
+        start) of frame number ``frame``; a rosette continues its pattern from frame to frame."""
+        period = 1.0 / self.rate_hz
+        if self.pattern == "spinning":
+            dirs = self.ray_directions("sensor").reshape(-1, 3)
+            col = np.tile(np.arange(self.columns), self.beams)
+            return dirs, col * (period / self.columns)
+        n = self.beams * self.columns
+        k = np.arange(n)
+        t = (frame * n + k) * (period / n)  # time since the sensor started
+        # Two prisms at incommensurate rates deflect the beam by half the field each: the
+        # sum of two counter-rotating phasors traces a rosette that never closes.
+        half = np.radians(self.fov_circle_deg) / 2
+        z = 0.5 * half * (np.exp(2j * np.pi * 177.77 * t) + np.exp(-2j * np.pi * 131.13 * t))
+        theta, phi = np.abs(z), np.angle(z)
+        d = np.column_stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)])
+        return d @ self.mount_rotation.T, k * (period / n)
+
     def to_dict(self) -> dict:
         d = asdict(self)
+        for key, default in _NEW_FIELDS.items():
+            if d[key] == default:
+                del d[key]
         d["mount_offset"] = list(self.mount_offset)
         d["mount_rotation_lidar_to_sensor"] = np.round(self.mount_rotation, 12).tolist()
         d["frames"] = (
@@ -120,7 +157,18 @@ PRESETS: dict[str, SensorConfig] = {
     "os1-128": SensorConfig(preset="os1-128", beams=128, columns=1024),
     # The same optics at a quarter of the beams and half the columns, for CPU training.
     "os1-32-512": SensorConfig(preset="os1-32-512", beams=32, columns=512),
-}
+    # A 16-beam spinning sensor (Velodyne VLP-16 type): +-15 deg, 0.4 deg columns, 10 Hz, 100 m.
+    "spin-16": SensorConfig(
+        preset="spin-16", beams=16, columns=900, fov_down_deg=-15.0, fov_up_deg=15.0,
+        rate_hz=10.0, max_range=100.0, range_noise=0.03,
+    ),
+    # Livox Avia type (UAVScenes, MARS-LVIG): a 70.4 deg circular rosette, 24,000 returns per
+    # 10 Hz frame (240k/s), its optical axis 30 deg from nadir towards forward (forward-down).
+    "livox-avia": SensorConfig(
+        preset="livox-avia", beams=1, columns=24_000, rate_hz=10.0, max_range=190.0,
+        range_noise=0.02, mount_tilt_deg=150.0, pattern="rosette", fov_circle_deg=70.4,
+    ),
+}  # fmt: skip
 
 
 def preset(name: str, **overrides) -> SensorConfig:

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from soar.data.flights import FlightPlan, default_plans, fly
 from soar.data.native import SequenceWriter
+from soar.data.realism import RealismConfig, remap_altitude
 from soar.data.scenes import KINDS, Scene, build_scene
 from soar.data.sensor import SensorConfig, preset
 from soar_client.pointfiles import write_ply
@@ -27,6 +28,7 @@ class SynthConfig:
     extent: float = 320.0
     frames: int = 200  # stored frames per sequence
     rate_hz: float = 1.0  # stored frame rate; the sensor itself spins at 20 Hz
+    realism: RealismConfig = field(default_factory=RealismConfig)  # test flights' realism (plain: none)
 
     def __post_init__(self) -> None:
         bad = [s for s in self.scenes if s not in KINDS]
@@ -74,6 +76,8 @@ def synth_sequence(
     on_frame: Callable[[], None] | None = None,
 ) -> int:
     """Fly `plan`, simulate and write one sequence; returns the number of points written."""
+    if cfg.realism.applies(seq):
+        return _synth_realistic(scene, sensor, plan, seq, out, cfg, sim, on_frame)
     kind_id = KINDS.index(scene.kind)
     rng = np.random.default_rng([cfg.seed, kind_id, 2, int(seq)])
     body, stamps = fly(plan, rng, scene.extent / 2, ground_datum(scene), cfg.frames, cfg.rate_hz)
@@ -95,6 +99,75 @@ def synth_sequence(
     return total
 
 
+def _kind_id(scene: Scene) -> int:
+    return KINDS.index(scene.kind) if scene.kind in KINDS else len(KINDS)
+
+
+def _synth_realistic(scene, sensor, plan, seq, out, cfg, sim, on_frame) -> int:
+    """A test flight with the realism axes of ``cfg.realism`` (soar.data.realism)."""
+    from dataclasses import replace
+
+    from soar.data.changes import change_world
+    from soar.data.imu import imu_with_error
+    from soar.data.lidar import LidarSimulator
+    from soar.data.sensor import preset as sensor_preset
+    from soar.data.sweep import MOTION_LEVELS, draw_motion
+
+    real = cfg.realism
+    kind_id = _kind_id(scene)
+    # The flight itself draws from the same seeds as the plain benchmark's: the same route.
+    alt_range = (40.0, 85.0)
+    if real.altitude is not None:
+        plan = replace(
+            plan,
+            alt_start=remap_altitude(plan.alt_start, real.altitude),
+            alt_end=remap_altitude(plan.alt_end, real.altitude),
+        )
+        alt_range = real.altitude
+    rng = np.random.default_rng([cfg.seed, kind_id, 2, int(seq)])
+    body, stamps = fly(
+        plan, rng, scene.extent / 2, ground_datum(scene), cfg.frames, cfg.rate_hz, alt_range=alt_range
+    )
+    test_sensor = sensor_preset(real.test_sensor) if real.test_sensor else sensor
+    level = MOTION_LEVELS[real.motion]
+    if level is not None and test_sensor.pattern == "spinning":
+        test_sensor = replace(test_sensor, rate_hz=level.spin_hz)
+    poses = body @ test_sensor.mount_transform
+    g_rng = np.random.default_rng([cfg.seed, kind_id, 4, int(seq)])
+    if real.imu is None:
+        gravity, sigmas = imu_gravity(poses, g_rng), np.full(len(poses), IMU_SIGMA_DEG)
+    else:
+        gravity, sigmas, _ = imu_with_error(poses, real.imu, g_rng)
+    record: dict = {"realism": real.to_dict()}
+    vertices, faces = scene.vertices, scene.faces
+    if real.changes != "none":
+        world = change_world(scene, real.changes, real.change_seed)
+        vertices, faces = world.vertices, world.faces
+        record["changes"] = world.report
+    if real.changes != "none" or test_sensor != sim.sensor:
+        sim = LidarSimulator(vertices, faces, test_sensor)
+    sweep = level is not None or test_sensor.pattern != "spinning"
+    m_rng = np.random.default_rng([cfg.seed, kind_id, 5, int(seq)])
+    meta = test_sensor.to_dict() | {"plan": plan.__dict__, "stored_rate_hz": cfg.rate_hz} | record
+    total = 0
+    with SequenceWriter(out / seq, meta) as writer:
+        for i, pose in enumerate(poses):
+            frame_rng = np.random.default_rng([cfg.seed, kind_id, 3, int(seq), i])
+            if sweep:
+                true, reported = draw_motion(pose, level, m_rng) if level is not None else (None, None)
+                frame = round(stamps[i] * test_sensor.rate_hz)
+                pts, times = sim.scan_sweep(pose, frame_rng, frame=frame, motion=true)
+                motion = None if reported is None else np.r_[reported.angular, reported.velocity]
+                writer.add(pts, pose, stamps[i], (gravity[i], float(sigmas[i])), times=times, motion=motion)
+            else:
+                pts = sim.scan_batch(pose[None], [frame_rng])[0]
+                writer.add(pts, pose, stamps[i], (gravity[i], float(sigmas[i])))
+            total += len(pts)
+            if on_frame:
+                on_frame()
+    return total
+
+
 def synth_scene(kind: str, out_root: Path, cfg: SynthConfig, on_frame=None, sequences=TRAIN + TEST) -> dict:
     """Build one scene and its sequences under out_root/<kind>; returns a summary."""
     from soar.data.lidar import LidarSimulator
@@ -107,6 +180,8 @@ def synth_scene(kind: str, out_root: Path, cfg: SynthConfig, on_frame=None, sequ
         "sequences": {"train": list(TRAIN), "test": list(TEST)},
         "ground_datum": ground_datum(scene),
     }
+    if not cfg.realism.is_plain:
+        meta["realism"] = cfg.realism.to_dict()
     (out / "scene.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
     sensor = preset(cfg.preset)
     sim = LidarSimulator(scene.vertices, scene.faces, sensor)
