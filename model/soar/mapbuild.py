@@ -119,8 +119,14 @@ def _split(text: str) -> list[str]:
 
 
 def build_cmd(
-    scene: Path = typer.Option(..., "--scene", help="Scene directory (e.g. data/synth/town)."),
+    scene: Path = typer.Option(None, "--scene", help="Scene directory (e.g. data/synth/town)."),
     out: Path = typer.Option(..., "--out", help="Where the map goes: STORE/MAP_ID."),
+    survey: Path = typer.Option(
+        None,
+        "--survey",
+        help="Instead of --scene: a survey tile (LAS/LAZ/PLY/PCD); flights are simulated over it.",
+    ),
+    survey_units: str = typer.Option("auto", "--survey-units", help="With --survey: auto, m, ft or us-ft."),
     train_seqs: str = typer.Option("01,02", help="Training sequences."),
     test_seqs: str = typer.Option("03,04", help="Test sequences for the metrics in the manifest."),
     config: str = typer.Option("cpu", help="Network configuration: cpu, cpu-ctx or paper."),
@@ -158,6 +164,10 @@ def build_cmd(
 
     store, map_id = out.parent, validate_map_id(out.name)
     work = work or Path("runs") / map_id
+    if (scene is None) == (survey is None):
+        raise typer.BadParameter("give exactly one of --scene and --survey")
+    if survey is not None:
+        scene = survey_flights(survey, survey_units, work, seed)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     if method not in ("cells", "full", "fast"):
@@ -216,6 +226,21 @@ def build_cmd(
         config_name=config,
     )
     _report(path, summary, timings, time.perf_counter() - t0)
+
+
+def survey_flights(survey: Path, units: str, work: Path, seed: int) -> Path:
+    """`--survey`: the benchmark's flights simulated over a survey tile, under WORK/survey."""
+    from soar.data.survey import synth_survey
+    from soar.data.synth import SynthConfig
+
+    try:
+        summary = synth_survey(survey, work / "survey", SynthConfig(scenes=(), seed=seed), units=units)
+    except (ValueError, OSError) as exc:
+        raise typer.BadParameter(str(exc), param_hint="--survey") from None
+    typer.echo(
+        f"survey {survey.name}: {summary['triangles']} triangles, flights in {summary['path']}", err=True
+    )
+    return Path(summary["path"])
 
 
 def _build_cells(

@@ -80,9 +80,10 @@ def _waypoints(plan: FlightPlan, rng: np.random.Generator, half: float) -> np.nd
         )
     elif plan.route == "tour":
         pts = [rng.uniform(-lim, lim, 2)]
+        leg = min(90.0, 0.9 * lim)  # small scenes (survey tiles) cannot fit 90 m legs
         while len(pts) < 14:  # random waypoints at least 90 m apart: long irregular legs
             p = rng.uniform(-lim, lim, 2)
-            if np.linalg.norm(p - pts[-1]) > 90:
+            if np.linalg.norm(p - pts[-1]) > leg:
                 pts.append(p)
         wp = np.array(pts)
     else:

@@ -58,7 +58,10 @@ def imu_gravity(poses: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 def ground_datum(scene: Scene) -> float:
-    """The altitude datum: the median terrain height of the flyable area (like a take-off altitude)."""
+    """The altitude datum: the median terrain height of the flyable area (like a take-off altitude);
+    a survey's scene states its own (raised to clear its tallest structure)."""
+    if "datum" in scene.params:
+        return float(scene.params["datum"])
     h = scene.extent / 2
     xs, ys = scene.ground_xs, scene.ground_ys
     inner = np.ix_((ys >= -h) & (ys <= h), (xs >= -h) & (xs <= h))
@@ -78,7 +81,7 @@ def synth_sequence(
     """Fly `plan`, simulate and write one sequence; returns the number of points written."""
     if cfg.realism.applies(seq):
         return _synth_realistic(scene, sensor, plan, seq, out, cfg, sim, on_frame)
-    kind_id = KINDS.index(scene.kind)
+    kind_id = _kind_id(scene)
     rng = np.random.default_rng([cfg.seed, kind_id, 2, int(seq)])
     body, stamps = fly(plan, rng, scene.extent / 2, ground_datum(scene), cfg.frames, cfg.rate_hz)
     poses = body @ sensor.mount_transform
