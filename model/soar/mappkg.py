@@ -419,18 +419,36 @@ class MapModel:
         seed: int = 0,
         gravity: GravityPrior | None = None,
         gravity_mode: str = "auto",
+        times: np.ndarray | None = None,
+        motion: Any = None,
     ) -> Localization:
         """Scan (sensor frame) -> pose in the map, with inlier ratio, confidence and timings.
 
         ``gravity`` is the client's prior (IMU). ``gravity_mode``: ``auto`` uses the prior, else the
         scan's own estimate; ``scan`` ignores the prior; ``none`` solves 6-DoF on the sensor's axes.
+        ``times`` (per-point seconds from the sweep's start) with ``motion`` (a
+        soar.geometry.deskew.SweepMotion) deskew the scan before anything else; the pose is then
+        the sensor's at per-point time 0 and ``Localization.deskewed`` is set.
         """
         from soar.geometry import preprocess
         from soar.pose import solve_pose
 
         pts = check_points(points, self.limits)
+        t_d = time.perf_counter()
+        deskewed = False
+        if times is not None or motion is not None:
+            from soar.geometry.deskew import check_times, deskew
+
+            t = check_times(times, len(pts)) if times is not None else None
+            if t is not None and motion is not None:
+                pts = deskew(pts, t, motion)
+                deskewed = True
+        deskew_ms = (time.perf_counter() - t_d) * 1e3
         if self.pipeline is not None:
-            return self._localize_cells(pts, deadline, seed, gravity, gravity_mode)
+            loc = self._localize_cells(pts, deadline, seed, gravity, gravity_mode)
+            loc.deskewed = deskewed
+            loc.timings["deskew_ms"] = deskew_ms
+            return loc
         _check_deadline(deadline, "preprocessing")
         t0 = time.perf_counter()
         geo = preprocess(pts, self.geometry)
@@ -455,8 +473,10 @@ class MapModel:
                 "preprocess_ms": (t1 - t0) * 1e3,
                 "inference_ms": (t2 - t1) * 1e3,
                 "solver_ms": (t3 - t2) * 1e3,
+                "deskew_ms": deskew_ms,
             },
             stats=dict(result.stats),
+            deskewed=deskewed,
         )
 
     def _localize_cells(

@@ -1,8 +1,14 @@
 """One localization request on a cell map, step by step (numpy + onnxruntime, no torch).
 
-    validate -> gravity -> level + describe -> predict (ONNX) -> solve -> refine -> confidence
+    validate -> [deskew] -> gravity -> level + describe -> predict (ONNX) -> solve
+             -> [gravity check] -> refine -> confidence
 
-Gravity comes from the request (the drone's IMU), else from the scan itself; levelled
+Gravity comes from the request (the drone's IMU), else from the scan itself. A request's
+prior is checked against the map on every request: the solve's inliers give a 6-DoF refit
+whose vertical is the map's; when it disagrees with the prior by more than the prior's own
+sigma allows (``prior_tolerance_deg``), the scan is levelled again with the map's vertical and
+the answer says so (gravity source ``request_corrected``). A prior so far off that the first
+solve is weak is also tried against the scan's own estimate. Levelled
 scans are solved with the 4-DoF RANSAC (yaw + translation). A scan levelled with its own
 estimate is solved twice: the first pose's inliers give a 6-DoF refit, whose gravity is
 the map's, and the scan is levelled again with it. Without any gravity the descriptors
@@ -21,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from soar.geometry.descriptors import DescriptorConfig, ScanDescriptors, describe
-from soar.geometry.gravity import GravityPrior, estimate_gravity
+from soar.geometry.gravity import GravityPrior, angle_deg, estimate_gravity
 from soar.geometry.surface import SurfaceLayer
 from soar.pose import Confidence, PoseResult, RansacParams, kabsch, solve_pose
 from soar.pose.ransac4 import Ransac4Params, solve_pose_4dof
@@ -32,6 +38,16 @@ OUTPUTS = ("xyz", "prob")
 GRAVITY_MODES = ("auto", "scan", "none")
 # A solve explaining fewer anchors than this is weak: right poses explain 30-80 %, wrong ones 1-3 %.
 WEAK_INLIER_RATIO = 0.1
+# How well the map's refit knows the vertical (1-sigma, degrees), and the least disagreement with
+# a prior that counts as one (below it the refinement corrects what is left).
+MAP_GRAVITY_SIGMA_DEG = 0.5
+MIN_PRIOR_DISAGREEMENT_DEG = 1.0
+
+
+def prior_tolerance_deg(sigma_deg: float) -> float:
+    """How far the map's vertical may lie from a prior of this 1-sigma before the prior is overruled:
+    three sigmas of the two together, at least ``MIN_PRIOR_DISAGREEMENT_DEG``."""
+    return max(3.0 * float(np.hypot(sigma_deg, MAP_GRAVITY_SIGMA_DEG)), MIN_PRIOR_DISAGREEMENT_DEG)
 
 
 @dataclass
@@ -124,6 +140,8 @@ class CellPipeline:
         out = self.run_once(points, down, source, seed)
         if source == "scan":
             out = self._level_from_map(points, out, seed)
+        elif source == "request" and prior is not None:
+            out = self._check_prior(points, prior, out, seed)
         out.timings["gravity_ms"] = t_g
         if out.result.success and self.surface is not None:
             t1 = time.perf_counter()
@@ -157,6 +175,48 @@ class CellPipeline:
         if refined is None:
             return out
         second = self.run_once(points, refined, "scan", seed)
+        better = second.result.success and second.result.num_inliers >= 0.9 * out.result.num_inliers
+        return _keep(second, out, better)
+
+    def _check_prior(self, points: np.ndarray, prior: GravityPrior, first: Solved, seed: int) -> Solved:
+        """The request's gravity against the map's: re-level when they disagree beyond the prior's sigma.
+
+        A prior a few degrees off tilts the levelled descriptors and the 4-DoF solve keeps the tilt;
+        when that first solve is weak the scan's own estimate competes (the better solve is kept).
+        The kept solve's inliers give the map's vertical; if it lies further from the prior than
+        ``prior_tolerance_deg(prior.sigma_deg)``, the scan is levelled with it and solved again;
+        nearer, the two are combined by their sigmas and the scan is levelled again only when the
+        combination moves the vertical by more than ``MIN_PRIOR_DISAGREEMENT_DEG``.
+        """
+        out = first
+        weak = not first.result.success or first.result.inlier_ratio < WEAK_INLIER_RATIO
+        if weak:
+            try:
+                est = estimate_gravity(points).vector
+            except ValueError:
+                est = None
+            if est is not None and angle_deg(est, prior.vector) > MIN_PRIOR_DISAGREEMENT_DEG:
+                other = self.run_once(points, est, "request_corrected", seed)
+                out = _keep(other, out, other.result.num_inliers > out.result.num_inliers)
+        if not out.result.success:
+            return out
+        refined = refit_gravity(out)
+        if refined is None:
+            return out
+        off = angle_deg(refined, prior.vector)
+        out.result.stats["prior_disagreement_deg"] = off
+        if off > prior_tolerance_deg(prior.sigma_deg):
+            level = refined  # the prior is inconsistent with the map: the map's vertical alone
+        else:
+            # Consistent: the two combined by their sigmas; an honest, wide prior moves most.
+            w_prior = 1.0 / max(prior.sigma_deg, 0.05) ** 2
+            w_map = 1.0 / MAP_GRAVITY_SIGMA_DEG**2
+            level = w_prior * prior.vector + w_map * refined
+            level /= np.linalg.norm(level)
+            if angle_deg(level, prior.vector) <= MIN_PRIOR_DISAGREEMENT_DEG:
+                return out  # within what the refinement corrects
+        second = self.run_once(points, level, "request_corrected", seed)
+        second.result.stats["prior_disagreement_deg"] = off
         better = second.result.success and second.result.num_inliers >= 0.9 * out.result.num_inliers
         return _keep(second, out, better)
 

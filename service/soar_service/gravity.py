@@ -20,6 +20,7 @@ SOURCE_TO_PROTO = {
     "request": pb.GRAVITY_SOURCE_REQUEST,
     "scan": pb.GRAVITY_SOURCE_SCAN,
     "none": pb.GRAVITY_SOURCE_NONE,
+    "request_corrected": pb.GRAVITY_SOURCE_REQUEST_CORRECTED,
 }
 
 

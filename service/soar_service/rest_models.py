@@ -73,8 +73,9 @@ class LocalizeResponseModel(BaseModel):
     inlier_ratio: float
     confidence: float = Field(description="calibrated probability that the pose is within 5 m and 5 degrees")
     timings: TimingsModel
-    gravity_source: Literal["request", "scan", "none"] = Field(
-        description="what levelled the scan: the request's prior, an estimate from the scan, or nothing"
+    gravity_source: Literal["request", "scan", "none", "request_corrected"] = Field(
+        description="what levelled the scan: the request's prior, an estimate from the scan, nothing, "
+        "or the map's vertical where the request's prior disagreed with it (request_corrected)"
     )
 
 
