@@ -105,12 +105,19 @@ def _record(
     }
 
 
-def _localize_record(predictor: Any, frame: Any, gravity: str, confidence: Confidence | None, seed: int):
-    """A cell map's frame: the whole serving pipeline (``MapModel.localize``) with the frame's gravity."""
+def _localize_record(
+    predictor: Any, frame: Any, gravity: str, confidence: Confidence | None, seed: int, deskew: bool = True
+):
+    """A cell map's frame: the whole serving pipeline (``MapModel.localize``) with the frame's gravity
+    and, with ``deskew``, its per-point time and sweep motion where the data set records them."""
     prior, mode = frame_prior(frame, gravity)
+    times = getattr(frame, "times", None) if deskew else None
+    motion = getattr(frame, "motion", None) if deskew else None
     t0 = time.perf_counter()
     try:
-        loc = predictor.localize(frame.points, gravity=prior, gravity_mode=mode, seed=seed)
+        loc = predictor.localize(
+            frame.points, gravity=prior, gravity_mode=mode, seed=seed, times=times, motion=motion
+        )
         reason = str(loc.stats.get("reason", ""))
     except ValueError as exc:
         loc, reason = None, f"prediction refused: {exc}"
@@ -118,7 +125,12 @@ def _localize_record(predictor: Any, frame: Any, gravity: str, confidence: Confi
     solver_ms = loc.timings.get("solver_ms", 0.0) if loc is not None else 0.0
     timings = {"predict": total - solver_ms, "solver": solver_ms, "total": total}
     source = loc.gravity_source if loc is not None else "none"
-    return _record(frame, loc, reason, confidence, timings, gravity_source=source)
+    rec = _record(frame, loc, reason, confidence, timings, gravity_source=source)
+    # The served answer's own confidence (the map's model for the solver mode that ran) and status.
+    rec["pipeline_confidence"] = float(loc.confidence) if loc is not None else 0.0
+    rec["status"] = str(loc.status) if loc is not None else "failed"
+    rec["deskewed"] = bool(loc.deskewed) if loc is not None else False
+    return rec
 
 
 def evaluate_frame(
@@ -129,10 +141,11 @@ def evaluate_frame(
     confidence: Confidence | None = None,
     seed: int = 0,
     gravity: str = "imu",
+    deskew: bool = True,
 ) -> dict[str, Any]:
     """One frame -> its per-frame record (errors, success, inliers, confidence, timings, poses)."""
     if getattr(predictor, "pipeline", None) is not None and solver is solve_pose:
-        return _localize_record(predictor, frame, gravity, confidence, seed)
+        return _localize_record(predictor, frame, gravity, confidence, seed, deskew)
     t0 = time.perf_counter()
     result = None
     try:
@@ -180,6 +193,7 @@ def evaluate_sequence(
     seed: int = 0,
     progress: bool = True,
     gravity: str = "imu",
+    deskew: bool = True,
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Evaluate every ``every``-th frame of a sequence -> (summary, per-frame records)."""
     if every < 1:
@@ -194,7 +208,7 @@ def evaluate_sequence(
     n_ok = 0
     for i in bar:
         frame = sequence[i]
-        rec = evaluate_frame(predictor, frame, params, solve, confidence, seed, gravity)
+        rec = evaluate_frame(predictor, frame, params, solve, confidence, seed, gravity, deskew)
         if rec["index"] is None:
             rec["index"] = i
         frames.append(rec)
@@ -234,7 +248,10 @@ def calibrate(
         f["calibration_split"] = "report"
     for frames in frames_by_seq.values():
         for f in frames:
-            f["confidence"] = float(confidence.predict(f["stats"])) if f["solved"] else 0.0
+            if "pipeline_confidence" in f and protocol.startswith("model from"):
+                f["confidence"] = f["pipeline_confidence"]  # the served model of the solver mode that ran
+            else:
+                f["confidence"] = float(confidence.predict(f["stats"])) if f["solved"] else 0.0
     probs = [f["confidence"] for f in report_frames]
     outcomes = [f["success"] for f in report_frames]
     report = {

@@ -82,6 +82,8 @@ def test_build_records_training_calibration_and_evaluation(built) -> None:
     assert {"top1", "top3"} <= set(training["fit"]["train_hit"])
     assert set(manifest["calibration"]) == {"imu", "none"}
     assert manifest["calibration"]["imu"]["frames"] == 3
+    assert manifest["calibration"]["imu"]["perturbed"] == 3  # one perturbed copy of each
+    assert 0.5 <= manifest["confidence_threshold"] <= 0.95  # soar.pose.confidence.choose_threshold
     ev = manifest["evaluation"]
     assert ev["sequences"] == ["03"] and ev["every"] == 3 and ev["gravity"] == "imu"
     assert ev["per_sequence"]["03"]["frames"] == 4  # frames 0, 3, 6, 9

@@ -48,6 +48,7 @@ class CellBuildOptions:
     holdout_every: int = 10
     eval_every: int = 1
     calib_6dof_frames: int = 24
+    calib_perturbed_every: int = 1  # a perturbed copy of every k-th calibration frame
     surface_voxel: float = 1.0  # 0 = no surface layer (no refinement)
     seed: int = 0
 
@@ -104,7 +105,7 @@ def build_cell_map(
             sensor = sensor_of(scene, train_seqs[0])
             model, draft = _export_draft(head, centre, rows, opts, map_id, sensor, training, extra, Path(tmp))
         with Phase(timings, "calibrate"):
-            conf4, conf6, calib = calibrate_cells(model, train_paths, opts)
+            conf4, conf6, calib, threshold = calibrate_cells(model, train_paths, opts)
         summary: dict[str, Any] = {"sequences": {}, "calibration": {}}
         if test_seqs:
             with Phase(timings, "evaluate"):
@@ -117,6 +118,7 @@ def build_cell_map(
             manifest["confidence"] = conf4.to_dict()
             manifest["confidence_6dof"] = conf6.to_dict()
             manifest["calibration"] = calib
+            manifest["confidence_threshold"] = threshold  # soar.pose.confidence.choose_threshold
             manifest["metrics"] = flat_metrics(summary) if summary["sequences"] else {}
             manifest["evaluation"] = {
                 "sequences": test_seqs,
@@ -273,24 +275,38 @@ class _Decoy:
 
 
 def calibrate_cells(model: Any, train_paths: list[Path], opts: CellBuildOptions):
-    """Confidence models (4-DoF with IMU gravity, 6-DoF without) on the held-out training frames.
+    """Confidence models (4-DoF with IMU gravity, 6-DoF without) on the held-out training frames:
+    (conf4, conf6, report, the confidence threshold for the manifest).
 
     Held-out frames of a map's own flights nearly all succeed, which would leave a constant
-    confidence; mirrored copies of them (``_Decoy``) add what a wrong pose's statistics look like.
+    confidence; mirrored copies of them (``_Decoy``) add what a wrong pose's statistics look like,
+    and perturbed copies (soar.data.perturb: IMU error, changed objects, an undeskewed sweep, a
+    sparser sensor) what the world does to a map after it is built.
     """
     import typer
 
+    from soar.data.perturb import perturb
     from soar.evaluate import evaluate_frame
     from soar.pose import Confidence, solve_pose
+    from soar.pose.confidence import choose_threshold
 
     held = _frames(train_paths, opts.holdout_every, held_out=True)
     report: dict[str, Any] = {}
     models = []
+    scored: list[tuple[float, bool]] = []
     for gravity, frames in (("imu", held), ("none", held[:: max(1, len(held) // opts.calib_6dof_frames)])):
         recs = [
             evaluate_frame(model, f, model.ransac, solve_pose, seed=opts.seed, gravity=gravity)
             for f in frames
         ]
+        # Perturbed copies (IMU error, removed and added objects, an undeskewed sweep, a sparser
+        # sensor; their own seed): what the world does to a map after it is built.
+        rng = np.random.default_rng([opts.seed, 0xCA1])
+        perturbed = [
+            evaluate_frame(model, perturb(f, rng), model.ransac, solve_pose, seed=opts.seed, gravity=gravity)
+            for f in frames[:: max(1, opts.calib_perturbed_every)]
+        ]
+        recs = recs + perturbed
         decoys = [
             evaluate_frame(model, _Decoy.of(f), model.ransac, solve_pose, seed=opts.seed, gravity=gravity)
             for f in frames
@@ -301,19 +317,28 @@ def calibrate_cells(model: Any, train_paths: list[Path], opts: CellBuildOptions)
         both = recs + decoys
         if both:
             conf.fit([r["stats"] for r in both], [bool(r["success"]) for r in both])
-        ok = sum(r["success"] for r in recs)
+        ok = sum(r["success"] for r in recs[: len(frames)])
         solved_decoys = sum(bool(d["solved"]) for d in decoys)
         typer.echo(
-            f"confidence ({gravity}) fitted on {len(recs)} held-out frames ({ok} successes) and "
+            f"confidence ({gravity}) fitted on {len(frames)} held-out frames ({ok} successes), "
+            f"{len(perturbed)} perturbed copies and "
             f"{len(decoys)} mirrored decoys ({solved_decoys} solved, all wrong)",
             err=True,
         )
+        conf_all = conf.predict_many([r["stats"] for r in both])
+        scored += [
+            (float(c) if r["solved"] else 0.0, bool(r["success"]))
+            for c, r in zip(conf_all, both, strict=True)
+        ]
         report[gravity] = {
-            "frames": len(recs),
+            "frames": len(frames),
+            "perturbed": len(perturbed),
+            "perturbed_successes": int(sum(r["success"] for r in perturbed)),
             "successes": int(ok),
             "decoys": len(decoys),
             "decoys_solved": int(solved_decoys),
             "model": conf.kind,
         }
         models.append(conf)
-    return models[0], models[1], report
+    probs, outcomes = zip(*scored, strict=True) if scored else ((), ())
+    return models[0], models[1], report, choose_threshold(probs, outcomes)

@@ -25,6 +25,32 @@ PRIOR = {"log_inliers": 2.0, "inlier_ratio": 10.0, "centre_inliers": 20.0, "cent
 STATUSES = ("localized", "uncertain", "failed")
 # Used when a manifest names no threshold of its own (the map build writes one).
 DEFAULT_THRESHOLD = 0.5
+# The map build's rule (``choose_threshold``): the lowest confidence, at or above DEFAULT_THRESHOLD,
+# above which at least THRESHOLD_PRECISION of the calibration frames are right (5 m, 5 degrees).
+THRESHOLD_PRECISION = 0.98
+THRESHOLD_CEILING = 0.95
+
+
+def choose_threshold(
+    probs: Sequence[float], outcomes: Sequence[bool], precision: float = THRESHOLD_PRECISION
+) -> float:
+    """The confidence threshold a map build writes into its manifest (``confidence_threshold``).
+
+    The lowest t in [DEFAULT_THRESHOLD, THRESHOLD_CEILING] (steps of 0.05) such that, among the
+    calibration frames with confidence >= t, at least ``precision`` are right; THRESHOLD_CEILING
+    when no such t exists, DEFAULT_THRESHOLD without calibration frames.
+    """
+    p = np.asarray(probs, dtype=np.float64).reshape(-1)
+    y = np.asarray(outcomes, dtype=bool).reshape(-1)
+    if p.shape != y.shape:
+        raise ValueError(f"{p.size} probabilities but {y.size} outcomes")
+    if p.size == 0:
+        return DEFAULT_THRESHOLD
+    for t in np.arange(DEFAULT_THRESHOLD, THRESHOLD_CEILING + 1e-9, 0.05):
+        sel = p >= t
+        if sel.any() and y[sel].mean() >= precision:
+            return float(round(t, 2))
+    return THRESHOLD_CEILING
 
 
 def status_for(success: bool, confidence: float, threshold: float = DEFAULT_THRESHOLD) -> str:
