@@ -65,3 +65,17 @@ def test_threshold_rule() -> None:
     assert choose_threshold(probs, probs >= 0.7) == pytest.approx(0.7)
     assert choose_threshold(probs, probs >= 0.2) == pytest.approx(DEFAULT_THRESHOLD)
     assert choose_threshold(probs, np.zeros(101, bool)) == THRESHOLD_CEILING
+
+
+def test_cross_validated_penalty_is_sharper_on_separable_data() -> None:
+    from soar.pose.confidence import Confidence
+
+    rng = np.random.default_rng(0)
+    good = [{"num_inliers": rng.uniform(60, 200), "inlier_ratio": rng.uniform(0.3, 0.8)} for _ in range(60)]
+    bad = [{"num_inliers": rng.uniform(3, 25), "inlier_ratio": rng.uniform(0.01, 0.08)} for _ in range(60)]
+    stats, ok = good + bad, [True] * 60 + [False] * 60
+    fixed = Confidence().fit(stats, ok, l2=3.0)
+    auto = Confidence().fit_auto(stats, ok)
+    assert auto.l2 < 3.0 and auto.cv_log_loss is not None
+    assert auto.predict_many(good).mean() > fixed.predict_many(good).mean()
+    assert auto.predict_many(bad).mean() < fixed.predict_many(bad).mean()

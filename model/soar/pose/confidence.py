@@ -20,6 +20,9 @@ FEATURES = ("log_inliers", "inlier_ratio", "residual_median", "log_spread_min", 
 PRIOR = {"log_inliers": 2.0, "inlier_ratio": 10.0, "centre_inliers": 20.0, "centre_ratio": 0.15}
 
 
+# Penalties cross-validation chooses from (``Confidence.fit_auto``).
+L2_GRID = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0)
+
 # What a caller may act on (the wire's LocalizationStatus): a pose at or above the map's
 # confidence threshold is "localized", a pose below it "uncertain", no pose "failed".
 STATUSES = ("localized", "uncertain", "failed")
@@ -97,6 +100,7 @@ class Confidence:
         self.l2 = 1.0
         self.n_fit = 0
         self.n_success = 0
+        self.cv_log_loss: float | None = None  # set by fit_auto
 
     # -- fitting ---------------------------------------------------------------------------------
     def fit(self, stats_list: Sequence[Mapping[str, Any]], successes: Sequence[bool], l2: float = 1.0):
@@ -134,6 +138,43 @@ class Confidence:
             if np.abs(step).max() < 1e-9:
                 break
         self.kind, self.weights, self.bias = "logistic", w[:-1], float(w[-1])
+        return self
+
+    def fit_auto(
+        self,
+        stats_list: Sequence[Mapping[str, Any]],
+        successes: Sequence[bool],
+        grid: Sequence[float] = L2_GRID,
+        folds: int = 5,
+    ) -> Confidence:
+        """``fit`` with the L2 penalty that predicts held-out folds best (mean log loss).
+
+        A fixed penalty keeps near-separable calibration sets (right poses against mirrored
+        decoys) at moderate probabilities, which reads as under-confidence on frames that are
+        almost all right; the penalty chosen by cross-validation is as strong as the data need.
+        Folds are interleaved by index (deterministic). Returns self.
+        """
+        y = np.asarray(successes, dtype=bool).reshape(-1)
+        n = len(y)
+        if n < 2 * folds or y.all() or not y.any():
+            return self.fit(stats_list, successes)
+        best, best_loss = 1.0, math.inf
+        for l2 in grid:
+            loss = 0.0
+            for k in range(folds):
+                test = np.arange(n) % folds == k
+                train = [s for s, t in zip(stats_list, test, strict=True) if not t]
+                model = Confidence().fit(train, y[~test], l2=l2)
+                p = np.clip(
+                    model.predict_many([s for s, t in zip(stats_list, test, strict=True) if t]),
+                    1e-4,
+                    1 - 1e-4,
+                )
+                loss -= float(np.sum(np.where(y[test], np.log(p), np.log(1 - p))))
+            if loss < best_loss - 1e-9:
+                best, best_loss = l2, loss
+        self.fit(stats_list, successes, l2=best)
+        self.cv_log_loss = best_loss / n
         return self
 
     def _standardise(self, x: np.ndarray) -> np.ndarray:
