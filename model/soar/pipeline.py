@@ -32,6 +32,7 @@ from soar.geometry.surface import SurfaceLayer
 from soar.pose import Confidence, PoseResult, RansacParams, kabsch, solve_pose
 from soar.pose.ransac4 import Ransac4Params, solve_pose_4dof
 from soar.pose.refine import RefineParams, refine_pose
+from soar.pose.tracking import PosePrior, solve_near_prior
 
 INPUT = "descriptors"
 OUTPUTS = ("xyz", "prob")
@@ -60,6 +61,7 @@ class Solved:
     gravity_source: str
     timings: dict[str, float] = field(default_factory=dict)
     candidates: np.ndarray | None = None  # (M, K, 3) world candidates the solver chose from
+    mode: str = "global"  # "tracking": solved near a pose prior (soar.pose.tracking)
 
 
 class CellPipeline:
@@ -116,12 +118,22 @@ class CellPipeline:
         res = solve_pose(src, xyz.reshape(-1, 3), self.ransac6, seed=seed)
         return res, res.pose
 
-    def run_once(self, points: np.ndarray, down: np.ndarray | None, source: str, seed: int) -> Solved:
+    def run_once(
+        self,
+        points: np.ndarray,
+        down: np.ndarray | None,
+        source: str,
+        seed: int,
+        deadline: float | None = None,
+    ) -> Solved:
+        check_deadline(deadline, "the descriptors")
         t0 = time.perf_counter()
         desc = describe(points, down, self.descriptors)
         t1 = time.perf_counter()
+        check_deadline(deadline, "inference")
         xyz, prob = self.predict(desc)
         t2 = time.perf_counter()
+        check_deadline(deadline, "pose solving")
         res, pose = self.solve(desc, xyz, prob, down is not None, seed)
         t3 = time.perf_counter()
         timings = {
@@ -132,18 +144,32 @@ class CellPipeline:
         return Solved(res, pose, desc, source, timings, xyz)
 
     def localize(
-        self, points: np.ndarray, prior: GravityPrior | None = None, *, mode: str = "auto", seed: int = 0
+        self,
+        points: np.ndarray,
+        prior: GravityPrior | None = None,
+        *,
+        mode: str = "auto",
+        seed: int = 0,
+        deadline: float | None = None,
+        pose_prior: PosePrior | None = None,
     ) -> Solved:
+        """The request's steps in order; ``deadline`` (time.monotonic()) is checked between them."""
         t0 = time.perf_counter()
         down, source = self.gravity(points, prior, mode)
         t_g = (time.perf_counter() - t0) * 1e3
-        out = self.run_once(points, down, source, seed)
-        if source == "scan":
-            out = self._level_from_map(points, out, seed)
-        elif source == "request" and prior is not None:
-            out = self._check_prior(points, prior, out, seed)
+        # Near a pose prior first (tracking); the whole map when that finds nothing it allows.
+        out = None
+        if pose_prior is not None and down is not None:
+            out = solve_near_prior(self, points, down, source, pose_prior, seed, deadline)
+        if out is None:
+            out = self.run_once(points, down, source, seed, deadline)
+        if source == "scan" and out.mode == "global":
+            out = self._level_from_map(points, out, seed, deadline)
+        elif source == "request" and prior is not None and out.mode == "global":
+            out = self._check_prior(points, prior, out, seed, deadline)
         out.timings["gravity_ms"] = t_g
         if out.result.success and self.surface is not None:
+            check_deadline(deadline, "refinement")
             t1 = time.perf_counter()
             out.pose, st = refine_pose(
                 points, out.pose, self.surface, self.centre, self.refine, four_dof=False
@@ -152,7 +178,7 @@ class CellPipeline:
             out.timings["refine_ms"] = (time.perf_counter() - t1) * 1e3
         return out
 
-    def _level_from_map(self, points: np.ndarray, first: Solved, seed: int) -> Solved:
+    def _level_from_map(self, points: np.ndarray, first: Solved, seed: int, deadline: float | None) -> Solved:
         """A scan levelled with its own estimate: let the map say where the vertical is.
 
         On hilly ground the estimate is off by several degrees (the terrain's slope), which the
@@ -167,18 +193,20 @@ class CellPipeline:
         used = first.descriptors.levelling.T @ own_down
         weak = not first.result.success or first.result.inlier_ratio < WEAK_INLIER_RATIO
         if weak and float(used @ own_down) < np.cos(np.radians(1.0)):
-            other = self.run_once(points, own_down, "scan", seed)
+            other = self.run_once(points, own_down, "scan", seed, deadline)
             out = _keep(other, out, other.result.num_inliers > out.result.num_inliers)
         if not out.result.success:
             return out
         refined = refit_gravity(out)
         if refined is None:
             return out
-        second = self.run_once(points, refined, "scan", seed)
+        second = self.run_once(points, refined, "scan", seed, deadline)
         better = second.result.success and second.result.num_inliers >= 0.9 * out.result.num_inliers
         return _keep(second, out, better)
 
-    def _check_prior(self, points: np.ndarray, prior: GravityPrior, first: Solved, seed: int) -> Solved:
+    def _check_prior(
+        self, points: np.ndarray, prior: GravityPrior, first: Solved, seed: int, deadline: float | None
+    ) -> Solved:
         """The request's gravity against the map's: re-level when they disagree beyond the prior's sigma.
 
         A prior a few degrees off tilts the levelled descriptors and the 4-DoF solve keeps the tilt;
@@ -196,7 +224,7 @@ class CellPipeline:
             except ValueError:
                 est = None
             if est is not None and angle_deg(est, prior.vector) > MIN_PRIOR_DISAGREEMENT_DEG:
-                other = self.run_once(points, est, "request_corrected", seed)
+                other = self.run_once(points, est, "request_corrected", seed, deadline)
                 out = _keep(other, out, other.result.num_inliers > out.result.num_inliers)
         if not out.result.success:
             return out
@@ -215,7 +243,7 @@ class CellPipeline:
             level /= np.linalg.norm(level)
             if angle_deg(level, prior.vector) <= MIN_PRIOR_DISAGREEMENT_DEG:
                 return out  # within what the refinement corrects
-        second = self.run_once(points, level, "request_corrected", seed)
+        second = self.run_once(points, level, "request_corrected", seed, deadline)
         second.result.stats["prior_disagreement_deg"] = off
         better = second.result.success and second.result.num_inliers >= 0.9 * out.result.num_inliers
         return _keep(second, out, better)
@@ -225,6 +253,16 @@ class CellPipeline:
             return 0.0
         model = self.confidence6 if solved.gravity_source == "none" else self.confidence4
         return float(model.predict(solved.result.stats))
+
+
+class DeadlineExceeded(TimeoutError):
+    """The request's deadline passed; the remaining stages were not run."""
+
+
+def check_deadline(deadline: float | None, stage: str) -> None:
+    """Raise DeadlineExceeded when ``deadline`` (a time.monotonic() value) has passed."""
+    if deadline is not None and time.monotonic() > deadline:
+        raise DeadlineExceeded(f"deadline exceeded before {stage}")
 
 
 def _keep(new: Solved, old: Solved, take_new: bool) -> Solved:

@@ -11,19 +11,24 @@ points were sent.
 
 from __future__ import annotations
 
+import asyncio
+import inspect
 import logging
 import math
 import time
 import uuid
 from concurrent.futures import Future
+from typing import Any
 
 import numpy as np
 
 from soar.geometry.gravity import GravityPrior
 from soar.mappkg import DeadlineExceeded, MapError
+from soar.pose.tracking import PosePrior
 from soar_service import memory, scan_budget
 from soar_service.errors import ServiceError, deadline, invalid, unavailable
 from soar_service.executor import AdmissionExecutor
+from soar_service.priors import SweepMotion
 from soar_service.registry import MapRegistry, check_map_id
 from soar_service.results import LocalizeOutcome
 from soar_service.settings import Settings
@@ -44,6 +49,21 @@ FILE_CONTENT_TYPES = {
 FILE_FORMATS = ("pcd", "ply", "bin", "npy")
 
 
+SCAN_CONTENT_TYPE = "application/x-soar-scan"
+
+
+def _accepted_kwargs(fn: Any, **optional: Any) -> dict[str, Any]:
+    """The optional arguments `fn` takes (a map model may not know motion or a pose prior yet:
+    the value stays with the request rather than failing it)."""
+    try:
+        params = inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return {}
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        return {k: v for k, v in optional.items() if v is not None}
+    return {k: v for k, v in optional.items() if v is not None and k in params}
+
+
 def new_request_id() -> str:
     return uuid.uuid4().hex[:16]
 
@@ -55,17 +75,23 @@ class Localizer:
         self.executor = executor
 
     # ---- input -----------------------------------------------------------------------------
-    def decode_payload(self, payload: bytes) -> np.ndarray:
-        """Codec bytes -> checked (N, 3) float32; CodecError and friends become INVALID_ARGUMENT."""
+    def decode_payload(self, payload: bytes, content_type: str = "") -> np.ndarray:
+        """Scan bytes -> checked (N, 3) float32; CodecError and friends become INVALID_ARGUMENT.
+
+        `content_type` is the wire's Scan.content_type (REST: the body's Content-Type): empty
+        is the codec payload. `soar_client.codec.decode_scan` reads every accepted type, the
+        one implementation for client and server."""
         from soar_client import codec
 
         if not payload:
             raise invalid("empty scan payload")
         try:
-            points = codec.decode(payload, max_points=self.settings.max_points)
+            scan = codec.decode_scan(
+                payload, content_type=content_type or None, max_points=self.settings.max_points
+            )
         except ValueError as exc:  # CodecError is a ValueError
             raise invalid(f"bad scan payload: {exc}") from exc
-        return self.check_points(points)
+        return self.check_points(scan.points)
 
     def decode_file(self, data: bytes, fmt: str) -> np.ndarray:
         from soar_client import pointfiles
@@ -121,8 +147,14 @@ class Localizer:
         decode_ms: float = 0.0,
         received_at: float | None = None,
         gravity: GravityPrior | None = None,
+        pose_prior: PosePrior | None = None,
+        motion: SweepMotion | None = None,
+        prior_source: str = "request",
     ) -> Future[LocalizeOutcome]:
-        """Admit the work for one scan (RESOURCE_EXHAUSTED now when full)."""
+        """Admit the work for one scan (RESOURCE_EXHAUSTED now when full).
+
+        `pose_prior` (the request's, or a stream's last fix) asks for tracking; `motion` is
+        the sweep's motion for deskewing; both reach the map only if it takes them."""
         check_map_id(map_id)
         self.registry.require(map_id)  # NOT_FOUND before taking a place in the queue
         received_at = received_at if received_at is not None else time.monotonic()
@@ -133,9 +165,15 @@ class Localizer:
             try:
                 with self.registry.lease(map_id, version or None) as model:
                     t_red = time.perf_counter()
-                    scan = scan_budget.bound(points, scan_budget.voxel_size_of(model), self.settings)
+                    scan = scan_budget.bound(
+                        points,
+                        scan_budget.voxel_size_of(model),
+                        self.settings,
+                        min_points=scan_budget.min_points_of(model),
+                    )
                     reduce_ms = 1000.0 * (time.perf_counter() - t_red)
-                    loc = model.localize(scan, deadline=deadline_at, gravity=gravity)
+                    extra = _accepted_kwargs(model.localize, pose_prior=pose_prior, motion=motion)
+                    loc = model.localize(scan, deadline=deadline_at, gravity=gravity, **extra)
             except ServiceError:
                 raise
             except DeadlineExceeded as exc:
@@ -166,9 +204,33 @@ class Localizer:
                 confidence=float(loc.confidence),
                 timings=timings,
                 gravity_source=str(getattr(loc, "gravity_source", "none")),
+                status=str(getattr(loc, "status", "localized" if loc.success else "failed")),
+                mode=str(getattr(loc, "mode", "global")),
+                deskewed=bool(getattr(loc, "deskewed", False)),
+                prior_source=prior_source if pose_prior is not None else "none",
             )
 
         return self.executor.submit(job, deadline_at)
+
+    async def outcome(self, future: Future[LocalizeOutcome], deadline_at: float) -> LocalizeOutcome:
+        """Await the outcome on the event loop until the deadline (then DEADLINE_EXCEEDED).
+
+        A caller that goes away (its task cancelled) cancels the job if it is still queued;
+        a job already running stops at its own deadline."""
+        wrapped = asyncio.wrap_future(future)
+        try:
+            return await asyncio.wait_for(wrapped, timeout=max(0.0, deadline_at - time.monotonic()))
+        except TimeoutError as exc:
+            future.cancel()
+            raise deadline("deadline exceeded") from exc
+        except asyncio.CancelledError:
+            future.cancel()
+            raise
+        except ServiceError:
+            raise
+        except Exception as exc:
+            log.exception("localization failed")
+            raise ServiceError("INTERNAL", f"internal error: {type(exc).__name__}") from exc
 
     def wait(self, future: Future[LocalizeOutcome], deadline_at: float) -> LocalizeOutcome:
         """Block until the outcome or the deadline (then DEADLINE_EXCEEDED; the job stops at

@@ -15,6 +15,7 @@ Phases (each with its progress bar and elapsed time):
 from __future__ import annotations
 
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,11 +38,9 @@ RANSAC_6DOF = RansacParams(inlier_threshold=2.0, max_iterations=20_000, min_inli
 
 @dataclass
 class CellBuildOptions:
-    descriptors: DescriptorConfig = field(
-        default_factory=lambda: DescriptorConfig(max_anchors=768, max_neighbours=3072)
-    )
+    descriptors: DescriptorConfig = field(default_factory=DescriptorConfig)
     cell_size: float = 12.0
-    copies: int = 1
+    copies: int = 2  # descriptor passes: one clean, one augmented (`soar map build --augment-copies`)
     head: HeadConfig = field(default_factory=HeadConfig)
     training: HeadTraining = field(default_factory=HeadTraining)
     ransac4: Ransac4Params = field(default_factory=Ransac4Params)
@@ -51,16 +50,34 @@ class CellBuildOptions:
     calib_perturbed_every: int = 1  # a perturbed copy of every k-th calibration frame
     surface_voxel: float = 1.0  # 0 = no surface layer (no refinement)
     seed: int = 0
+    # Only the frames flown over this box (xmin, ymin, xmax, ymax; world metres): a tile's build.
+    region: tuple[float, float, float, float] | None = None
 
 
-def _frames(paths: list[Path], holdout_every: int, held_out: bool) -> list[Any]:
+def _in_region(pose: np.ndarray, region: tuple[float, float, float, float] | None) -> bool:
+    if region is None:
+        return True
+    x, y = float(pose[0, 3]), float(pose[1, 3])
+    return region[0] <= x < region[2] and region[1] <= y < region[3]
+
+
+def _frames(
+    paths: list[Path],
+    holdout_every: int,
+    held_out: bool,
+    region: tuple[float, float, float, float] | None = None,
+) -> list[Any]:
     from soar.buildsteps import is_held_out
     from soar.data.sequence import open_sequence
 
     out = []
     for p in paths:
         seq = open_sequence(p)
-        out += [seq[i] for i in range(len(seq)) if is_held_out(i, holdout_every) == held_out]
+        out += [
+            seq[i]
+            for i in range(len(seq))
+            if is_held_out(i, holdout_every) == held_out and _in_region(seq.poses[i], region)
+        ]
     return out
 
 
@@ -72,22 +89,28 @@ def build_cell_map(
     test_seqs: list[str],
     opts: CellBuildOptions,
     work: Path,
+    load: Callable[[Path], Any],
 ) -> tuple[Path, dict[str, Any], dict[str, float]]:
-    """Build, evaluate and write one map; returns (version dir, evaluation summary, phase timings)."""
+    """Build, evaluate and write one map; returns (version dir, evaluation summary, phase timings).
+
+    ``load`` opens the exported draft package as the service would (``soar.mappkg.load_map``):
+    calibration and evaluation run through it. It is passed in, not imported, so that map
+    building stays below the serving loader in the import layers.
+    """
     import torch
 
     from soar.buildsteps import Phase, flat_metrics, sensor_of
     from soar.cellmap.dataset import extract_rows
     from soar.data.sequence import open_sequence
     from soar.evaluate import run_evaluation
-    from soar.mappkg import write_map_package
+    from soar.package import write_map_package
 
     timings: dict[str, float] = {}
     work.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(opts.seed)
     train_paths = [scene / s for s in train_seqs]
     with Phase(timings, "descriptors"):
-        frames = _frames(train_paths, opts.holdout_every, held_out=False)
+        frames = _frames(train_paths, opts.holdout_every, held_out=False, region=opts.region)
         if not frames:
             raise ValueError(f"no training frames in {[str(p) for p in train_paths]}")
         rows = extract_rows(frames, opts.descriptors, copies=opts.copies, seed=opts.seed)
@@ -103,7 +126,8 @@ def build_cell_map(
                 training["surface"] = {"voxels": len(layer), "voxel_m": layer.voxel, "bytes": layer.nbytes()}
         with Phase(timings, "export"):
             sensor = sensor_of(scene, train_seqs[0])
-            model, draft = _export_draft(head, centre, rows, opts, map_id, sensor, training, extra, Path(tmp))
+            draft = _export_draft(head, centre, rows, opts, map_id, sensor, training, extra, Path(tmp))
+            model = load(draft)
         with Phase(timings, "calibrate"):
             conf4, conf6, calib, threshold = calibrate_cells(model, train_paths, opts)
         summary: dict[str, Any] = {"sequences": {}, "calibration": {}}
@@ -135,6 +159,8 @@ def build_cell_map(
 def _train_cells(rows: Any, opts: CellBuildOptions) -> tuple[Any, np.ndarray, dict[str, Any]]:
     """World cells from the rows' scene coordinates and the head trained on them:
     (head, scene centre, the training record)."""
+    import torch
+
     from soar.cellmap.cells import CellGrid
     from soar.cellmap.head import CellHead, topk_hit_rate, train_head
 
@@ -144,8 +170,18 @@ def _train_cells(rows: Any, opts: CellBuildOptions) -> tuple[Any, np.ndarray, di
     classes = grid.classify(rel)
     offsets = grid.offsets(rel, classes)
     mean, std = rows.features.mean(axis=0), rows.features.std(axis=0) + 1e-3
+    torch.manual_seed(opts.training.seed)  # the initial weights: part of what the seed fixes
     head = CellHead(opts.descriptors.dim, grid.num_classes, grid.ref, grid.size, mean, std, opts.head)
     fit = train_head(rows.features, classes, offsets, head, opts.training)
+    if fit["cut_short"]:
+        import typer
+
+        typer.secho(
+            f"warning: the head trained {fit['steps']} of {fit['steps_planned']} steps before its "
+            f"{opts.training.max_minutes:g}-minute cap; the manifest records it (training.fit.cut_short)",
+            fg=typer.colors.YELLOW,
+            err=True,
+        )
     fit["train_hit"] = topk_hit_rate(head, rows.features[::10], classes[::10])
     record = {
         "method": METHOD,
@@ -155,6 +191,7 @@ def _train_cells(rows: Any, opts: CellBuildOptions) -> tuple[Any, np.ndarray, di
         "cells": grid.num_classes,
         "cell_size_m": grid.size,
         "head": opts.head.to_dict(),
+        "schedule": opts.training.to_dict(),
         "fit": fit,
     }
     return head, centre, record
@@ -170,12 +207,12 @@ def _export_draft(
     training: dict[str, Any],
     extra: dict[str, Path],
     tmp: Path,
-) -> tuple[Any, Path]:
-    """ONNX export checked against torch on real descriptors, as a draft package: (loaded map, its dir)."""
+) -> Path:
+    """ONNX export checked against torch on real descriptors, as a draft package (its directory)."""
     import typer
 
     from soar.cellmap.export import export_head, parity
-    from soar.mappkg import load_map, write_map_package
+    from soar.package import write_map_package
 
     onnx_path = export_head(head, tmp / "model.onnx")
     par = parity(head, onnx_path, rows.features[: 4 * opts.descriptors.max_anchors])
@@ -188,7 +225,7 @@ def _export_draft(
     if extra:
         manifest["surface"] = SURFACE_FILE
     draft = write_map_package(tmp / "store", manifest, onnx_path, extra_files=extra)
-    return load_map(draft), draft
+    return draft
 
 
 SURFACE_FILE = "surface.npz"
@@ -214,7 +251,7 @@ def cell_manifest(
     from datetime import UTC, datetime
 
     from soar.cellmap.export import OPSET
-    from soar.mappkg import SCHEMA_VERSION
+    from soar.package import SCHEMA_VERSION
     from soar.pipeline import INPUT, OUTPUTS
     from soar.pose import Confidence
 
@@ -287,30 +324,24 @@ def calibrate_cells(model: Any, train_paths: list[Path], opts: CellBuildOptions)
 
     from soar.data.perturb import perturb
     from soar.evaluate import evaluate_frame
-    from soar.pose import Confidence, solve_pose
+    from soar.pose import Confidence
     from soar.pose.confidence import choose_threshold
 
-    held = _frames(train_paths, opts.holdout_every, held_out=True)
+    held = _frames(train_paths, opts.holdout_every, held_out=True, region=opts.region)
     report: dict[str, Any] = {}
     models = []
     scored: list[tuple[float, bool]] = []
     for gravity, frames in (("imu", held), ("none", held[:: max(1, len(held) // opts.calib_6dof_frames)])):
-        recs = [
-            evaluate_frame(model, f, model.ransac, solve_pose, seed=opts.seed, gravity=gravity)
-            for f in frames
-        ]
+        recs = [evaluate_frame(model, f, seed=opts.seed, gravity=gravity) for f in frames]
         # Perturbed copies (IMU error, removed and added objects, an undeskewed sweep, a sparser
         # sensor; their own seed): what the world does to a map after it is built.
         rng = np.random.default_rng([opts.seed, 0xCA1])
         perturbed = [
-            evaluate_frame(model, perturb(f, rng), model.ransac, solve_pose, seed=opts.seed, gravity=gravity)
+            evaluate_frame(model, perturb(f, rng), seed=opts.seed, gravity=gravity)
             for f in frames[:: max(1, opts.calib_perturbed_every)]
         ]
         recs = recs + perturbed
-        decoys = [
-            evaluate_frame(model, _Decoy.of(f), model.ransac, solve_pose, seed=opts.seed, gravity=gravity)
-            for f in frames
-        ]
+        decoys = [evaluate_frame(model, _Decoy.of(f), seed=opts.seed, gravity=gravity) for f in frames]
         for d in decoys:
             d["success"] = False  # no pose of a mirrored scan is right
         conf = Confidence()

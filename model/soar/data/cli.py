@@ -16,7 +16,12 @@ def synth(
     seed: int = typer.Option(0, help="Seed: the same seed gives identical bytes."),
     preset: str = typer.Option("os1-32-512", help="Sensor preset: os1-128 or os1-32-512."),
     extent: float = typer.Option(320.0, help="Scene extent in metres (square)."),
-    frames: int = typer.Option(200, "--frames", help="Stored frames per sequence."),
+    frames: int = typer.Option(
+        None,
+        "--frames",
+        help="Stored frames per sequence (default: 200 at 320 m, more over larger scenes so the "
+        "flights cover them; soar.data.flights.coverage).",
+    ),
     rate: float = typer.Option(1.0, "--rate", help="Stored frames per second of flight."),
     realism: str = typer.Option(
         "plain", "--realism", help="Realism preset of the test flights (docs/realism.md), e.g. imu-bias-2."
@@ -59,6 +64,10 @@ def synth(
         raise typer.BadParameter(
             f"sequences must be among {', '.join(TRAIN + TEST)}", param_hint="--sequences"
         )
+    if frames is None:
+        from soar.data.flights import coverage
+
+        frames = coverage(extent).frames
     try:
         real = _realism(realism, imu_bias, imu_noise, imu_spikes, imu_sigma, motion, changes, change_seed,
                         test_sensor, altitude)  # fmt: skip
