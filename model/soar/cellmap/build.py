@@ -347,7 +347,7 @@ def calibrate_cells(model: Any, train_paths: list[Path], opts: CellBuildOptions)
         conf = Confidence()
         both = recs + decoys
         if both:
-            conf.fit([r["stats"] for r in both], [bool(r["success"]) for r in both])
+            conf.fit_auto([r["stats"] for r in both], [bool(r["success"]) for r in both])
         ok = sum(r["success"] for r in recs[: len(frames)])
         solved_decoys = sum(bool(d["solved"]) for d in decoys)
         typer.echo(

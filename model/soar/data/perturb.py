@@ -6,8 +6,9 @@ need no scene mesh (they work on any recording's frames) and are drawn from thei
 so a map is never calibrated on the benchmark's test perturbations:
 
 - ``imu``: the gravity prior tilted by 0.5-5 degrees while its sigma still says 0.3;
-- ``changes``: objects removed (every point above the local ground inside 2-6 discs of
-  3-12 m) and clutter added (1-6 box surfaces of 2-12 m, 1.5-8 m high, sampled at 0.5 m);
+- ``changes``: objects removed (every point above the local ground inside 2-16 discs of
+  3-15 m) and clutter added (1-20 box surfaces of 2-12 m, 1.5-8 m high, sampled at 0.5 m),
+  the ground raised or roughened by up to 0.4 m (snow, long grass);
 - ``motion``: the scan bent as an undeskewed sweep is (up to 15 m/s and 60 deg/s over a
   100 ms revolution about the sensor's spin axis), sent without its per-point time;
 - ``sparse``: 40-80 % of the points dropped (another, sparser sensor).
@@ -53,16 +54,16 @@ def _changes(points: np.ndarray, pose: np.ndarray, rng: np.random.Generator) -> 
     """Remove objects and add clutter, in the world's vertical (from the frame's pose)."""
     world = points @ pose[:3, :3].T + pose[:3, 3]
     keep = np.ones(len(points), bool)
-    for _ in range(rng.integers(2, 7)):
+    for _ in range(rng.integers(2, 17)):
         c = world[rng.integers(len(world)), :2]
-        r = rng.uniform(3, 12)
+        r = rng.uniform(3, 15)
         inside = np.hypot(world[:, 0] - c[0], world[:, 1] - c[1]) < r
         if inside.sum() < 5:
             continue
         ground = np.percentile(world[inside, 2], 10)
         keep &= ~(inside & (world[:, 2] > ground + 0.5))
     added = []
-    for _ in range(rng.integers(1, 7)):
+    for _ in range(rng.integers(1, 21)):
         c = world[rng.integers(len(world))]
         size = rng.uniform(2, 12, 2)
         height = rng.uniform(1.5, 8)
@@ -75,6 +76,8 @@ def _changes(points: np.ndarray, pose: np.ndarray, rng: np.random.Generator) -> 
         box = np.concatenate([top, side]) - [size[0] / 2, size[1] / 2, 0.0] + c
         added.append(box)
     out = world[keep]
+    low = out[:, 2] < np.percentile(out[:, 2], 30)  # the ground, roughly: snow or long grass on it
+    out[low, 2] += rng.uniform(0.0, 0.4) * (rng.random(int(low.sum())) if rng.random() < 0.5 else 1.0)
     if added:
         out = np.concatenate([out, *added])
     return ((out - pose[:3, 3]) @ pose[:3, :3]).astype(np.float32)

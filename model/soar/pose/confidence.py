@@ -13,7 +13,21 @@ from typing import Any
 
 import numpy as np
 
-FEATURES = ("log_inliers", "inlier_ratio", "residual_median", "log_spread_min", "runner_up_ratio")
+FEATURES = (
+    "log_inliers",
+    "inlier_ratio",
+    "residual_median",
+    "log_spread_min",
+    "runner_up_ratio",
+    # After the point-to-plane refinement against the map's surface (soar.pose.refine): the share
+    # of scan points that found the surface and their median distance. A changed world costs a
+    # right pose inliers among the descriptors but leaves most of its points on the surface; a
+    # wrong pose has neither.
+    "refine_fitness",
+    "log_refine_residual",
+)
+# Models fitted before the refinement features were added: the first five, read as they were.
+FEATURES_V1 = FEATURES[:5]
 
 # Prior, used until a fit: p = 0.5 at 20 inliers and a 15 % inlier ratio; each doubling of the
 # inliers multiplies the odds by e^(2 ln 2) = 4, each +10 % of inlier ratio by e^1.
@@ -80,6 +94,10 @@ def features(stats: Mapping[str, Any]) -> np.ndarray:
             get("residual_median"),
             math.log(max(get("spread_min"), 0.0) + 1e-2) if math.isfinite(get("spread_min")) else math.nan,
             get("runner_up_ratio"),
+            get("refine_fitness"),
+            math.log(max(get("refine_residual_median"), 0.0) + 1e-3)
+            if math.isfinite(get("refine_residual_median"))
+            else math.nan,
         ]
     )
 
@@ -226,14 +244,18 @@ class Confidence:
         kind = data.get("kind")
         if kind not in ("prior", "constant", "logistic"):
             raise ValueError(f"unknown confidence kind {kind!r}")
-        if list(data.get("features", FEATURES)) != list(FEATURES):
+        names = list(data.get("features", FEATURES))
+        if names not in (list(FEATURES), list(FEATURES_V1)):
             raise ValueError(f"confidence features {data.get('features')} differ from {list(FEATURES)}")
         try:
             for key in ("weights", "mean", "scale"):
-                arr = np.asarray(data.get(key, getattr(conf, key)), dtype=np.float64)
-                if arr.shape != (len(FEATURES),) or not np.isfinite(arr).all():
-                    raise ValueError(f"confidence {key} must be {len(FEATURES)} finite numbers")
-                setattr(conf, key, arr)
+                arr = np.asarray(data.get(key, getattr(conf, key)[: len(names)]), dtype=np.float64)
+                if arr.shape != (len(names),) or not np.isfinite(arr).all():
+                    raise ValueError(f"confidence {key} must be {len(names)} finite numbers")
+                # An older model knows nothing of the newer features: weight 0, neutral scaling.
+                full = np.zeros(len(FEATURES)) if key != "scale" else np.ones(len(FEATURES))
+                full[: len(names)] = arr
+                setattr(conf, key, full)
             conf.bias = float(data.get("bias", 0.0))
             conf.l2 = float(data.get("l2", 1.0))
             conf.n_fit = int(data.get("n_fit", 0))
