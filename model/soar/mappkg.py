@@ -36,7 +36,7 @@ from soar.package import (
 )
 from soar.pipeline import CellPipeline, DeadlineExceeded, check_deadline
 from soar.pose.confidence import DEFAULT_THRESHOLD, status_for
-from soar.scan import FARTHEST_RETURN_M, check_points, within_range
+from soar.scan import FARTHEST_RETURN_M, check_points, deskew_scan, within_range
 
 if TYPE_CHECKING:
     from soar.geometry.gravity import GravityPrior
@@ -213,14 +213,7 @@ class MapModel:
         """
         pts = check_points(points, self.limits)
         t_d = time.perf_counter()
-        deskewed = False
-        if times is not None or motion is not None:
-            from soar.geometry.deskew import check_times, deskew
-
-            t = check_times(times, len(pts)) if times is not None else None
-            if t is not None and motion is not None:
-                pts = deskew(pts, t, motion)
-                deskewed = True
+        pts, deskewed = deskew_scan(pts, times, motion)
         deskew_ms = (time.perf_counter() - t_d) * 1e3
         pts = within_range(pts, self.max_range, self.limits["min_points"])
         loc = self._localize_cells(pts, deadline, seed, gravity, gravity_mode, pose_prior)

@@ -2,7 +2,8 @@
 
 Shape and numbers, the map's point limits on the points as sent (before any voxel reduction),
 finite coordinates, and the sensor's range: returns beyond it (a stray 1e20 m) are dropped,
-with the minimum count checked again on what is left. Deskew belongs here too.
+with the minimum count checked again on what is left. Deskew (``deskew_scan``) comes first of
+all: per-point times belong to the points as sent, before the range crop drops any.
 """
 
 from __future__ import annotations
@@ -53,3 +54,17 @@ def within_range(points: np.ndarray, max_range: float, min_points: int) -> np.nd
             f"this map needs at least {min_points}"
         )
     return points[keep]
+
+
+def deskew_scan(points: np.ndarray, times: Any, motion: Any) -> tuple[np.ndarray, bool]:
+    """(points, deskewed): the sweep brought to the sensor frame at per-point time 0
+    (soar.geometry.deskew) when the request carries both per-point time and sweep motion; times
+    alone are checked (one finite time per point) and leave the points as they are."""
+    if times is None and motion is None:
+        return points, False
+    from soar.geometry.deskew import check_times, deskew
+
+    t = check_times(times, len(points)) if times is not None else None
+    if t is None or motion is None:
+        return points, False
+    return deskew(points, t, motion), True
