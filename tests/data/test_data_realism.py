@@ -118,3 +118,20 @@ def test_synth_cli_realism_writes_times_motion_and_a_changed_world(tmp_path: Pat
     assert "changes" in seq.sensor and seq.sensor["realism"]["motion"] == "strong"
     bad = CliRunner().invoke(build_app(), [*args[:-2], "--changes", "wild"])
     assert bad.exit_code != 0 and "change level" in bad.output
+
+
+def test_outside_shifts_the_test_flight_off_the_mapped_area(tmp_path: Path) -> None:
+    pytest.importorskip("open3d")
+    from soar.data.realism import RealismConfig
+    from soar.data.sequence import open_sequence
+    from soar.data.synth import SynthConfig, synth_scene
+
+    plain = SynthConfig(scenes=("lab",), extent=200.0, frames=3)
+    shifted = SynthConfig(scenes=("lab",), extent=200.0, frames=3, realism=RealismConfig(outside=0.25))
+    synth_scene("lab", tmp_path / "a", plain, sequences=("03",))
+    synth_scene("lab", tmp_path / "b", shifted, sequences=("03",))
+    a = open_sequence(tmp_path / "a" / "lab" / "03").poses[:, :2, 3]
+    b = open_sequence(tmp_path / "b" / "lab" / "03").poses[:, :2, 3]
+    np.testing.assert_allclose(np.linalg.norm(b - a, axis=1), 0.25 * 200.0, atol=1e-6)
+    with pytest.raises(ValueError, match="outside"):
+        RealismConfig(outside=0.9)

@@ -41,6 +41,9 @@ def synth(
     change_seed: int = typer.Option(None, "--change-seed", help="Seed of the world change."),
     test_sensor: str = typer.Option(None, "--test-sensor", help="Test flights: another sensor preset."),
     altitude: str = typer.Option(None, "--altitude", help="Test flights: altitude band LOW-HIGH in metres."),
+    outside: float = typer.Option(
+        None, "--outside", help="Test flights: shifted by this fraction of the extent (partly unmapped)."
+    ),
     sequences: str = typer.Option("01,02,03,04", "--sequences", help="Which sequences to write."),
     survey: Path = typer.Option(
         None, "--survey", help="A real airborne LiDAR tile (LAS/LAZ/PLY/PCD): the scene is its DSM mesh."
@@ -70,7 +73,7 @@ def synth(
         frames = coverage(extent).frames
     try:
         real = _realism(realism, imu_bias, imu_noise, imu_spikes, imu_sigma, motion, changes, change_seed,
-                        test_sensor, altitude)  # fmt: skip
+                        test_sensor, altitude, outside)  # fmt: skip
         kinds = tuple(s.strip() for s in scenes.split(",") if s.strip())
         if survey is not None:
             kinds = ()
@@ -106,8 +109,9 @@ def synth(
 
 
 def _realism(
-    name, imu_bias, imu_noise, imu_spikes, imu_sigma, motion, changes, change_seed, test_sensor, altitude
-):
+    name, imu_bias, imu_noise, imu_spikes, imu_sigma, motion, changes, change_seed, test_sensor, altitude,
+    outside=None,
+):  # fmt: skip
     """A realism preset with the flags given on top of it."""
     from soar.data.imu import ImuError
     from soar.data.realism import preset
@@ -131,6 +135,8 @@ def _realism(
                 f"--altitude must be LOW-HIGH in metres, e.g. 100-150, got {altitude!r}"
             ) from None
         over["altitude"] = (lo, hi)
+    if outside is not None:
+        over["outside"] = outside
     return preset(name, **over)
 
 

@@ -7,7 +7,9 @@ every axis; the test flights (03, 04) are flown again with one or more of:
 - ``motion``: motion during the sweep, with per-point time stored (soar.data.sweep);
 - ``changes``: the world changed after mapping (soar.data.changes), drawn from ``change_seed``;
 - ``test_sensor``: another sensor for the test flights (maps from one sensor, queries from another);
-- ``altitude``: the test flights' altitude band (the plain benchmark flies 40-85 m).
+- ``altitude``: the test flights' altitude band (the plain benchmark flies 40-85 m);
+- ``outside``: the test flights shifted by this fraction of the extent (in a seeded direction),
+  so that part of each leaves the area the mapping flights covered.
 
 ``RealismConfig()`` applies nothing: the plain benchmark, byte for byte. Named presets
 (``PRESETS``) are what ``soar data synth --realism NAME`` and bench/realism.py use.
@@ -33,6 +35,7 @@ class RealismConfig:
     change_seed: int = 1
     test_sensor: str | None = None
     altitude: tuple[float, float] | None = None
+    outside: float = 0.0
     applies_to: tuple[str, ...] = field(default=("03", "04"))
 
     def __post_init__(self) -> None:
@@ -51,6 +54,8 @@ class RealismConfig:
                 raise ValueError(
                     f"unknown test sensor {self.test_sensor!r}; expected one of {', '.join(PRESETS)}"
                 )
+        if not 0.0 <= self.outside <= 0.5:
+            raise ValueError(f"outside must be a fraction of the extent in [0, 0.5], got {self.outside}")
         if self.altitude is not None:
             lo, hi = self.altitude
             if not 20.0 <= lo < hi <= 300.0:
@@ -74,6 +79,7 @@ class RealismConfig:
             "change_seed": self.change_seed,
             "test_sensor": self.test_sensor,
             "altitude": None if self.altitude is None else list(self.altitude),
+            "outside": self.outside,
             "applies_to": list(self.applies_to),
         }
 
@@ -99,6 +105,7 @@ PRESETS: dict[str, RealismConfig] = {
     "sensor-livox-avia": RealismConfig(test_sensor="livox-avia"),
     "altitude-low": RealismConfig(altitude=(30.0, 50.0)),
     "altitude-high": RealismConfig(altitude=(100.0, 150.0)),
+    "outside-25": RealismConfig(outside=0.25),
     "everything": RealismConfig(
         imu=ImuError(bias_deg=2.0, noise_deg=0.2, spike_deg=2.0), motion="strong", changes="strong"
     ),

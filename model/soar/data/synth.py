@@ -131,6 +131,12 @@ def _synth_realistic(scene, sensor, plan, seq, out, cfg, sim, on_frame) -> int:
     body, stamps = fly(
         plan, rng, scene.extent / 2, ground_datum(scene), cfg.frames, cfg.rate_hz, alt_range=alt_range
     )
+    if real.outside > 0:
+        # Shift the whole flight: part of it leaves the area the mapping flights covered (the
+        # scene's terrain reaches its padding past the extent; beyond that the world ends).
+        a = np.random.default_rng([cfg.seed, kind_id, 6, int(seq)]).uniform(0, 2 * np.pi)
+        body = body.copy()
+        body[:, :2, 3] += real.outside * scene.extent * np.array([np.cos(a), np.sin(a)])
     test_sensor = sensor_preset(real.test_sensor) if real.test_sensor else sensor
     level = MOTION_LEVELS[real.motion]
     if level is not None and test_sensor.pattern == "spinning":
