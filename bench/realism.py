@@ -15,9 +15,11 @@ skipped unless --force; the file is rewritten after every row. Reliability plots
 docs/realism_reliability_<axis>.png.
 
     python bench/realism.py --scenes campus,road --surveys data/tiles/bcts_1.laz,data/tiles/Megaplot.las
-    python bench/realism.py --table          # the results as a Markdown table
+    python bench/realism.py --table          # the results as a Markdown table (and the plots)
 
-Takes: a map build per scene (about 10 min on 2 busy cores), about 1-2 minutes per level.
+Takes: a map build per scene (about 10 min on 2 busy cores with --build-minutes 4), about 1-2
+minutes per level. The maps measured in bench/results/realism.json were built with a 4-minute
+head (the time-capped build of the time), the survey maps with --build-minutes 4.
 """
 
 from __future__ import annotations
@@ -75,7 +77,8 @@ def scene_map(kind: str, args: argparse.Namespace) -> tuple[Path, Path]:
         run([*SOAR, "data", "synth", "--out", str(data), "--scenes", kind, "--seed", str(SEED)])
     store = Path(args.store) / f"{kind}-{SEED}"
     if not store.is_dir():
-        run([*SOAR, "map", "build", "--scene", str(scene), "--out", str(store)])
+        cap = ["--minutes", str(args.build_minutes)] if args.build_minutes else []
+        run([*SOAR, "map", "build", "--scene", str(scene), "--out", str(store), *cap])
     return store, scene
 
 
@@ -84,7 +87,8 @@ def survey_map(tile: Path, args: argparse.Namespace) -> tuple[Path, Path]:
     store = Path(args.store) / map_id
     work = Path(args.work) / map_id
     if not store.is_dir():
-        run([*SOAR, "map", "build", "--survey", str(tile), "--out", str(store), "--work", str(work)])
+        cap = ["--minutes", str(args.build_minutes)] if args.build_minutes else []
+        run([*SOAR, "map", "build", "--survey", str(tile), "--out", str(store), "--work", str(work), *cap])
     return store, work / "survey" / tile.stem
 
 
@@ -253,15 +257,19 @@ def main() -> None:
     ap.add_argument("--axes-root", default=str(ROOT / "data" / "realism" / "axes"))
     ap.add_argument("--store", default=str(ROOT / "maps" / "realism"))
     ap.add_argument("--work", default=str(ROOT / "runs" / "realism"))
+    ap.add_argument(
+        "--build-minutes", type=float, default=None, help="Cap the head training of a map build (minutes)."
+    )
     ap.add_argument("--no-recalibrate", action="store_true")
     ap.add_argument("--force", action="store_true")
     ap.add_argument("--table", action="store_true")
     args = ap.parse_args()
     results = load_results()
-    if args.table:
+    frames_store: dict[str, Any] = json.loads(FRAMES_FILE.read_text()) if FRAMES_FILE.is_file() else {}
+    if args.table:  # the table, and the reliability plots redrawn from the stored frames
+        plots(frames_store)
         print(table(results))
         return
-    frames_store: dict[str, Any] = json.loads(FRAMES_FILE.read_text()) if FRAMES_FILE.is_file() else {}
     results["meta"] = {
         "command": "python " + " ".join(sys.argv),
         "machine": "2 shared CPU cores, other jobs running: query times are not idle-machine figures",
