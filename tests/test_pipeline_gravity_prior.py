@@ -17,6 +17,8 @@ from soar.pipeline import CellPipeline, prior_tolerance_deg
 from soar.pose import RansacParams
 from soar.pose.ransac4 import Ransac4Params
 
+pytestmark = pytest.mark.slow  # a simulated town scene and several solves
+
 
 class OraclePipeline(CellPipeline):
     """A cell pipeline whose head predicts the true world position of every anchor."""

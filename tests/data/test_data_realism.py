@@ -99,6 +99,7 @@ def test_rosette_covers_a_circular_field_forward_down_and_never_repeats() -> Non
     assert s16.beams == 16 and s16.fov_up_deg == 15.0 and "pattern" not in preset("os1-32-512").to_dict()
 
 
+@pytest.mark.slow
 def test_synth_cli_realism_writes_times_motion_and_a_changed_world(tmp_path: Path) -> None:
     pytest.importorskip("open3d")
     from typer.testing import CliRunner
@@ -120,6 +121,7 @@ def test_synth_cli_realism_writes_times_motion_and_a_changed_world(tmp_path: Pat
     assert bad.exit_code != 0 and "change level" in bad.output
 
 
+@pytest.mark.slow
 def test_outside_shifts_the_test_flight_off_the_mapped_area(tmp_path: Path) -> None:
     pytest.importorskip("open3d")
     from soar.data.realism import RealismConfig

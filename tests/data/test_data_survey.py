@@ -59,6 +59,7 @@ def test_tiny_las_in_feet_becomes_a_dsm_in_metres(tmp_path: Path) -> None:
     np.testing.assert_allclose(np.ptp(metres.points[:, 0]), 239.4, atol=0.05)
 
 
+@pytest.mark.slow
 def test_survey_scene_flies_above_the_top_and_simulates_scans(tmp_path: Path) -> None:
     pytest.importorskip("open3d")
     from soar.data.sequence import open_sequence
