@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -63,7 +64,7 @@ def rotations(times: np.ndarray, angular: np.ndarray) -> np.ndarray:
     return out
 
 
-def sweep_poses(times: np.ndarray, motion: SweepMotion) -> tuple[np.ndarray, np.ndarray]:
+def sweep_poses(times: np.ndarray, motion: Any) -> tuple[np.ndarray, np.ndarray]:
     """(rotations (N, 3, 3), translations (N, 3)): the sensor at each time in the frame at time 0."""
     t = np.asarray(times, dtype=np.float64).reshape(-1)
     return rotations(t, np.asarray(motion.angular)), t[:, None] * np.asarray(motion.velocity)
@@ -84,11 +85,12 @@ def check_times(times: np.ndarray, n_points: int) -> np.ndarray:
     return t
 
 
-def deskew(points: np.ndarray, times: np.ndarray, motion: SweepMotion) -> np.ndarray:
+def deskew(points: np.ndarray, times: np.ndarray, motion: Any) -> np.ndarray:
     """Points (N, 3) taken at ``times`` (s) -> the sensor frame at time 0 (same dtype as given)."""
     pts = np.asarray(points)
     t = check_times(times, len(pts))
-    if motion.is_still:
+    # Any object with ``angular`` and ``velocity`` will do (the service reads its own from the wire).
+    if not any(motion.angular) and not any(motion.velocity):
         return pts
     rot, trans = sweep_poses(t, motion)
     out = np.einsum("nij,nj->ni", rot, pts.astype(np.float64)) + trans
