@@ -270,8 +270,9 @@ def main() -> None:
         plots(frames_store)
         print(table(results))
         return
+    commands = results.get("meta", {}).get("commands", [])
     results["meta"] = {
-        "command": "python " + " ".join(sys.argv),
+        "commands": [*commands, "python " + " ".join(sys.argv)],  # every run that added rows
         "machine": "2 shared CPU cores, other jobs running: query times are not idle-machine figures",
         "seed": SEED,
         "frames_per_flight": args.frames,
