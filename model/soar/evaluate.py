@@ -94,12 +94,18 @@ def frame_record(
     }
 
 
-def _localize_record(predictor: Any, frame: Any, gravity: str, confidence: Confidence | None, seed: int):
-    """A cell map's frame: the whole serving pipeline (``MapModel.localize``) with the frame's gravity."""
+def _localize_record(
+    predictor: Any, frame: Any, gravity: str, confidence: Confidence | None, seed: int, deskew: bool = True
+):
+    """A cell map's frame: the whole serving pipeline (``MapModel.localize``) with the frame's gravity
+    and, with ``deskew``, its per-point time and sweep motion where the data set records them."""
     prior, mode = frame_prior(frame, gravity)
+    times = getattr(frame, "times", None) if deskew else None
+    motion = getattr(frame, "motion", None) if deskew else None
     t0 = time.perf_counter()
     try:
-        loc = predictor.localize(frame.points, gravity=prior, gravity_mode=mode, seed=seed)
+        sweep = {"times": times, "motion": motion} if times is not None and motion is not None else {}
+        loc = predictor.localize(frame.points, gravity=prior, gravity_mode=mode, seed=seed, **sweep)
         reason = str(loc.stats.get("reason", ""))
     except ValueError as exc:
         loc, reason = None, f"prediction refused: {exc}"
@@ -107,18 +113,29 @@ def _localize_record(predictor: Any, frame: Any, gravity: str, confidence: Confi
     solver_ms = loc.timings.get("solver_ms", 0.0) if loc is not None else 0.0
     timings = {"predict": total - solver_ms, "solver": solver_ms, "total": total}
     source = loc.gravity_source if loc is not None else "none"
-    return frame_record(frame, loc, reason, confidence, timings, gravity_source=source)
+    rec = frame_record(frame, loc, reason, confidence, timings, gravity_source=source)
+    # The served answer's own confidence (the map's model for the solver mode that ran) and status.
+    rec["pipeline_confidence"] = float(loc.confidence) if loc is not None else 0.0
+    rec["status"] = str(getattr(loc, "status", "failed"))
+    rec["deskewed"] = bool(getattr(loc, "deskewed", False))
+    return rec
 
 
 def evaluate_frame(
-    model: Any, frame: Any, confidence: Confidence | None = None, seed: int = 0, gravity: str = "imu"
+    model: Any,
+    frame: Any,
+    confidence: Confidence | None = None,
+    seed: int = 0,
+    gravity: str = "imu",
+    deskew: bool = True,
 ) -> dict[str, Any]:
     """One frame -> its per-frame record (errors, success, inliers, confidence, timings, poses)."""
-    return _localize_record(model, frame, gravity, confidence, seed)
+    return _localize_record(model, frame, gravity, confidence, seed, deskew)
 
 
-# The per-frame step of an evaluation: (predictor, frame, confidence, seed, gravity) -> record.
-FrameFn = Callable[[Any, Any, Confidence | None, int, str], dict[str, Any]]
+# The per-frame step of an evaluation: (predictor, frame, confidence, seed, gravity) -> record;
+# a step that deskews takes ``deskew=False`` to leave a sweep as the sensor gave it.
+FrameFn = Callable[..., dict[str, Any]]
 
 
 def summarize(frames: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
@@ -152,6 +169,7 @@ def evaluate_sequence(
     seed: int = 0,
     progress: bool = True,
     gravity: str = "imu",
+    deskew: bool = True,
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Evaluate every ``every``-th frame of a sequence -> (summary, per-frame records)."""
     if every < 1:
@@ -165,7 +183,8 @@ def evaluate_sequence(
     n_ok = 0
     for i in bar:
         frame = sequence[i]
-        rec = frame_fn(predictor, frame, confidence, seed, gravity)
+        extra = {} if deskew else {"deskew": False}
+        rec = frame_fn(predictor, frame, confidence, seed, gravity, **extra)
         if rec["index"] is None:
             rec["index"] = i
         frames.append(rec)
@@ -205,7 +224,10 @@ def calibrate(
         f["calibration_split"] = "report"
     for frames in frames_by_seq.values():
         for f in frames:
-            f["confidence"] = float(confidence.predict(f["stats"])) if f["solved"] else 0.0
+            if "pipeline_confidence" in f and protocol.startswith("model from"):
+                f["confidence"] = f["pipeline_confidence"]  # the served model of the solver mode that ran
+            else:
+                f["confidence"] = float(confidence.predict(f["stats"])) if f["solved"] else 0.0
     probs = [f["confidence"] for f in report_frames]
     outcomes = [f["success"] for f in report_frames]
     report = {

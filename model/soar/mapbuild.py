@@ -22,8 +22,14 @@ map_app = typer.Typer(help="Build maps from training flights.", no_args_is_help=
 
 
 def build_cmd(
-    scene: Path = typer.Option(..., "--scene", help="Scene directory (e.g. data/synth/town)."),
+    scene: Path = typer.Option(None, "--scene", help="Scene directory (e.g. data/synth/town)."),
     out: Path = typer.Option(..., "--out", help="Where the map goes: STORE/MAP_ID."),
+    survey: Path = typer.Option(
+        None,
+        "--survey",
+        help="Instead of --scene: a survey tile (LAS/LAZ/PLY/PCD); flights are simulated over it.",
+    ),
+    survey_units: str = typer.Option("auto", "--survey-units", help="With --survey: auto, m, ft or us-ft."),
     train_seqs: str = typer.Option("01,02", help="Training sequences."),
     test_seqs: str = typer.Option("03,04", help="Test sequences for the metrics in the manifest."),
     minutes: float = typer.Option(
@@ -60,6 +66,10 @@ def build_cmd(
 
     store, map_id = out.parent, validate_map_id(out.name)
     work = work or Path("runs") / map_id
+    if (scene is None) == (survey is None):
+        raise typer.BadParameter("give exactly one of --scene and --survey")
+    if survey is not None:
+        scene = survey_flights(survey, survey_units, work, seed)
     t0 = time.perf_counter()
     opts = _cell_options(minutes, steps, cell_size, copies, holdout_every, eval_every, seed)
     _head_layout(opts, cell_dim, sampled_cells)
@@ -70,6 +80,21 @@ def build_cmd(
         )
         return
     _build_cells(scene, store, map_id, split_list(train_seqs), split_list(test_seqs), opts, work, t0)
+
+
+def survey_flights(survey: Path, units: str, work: Path, seed: int) -> Path:
+    """`--survey`: the benchmark's flights simulated over a survey tile, under WORK/survey."""
+    from soar.data.survey import synth_survey
+    from soar.data.synth import SynthConfig
+
+    try:
+        summary = synth_survey(survey, work / "survey", SynthConfig(scenes=(), seed=seed), units=units)
+    except (ValueError, OSError) as exc:
+        raise typer.BadParameter(str(exc), param_hint="--survey") from None
+    typer.echo(
+        f"survey {survey.name}: {summary['triangles']} triangles, flights in {summary['path']}", err=True
+    )
+    return Path(summary["path"])
 
 
 def _build_cells(

@@ -41,7 +41,7 @@ from soar.package import (
 from soar.pipeline import CellPipeline, DeadlineExceeded, check_deadline
 from soar.pose.confidence import DEFAULT_THRESHOLD, status_for
 from soar.pose.tracking import PosePrior
-from soar.scan import FARTHEST_RETURN_M, check_points, within_range
+from soar.scan import FARTHEST_RETURN_M, check_points, deskew_scan, within_range
 from soar.tiles import DEFAULT_CACHE, INDEX_FILE, METHOD, PRIOR_SIGMAS, TILES_DIR, Tile
 
 if TYPE_CHECKING:
@@ -206,16 +206,27 @@ class MapModel:
         gravity: GravityPrior | None = None,
         gravity_mode: str = "auto",
         pose_prior: PosePrior | None = None,
+        times: np.ndarray | None = None,
+        motion: Any = None,
     ) -> Localization:
         """Scan (sensor frame) -> pose in the map, with inlier ratio, confidence and timings.
 
         ``gravity`` is the client's prior (IMU). ``gravity_mode``: ``auto`` uses the prior, else the
         scan's own estimate; ``scan`` ignores the prior; ``none`` solves 6-DoF on the sensor's axes.
         ``pose_prior`` (levelled scans) searches near it first and the whole map when that fails;
-        ``Localization.mode`` says which.
+        ``Localization.mode`` says which. ``times`` (per-point seconds from the sweep's start) with
+        ``motion`` (a soar.geometry.deskew.SweepMotion) deskew the scan before anything else; the
+        pose is then the sensor's at per-point time 0 and ``Localization.deskewed`` is set.
         """
-        pts = within_range(check_points(points, self.limits), self.max_range, self.limits["min_points"])
-        return self._localize_cells(pts, deadline, seed, gravity, gravity_mode, pose_prior)
+        pts = check_points(points, self.limits)
+        t_d = time.perf_counter()
+        pts, deskewed = deskew_scan(pts, times, motion)
+        deskew_ms = (time.perf_counter() - t_d) * 1e3
+        pts = within_range(pts, self.max_range, self.limits["min_points"])
+        loc = self._localize_cells(pts, deadline, seed, gravity, gravity_mode, pose_prior)
+        loc.deskewed = deskewed
+        loc.timings["deskew_ms"] = deskew_ms
+        return loc
 
     def _localize_cells(
         self,

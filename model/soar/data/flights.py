@@ -121,9 +121,10 @@ def _waypoints(plan: FlightPlan, rng: np.random.Generator, half: float) -> np.nd
         )
     elif plan.route == "tour":
         pts = [rng.uniform(-lim, lim, 2)]
+        leg = 90.0 if lim >= 45.0 else 1.2 * lim  # tiny scenes (survey tiles) cannot fit 90 m legs
         while len(pts) < 14:  # random waypoints at least 90 m apart: long irregular legs
             p = rng.uniform(-lim, lim, 2)
-            if np.linalg.norm(p - pts[-1]) > 90:
+            if np.linalg.norm(p - pts[-1]) > leg:
                 pts.append(p)
         wp = np.array(pts)
     else:
@@ -230,6 +231,7 @@ def fly(
     frames: int,
     rate_hz: float,
     margin: float = 30.0,
+    alt_range: tuple[float, float] = (40.0, 85.0),
 ) -> tuple[np.ndarray, np.ndarray]:
     """Body->world poses (frames, 4, 4) float64 and timestamps (frames,) of one flight."""
     if frames < 1 or rate_hz <= 0:
@@ -250,7 +252,7 @@ def fly(
     t = np.arange(n) * DT
     ramp = plan.alt_start + (plan.alt_end - plan.alt_start) * np.clip(t / duration, 0, 1)
     step = rng.uniform(-8, 8) * (1 / (1 + np.exp(-(t - rng.uniform(0.3, 0.7) * duration) / 6)))
-    alt = np.clip(ramp + step + 3.0 * _smooth_noise(rng, n, 200), 40.0, 85.0)
+    alt = np.clip(ramp + step + 3.0 * _smooth_noise(rng, n, 200), *alt_range)
     alt = _lowpass(alt, 2.0)
     pos = np.column_stack([xy, ground_ref + alt])
     vel = np.gradient(pos, DT, axis=0)

@@ -13,18 +13,61 @@ from typing import Any
 
 import numpy as np
 
-FEATURES = ("log_inliers", "inlier_ratio", "residual_median", "log_spread_min", "runner_up_ratio")
+FEATURES = (
+    "log_inliers",
+    "inlier_ratio",
+    "residual_median",
+    "log_spread_min",
+    "runner_up_ratio",
+    # After the point-to-plane refinement against the map's surface (soar.pose.refine): the share
+    # of scan points that found the surface and their median distance. A changed world costs a
+    # right pose inliers among the descriptors but leaves most of its points on the surface; a
+    # wrong pose has neither.
+    "refine_fitness",
+    "log_refine_residual",
+)
+# Models fitted before the refinement features were added: the first five, read as they were.
+FEATURES_V1 = FEATURES[:5]
 
 # Prior, used until a fit: p = 0.5 at 20 inliers and a 15 % inlier ratio; each doubling of the
 # inliers multiplies the odds by e^(2 ln 2) = 4, each +10 % of inlier ratio by e^1.
 PRIOR = {"log_inliers": 2.0, "inlier_ratio": 10.0, "centre_inliers": 20.0, "centre_ratio": 0.15}
 
 
+# Penalties cross-validation chooses from (``Confidence.fit_auto``).
+L2_GRID = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0)
+
 # What a caller may act on (the wire's LocalizationStatus): a pose at or above the map's
 # confidence threshold is "localized", a pose below it "uncertain", no pose "failed".
 STATUSES = ("localized", "uncertain", "failed")
 # Used when a manifest names no threshold of its own (the map build writes one).
 DEFAULT_THRESHOLD = 0.5
+# The map build's rule (``choose_threshold``): the lowest confidence, at or above DEFAULT_THRESHOLD,
+# above which at least THRESHOLD_PRECISION of the calibration frames are right (5 m, 5 degrees).
+THRESHOLD_PRECISION = 0.98
+THRESHOLD_CEILING = 0.95
+
+
+def choose_threshold(
+    probs: Sequence[float], outcomes: Sequence[bool], precision: float = THRESHOLD_PRECISION
+) -> float:
+    """The confidence threshold a map build writes into its manifest (``confidence_threshold``).
+
+    The lowest t in [DEFAULT_THRESHOLD, THRESHOLD_CEILING] (steps of 0.05) such that, among the
+    calibration frames with confidence >= t, at least ``precision`` are right; THRESHOLD_CEILING
+    when no such t exists, DEFAULT_THRESHOLD without calibration frames.
+    """
+    p = np.asarray(probs, dtype=np.float64).reshape(-1)
+    y = np.asarray(outcomes, dtype=bool).reshape(-1)
+    if p.shape != y.shape:
+        raise ValueError(f"{p.size} probabilities but {y.size} outcomes")
+    if p.size == 0:
+        return DEFAULT_THRESHOLD
+    for t in np.arange(DEFAULT_THRESHOLD, THRESHOLD_CEILING + 1e-9, 0.05):
+        sel = p >= t
+        if sel.any() and y[sel].mean() >= precision:
+            return float(round(t, 2))
+    return THRESHOLD_CEILING
 
 
 def status_for(success: bool, confidence: float, threshold: float = DEFAULT_THRESHOLD) -> str:
@@ -51,6 +94,10 @@ def features(stats: Mapping[str, Any]) -> np.ndarray:
             get("residual_median"),
             math.log(max(get("spread_min"), 0.0) + 1e-2) if math.isfinite(get("spread_min")) else math.nan,
             get("runner_up_ratio"),
+            get("refine_fitness"),
+            math.log(max(get("refine_residual_median"), 0.0) + 1e-3)
+            if math.isfinite(get("refine_residual_median"))
+            else math.nan,
         ]
     )
 
@@ -71,6 +118,7 @@ class Confidence:
         self.l2 = 1.0
         self.n_fit = 0
         self.n_success = 0
+        self.cv_log_loss: float | None = None  # set by fit_auto
 
     # -- fitting ---------------------------------------------------------------------------------
     def fit(self, stats_list: Sequence[Mapping[str, Any]], successes: Sequence[bool], l2: float = 1.0):
@@ -108,6 +156,43 @@ class Confidence:
             if np.abs(step).max() < 1e-9:
                 break
         self.kind, self.weights, self.bias = "logistic", w[:-1], float(w[-1])
+        return self
+
+    def fit_auto(
+        self,
+        stats_list: Sequence[Mapping[str, Any]],
+        successes: Sequence[bool],
+        grid: Sequence[float] = L2_GRID,
+        folds: int = 5,
+    ) -> Confidence:
+        """``fit`` with the L2 penalty that predicts held-out folds best (mean log loss).
+
+        A fixed penalty keeps near-separable calibration sets (right poses against mirrored
+        decoys) at moderate probabilities, which reads as under-confidence on frames that are
+        almost all right; the penalty chosen by cross-validation is as strong as the data need.
+        Folds are interleaved by index (deterministic). Returns self.
+        """
+        y = np.asarray(successes, dtype=bool).reshape(-1)
+        n = len(y)
+        if n < 2 * folds or y.all() or not y.any():
+            return self.fit(stats_list, successes)
+        best, best_loss = 1.0, math.inf
+        for l2 in grid:
+            loss = 0.0
+            for k in range(folds):
+                test = np.arange(n) % folds == k
+                train = [s for s, t in zip(stats_list, test, strict=True) if not t]
+                model = Confidence().fit(train, y[~test], l2=l2)
+                p = np.clip(
+                    model.predict_many([s for s, t in zip(stats_list, test, strict=True) if t]),
+                    1e-4,
+                    1 - 1e-4,
+                )
+                loss -= float(np.sum(np.where(y[test], np.log(p), np.log(1 - p))))
+            if loss < best_loss - 1e-9:
+                best, best_loss = l2, loss
+        self.fit(stats_list, successes, l2=best)
+        self.cv_log_loss = best_loss / n
         return self
 
     def _standardise(self, x: np.ndarray) -> np.ndarray:
@@ -159,14 +244,18 @@ class Confidence:
         kind = data.get("kind")
         if kind not in ("prior", "constant", "logistic"):
             raise ValueError(f"unknown confidence kind {kind!r}")
-        if list(data.get("features", FEATURES)) != list(FEATURES):
+        names = list(data.get("features", FEATURES))
+        if names not in (list(FEATURES), list(FEATURES_V1)):
             raise ValueError(f"confidence features {data.get('features')} differ from {list(FEATURES)}")
         try:
             for key in ("weights", "mean", "scale"):
-                arr = np.asarray(data.get(key, getattr(conf, key)), dtype=np.float64)
-                if arr.shape != (len(FEATURES),) or not np.isfinite(arr).all():
-                    raise ValueError(f"confidence {key} must be {len(FEATURES)} finite numbers")
-                setattr(conf, key, arr)
+                arr = np.asarray(data.get(key, getattr(conf, key)[: len(names)]), dtype=np.float64)
+                if arr.shape != (len(names),) or not np.isfinite(arr).all():
+                    raise ValueError(f"confidence {key} must be {len(names)} finite numbers")
+                # An older model knows nothing of the newer features: weight 0, neutral scaling.
+                full = np.zeros(len(FEATURES)) if key != "scale" else np.ones(len(FEATURES))
+                full[: len(names)] = arr
+                setattr(conf, key, full)
             conf.bias = float(data.get("bias", 0.0))
             conf.l2 = float(data.get("l2", 1.0))
             conf.n_fit = int(data.get("n_fit", 0))
