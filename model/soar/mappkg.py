@@ -9,7 +9,6 @@ evaluates it. The format's names are re-exported here for the service's convenie
 
 from __future__ import annotations
 
-import inspect
 import json
 import os
 import time
@@ -441,11 +440,7 @@ class TiledMap:
         best, best_key = None, None
         for name in names:
             model = self.tile(name)
-            # The service hands over what it has (motion, ...) to a model that takes **kwargs;
-            # a tile gets the arguments its own localize takes, as the service would give it.
-            accepted = inspect.signature(model.localize).parameters
-            args = {k: v for k, v in kwargs.items() if k in accepted}
-            loc = model.localize(points, pose_prior=pose_prior, **args)
+            loc = model.localize(points, pose_prior=pose_prior, **kwargs)
             key = (bool(loc.success), float(loc.confidence), int(loc.num_inliers))
             if best_key is None or key > best_key:
                 best, best_key, answered = loc, key, name

@@ -100,7 +100,7 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
             prior, source = track.prior(received), "stream"
         motion = motion_from_proto(req)
         t0 = time.monotonic()
-        points = self.localizer.decode_payload(req.scan.payload, req.scan.content_type)
+        points, times = self.localizer.decode_timed(req.scan.payload, req.scan.content_type)
         decode_ms = 1000.0 * (time.monotonic() - t0)
         return self.localizer.submit(
             req.map_id,
@@ -113,6 +113,7 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
             gravity=gravity,
             pose_prior=prior,
             motion=motion,
+            times=times,
             prior_source=source,
         )
 

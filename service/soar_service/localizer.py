@@ -12,13 +12,11 @@ points were sent.
 from __future__ import annotations
 
 import asyncio
-import inspect
 import logging
 import math
 import time
 import uuid
 from concurrent.futures import Future
-from typing import Any
 
 import numpy as np
 
@@ -49,18 +47,6 @@ FILE_CONTENT_TYPES = {
 FILE_FORMATS = ("pcd", "ply", "bin", "npy")
 
 
-def _accepted_kwargs(fn: Any, **optional: Any) -> dict[str, Any]:
-    """The optional arguments `fn` takes (a map model may not know motion or a pose prior yet:
-    the value stays with the request rather than failing it)."""
-    try:
-        params = inspect.signature(fn).parameters
-    except (TypeError, ValueError):
-        return {}
-    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
-        return {k: v for k, v in optional.items() if v is not None}
-    return {k: v for k, v in optional.items() if v is not None and k in params}
-
-
 def new_request_id() -> str:
     return uuid.uuid4().hex[:16]
 
@@ -73,7 +59,12 @@ class Localizer:
 
     # ---- input -----------------------------------------------------------------------------
     def decode_payload(self, payload: bytes, content_type: str = "") -> np.ndarray:
-        """Scan bytes -> checked (N, 3) float32; CodecError and friends become INVALID_ARGUMENT.
+        """The points of ``decode_timed`` (REST forms that carry no times use this)."""
+        return self.decode_timed(payload, content_type)[0]
+
+    def decode_timed(self, payload: bytes, content_type: str = "") -> tuple[np.ndarray, np.ndarray | None]:
+        """Scan bytes -> (checked (N, 3) float32, per-point times or None); CodecError and friends
+        become INVALID_ARGUMENT.
 
         `content_type` is the wire's Scan.content_type (REST: the body's Content-Type): empty
         is the codec payload. `soar_client.codec.decode_scan` reads every accepted type, the
@@ -88,7 +79,11 @@ class Localizer:
             )
         except ValueError as exc:  # CodecError is a ValueError
             raise invalid(f"bad scan payload: {exc}") from exc
-        return self.check_points(scan.points)
+        points = self.check_points(scan.points)
+        times = None
+        if scan.times is not None and len(scan.times) == len(points) and np.isfinite(scan.times).all():
+            times = np.asarray(scan.times, dtype=np.float32)
+        return points, times
 
     def decode_file(self, data: bytes, fmt: str) -> np.ndarray:
         from soar_client import pointfiles
@@ -146,12 +141,13 @@ class Localizer:
         gravity: GravityPrior | None = None,
         pose_prior: PosePrior | None = None,
         motion: SweepMotion | None = None,
+        times: np.ndarray | None = None,
         prior_source: str = "request",
     ) -> Future[LocalizeOutcome]:
         """Admit the work for one scan (RESOURCE_EXHAUSTED now when full).
 
-        `pose_prior` (the request's, or a stream's last fix) asks for tracking; `motion` is
-        the sweep's motion for deskewing; both reach the map only if it takes them."""
+        `pose_prior` (the request's, or a stream's last fix) asks for tracking; `times` (per
+        point, from the payload) with `motion` deskew the sweep before anything else."""
         check_map_id(map_id)
         self.registry.require(map_id)  # NOT_FOUND before taking a place in the queue
         received_at = received_at if received_at is not None else time.monotonic()
@@ -162,15 +158,22 @@ class Localizer:
             try:
                 with self.registry.lease(map_id, version or None) as model:
                     t_red = time.perf_counter()
-                    scan = scan_budget.bound(
+                    scan, scan_times = scan_budget.bound_timed(
                         points,
+                        times,
                         scan_budget.voxel_size_of(model),
                         self.settings,
                         min_points=scan_budget.min_points_of(model),
                     )
                     reduce_ms = 1000.0 * (time.perf_counter() - t_red)
-                    extra = _accepted_kwargs(model.localize, pose_prior=pose_prior, motion=motion)
-                    loc = model.localize(scan, deadline=deadline_at, gravity=gravity, **extra)
+                    loc = model.localize(
+                        scan,
+                        deadline=deadline_at,
+                        gravity=gravity,
+                        pose_prior=pose_prior,
+                        times=scan_times,
+                        motion=motion,
+                    )
             except ServiceError:
                 raise
             except DeadlineExceeded as exc:

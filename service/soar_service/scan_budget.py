@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from soar_client.prepare import voxel_mean
+from soar_client.prepare import voxel_mean_times
 from soar_service.errors import ServiceError
 from soar_service.settings import Settings
 
@@ -58,13 +58,21 @@ def too_few(sent: int, voxels: int, voxel: float, needed: int) -> ServiceError:
 def bound(points: np.ndarray, voxel: float, settings: Settings, min_points: int = 0) -> np.ndarray:
     """(N, 3) float32 -> at most `settings.max_scan_voxels` points, one per occupied voxel;
     fewer than `min_points` voxels is refused naming what was sent and what it reduced to."""
+    return bound_timed(points, None, voxel, settings, min_points)[0]
+
+
+def bound_timed(
+    points: np.ndarray, times: np.ndarray | None, voxel: float, settings: Settings, min_points: int = 0
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """``bound`` with the scan's per-point times (None: none sent), each voxel's its mean time."""
     limit = settings.max_scan_voxels
     sent = len(points)
     if voxel > 0.0:
         # A scan the client already reduced comes back unchanged (one point per voxel).
-        points = voxel_mean(points, voxel)
+        points, times = voxel_mean_times(points, times, voxel)
     if len(points) > limit:
         raise too_large(len(points), voxel, limit)
     if len(points) < min_points:
         raise too_few(sent, len(points), voxel, min_points)
-    return np.ascontiguousarray(points, dtype=np.float32)
+    out_t = None if times is None else np.ascontiguousarray(times, dtype=np.float32)
+    return np.ascontiguousarray(points, dtype=np.float32), out_t

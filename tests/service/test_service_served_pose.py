@@ -61,3 +61,27 @@ def test_grpc_and_rest_poses_match_the_ground_truth(service) -> None:
             rest_pose = _pose(body["pose"]["matrix"])
             assert translation_error(frame.pose, rest_pose) < 0.5
             assert translation_error(grpc_pose, rest_pose) < 1e-3  # one route behind both
+
+
+def test_a_moving_sweep_is_deskewed_over_grpc(service) -> None:
+    """Per-point times in the payload with the sweep's motion on the wire: the server deskews the
+    scan (through its own voxel budget) and answers the pose at time 0."""
+    from soar.geometry.deskew import SweepMotion, sweep_poses
+
+    frame = open_sequence(demo_scans_dir())[1]
+    pts = frame.points.astype(np.float64)
+    times = (np.arctan2(pts[:, 1], pts[:, 0]) + np.pi) / (2 * np.pi) * 0.1  # one 10 Hz revolution
+    motion = SweepMotion(angular=(0.0, 0.0, np.radians(60.0)), velocity=(15.0, 0.0, 0.0))
+    rot, trans = sweep_poses(times, motion)
+    raw = np.einsum("nji,nj->ni", rot, pts - trans).astype(np.float32)  # what the moving sensor saw
+    down = [float(v) for v in frame.gravity]
+    request = pb.LocalizeRequest(
+        map_id=DEMO_MAP_ID,
+        scan=pb.Scan(payload=encode(raw, times=times)),
+        gravity=pb.Gravity(down_x=down[0], down_y=down[1], down_z=down[2], sigma_deg=0.3),
+        motion=pb.SweepMotion(angular_z=np.radians(60.0), velocity_x=15.0),
+    )
+    with grpc.insecure_channel(service.grpc_target) as channel:
+        result = pb_grpc.LocalizationServiceStub(channel).Localize(request, timeout=60).result
+    assert result.deskewed and result.status == pb.LOCALIZATION_STATUS_LOCALIZED, result
+    assert translation_error(frame.pose, _pose(result.pose.matrix)) < 0.5
