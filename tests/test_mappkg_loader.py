@@ -91,5 +91,11 @@ def test_localize_cli_prints_the_pose_as_json(tmp_path: Path) -> None:
     out = json.loads(result.stdout)
     assert out["map_id"] == "demo" and len(out["translation"]) == 3
     assert {"inlier_ratio", "confidence", "timings_ms"} <= set(out)
+    assert out["status"] == "localized"
     bad = CliRunner().invoke(build_app(), ["localize", str(scan), "--map", str(tmp_path / "none")])
     assert bad.exit_code == 2
+    # No pose one may act on: a non-zero exit, so `soar localize ... && fly` does not fly.
+    noise = tmp_path / "noise.npy"
+    np.save(noise, np.random.default_rng(0).uniform(-60, 60, (3000, 3)).astype(np.float32))
+    lost = CliRunner().invoke(build_app(), ["localize", str(noise), "--json"])
+    assert lost.exit_code in (3, 4) and json.loads(lost.stdout)["status"] in ("failed", "uncertain")

@@ -65,6 +65,8 @@ def localize_cmd(
         "map_id": model.map_id,
         "map_version": model.version,
         "success": result.success,
+        "status": result.status,
+        "mode": result.mode,
         "translation": [float(v) for v in result.pose[:3, 3]],
         "quaternion_wxyz": [float(v) for v in q],
         "inlier_ratio": result.inlier_ratio,
@@ -76,11 +78,19 @@ def localize_cmd(
     }
     if as_json:
         typer.echo(json.dumps(out, indent=2))
-        return
+    else:
+        _print_table(out, f"{scan.name} in {model.map_id}@{model.version}")
+    # Exit 0 only for a pose one may act on: UNCERTAIN (below the map's threshold) 4, FAILED 3.
+    code = {"localized": 0, "uncertain": 4}.get(result.status, 3)
+    if code:
+        raise typer.Exit(code)
+
+
+def _print_table(out: dict, title: str) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    table = Table(title=f"{scan.name} in {model.map_id}@{model.version}", show_header=False)
+    table = Table(title=title, show_header=False)
     for key, value in out.items():
         if isinstance(value, list):
             value = ", ".join(f"{v:.3f}" for v in value)

@@ -104,9 +104,9 @@ def test_cli_gravity_flags(service: Any, tmp_path: Any, capsys: Any) -> None:
     np.save(npy, scan())
     target = ["--target", service.grpc_target, "--timeout", "20"]
     rc = cli_main([*target, "localize", "--map", "tiny", str(npy), "--gravity", "0,0,-1", "--json"])
-    assert rc in (0, 3) and json.loads(capsys.readouterr().out)["gravity_source"] == "request"
+    assert rc in (0, 3, 4) and json.loads(capsys.readouterr().out)["gravity_source"] == "request"
     rc = cli_main([*target, "localize", "--map", "tiny", str(npy), "--roll-pitch", "5,-3", "--json"])
-    assert rc in (0, 3) and np.allclose(service.priors[-1].down, down_from_roll_pitch(5, -3))
+    assert rc in (0, 3, 4) and np.allclose(service.priors[-1].down, down_from_roll_pitch(5, -3))
     capsys.readouterr()
     assert cli_main([*target, "localize", "--map", "tiny", str(npy), "--gravity", "0,0"]) == 1
     assert "--gravity" in capsys.readouterr().err

@@ -128,12 +128,12 @@ def test_cli_maps_localize_and_stream(service, tmp_path, capsys) -> None:
     np.save(npy, scan())
     rc = cli_main([*target, "localize", "--map", "tiny", str(npy), "--json"])
     out = json.loads(capsys.readouterr().out)
-    assert rc == (0 if out["success"] else 3) and out["map_id"] == "tiny" and len(out["pose"]) == 4
+    assert rc == {"localized": 0, "uncertain": 4}.get(out["status"], 3) and out["map_id"] == "tiny" and len(out["pose"]) == 4
     pcd = tmp_path / "one.pcd"
     write_pcd(pcd, scan(seed=2))
     rc = cli_main([*target, "localize", "--map", "tiny", str(pcd)])
     text = capsys.readouterr().out
-    assert rc in (0, 3) and "translation" in text and "bytes sent" in text
+    assert rc in (0, 3, 4) and "translation" in text and "bytes sent" in text
 
     organized = tmp_path / "organized.npy"
     el = np.deg2rad(np.linspace(-30, -5, 16))[:, None]

@@ -230,7 +230,10 @@ def cmd_localize(args: argparse.Namespace) -> int:
         print(json.dumps(res.to_dict(), indent=2))
     else:
         _print_result(res, sys.stdout)
-    return 0 if res.success else 3
+    # Exit 0 only for a pose one may act on: UNCERTAIN (a pose below the map's threshold) is 4,
+    # FAILED (no pose) 3, so a script's `&&` never flies on a doubtful answer.
+    status = res.status or ("localized" if res.success else "failed")
+    return {"localized": 0, "uncertain": 4}.get(status, 3)
 
 
 def _scan_files(folder: Path) -> list[Path]:
