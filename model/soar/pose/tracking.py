@@ -15,9 +15,7 @@ runs instead; the answer's mode says which gave the pose.
 from __future__ import annotations
 
 import math
-import time
-from dataclasses import dataclass, replace
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -118,58 +116,6 @@ def restrict(
     if int((w.sum(axis=1) > 0).sum()) < params.min_anchors:
         return None
     return w
-
-
-def solve_near_prior(
-    pipeline: Any,
-    points: np.ndarray,
-    down: np.ndarray,
-    source: str,
-    prior: PosePrior,
-    seed: int,
-    deadline: float | None = None,
-) -> Any:
-    """One pass of a cell pipeline that tries tracking first: a Solved with mode "tracking",
-    else the global solve of the same descriptors and head output (mode "global"), else None
-    when the scan gives no descriptors or the tracking pass described fewer anchors than the
-    global search needs.
-
-    describe -> predict -> restrict near the prior -> 4-DoF RANSAC; the tracking answer stands
-    only when the solve succeeds and lands where the prior allows. The global fallback reuses
-    the descriptors and the head's output (the costly steps), so a failed prior costs one
-    more RANSAC, not a second request."""
-    from soar.geometry.descriptors import describe
-    from soar.pipeline import Solved, check_deadline
-
-    params: TrackingParams = getattr(pipeline, "tracking", TrackingParams())
-    cfg = pipeline.descriptors
-    reduced = cfg.max_anchors > params.max_anchors
-    if reduced:
-        cfg = replace(cfg, max_anchors=params.max_anchors)
-    check_deadline(deadline, "the descriptors")
-    t0 = time.perf_counter()
-    try:
-        desc = describe(points, down, cfg)
-    except ValueError:
-        return None
-    t1 = time.perf_counter()
-    check_deadline(deadline, "inference")
-    xyz, prob = pipeline.predict(desc)
-    t2 = time.perf_counter()
-    check_deadline(deadline, "pose solving")
-    timings = {"describe_ms": (t1 - t0) * 1e3, "inference_ms": (t2 - t1) * 1e3}
-    weights = restrict(desc.anchors, xyz, prob, prior, params)
-    if weights is not None:
-        res, pose = pipeline.solve(desc, xyz, weights, True, seed)
-        timings["solver_ms"] = (time.perf_counter() - t2) * 1e3
-        if res.success and accept(pose[:3, 3], prior, params):
-            return Solved(res, pose, desc, source, timings, xyz, mode="tracking")
-    if reduced:  # the global search needs every anchor: the caller runs it afresh
-        return None
-    t3 = time.perf_counter()
-    res, pose = pipeline.solve(desc, xyz, prob, True, seed)
-    timings["solver_ms"] = timings.get("solver_ms", 0.0) + (time.perf_counter() - t3) * 1e3
-    return Solved(res, pose, desc, source, timings, xyz, mode="global")
 
 
 def accept(position: np.ndarray, prior: PosePrior, params: TrackingParams = TrackingParams()) -> bool:
