@@ -31,6 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
+# The tests' support code (a real service in this process, map packages): not in any package.
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+
 os.environ.setdefault("SOAR_ORT_THREADS", "1")  # one core per worker, the same for every arm
 
 RESULTS = Path(__file__).resolve().parent / "results" / "service.json"
@@ -83,7 +86,7 @@ def start_server(store: Path, map_id: str, **settings: object) -> tuple[subproce
 def scan_kinds(n: int, seed: int) -> dict[str, np.ndarray]:
     """Three scans of n points: the issue's random points, a scan-like 80 m ground with walls,
     and the same squeezed to 40 m (many points per voxel, as a dense near scan)."""
-    from soar_service.testing import synthetic_points
+    from support.service import synthetic_points
 
     rng = np.random.default_rng(seed)
     ground = synthetic_points(n, seed=seed)
@@ -210,10 +213,10 @@ def pick_map(store: Path | None, map_id: str | None, tmp: Path) -> tuple[Path, s
     bundled = Path(assets_init).parent / "maps"
     if (bundled / "demo").is_dir() and any((bundled / "demo").iterdir()):
         return bundled, "demo", "bundled demo map"
-    from soar.testing import make_tiny_map
+    from support.maps import make_tiny_map
 
     make_tiny_map(tmp / "store", "tiny")
-    return tmp / "store", "tiny", "tiny map from soar.testing.make_tiny_map (no bundled demo map)"
+    return tmp / "store", "tiny", "tiny map from support.maps.make_tiny_map (no bundled demo map)"
 
 
 def run_level(call: Callable[[], None], clients: int, requests: int) -> dict[str, float]:
@@ -258,6 +261,7 @@ def main() -> None:
 
     import grpc
     import httpx
+    from support.service import running_service, synthetic_points
     from tqdm import tqdm
 
     from soar.mappkg import list_versions, load_map
@@ -265,7 +269,6 @@ def main() -> None:
     from soar_client.proto import localization_pb2 as pb
     from soar_client.proto import localization_pb2_grpc as pb_grpc
     from soar_service.settings import Settings
-    from soar_service.testing import running_service, synthetic_points
 
     # A run of some sections keeps the figures of the others from the last full run.
     out: dict = json.loads(RESULTS.read_text()) if RESULTS.exists() else {}

@@ -21,7 +21,7 @@ fi
 [ -x "$VENV/bin/python" ] || python3 -m venv "$VENV"
 "$VENV/bin/python" -m pip install -q --upgrade pip
 "$VENV/bin/python" -m pip install -q -e ./clients/python
-"$VENV/bin/python" -m pip install -q -e ".[data,train,dev]"
+"$VENV/bin/python" -m pip install -q -e ".[data,train,dev,survey]"
 
 # buf (proto lint and `buf curl`) from npm, kept inside the project.
 if [ ! -x .tools/node_modules/.bin/buf ]; then

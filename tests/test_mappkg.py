@@ -124,8 +124,9 @@ def test_unreadable_manifest_is_a_map_error(tmp_path: Path) -> None:
 
 def test_a_map_of_the_paper_network_is_refused_naming_its_extra(tmp_path: Path) -> None:
     """The served route takes cell maps only; a network package says where it is evaluated."""
+    from support.maps import make_tiny_map
+
     from soar.mappkg import MapError, load_map
-    from soar.testing import make_tiny_map
 
     version = make_tiny_map(tmp_path, "net")
     manifest = json.loads((version / "manifest.json").read_text())

@@ -7,11 +7,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support.maps import make_tiny_map
 
 from soar.assets import demo_scans_dir
 from soar.data.sequence import open_sequence
 from soar.mappkg import MapError, load_map, load_newest, open_map
-from soar.testing import make_tiny_map
 from soar.warmup import synthetic_scan
 
 

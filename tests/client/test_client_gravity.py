@@ -22,8 +22,8 @@ from soar_client.link import RETRY_BUDGET_S, Backoff, retry_delay
 
 @pytest.fixture(scope="module")
 def service(tmp_path_factory: pytest.TempPathFactory) -> Any:
-    from soar.testing import make_tiny_map
-    from soar_service.testing import running_service
+    from support.maps import make_tiny_map
+    from support.service import running_service
 
     store = tmp_path_factory.mktemp("store")
     make_tiny_map(store, "tiny")
@@ -44,7 +44,7 @@ def service(tmp_path_factory: pytest.TempPathFactory) -> Any:
 
 
 def scan() -> np.ndarray:
-    from soar_service.testing import synthetic_points
+    from support.service import synthetic_points
 
     return synthetic_points(2000)
 

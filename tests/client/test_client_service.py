@@ -22,8 +22,8 @@ FAST = Backoff(base_s=0.05, cap_s=0.3)
 
 @pytest.fixture(scope="module")
 def service(tmp_path_factory):
-    from soar.testing import make_tiny_map
-    from soar_service.testing import running_service
+    from support.maps import make_tiny_map
+    from support.service import running_service
 
     store = tmp_path_factory.mktemp("store")
     make_tiny_map(store, "tiny")
@@ -39,7 +39,7 @@ def proxy(service):
 
 
 def scan(n: int = 3000, seed: int = 0) -> np.ndarray:
-    from soar_service.testing import synthetic_points
+    from support.service import synthetic_points
 
     return synthetic_points(n, seed)
 
@@ -128,7 +128,11 @@ def test_cli_maps_localize_and_stream(service, tmp_path, capsys) -> None:
     np.save(npy, scan())
     rc = cli_main([*target, "localize", "--map", "tiny", str(npy), "--json"])
     out = json.loads(capsys.readouterr().out)
-    assert rc == {"localized": 0, "uncertain": 4}.get(out["status"], 3) and out["map_id"] == "tiny" and len(out["pose"]) == 4
+    assert (
+        rc == {"localized": 0, "uncertain": 4}.get(out["status"], 3)
+        and out["map_id"] == "tiny"
+        and len(out["pose"]) == 4
+    )
     pcd = tmp_path / "one.pcd"
     write_pcd(pcd, scan(seed=2))
     rc = cli_main([*target, "localize", "--map", "tiny", str(pcd)])

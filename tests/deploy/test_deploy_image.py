@@ -64,7 +64,7 @@ sys.meta_path.insert(0, Block())
 from pathlib import Path
 import httpx
 from soar_service.settings import bundled_map_store
-from soar_service.testing import running_service
+from support.service import running_service
 
 scan = next((Path(sys.argv[1]) / "scans").glob("*.bin")).read_bytes()
 with running_service(bundled_map_store(), preload=["demo"]) as svc:

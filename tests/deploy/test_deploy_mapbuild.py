@@ -13,9 +13,9 @@ from pathlib import Path
 
 import httpx
 from deploy_files import DEPLOY, one
+from support.service import running_service
 
 from soar.mappkg import write_map_package
-from soar_service.testing import running_service
 
 DEMO = Path(__file__).resolve().parents[2] / "model" / "soar" / "assets" / "maps" / "demo"
 

@@ -11,12 +11,12 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+from support.service import running_service
 
 from soar.assets import demo_scans_dir, maps_store_dir
 from soar.data.sequence import open_sequence
 from soar_client import codec, pointcloud2
 from soar_client.sensor_image import SensorIntrinsics
-from soar_service.testing import running_service
 
 pytestmark = pytest.mark.slow  # a real service on the demo map
 OUSTER = Path(__file__).resolve().parents[1] / "data" / "ouster"

@@ -13,12 +13,11 @@ import httpx
 import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
+from support import maps as testing
+from support.service import corrupt_copy, running_service
 
 from soar.mappkg import sha256_file
 from soar_client.codec import encode
-from soar_service.testing import corrupt_copy, running_service
-
-testing = pytest.importorskip("soar.testing")
 
 BINARY = {"Content-Type": "application/x-soar-scan"}
 

@@ -11,10 +11,8 @@ import sys
 from pathlib import Path
 
 import pytest
-
-from soar_service.testing import running_service
-
-testing = pytest.importorskip("soar.testing")
+from support import maps as testing
+from support.service import running_service
 
 DOC = Path(__file__).resolve().parents[2] / "README.md"
 SECTION = "## REST with curl"

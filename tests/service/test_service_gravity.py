@@ -11,13 +11,12 @@ from typing import Any
 import grpc
 import httpx
 import pytest
+from support import maps as testing
+from support.service import running_service, synthetic_points
 
 from soar_client.codec import encode
 from soar_client.proto import localization_pb2 as pb
 from soar_client.proto import localization_pb2_grpc as pb_grpc
-from soar_service.testing import running_service, synthetic_points
-
-testing = pytest.importorskip("soar.testing")
 
 POINTS = synthetic_points(2000)
 SCAN = encode(POINTS)

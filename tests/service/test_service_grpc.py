@@ -12,14 +12,13 @@ import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+from support import maps as testing
+from support.service import corrupt_copy, running_service, synthetic_points
 
 from soar_client.codec import encode
 from soar_client.proto import admin_pb2, admin_pb2_grpc
 from soar_client.proto import localization_pb2 as pb
 from soar_client.proto import localization_pb2_grpc as pb_grpc
-from soar_service.testing import corrupt_copy, running_service, synthetic_points
-
-testing = pytest.importorskip("soar.testing")
 
 TOKEN = "s3cret"
 

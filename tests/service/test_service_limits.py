@@ -10,13 +10,12 @@ from pathlib import Path
 import grpc
 import httpx
 import pytest
+from support import maps as testing
+from support.service import running_service, synthetic_points
 
 from soar_client.codec import encode
 from soar_client.proto import localization_pb2 as pb
 from soar_client.proto import localization_pb2_grpc as pb_grpc
-from soar_service.testing import running_service, synthetic_points
-
-testing = pytest.importorskip("soar.testing")
 
 SCAN = encode(synthetic_points())
 REST_SCAN = {"content": SCAN, "headers": {"Content-Type": "application/x-soar-scan"}}

@@ -7,12 +7,11 @@ import threading
 from pathlib import Path
 
 import pytest
+from support import maps as testing
+from support.service import corrupt_copy
 
 from soar_service.errors import ServiceError
 from soar_service.registry import MapRegistry
-from soar_service.testing import corrupt_copy
-
-testing = pytest.importorskip("soar.testing")
 
 
 @pytest.fixture(scope="module")
@@ -183,7 +182,8 @@ def test_a_version_signature_covers_every_listed_file(tmp_path: Path) -> None:
     """A repaired surface layer changes the signature, so a version that failed is retried."""
     import os
 
-    from soar.testing import make_tiny_map
+    from support.maps import make_tiny_map
+
     from soar_service.registry import _version_signature
 
     version = make_tiny_map(tmp_path, "sig")

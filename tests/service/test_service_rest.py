@@ -10,12 +10,11 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+from support import maps as testing
+from support.service import corrupt_copy, running_service, synthetic_points
 
 from soar_client.codec import encode
 from soar_client.pointfiles import write_pcd, write_ply
-from soar_service.testing import corrupt_copy, running_service, synthetic_points
-
-testing = pytest.importorskip("soar.testing")
 
 TOKEN = "s3cret"
 

@@ -11,6 +11,7 @@ import grpc
 import httpx
 import numpy as np
 import pytest
+from support.service import running_service
 
 from soar.assets import DEMO_MAP_ID, demo_scans_dir, maps_store_dir
 from soar.data.sequence import open_sequence
@@ -18,7 +19,6 @@ from soar.metrics import rotation_error, translation_error
 from soar_client.codec import encode
 from soar_client.proto import localization_pb2 as pb
 from soar_client.proto import localization_pb2_grpc as pb_grpc
-from soar_service.testing import running_service
 
 
 @pytest.fixture(scope="module")

@@ -8,11 +8,11 @@ from typing import Any
 
 import numpy as np
 import pytest
+from support.service import running_service
 
 from soar.assets import demo_scans_dir, maps_store_dir
 from soar.data.sequence import open_sequence
 from soar_client import Client
-from soar_service.testing import running_service
 
 
 @pytest.fixture(scope="module")
