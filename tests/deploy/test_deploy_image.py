@@ -5,6 +5,7 @@ running the way the runtime image runs it, with torch and open3d absent."""
 from __future__ import annotations
 
 import fnmatch
+import os
 import re
 import subprocess
 import sys
@@ -77,10 +78,24 @@ print("served without torch")
 """
 
 
+SUPPORT_ENV = {
+    **os.environ,
+    "PYTHONPATH": os.pathsep.join([str(ROOT / "tests"), os.environ.get("PYTHONPATH", "")]),
+}
+
+
 def test_service_serves_with_torch_and_open3d_blocked():
     scans = ROOT / "model" / "soar" / "assets" / "demo_scans"
     out = subprocess.run(
-        [sys.executable, "-c", BLOCKED_RUN, str(scans)], capture_output=True, text=True, timeout=180
+        [sys.executable, "-c", BLOCKED_RUN, str(scans)],
+        capture_output=True,
+        text=True,
+        timeout=180,
+        # The tests' support package (running_service) lives in tests/, on no package path.
+        env={
+            **os.environ,
+            "PYTHONPATH": os.pathsep.join([str(ROOT / "tests"), os.environ.get("PYTHONPATH", "")]),
+        },
     )
     assert out.returncode == 0, out.stdout + out.stderr
     assert "served without torch" in out.stdout
