@@ -152,9 +152,10 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
         t0 = time.monotonic()
         rid = request.request_id or new_request_id()
         code, outcome = "OK", None
+        remaining = _remaining(context)
         try:
             with self.inflight:
-                outcome = await self._localize(request, rid, _remaining(context))
+                outcome = await self._localize(request, rid, remaining)
             context.set_trailing_metadata((("x-request-id", rid),))
             return pb.LocalizeResponse(result=outcome.to_proto())
         except ServiceError as err:
@@ -162,7 +163,10 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
             await _abort(context, err, rid)
             raise  # not reached: abort raises
         except asyncio.CancelledError:
-            code = "CANCELLED"
+            # grpc.aio cancels the handler when the client's deadline fires: count that as the
+            # deadline it is (the sync server answered DEADLINE_EXCEEDED itself), else a cancel.
+            expired = remaining is not None and time.monotonic() - t0 >= remaining - 1e-3
+            code = "DEADLINE_EXCEEDED" if expired else "CANCELLED"
             raise
         finally:
             self._record("grpc", request, rid, code, outcome, t0)
