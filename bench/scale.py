@@ -131,7 +131,8 @@ def run_scene(extent: float, args: argparse.Namespace) -> dict[str, Any]:
     manifest = read_manifest(version)
     frames = len(list((scene / "01" / "scans").iterdir()))
     row: dict[str, Any] = {
-        "command": "soar " + " ".join(cmd[3:]),
+        # Repo-relative, so the record names no machine's paths.
+        "command": "soar " + " ".join(cmd[3:]).replace(str(ROOT) + "/", ""),
         "extent_m": extent,
         "area_km2": (extent / 1000) ** 2,
         "frames_per_sequence": frames,
