@@ -105,7 +105,33 @@ class Localization:
     tiles: tuple[str, ...] = ()
 
 
-class MapModel:
+class ManifestFacts:
+    """What the service and clients read of a loaded map, from its manifest (single or tiled)."""
+
+    manifest: dict[str, Any]
+
+    @property
+    def map_id(self) -> str:
+        return self.manifest["map_id"]
+
+    @property
+    def version(self) -> str:
+        return self.manifest["version"]
+
+    @property
+    def voxel_size(self) -> float:
+        return float(self.manifest["geometry"]["voxel_size"])
+
+    @property
+    def sensor(self) -> dict[str, Any]:
+        return self.manifest["sensor"]
+
+    @property
+    def metrics(self) -> dict[str, float]:
+        return {k: float(v) for k, v in self.manifest["metrics"].items() if isinstance(v, int | float)}
+
+
+class MapModel(ManifestFacts):
     """A loaded map: ONNX session + manifest. ``localize`` is the whole query pipeline."""
 
     def __init__(
@@ -158,27 +184,6 @@ class MapModel:
     def method(self) -> str:
         """Always ``cells``: descriptors + cell head (the loader refuses anything else)."""
         return "cells"
-
-    # Descriptive attributes the service and clients need.
-    @property
-    def map_id(self) -> str:
-        return self.manifest["map_id"]
-
-    @property
-    def version(self) -> str:
-        return self.manifest["version"]
-
-    @property
-    def voxel_size(self) -> float:
-        return float(self.manifest["geometry"]["voxel_size"])
-
-    @property
-    def sensor(self) -> dict[str, Any]:
-        return self.manifest["sensor"]
-
-    @property
-    def metrics(self) -> dict[str, float]:
-        return {k: float(v) for k, v in self.manifest["metrics"].items() if isinstance(v, int | float)}
 
     @property
     def model_bytes(self) -> int:
@@ -311,7 +316,7 @@ def open_map(path: Path, **kwargs: Any) -> MapModel:
 # --- tiled maps --------------------------------------------------------------------------
 
 
-class TiledMap:
+class TiledMap(ManifestFacts):
     """A loaded tiled map: the tile index, and tiles loaded on demand into an LRU cache.
 
     Offers what the service and evaluation read of a ``MapModel`` (map id, version, sensor,
@@ -352,28 +357,9 @@ class TiledMap:
         self.loads = 0  # tiles loaded so far (evictions make a tile load again)
         self.limits = dict(self.manifest["limits"])
         self.centre = np.asarray(self.manifest["scene_centre"], dtype=np.float64)
-        self.confidence_threshold = float(self.manifest.get("confidence_threshold", 0.5))
+        self.confidence_threshold = float(self.manifest.get("confidence_threshold", DEFAULT_THRESHOLD))
 
-    # -- what the service reads ---------------------------------------------------------------------
-    @property
-    def map_id(self) -> str:
-        return self.manifest["map_id"]
-
-    @property
-    def version(self) -> str:
-        return self.manifest["version"]
-
-    @property
-    def voxel_size(self) -> float:
-        return float(self.manifest["geometry"]["voxel_size"])
-
-    @property
-    def sensor(self) -> dict[str, Any]:
-        return self.manifest["sensor"]
-
-    @property
-    def metrics(self) -> dict[str, float]:
-        return {k: float(v) for k, v in self.manifest["metrics"].items() if isinstance(v, int | float)}
+    # -- what the service reads (map id, version, voxel, sensor, metrics: ManifestFacts) ----------
 
     @property
     def config_name(self) -> str:
