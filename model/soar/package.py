@@ -14,6 +14,8 @@ import math
 import os
 import shutil
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -153,6 +155,39 @@ def json_safe(obj: Any) -> Any:
     return obj
 
 
+@contextmanager
+def staged_version(
+    store: Path, manifest: dict[str, Any], version: str | None
+) -> Iterator[tuple[str, Path, Path]]:
+    """(version name, hidden directory to fill, final directory) of a new map version.
+
+    The hidden directory is renamed into place when the block ends cleanly and removed when it
+    raises, so a reader never sees a half-written version (``list_versions`` skips hidden
+    directories; ``rename`` within one file system is atomic)."""
+    map_id = validate_map_id(manifest["map_id"])
+    version = version or manifest.get("version") or new_version()
+    check_version(version)
+    root = Path(store) / map_id
+    root.mkdir(parents=True, exist_ok=True)
+    final = root / version
+    if final.exists():
+        raise FileExistsError(f"{final} already exists")
+    tmp = Path(tempfile.mkdtemp(prefix=f".{version}.", dir=root))
+    try:
+        yield version, tmp, final
+        os.rename(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def write_manifest(version_dir: Path, manifest: dict[str, Any]) -> None:
+    """Validate ``manifest`` and write it as strict JSON into ``version_dir``."""
+    validate_manifest(manifest)
+    text = json.dumps(json_safe(manifest), indent=2, sort_keys=True, allow_nan=False)
+    (Path(version_dir) / MANIFEST_FILE).write_text(text + "\n")
+
+
 def write_map_package(
     store: Path,
     manifest: dict[str, Any],
@@ -169,16 +204,7 @@ def write_map_package(
     A reader never sees a half-written version: ``list_versions`` skips hidden directories
     and ``rename`` within one file system is atomic.
     """
-    map_id = validate_map_id(manifest["map_id"])
-    version = version or manifest.get("version") or new_version()
-    check_version(version)
-    root = Path(store) / map_id
-    root.mkdir(parents=True, exist_ok=True)
-    final = root / version
-    if final.exists():
-        raise FileExistsError(f"{final} already exists")
-    tmp = Path(tempfile.mkdtemp(prefix=f".{version}.", dir=root))
-    try:
+    with staged_version(store, manifest, version) as (version, tmp, final):
         shutil.copyfile(model_path, tmp / MODEL_FILE)
         manifest = dict(manifest)
         manifest["version"] = version
@@ -192,17 +218,11 @@ def write_map_package(
             files[name] = {"sha256": sha256_file(tmp / name), "bytes": (tmp / name).stat().st_size}
         if files:
             manifest["files"] = files
-        validate_manifest(manifest)
-        text = json.dumps(json_safe(manifest), indent=2, sort_keys=True, allow_nan=False)
-        (tmp / MANIFEST_FILE).write_text(text + "\n")
+        write_manifest(tmp, manifest)
         for name in (MODEL_FILE, MANIFEST_FILE, *files):
             with open(tmp / name, "rb") as f:
                 os.fsync(f.fileno())
         os.chmod(tmp, 0o755)
-        os.rename(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return final
 
 

@@ -24,7 +24,6 @@ import json
 import math
 import os
 import shutil
-import tempfile
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,13 +34,11 @@ import numpy as np
 from soar.package import (
     MANIFEST_FILE,
     json_safe,
-    new_version,
     read_manifest,
     sha256_file,
-    validate_manifest,
-    validate_map_id,
+    staged_version,
+    write_manifest,
 )
-from soar_client.names import check_version
 
 METHOD = "tiles"
 INDEX_FILE = "tiles.json"
@@ -152,16 +149,7 @@ def write_tiled_package(
 
     ``manifest`` holds what the whole map shares (map id, sensor, limits, metrics ...); the tile
     list, the index file and the checksums are filled in here from each tile's package."""
-    map_id = validate_map_id(manifest["map_id"])
-    version = version or manifest.get("version") or new_version()
-    check_version(version)
-    root = Path(store) / map_id
-    root.mkdir(parents=True, exist_ok=True)
-    final = root / version
-    if final.exists():
-        raise FileExistsError(f"{final} already exists")
-    tmp = Path(tempfile.mkdtemp(prefix=f".{version}.", dir=root))
-    try:
+    with staged_version(store, manifest, version) as (version, tmp, final):
         entries = []
         for tile, package in tiles:
             dst = tmp / TILES_DIR / tile.name
@@ -183,19 +171,13 @@ def write_tiled_package(
             "outputs": [],
         }
         manifest["scene_centre"] = _centre(entries)
-        validate_manifest(manifest)
-        text = json.dumps(json_safe(manifest), indent=2, sort_keys=True, allow_nan=False)
-        (tmp / MANIFEST_FILE).write_text(text + "\n")
+        write_manifest(tmp, manifest)
         for path in tmp.rglob("*"):
             if path.is_file():
                 with open(path, "rb") as f:
                     os.fsync(f.fileno())
         for d in [tmp, *(p for p in tmp.rglob("*") if p.is_dir())]:
             os.chmod(d, 0o755)
-        os.rename(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return final
 
 
