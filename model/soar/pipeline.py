@@ -178,6 +178,19 @@ class CellPipeline:
             out.timings["refine_ms"] = (time.perf_counter() - t1) * 1e3
         return out
 
+    def _compete(
+        self,
+        points: np.ndarray,
+        out: Solved,
+        down: np.ndarray,
+        source: str,
+        seed: int,
+        deadline: float | None,
+    ) -> Solved:
+        """Solve again with another levelling; the solve with more inliers is kept (time of both)."""
+        other = self.run_once(points, down, source, seed, deadline)
+        return _keep(other, out, other.result.num_inliers > out.result.num_inliers)
+
     def _level_from_map(self, points: np.ndarray, first: Solved, seed: int, deadline: float | None) -> Solved:
         """A scan levelled with its own estimate: let the map say where the vertical is.
 
@@ -193,8 +206,7 @@ class CellPipeline:
         used = first.descriptors.levelling.T @ own_down
         weak = not first.result.success or first.result.inlier_ratio < WEAK_INLIER_RATIO
         if weak and float(used @ own_down) < np.cos(np.radians(1.0)):
-            other = self.run_once(points, own_down, "scan", seed, deadline)
-            out = _keep(other, out, other.result.num_inliers > out.result.num_inliers)
+            out = self._compete(points, out, own_down, "scan", seed, deadline)
         if not out.result.success:
             return out
         refined = refit_gravity(out)
@@ -224,8 +236,7 @@ class CellPipeline:
             except ValueError:
                 est = None
             if est is not None and angle_deg(est, prior.vector) > MIN_PRIOR_DISAGREEMENT_DEG:
-                other = self.run_once(points, est, "request_corrected", seed, deadline)
-                out = _keep(other, out, other.result.num_inliers > out.result.num_inliers)
+                out = self._compete(points, out, est, "request_corrected", seed, deadline)
         if not out.result.success:
             return out
         refined = refit_gravity(out)
