@@ -217,3 +217,28 @@ def test_export_matches_torch_in_onnxruntime(trained, tmp_path) -> None:
         xyz, prob = sess.run(list(OUTPUTS), {INPUT: x})
         assert xyz.shape == (m, 3, 3) and prob.shape == (m, 3)
         assert xyz.dtype == np.float32 and np.isfinite(xyz).all()
+
+
+def test_export_stores_weights_as_float16_losslessly(trained, tmp_path) -> None:
+    pytest.importorskip("onnxruntime")
+    import copy
+
+    import onnx
+    from onnx import TensorProto
+
+    from soar.cellmap.export import export_head, parity
+
+    feats, _, head, _, _, _ = trained
+    full = export_head(copy.deepcopy(head), tmp_path / "full.onnx", half_weights=False)
+    rounded = copy.deepcopy(head)
+    half = export_head(rounded, tmp_path / "half.onnx")
+    types = {i.name: i.data_type for i in onnx.load(str(half)).graph.initializer}
+    assert types["feat_mean"] == TensorProto.FLOAT  # not exactly representable: kept
+    assert any(t == TensorProto.FLOAT16 for t in types.values()), types
+    assert half.stat().st_size < 0.8 * full.stat().st_size  # a tiny head: biases and buffers weigh more
+    # The graph computes exactly what the rounded torch head computes ...
+    par = parity(rounded, half, feats)
+    assert par["rows_equal"] >= 0.99 and par["xyz_max_abs_m"] <= 1e-4, par
+    # ... and the rounding moves the unrounded head's answers by far less than a centimetre.
+    off = parity(head, half, feats)
+    assert off["rows_equal"] >= 0.95 and off["xyz_max_abs_m"] <= 5e-3, off

@@ -2,6 +2,14 @@
 
 Dense tensor maths only (MLP, softmax, TopK, Gather); the discrete work (levelling,
 voxels, neighbour binning) stays in ``soar.geometry``. The point count is dynamic.
+
+Weights are stored as float16 and computed in float32: the weight matrices (which grow with
+the number of cells and make most of a package) are rounded to float16 in torch before the
+export, so the graph holds them exactly at half the bytes, each behind a Cast that
+onnxruntime folds once at load (the compute and the speed stay float32). Parity is then
+checked against the rounded torch head; what the rounding costs is measured by the build's
+evaluation like any other map change. Buffers (feature statistics, cell centres in metres)
+stay float32: only tensors that float16 holds exactly are converted.
 """
 
 from __future__ import annotations
@@ -9,16 +17,58 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import onnx
 import torch
+from onnx import TensorProto, helper, numpy_helper
 
 from soar.cellmap.head import CellHead
 from soar.pipeline import INPUT, OUTPUTS
 
 OPSET = 17
+# Tensors smaller than this stay float32: the saving is nil and a Cast node each is not.
+HALF_MIN_ELEMENTS = 1024
 
 
-def export_head(head: CellHead, path: Path) -> Path:
+def round_weights_half(head: CellHead) -> None:
+    """Round the head's weight matrices (2-D parameters) to float16 precision, in place."""
+    with torch.no_grad():
+        for param in head.parameters():
+            if param.dim() == 2:
+                param.copy_(param.to(torch.float16).to(torch.float32))
+
+
+def store_half(path: Path) -> int:
+    """Store each large float32 initializer that float16 holds exactly as float16 behind a Cast.
+
+    Content-based and lossless: a tensor that is not exactly representable (cell centres, feature
+    statistics) is left as it is. Returns the number of tensors converted.
+    """
+    model = onnx.load(str(path))
+    graph = model.graph
+    converted = 0
+    for init in list(graph.initializer):
+        if init.data_type != TensorProto.FLOAT or int(np.prod(init.dims)) < HALF_MIN_ELEMENTS:
+            continue
+        arr = numpy_helper.to_array(init)
+        half = arr.astype(np.float16)
+        if not np.array_equal(half.astype(np.float32), arr):
+            continue
+        stored = numpy_helper.from_array(half, f"{init.name}.float16")
+        graph.initializer.remove(init)
+        graph.initializer.append(stored)
+        cast = helper.make_node("Cast", [stored.name], [init.name], to=TensorProto.FLOAT)
+        graph.node.insert(0, cast)
+        converted += 1
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
+    return converted
+
+
+def export_head(head: CellHead, path: Path, *, half_weights: bool = True) -> Path:
+    """The head as an ONNX graph at ``path``; ``half_weights``: weights stored as float16."""
     head = head.eval()
+    if half_weights:
+        round_weights_half(head)
     dim = int(head.feat_mean.shape[0])
     example = torch.rand(64, dim)
     with torch.no_grad():
@@ -32,6 +82,8 @@ def export_head(head: CellHead, path: Path) -> Path:
             opset_version=OPSET,
             dynamo=False,
         )
+    if half_weights:
+        store_half(Path(path))
     return Path(path)
 
 
