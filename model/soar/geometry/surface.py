@@ -6,7 +6,8 @@ of the training flights' points (world frame, relative to the scene centre), the
 integer index, the centroid inside it and the normal of the points around it (the
 smallest eigenvector of the 3x3x3-voxel neighbourhood's scatter), all quantised: 6 + 3 +
 3 bytes a voxel, compressed in ``surface.npz``. Lookup is a binary search over sorted
-int64 keys (numpy only).
+int64 keys (numpy only). Loaded with a cache key, the decoded arrays are memory-mapped from
+a cache shared by the processes that serve the map (``soar.geometry.surface_cache``).
 """
 
 from __future__ import annotations
@@ -16,8 +17,11 @@ import zipfile
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+
+from soar.geometry import surface_cache
 
 KEY_BITS = 21  # per axis: +-1,048 km at 1 m voxels
 _OFFSET = 1 << (KEY_BITS - 1)
@@ -46,7 +50,7 @@ class SurfaceLayer:
         """(V, 6) index of each voxel's six face neighbours (-1 where empty), built on first use."""
         cached = getattr(self, "_faces", None)
         if cached is None:
-            cached = np.full((len(self.keys), 6), -1, dtype=np.int64)
+            cached = np.full((len(self.keys), 6), -1, dtype=np.int32)
             for j, off in enumerate(FACES):
                 k = voxel_keys(self.ijk.astype(np.int64) + off)
                 pos = np.minimum(np.searchsorted(self.keys, k), len(self.keys) - 1)
@@ -85,8 +89,50 @@ class SurfaceLayer:
             self.write(f)
         return Path(path)
 
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The decoded arrays a cache entry holds (``surface_cache.ARRAYS``)."""
+        return {
+            "ijk": self.ijk,
+            "keys": self.keys,
+            "centroid": self.centroid,
+            "normal": self.normal,
+            "planarity": self.planarity,
+            "faces": self.face_neighbours,
+        }
+
     @classmethod
-    def load(cls, path: Path) -> SurfaceLayer:
+    def from_arrays(cls, arrays: dict[str, Any]) -> SurfaceLayer:
+        layer = cls(
+            float(arrays["voxel"]),
+            arrays["ijk"],
+            arrays["keys"],
+            arrays["centroid"],
+            arrays["normal"],
+            arrays["planarity"],
+        )
+        layer._faces = arrays["faces"]
+        return layer
+
+    @classmethod
+    def load(cls, path: Path, cache_key: str | None = None) -> SurfaceLayer:
+        """The layer in ``path``; with ``cache_key`` (the file's sha256) memory-mapped from the cache,
+        decoded and written there first when absent (in memory where the cache is off or read-only)."""
+        root = surface_cache.cache_root() if cache_key else None
+        if root is None or cache_key is None:
+            return cls.decode(path)
+        hit = surface_cache.read_entry(root, cache_key)
+        if hit is None:
+            layer = cls.decode(path)
+            if not surface_cache.write_entry(root, cache_key, layer.voxel, layer.arrays()):
+                return layer
+            hit = surface_cache.read_entry(root, cache_key)
+            if hit is None:
+                return layer
+        return cls.from_arrays(hit)
+
+    @classmethod
+    def decode(cls, path: Path) -> SurfaceLayer:
+        """The layer decoded from ``surface.npz`` into memory."""
         try:
             with np.load(path, allow_pickle=False) as z:
                 voxel = float(z["voxel"])
