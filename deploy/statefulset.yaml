@@ -56,6 +56,9 @@ spec:
             - name: SOAR_ADMIN_TOKEN
               valueFrom:
                 secretKeyRef: {name: soar-admin, key: token, optional: true}
+            # Decoded surface layers, memory-mapped (soar.geometry.surface_cache): written once
+            # per map version and pod, paged in as queries touch them, reclaimable under pressure.
+            - {name: SOAR_CACHE_DIR, value: /var/cache/soar}
           ports:
             - {name: grpc, containerPort: 50051}
             - {name: http, containerPort: 8080}
@@ -96,6 +99,7 @@ spec:
           volumeMounts:
             - {name: maps, mountPath: /maps, readOnly: true}
             - {name: tmp, mountPath: /tmp}
+            - {name: cache, mountPath: /var/cache/soar}
           securityContext:
             runAsNonRoot: true
             readOnlyRootFilesystem: true
@@ -107,3 +111,6 @@ spec:
           persistentVolumeClaim: {claimName: soar-maps, readOnly: true}
         - name: tmp
           emptyDir: {sizeLimit: 256Mi}
+        # About 72 bytes a surface voxel: 2Gi holds the layers of some 30M voxels.
+        - name: cache
+          emptyDir: {sizeLimit: 2Gi}
