@@ -48,6 +48,9 @@ LEVELS: list[tuple[str, str, str, str, bool]] = [
     ("imu_bias", "2 deg, sigma 0.3", "imu-bias-2", "imu", True),
     ("imu_bias", "5 deg, sigma 0.3", "imu-bias-5", "imu", True),
     ("no_gravity", "6-DoF, no gravity", "plain", "none", True),
+    # A request without an IMU prior as served by default: levelled with the scan's own estimate,
+    # then with the map's vertical (pipeline._level_from_map).
+    ("no_gravity", "no IMU, the scan's own gravity (served default)", "plain", "scan", True),
     ("motion", "strong (15 m/s, 60 deg/s, 10 Hz), deskewed", "motion-strong", "imu", True),
     ("motion", "strong, not deskewed", "motion-strong", "imu", False),
     ("scene_change", "strong", "change-strong", "imu", True),
