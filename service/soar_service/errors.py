@@ -50,6 +50,12 @@ def invalid(message: str) -> ServiceError:
     return ServiceError("INVALID_ARGUMENT", message)
 
 
+def failed_precondition(message: str) -> ServiceError:
+    """A request the service cannot take as it stands, which the client can put right
+    (pin the served version, resend a sensor's intrinsics) and send again."""
+    return ServiceError("FAILED_PRECONDITION", message)
+
+
 def not_found(message: str) -> ServiceError:
     return ServiceError("NOT_FOUND", message)
 

@@ -24,7 +24,7 @@ from soar.geometry.gravity import GravityPrior
 from soar.mappkg import DeadlineExceeded, MapError
 from soar.pose.tracking import PosePrior
 from soar_service import memory, scan_budget
-from soar_service.errors import ServiceError, deadline, invalid, unavailable
+from soar_service.errors import ServiceError, deadline, failed_precondition, invalid, unavailable
 from soar_service.executor import AdmissionExecutor
 from soar_service.priors import SweepMotion
 from soar_service.registry import MapRegistry, check_map_id
@@ -64,7 +64,7 @@ class Localizer:
 
     def decode_timed(self, payload: bytes, content_type: str = "") -> tuple[np.ndarray, np.ndarray | None]:
         """Scan bytes -> (checked (N, 3) float32, per-point times or None); CodecError and friends
-        become INVALID_ARGUMENT.
+        become INVALID_ARGUMENT, a sensor id without intrinsics here FAILED_PRECONDITION.
 
         `content_type` is the wire's Scan.content_type (REST: the body's Content-Type): empty
         is the codec payload. `soar_client.codec.decode_scan` reads every accepted type, the
@@ -77,6 +77,10 @@ class Localizer:
             scan = codec.decode_scan(
                 payload, content_type=content_type or None, max_points=self.settings.max_points
             )
+        except codec.UnknownSensorError as exc:
+            # Not a bad scan: this process never got (or has evicted) the sensor's intrinsics,
+            # and the client puts that right by resending them. The message names the id.
+            raise failed_precondition(str(exc)) from exc
         except ValueError as exc:  # CodecError is a ValueError
             raise invalid(f"bad scan payload: {exc}") from exc
         points = self.check_points(scan.points)

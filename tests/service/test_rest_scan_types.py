@@ -58,7 +58,7 @@ def test_sensor_range_over_grpc(service: object) -> None:
 
         with pytest.raises(grpc.RpcError) as err:
             call(second)  # the id before its intrinsics
-        assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        assert err.value.code() == grpc.StatusCode.FAILED_PRECONDITION  # resend the intrinsics
         assert codec.is_unknown_sensor(err.value.details())
         assert call(first).result.num_points == 8 * 360
         assert call(second).result.num_points == 8 * 360  # now known by id
@@ -160,7 +160,9 @@ def test_sensor_range_intrinsics_once_then_by_id(http: httpx.Client) -> None:
     )  # fmt: skip
     stranger.encode(ranges)
     unknown = http.post(URL, content=stranger.encode(ranges), headers=head)
-    assert codec.is_unknown_sensor(_error(unknown)["message"])
+    assert unknown.status_code == 409, unknown.text  # a precondition: resend the intrinsics
+    assert unknown.json()["error"]["code"] == "FAILED_PRECONDITION"
+    assert codec.is_unknown_sensor(unknown.json()["error"]["message"])
     for payload in (first, second):
         resp = http.post(URL, content=payload, headers=head)
         assert resp.status_code == 200, resp.text
