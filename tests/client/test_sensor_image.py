@@ -237,6 +237,7 @@ def test_auto_sends_a_known_sensor_as_its_range_channel(os1: tuple[SensorIntrins
     # few cells round the other way: the sizes agree only about).
     assert codec.peek_header(first.payload).flags & codec.FLAG_INTRINSICS
     assert not codec.peek_header(again.payload).flags & codec.FLAG_INTRINSICS
+    assert first.with_intrinsics and not again.with_intrinsics  # what a client decides on
     assert abs(len(first.payload) - len(again.payload) - len(intr.block)) < 1000
     server = SensorCache()
     a = codec.decode_scan(first.payload, sensors=server)
@@ -248,6 +249,7 @@ def test_auto_sends_a_known_sensor_as_its_range_channel(os1: tuple[SensorIntrins
     assert abs(len(a.points) - len(b.points)) < 20  # the crop's edge, micrometres apart
     # Forcing another encoding still works; a fast link still gets raw float32.
     assert prepare_query(grid, info, sensor=enc, encoding="zstd-q").encoding == "zstd-q"
+    assert prepare_query(grid, info, sensor=enc, encoding="auto").encoding == "sensor-range"
     assert prepare_query(grid, info, sensor=enc, bandwidth_kbps=2e6).encoding == "raw-f32"
     with pytest.raises(CodecError, match="intrinsics"):
         prepare_query(grid, info, encoding="sensor-range")

@@ -17,13 +17,14 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from soar_client.base import ClientBase
 from soar_client.codec import CodecError
 from soar_client.core import Action, Fail, Reconnect, StreamCore, UnaryRetry
-from soar_client.errors import from_rpc_error
+from soar_client.errors import PreconditionError, from_rpc_error
 from soar_client.gravity import gravity_message
 from soar_client.options import ClientOptions
 from soar_client.priors import motion_message, pose_prior_message
 from soar_client.proto import localization_pb2 as pb
 from soar_client.proto import localization_pb2_grpc as pb_grpc
 from soar_client.results import LocalizeResult, MapInfo, StreamItem, map_from_proto, result_from_proto
+from soar_client.sensor_image import SensorIntrinsics
 from soar_client.stream import ScanInput, scan_gravity, split_scan
 
 _POLL_S = 0.05
@@ -110,27 +111,32 @@ class AsyncClient(ClientBase):
         pose_yaw_sigma_deg: float | None = None,
         angular_rate: Sequence[float] | None = None,
         velocity: Sequence[float] | None = None,
+        sensor: SensorIntrinsics | None = None,
+        ranges: np.ndarray | None = None,
     ) -> LocalizeResult:
+        """As ``Client.localize``; preparing the scan runs in a worker thread."""
         prior = gravity_message(gravity, roll_pitch_deg, gravity_sigma_deg)  # bad input fails here
         near = pose_prior_message(pose_prior, pose_sigma_m, pose_yaw_deg, pose_yaw_sigma_deg)
         motion = motion_message(angular_rate, velocity)
         info = await self.get_map(map_id, timeout=timeout) if prepare else None
-        q = await asyncio.to_thread(self._prepare, points, info, encoding, bandwidth_kbps, prepare)
-        req = pb.LocalizeRequest(
-            map_id=map_id,
-            request_id=request_id or uuid.uuid4().hex,
-            scan=pb.Scan(payload=q.payload),
-            map_version=map_version,
-            gravity=prior,
-            pose_prior=near,
-            motion=motion,
-        )
+        enc = self._sensor_encoder(sensor, points, encoding)
+        rid = request_id or uuid.uuid4().hex
+        args = (points, info, encoding, bandwidth_kbps, prepare, enc, ranges)
+        q = await asyncio.to_thread(self._prepare, *args)
+        req = self._localize_request(map_id, rid, q, map_version, prior, near, motion)
+        sent = req.ByteSize()
         t0 = time.perf_counter()
-        resp = await self._call(self._stub.Localize, req, timeout, map_id)
+        try:
+            resp = await self._call(self._stub.Localize, req, timeout, map_id)
+        except PreconditionError as err:
+            if not self._resend_intrinsics(err, q, enc):
+                raise
+            q = await asyncio.to_thread(self._prepare, *args)
+            req = self._localize_request(map_id, rid, q, map_version, prior, near, motion)
+            sent += req.ByteSize()
+            resp = await self._call(self._stub.Localize, req, timeout, map_id)
         latency = (time.perf_counter() - t0) * 1000.0
-        return result_from_proto(
-            resp.result, bytes_sent=req.ByteSize(), encoding=q.encoding, latency_ms=latency
-        )
+        return result_from_proto(resp.result, bytes_sent=sent, encoding=q.encoding, latency_ms=latency)
 
     async def localize_stream(
         self,

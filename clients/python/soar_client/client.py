@@ -14,13 +14,14 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from soar_client.base import ClientBase
 from soar_client.core import UnaryRetry
-from soar_client.errors import from_rpc_error
+from soar_client.errors import PreconditionError, from_rpc_error
 from soar_client.gravity import gravity_message
 from soar_client.options import ClientOptions
 from soar_client.priors import motion_message, pose_prior_message
 from soar_client.proto import localization_pb2 as pb
 from soar_client.proto import localization_pb2_grpc as pb_grpc
 from soar_client.results import LocalizeResult, MapInfo, StreamItem, map_from_proto, result_from_proto
+from soar_client.sensor_image import SensorIntrinsics
 from soar_client.stream import ResumableStream, ScanInput, scan_gravity
 
 T = TypeVar("T")
@@ -118,6 +119,8 @@ class Client(ClientBase):
         pose_yaw_sigma_deg: float | None = None,
         angular_rate: Sequence[float] | None = None,
         velocity: Sequence[float] | None = None,
+        sensor: SensorIntrinsics | None = None,
+        ranges: np.ndarray | None = None,
     ) -> LocalizeResult:
         """Localize one scan ((N, 3) or organized (B, C, 3) float metres, sensor frame).
 
@@ -127,27 +130,35 @@ class Client(ClientBase):
         ``pose_prior`` (x, y, z in the map frame, with ``pose_sigma_m`` and optionally
         ``pose_yaw_deg`` / ``pose_yaw_sigma_deg``) asks the server to track near it (the
         result's ``mode``); ``angular_rate`` (rad/s) and ``velocity`` (m/s) are the sweep's
-        motion in the sensor frame, for deskewing."""
+        motion in the sensor frame, for deskewing.
+
+        ``sensor`` (the LiDAR's ``SensorIntrinsics``, e.g. ``from_ouster(metadata)``) makes an
+        organized scan of it go as ``sensor-range`` under the automatic encoding (None or
+        ``"auto"``): the intrinsics with this client's first scan of the sensor, its id alone
+        after that; ``ranges`` (beams, columns) metres spare measuring them from the points.
+        A server that answers that it lacks them (restarted) gets the scan again with them,
+        once; ``bytes_sent`` then counts both requests."""
         prior = gravity_message(gravity, roll_pitch_deg, gravity_sigma_deg)  # bad input fails here
         near = pose_prior_message(pose_prior, pose_sigma_m, pose_yaw_deg, pose_yaw_sigma_deg)
         motion = motion_message(angular_rate, velocity)
         info = self.get_map(map_id, timeout=timeout) if prepare else None
-        q = self._prepare(points, info, encoding, bandwidth_kbps, prepare)
-        req = pb.LocalizeRequest(
-            map_id=map_id,
-            request_id=request_id or uuid.uuid4().hex,
-            scan=pb.Scan(payload=q.payload),
-            map_version=map_version,
-            gravity=prior,
-            pose_prior=near,
-            motion=motion,
-        )
+        enc = self._sensor_encoder(sensor, points, encoding)
+        rid = request_id or uuid.uuid4().hex
+        q = self._prepare(points, info, encoding, bandwidth_kbps, prepare, enc, ranges)
+        req = self._localize_request(map_id, rid, q, map_version, prior, near, motion)
+        sent = req.ByteSize()
         t0 = time.perf_counter()
-        resp = self._call(self._stub.Localize, req, timeout, map_id)
+        try:
+            resp = self._call(self._stub.Localize, req, timeout, map_id)
+        except PreconditionError as err:
+            if not self._resend_intrinsics(err, q, enc):
+                raise
+            q = self._prepare(points, info, encoding, bandwidth_kbps, prepare, enc, ranges)
+            req = self._localize_request(map_id, rid, q, map_version, prior, near, motion)
+            sent += req.ByteSize()
+            resp = self._call(self._stub.Localize, req, timeout, map_id)
         latency = (time.perf_counter() - t0) * 1000.0
-        return result_from_proto(
-            resp.result, bytes_sent=req.ByteSize(), encoding=q.encoding, latency_ms=latency
-        )
+        return result_from_proto(resp.result, bytes_sent=sent, encoding=q.encoding, latency_ms=latency)
 
     def localize_stream(
         self,

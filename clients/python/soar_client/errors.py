@@ -42,6 +42,18 @@ class AuthError(SoarError):
     """Missing or wrong token (UNAUTHENTICATED, PERMISSION_DENIED)."""
 
 
+class PreconditionError(SoarError):
+    """The server cannot take the request as it stands, and the caller can put that right
+    (FAILED_PRECONDITION): a pinned map version it does not serve, or a ``sensor-range`` scan
+    naming a sensor whose intrinsics it does not hold (``unknown_sensor``; resend them)."""
+
+    @property
+    def unknown_sensor(self) -> bool:
+        from soar_client.codec import is_unknown_sensor
+
+        return is_unknown_sensor(self.message)
+
+
 _BY_CODE: dict[grpc.StatusCode, type[SoarError]] = {
     grpc.StatusCode.INVALID_ARGUMENT: BadScanError,
     grpc.StatusCode.NOT_FOUND: UnknownMapError,
@@ -50,6 +62,7 @@ _BY_CODE: dict[grpc.StatusCode, type[SoarError]] = {
     grpc.StatusCode.UNAVAILABLE: UnavailableError,
     grpc.StatusCode.UNAUTHENTICATED: AuthError,
     grpc.StatusCode.PERMISSION_DENIED: AuthError,
+    grpc.StatusCode.FAILED_PRECONDITION: PreconditionError,
 }
 _CODE_BY_NUMBER = {c.value[0]: c for c in grpc.StatusCode}
 

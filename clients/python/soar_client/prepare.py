@@ -21,6 +21,8 @@ from soar_client.voxels import voxel_index
 SLOW_LINK_KBPS = 2_000.0
 # Links faster than this (loopback, a wired LAN) take raw float32: nothing to gain.
 FAST_LINK_KBPS = 1_000_000.0
+# The encoding that lets preparation choose (the same as giving none).
+AUTO = "auto"
 
 
 @dataclass(frozen=True)
@@ -30,6 +32,8 @@ class Prepared:
     payload: bytes
     encoding: str
     num_points: int
+    # sensor-range: whether the payload carries the sensor's intrinsics, not just its id.
+    with_intrinsics: bool = False
 
 
 def range_mask(points: np.ndarray, min_range: float, max_range: float) -> np.ndarray:
@@ -136,18 +140,19 @@ def prepare_query(
 ) -> Prepared:
     """Crop, voxel-downsample and encode a scan for ``info``'s map.
 
-    ``encoding`` forces one; otherwise, for an organized scan of a ``sensor`` whose
-    intrinsics the client knows, ``sensor-range`` (the range channel alone, the intrinsics
-    sent once; ``ranges`` (beams, columns) in metres if the caller has them, else measured
-    from the points); for other scans the smallest of zstd-q and (organized) range-image.
-    The bandwidth hint raises the zstd level on a slow link and sends raw float32 on a link
-    so fast that encoding would cost more than it saves.
+    ``encoding`` forces one (``"auto"`` or None lets it choose); otherwise, for an
+    organized scan of a ``sensor`` whose intrinsics the client knows, ``sensor-range`` (the
+    range channel alone, the intrinsics sent once; ``ranges`` (beams, columns) in metres if
+    the caller has them, else measured from the points); for other scans the smallest of
+    zstd-q and (organized) range-image. The bandwidth hint raises the zstd level on a slow
+    link and sends raw float32 on a link so fast that encoding would cost more than it saves.
 
     ``times`` (seconds within the sweep, for deskewing) ride along: one per point (N,), per
     cell of an organized scan (B, C), or for a known sensor one per firing column (C,);
     a voxel mean carries its members' mean time."""
     arr = np.asarray(points)
     organized = arr.ndim == 3 and arr.shape[2] == 3 and arr.shape[0] > 1
+    encoding = None if encoding == AUTO else encoding
     if encoding is not None and encoding not in codec.ENCODINGS:
         raise CodecError(f"unknown encoding {encoding!r}; expected one of {', '.join(codec.ENCODINGS)}")
     if encoding == "range-image" and not organized:
@@ -225,5 +230,5 @@ def _sensor_query(
         payload = sensor.encode(r, column_times=t)  # one time per firing column
     else:
         payload = sensor.encode(r, times=t)
-    n = codec.peek_header(payload, max_points=2**32, max_bytes=len(payload)).num_points
-    return Prepared(payload, "sensor-range", n)
+    h = codec.peek_header(payload, max_points=2**32, max_bytes=len(payload))
+    return Prepared(payload, "sensor-range", h.num_points, bool(h.flags & codec.FLAG_INTRINSICS))
