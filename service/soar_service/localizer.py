@@ -12,11 +12,16 @@ points were sent.
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import math
 import time
 import uuid
+from collections.abc import Iterator
 from concurrent.futures import Future
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -49,6 +54,74 @@ FILE_FORMATS = ("pcd", "ply", "bin", "npy")
 
 def new_request_id() -> str:
     return uuid.uuid4().hex[:16]
+
+
+@contextmanager
+def _as_service_errors(points: np.ndarray) -> Iterator[None]:
+    """The map's failures as the service's: its deadline, an unloadable map, unusable points
+    (e.g. too few after voxelization); a big scan's freed pages go back to the system."""
+    try:
+        yield
+    except ServiceError:
+        raise
+    except DeadlineExceeded as exc:
+        raise deadline(f"deadline exceeded during localization: {exc}") from exc
+    except MapError as exc:
+        raise unavailable(str(exc)) from exc
+    except ValueError as exc:
+        raise invalid(str(exc)) from exc
+    finally:
+        if len(points) >= memory.TRIM_AFTER_POINTS:
+            memory.trim()  # hand a big scan's freed pages back to the system now
+
+
+@dataclass(frozen=True)
+class _Job:
+    """One admitted scan and everything its answer reports about it."""
+
+    map_id: str
+    points: np.ndarray
+    times: np.ndarray | None
+    request_id: str
+    deadline_at: float
+    version: str | None
+    decode_ms: float
+    received_at: float
+    queued_at: float
+    gravity: GravityPrior | None
+    pose_prior: PosePrior | None
+    motion: SweepMotion | None
+    prior_source: str
+
+    def timings(self, loc: Any, reduce_ms: float, started: float) -> dict[str, float]:
+        timings = {k: float(v) for k, v in dict(loc.timings).items()}
+        # The voxel reduction is preprocessing the service does on the map's behalf.
+        timings["preprocess_ms"] = timings.get("preprocess_ms", 0.0) + reduce_ms
+        timings["decode_ms"] = self.decode_ms
+        timings["queue_ms"] = 1000.0 * (started - self.queued_at)
+        timings["total_ms"] = 1000.0 * (time.monotonic() - self.received_at)
+        return timings
+
+    def outcome(self, map_version: str, loc: Any, reduce_ms: float, started: float) -> LocalizeOutcome:
+        """The map's localization of this scan as the answer both front ends send."""
+        return LocalizeOutcome(
+            request_id=self.request_id,
+            map_id=self.map_id,
+            map_version=map_version,
+            success=bool(loc.success),
+            pose=np.asarray(loc.pose, dtype=np.float64).reshape(4, 4),
+            num_points=len(self.points),  # as received; the map saw the bounded scan
+            num_correspondences=int(loc.num_correspondences),
+            num_inliers=int(loc.num_inliers),
+            inlier_ratio=float(loc.inlier_ratio),
+            confidence=float(loc.confidence),
+            timings=self.timings(loc, reduce_ms, started),
+            gravity_source=str(getattr(loc, "gravity_source", "none")),
+            status=str(getattr(loc, "status", "localized" if loc.success else "failed")),
+            mode=str(getattr(loc, "mode", "global")),
+            deskewed=bool(getattr(loc, "deskewed", False)),
+            prior_source=self.prior_source if self.pose_prior is not None else "none",
+        )
 
 
 class Localizer:
@@ -132,6 +205,12 @@ class Localizer:
             remaining_s = s.default_deadline_s
         return time.monotonic() + min(max(0.0, remaining_s), s.max_deadline_s)
 
+    def require_map(self, map_id: str) -> None:
+        """A well-formed id of a map in the store, else INVALID_ARGUMENT / NOT_FOUND: both
+        front ends ask before reading the scan, so a bad map costs no decoding."""
+        check_map_id(map_id)
+        self.registry.require(map_id)
+
     def submit(
         self,
         map_id: str,
@@ -152,69 +231,46 @@ class Localizer:
 
         `pose_prior` (the request's, or a stream's last fix) asks for tracking; `times` (per
         point, from the payload) with `motion` deskew the sweep before anything else."""
-        check_map_id(map_id)
-        self.registry.require(map_id)  # NOT_FOUND before taking a place in the queue
-        received_at = received_at if received_at is not None else time.monotonic()
-        queued_at = time.monotonic()
+        self.require_map(map_id)  # NOT_FOUND before taking a place in the queue
+        job = _Job(
+            map_id=map_id,
+            points=points,
+            times=times,
+            request_id=request_id,
+            deadline_at=deadline_at,
+            version=version or None,
+            decode_ms=decode_ms,
+            received_at=received_at if received_at is not None else time.monotonic(),
+            queued_at=time.monotonic(),
+            gravity=gravity,
+            pose_prior=pose_prior,
+            motion=motion,
+            prior_source=prior_source,
+        )
+        return self.executor.submit(functools.partial(self._run, job), deadline_at)
 
-        def job() -> LocalizeOutcome:
-            started = time.monotonic()
-            try:
-                with self.registry.lease(map_id, version or None) as model:
-                    t_red = time.perf_counter()
-                    scan, scan_times = scan_budget.bound_timed(
-                        points,
-                        times,
-                        scan_budget.voxel_size_of(model),
-                        self.settings,
-                        min_points=scan_budget.min_points_of(model),
-                    )
-                    reduce_ms = 1000.0 * (time.perf_counter() - t_red)
-                    loc = model.localize(
-                        scan,
-                        deadline=deadline_at,
-                        gravity=gravity,
-                        pose_prior=pose_prior,
-                        times=scan_times,
-                        motion=motion,
-                    )
-            except ServiceError:
-                raise
-            except DeadlineExceeded as exc:
-                raise deadline(f"deadline exceeded during localization: {exc}") from exc
-            except MapError as exc:
-                raise unavailable(str(exc)) from exc
-            except ValueError as exc:  # unusable points, e.g. too few after voxelization
-                raise invalid(str(exc)) from exc
-            finally:
-                if len(points) >= memory.TRIM_AFTER_POINTS:
-                    memory.trim()  # hand a big scan's freed pages back to the system now
-            timings = {k: float(v) for k, v in dict(loc.timings).items()}
-            # The voxel reduction is preprocessing the service does on the map's behalf.
-            timings["preprocess_ms"] = timings.get("preprocess_ms", 0.0) + reduce_ms
-            timings["decode_ms"] = decode_ms
-            timings["queue_ms"] = 1000.0 * (started - queued_at)
-            timings["total_ms"] = 1000.0 * (time.monotonic() - received_at)
-            return LocalizeOutcome(
-                request_id=request_id,
-                map_id=map_id,
-                map_version=model.version,
-                success=bool(loc.success),
-                pose=np.asarray(loc.pose, dtype=np.float64).reshape(4, 4),
-                num_points=len(points),  # as received; the map saw `scan`
-                num_correspondences=int(loc.num_correspondences),
-                num_inliers=int(loc.num_inliers),
-                inlier_ratio=float(loc.inlier_ratio),
-                confidence=float(loc.confidence),
-                timings=timings,
-                gravity_source=str(getattr(loc, "gravity_source", "none")),
-                status=str(getattr(loc, "status", "localized" if loc.success else "failed")),
-                mode=str(getattr(loc, "mode", "global")),
-                deskewed=bool(getattr(loc, "deskewed", False)),
-                prior_source=prior_source if pose_prior is not None else "none",
+    def _run(self, job: _Job) -> LocalizeOutcome:
+        """One admitted scan on a worker: lease the map, bound the scan, localize."""
+        started = time.monotonic()
+        with _as_service_errors(job.points), self.registry.lease(job.map_id, job.version) as model:
+            t_red = time.perf_counter()
+            scan, scan_times = scan_budget.bound_timed(
+                job.points,
+                job.times,
+                scan_budget.voxel_size_of(model),
+                self.settings,
+                min_points=scan_budget.min_points_of(model),
             )
-
-        return self.executor.submit(job, deadline_at)
+            reduce_ms = 1000.0 * (time.perf_counter() - t_red)
+            loc = model.localize(
+                scan,
+                deadline=job.deadline_at,
+                gravity=job.gravity,
+                pose_prior=job.pose_prior,
+                times=scan_times,
+                motion=job.motion,
+            )
+        return job.outcome(model.version, loc, reduce_ms, started)
 
     async def outcome(self, future: Future[LocalizeOutcome], deadline_at: float) -> LocalizeOutcome:
         """Await the outcome on the event loop until the deadline (then DEADLINE_EXCEEDED).
