@@ -16,8 +16,8 @@ import contextlib
 import logging
 import threading
 import time
-from collections.abc import AsyncIterator, Callable
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import AsyncGenerator, AsyncIterator, Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, TypeVar
 
 import grpc
@@ -28,14 +28,13 @@ from soar_client.proto import admin_pb2, admin_pb2_grpc
 from soar_client.proto import localization_pb2 as pb
 from soar_client.proto import localization_pb2_grpc as pb_grpc
 from soar_service.auth import check_bearer
+from soar_service.calls import Priors, Scan, elapsed_ms, record_call, submit_scan
 from soar_service.errors import ServiceError
 from soar_service.executor import AdmissionExecutor
-from soar_service.gravity import from_proto as gravity_from_proto
 from soar_service.grpc_extras import DecodeAsInvalidArgument, enable_reflection
 from soar_service.localizer import Localizer, new_request_id
 from soar_service.metrics import ServiceMetrics
-from soar_service.priors import motion_from_proto, pose_prior_from_proto
-from soar_service.registry import MapRegistry, check_map_id
+from soar_service.registry import MapRegistry
 from soar_service.results import LocalizeOutcome
 from soar_service.settings import Settings
 from soar_service.stream_limits import InFlight, StreamLimits
@@ -89,31 +88,27 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
     async def _off_loop(self, fn: Callable[..., T], *args: Any) -> T:
         return await asyncio.get_running_loop().run_in_executor(self.decode_pool, fn, *args)
 
-    def _prepare(self, req: Any, request_id: str, deadline_at: float, track: StreamTrack | None):
+    def _prepare(
+        self, req: Any, request_id: str, deadline_at: float, track: StreamTrack | None
+    ) -> Future[LocalizeOutcome]:
         """Check, decode and admit one request (runs in the decode pool): the job's future."""
         received = time.monotonic()
-        check_map_id(req.map_id)
-        self.registry.require(req.map_id)
-        gravity = gravity_from_proto(req)
-        prior, source = pose_prior_from_proto(req), "request"
-        if prior is None and track is not None:
-            prior, source = track.prior(received), "stream"
-        motion = motion_from_proto(req)
+        self.localizer.require_map(req.map_id)
+        priors, source = Priors.from_proto(req), "request"
+        if priors.pose is None and track is not None:
+            priors.pose, source = track.prior(received), "stream"
         t0 = time.monotonic()
         points, times = self.localizer.decode_timed(req.scan.payload, req.scan.content_type)
-        decode_ms = 1000.0 * (time.monotonic() - t0)
-        return self.localizer.submit(
+        scan = Scan(points, times, elapsed_ms(t0))
+        return submit_scan(
+            self.localizer,
             req.map_id,
-            points,
+            scan,
+            priors,
             request_id=request_id,
             deadline_at=deadline_at,
-            version=req.map_version or None,
-            decode_ms=decode_ms,
+            version=req.map_version,
             received_at=received,
-            gravity=gravity,
-            pose_prior=prior,
-            motion=motion,
-            times=times,
             prior_source=source,
         )
 
@@ -130,21 +125,7 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
     def _record(
         self, transport: str, req: Any, rid: str, code: str, outcome: LocalizeOutcome | None, t0: float
     ) -> None:
-        latency_ms = 1000.0 * (time.monotonic() - t0)
-        self.metrics.observe(transport, req.map_id, code, outcome)
-        log.info(
-            "localize %s %s",
-            req.map_id,
-            code,
-            extra={
-                "request_id": rid,
-                "map_id": req.map_id,
-                "code": code,
-                "latency_ms": round(latency_ms, 2),
-                "transport": transport,
-                "mode": outcome.mode if outcome is not None else None,
-            },
-        )
+        record_call(self.metrics, log, transport, req.map_id, rid, code, outcome, t0)
 
     async def Localize(
         self, request: pb.LocalizeRequest, context: grpc.aio.ServicerContext
@@ -174,78 +155,56 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
     async def LocalizeStream(
         self, request_iterator: AsyncIterator[pb.LocalizeStreamRequest], context: grpc.aio.ServicerContext
     ) -> AsyncIterator[pb.LocalizeStreamResponse]:
-        held = contextlib.ExitStack()  # this stream's slot and its place among calls in flight
+        held = await self._hold_stream(context)
+        if held is None:
+            return
+        try:
+            session = _StreamSession(self, self._stream_track(), self.settings.stream_concurrency)
+            # aclosing: a client that goes away ends the session's reader and tasks now, not
+            # whenever the abandoned generator is collected.
+            async with contextlib.aclosing(session.run(request_iterator)) as answers:
+                async for resp in answers:
+                    yield resp
+        finally:
+            held.close()
+
+    async def _hold_stream(self, context: grpc.aio.ServicerContext) -> contextlib.ExitStack | None:
+        """This stream's slot and its place among calls in flight, or None: refused (aborted)."""
+        held = contextlib.ExitStack()
         try:
             held.enter_context(self.streams.open(context.peer()))
         except ServiceError as err:
             await _abort(context, err)
-            return
+            return None
         held.enter_context(self.inflight)
+        return held
+
+    def _stream_track(self) -> StreamTrack:
+        """A stream's own track: its fixes become the pose prior of its next scans."""
         s = self.settings
-        track = StreamTrack(
+        return StreamTrack(
             speed_mps=s.track_speed_mps,
             base_sigma_m=s.track_sigma_m,
             yaw_rate_dps=s.track_yaw_rate_dps,
             max_age_s=s.track_max_age_s,
         )
-        # Answers, and once the client's side ends, the number of requests it sent.
-        out: asyncio.Queue[pb.LocalizeStreamResponse | int] = asyncio.Queue()
-        slots = asyncio.Semaphore(s.stream_concurrency)  # bounded work per stream
-        tasks: set[asyncio.Task] = set()
-        failure: list[BaseException] = []
 
-        async def answer(req: Any) -> None:
-            t0 = time.monotonic()
-            rid = req.request_id or new_request_id()
-            try:
-                outcome = await self._localize(req, rid, None, track)
-                resp = pb.LocalizeStreamResponse(request_id=rid, result=outcome.to_proto())
-                self._record("grpc-stream", req, rid, "OK", outcome, t0)
-            except ServiceError as err:
-                error = pb.Error(code=err.grpc_code.value[0], message=err.message)
-                resp = pb.LocalizeStreamResponse(request_id=rid, error=error)
-                self._record("grpc-stream", req, rid, err.code, None, t0)
-            except Exception as exc:  # internal: still one answer per request
-                log.exception("stream request failed")
-                message = f"internal error: {type(exc).__name__}"
-                error = pb.Error(code=grpc.StatusCode.INTERNAL.value[0], message=message)
-                resp = pb.LocalizeStreamResponse(request_id=rid, error=error)
-            finally:
-                slots.release()
-            out.put_nowait(resp)
-
-        async def reader() -> None:
-            sent = 0
-            try:
-                async for req in request_iterator:
-                    await slots.acquire()
-                    sent += 1
-                    task = asyncio.create_task(answer(req))
-                    tasks.add(task)
-                    task.add_done_callback(tasks.discard)
-            except asyncio.CancelledError:
-                raise
-            except Exception as exc:  # an abort (unparsable message) or a broken stream
-                failure.append(exc)
-            out.put_nowait(sent)
-
-        read = asyncio.create_task(reader())
-        answered, total = 0, None
+    async def _stream_answer(self, req: Any, track: StreamTrack) -> pb.LocalizeStreamResponse:
+        """One stream request's answer: its result, or its error inline (the stream goes on)."""
+        t0 = time.monotonic()
+        rid = req.request_id or new_request_id()
         try:
-            while total is None or answered < total:
-                item = await out.get()
-                if isinstance(item, int):
-                    total = item
-                    continue
-                answered += 1
-                yield item
-            if failure and isinstance(failure[0], grpc.aio.AbortError):
-                raise failure[0]
-        finally:
-            read.cancel()
-            for task in list(tasks):
-                task.cancel()
-            held.close()
+            outcome = await self._localize(req, rid, None, track)
+            resp = pb.LocalizeStreamResponse(request_id=rid, result=outcome.to_proto())
+            self._record("grpc-stream", req, rid, "OK", outcome, t0)
+            return resp
+        except ServiceError as err:
+            resp = _stream_error(rid, err.grpc_code, err.message)
+            self._record("grpc-stream", req, rid, err.code, None, t0)
+            return resp
+        except Exception as exc:  # internal: still one answer per request
+            log.exception("stream request failed")
+            return _stream_error(rid, grpc.StatusCode.INTERNAL, f"internal error: {type(exc).__name__}")
 
     async def ListMaps(
         self, request: pb.ListMapsRequest, context: grpc.aio.ServicerContext
@@ -268,6 +227,68 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
         except ServiceError as err:
             await _abort(context, err)
             raise
+
+
+def _stream_error(rid: str, code: grpc.StatusCode, message: str) -> pb.LocalizeStreamResponse:
+    return pb.LocalizeStreamResponse(request_id=rid, error=pb.Error(code=code.value[0], message=message))
+
+
+class _StreamSession:
+    """The books of one open LocalizeStream: requests are answered concurrently (at most
+    ``concurrency`` at a time, so one stream cannot take every worker) and each answer is
+    yielded as it comes; the stream ends once every request the client sent is answered."""
+
+    def __init__(self, servicer: LocalizationServicer, track: StreamTrack, concurrency: int) -> None:
+        self.servicer = servicer
+        self.track = track
+        # Answers, and once the client's side ends, the number of requests it sent.
+        self.out: asyncio.Queue[pb.LocalizeStreamResponse | int] = asyncio.Queue()
+        self.slots = asyncio.Semaphore(concurrency)  # bounded work per stream
+        self.tasks: set[asyncio.Task] = set()
+        self.failure: list[BaseException] = []
+
+    async def _answer(self, req: Any) -> None:
+        try:
+            resp = await self.servicer._stream_answer(req, self.track)
+        finally:
+            self.slots.release()
+        self.out.put_nowait(resp)
+
+    async def _read(self, request_iterator: AsyncIterator[Any]) -> None:
+        sent = 0
+        try:
+            async for req in request_iterator:
+                await self.slots.acquire()
+                sent += 1
+                task = asyncio.create_task(self._answer(req))
+                self.tasks.add(task)
+                task.add_done_callback(self.tasks.discard)
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:  # an abort (unparsable message) or a broken stream
+            self.failure.append(exc)
+        self.out.put_nowait(sent)
+
+    async def run(
+        self, request_iterator: AsyncIterator[Any]
+    ) -> AsyncGenerator[pb.LocalizeStreamResponse, None]:
+        """Every answer of the stream, as each comes; an unparsable request ends it (abort)."""
+        read = asyncio.create_task(self._read(request_iterator))
+        answered, total = 0, None
+        try:
+            while total is None or answered < total:
+                item = await self.out.get()
+                if isinstance(item, int):
+                    total = item
+                    continue
+                answered += 1
+                yield item
+            if self.failure and isinstance(self.failure[0], grpc.aio.AbortError):
+                raise self.failure[0]
+        finally:
+            read.cancel()
+            for task in list(self.tasks):
+                task.cancel()
 
 
 class AdminServicer(admin_pb2_grpc.AdminServiceServicer):

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 from collections.abc import AsyncGenerator
-from dataclasses import dataclass
 from pathlib import PurePath
 
 import numpy as np
@@ -30,9 +29,9 @@ from starlette.formparsers import MultiPartException, MultiPartParser
 from starlette.requests import ClientDisconnect, Request
 
 from soar.geometry.gravity import GravityPrior
-from soar.pose.tracking import PosePrior
 from soar_service import gravity as wire_gravity
 from soar_service import priors as wire_priors
+from soar_service.calls import Priors
 from soar_service.errors import ServiceError, invalid
 from soar_service.localizer import FILE_CONTENT_TYPES, FILE_FORMATS, Localizer
 
@@ -92,25 +91,6 @@ def _json_points(doc: dict) -> np.ndarray:
         return np.asarray(pts, dtype=np.float64).reshape(-1, 3) if pts else np.zeros((0, 3))
     except OverflowError:  # an integer with hundreds of digits
         raise invalid('"points" has a coordinate out of range') from None
-
-
-@dataclass
-class Priors:
-    """What a request says besides its points: gravity, a pose prior, the sweep's motion."""
-
-    gravity: GravityPrior | None = None
-    pose: PosePrior | None = None
-    motion: wire_priors.SweepMotion | None = None
-
-    def merged(self, outside: Priors) -> Priors:
-        """The body's priors with those beside it (query, headers); each may come once only."""
-        for name in ("gravity", "pose", "motion"):
-            if getattr(self, name) is not None and getattr(outside, name) is not None:
-                what = {"gravity": "gravity", "pose": "pose_prior", "motion": "motion"}[name]
-                raise invalid(f"{what} is given twice: in the JSON body and as a query parameter or header")
-        return Priors(
-            self.gravity or outside.gravity, self.pose or outside.pose, self.motion or outside.motion
-        )
 
 
 def _json_scan(body: bytes) -> tuple[np.ndarray, Priors]:

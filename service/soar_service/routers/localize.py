@@ -4,18 +4,22 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass
 from typing import Annotated
 
-from fastapi import APIRouter, Header, Query, Request
+from fastapi import APIRouter, Depends, Header, Query, Request
 from fastapi.responses import JSONResponse
 
+from soar_service.calls import Scan, elapsed_ms, record_call, submit_scan
 from soar_service.errors import ServiceError, invalid
-from soar_service.registry import check_map_id
-from soar_service.rest_deps import LocalizerDep, MetricsDep, RegistryDep, RequestIdDep, SettingsDep
+from soar_service.localizer import Localizer
+from soar_service.rest_deps import LocalizerDep, MetricsDep, RequestIdDep, SettingsDep
 from soar_service.rest_errors import error_response
 from soar_service.rest_models import LocalizeResponseModel
 from soar_service.rest_scans import SCAN_CONTENT_TYPE, read_body, scan_from_request
+from soar_service.results import LocalizeOutcome
 from soar_service.routers.responses import ERROR_RESPONSES
+from soar_service.settings import Settings
 
 log = logging.getLogger("soar_service.rest")
 
@@ -73,21 +77,16 @@ LOCALIZE_BODY = {
 }
 
 
-@router.post(
-    "/{map_id}/localize",
-    response_model=LocalizeResponseModel,
-    responses=ERROR_RESPONSES,
-    openapi_extra=LOCALIZE_BODY,
-    summary="Localize one scan in a map",
-)
-async def localize(
-    request: Request,
-    map_id: str,
-    settings: SettingsDep,
-    registry: RegistryDep,
-    localizer: LocalizerDep,
-    metrics: MetricsDep,
-    rid: RequestIdDep,
+@dataclass(frozen=True)
+class LocalizeParams:
+    """What the route itself reads of its query parameters and headers."""
+
+    format: str | None
+    version: str | None
+    timeout_ms: int | None
+
+
+def localize_params(
     format: Annotated[str | None, Query(description="bin | pcd | ply | npy for octet-stream bodies")] = None,
     version: Annotated[str | None, Query(description="require this map version")] = None,
     gravity: Annotated[
@@ -118,49 +117,74 @@ async def localize(
         str | None, Header(description="sweep motion: wx,wy,wz;vx,vy,vz (rad/s; m/s, sensor frame)")
     ] = None,
     x_request_timeout_ms: Annotated[int | None, Header(description="deadline in milliseconds")] = None,
+) -> LocalizeParams:
+    """The route's query parameters and headers, declared in one place so that OpenAPI
+    documents them and FastAPI checks their types. The priors among them are read where the
+    body's own are (``rest_scans.scan_from_request``), so a prior given twice is refused."""
+    return LocalizeParams(format, version, x_request_timeout_ms)
+
+
+@router.post(
+    "/{map_id}/localize",
+    response_model=LocalizeResponseModel,
+    responses=ERROR_RESPONSES,
+    openapi_extra=LOCALIZE_BODY,
+    summary="Localize one scan in a map",
+)
+async def localize(
+    request: Request,
+    map_id: str,
+    settings: SettingsDep,
+    localizer: LocalizerDep,
+    metrics: MetricsDep,
+    rid: RequestIdDep,
+    params: Annotated[LocalizeParams, Depends(localize_params)],
 ) -> JSONResponse:
     t0 = time.monotonic()
     code, outcome = "OK", None
     try:
-        if x_request_timeout_ms is not None and x_request_timeout_ms <= 0:
-            raise invalid("X-Request-Timeout-Ms must be a positive number of milliseconds")
-        remaining = x_request_timeout_ms / 1000.0 if x_request_timeout_ms is not None else None
-        deadline_at = localizer.deadline_at(remaining)
-        check_map_id(map_id)
-        registry.require(map_id)
-        body = await read_body(request, settings.max_message_bytes)
-        t_dec = time.monotonic()
-        # The priors (gravity, pose, motion: query and headers above) are read there, beside the body's.
-        points, priors = await scan_from_request(request, body, localizer, format)
-        decode_ms = 1000.0 * (time.monotonic() - t_dec)
-        fut = localizer.submit(
-            map_id,
-            points,
-            request_id=rid,
-            deadline_at=deadline_at,
-            version=version,
-            decode_ms=decode_ms,
-            received_at=t0,
-            gravity=priors.gravity,
-            pose_prior=priors.pose,
-            motion=priors.motion,
-        )
-        outcome = await localizer.outcome(fut, deadline_at)
+        outcome = await _localize_upload(request, map_id, params, settings, localizer, rid, t0)
         return JSONResponse(outcome.to_json())
     except ServiceError as err:
         code = err.code
         return error_response(request, err)
     finally:
-        metrics.observe("rest", map_id, code, outcome)
-        log.info(
-            "localize %s %s",
-            map_id,
-            code,
-            extra={
-                "request_id": rid,
-                "map_id": map_id,
-                "code": code,
-                "transport": "rest",
-                "latency_ms": round(1000.0 * (time.monotonic() - t0), 2),
-            },
-        )
+        record_call(metrics, log, "rest", map_id, rid, code, outcome, t0)
+
+
+def _remaining_s(timeout_ms: int | None) -> float | None:
+    """X-Request-Timeout-Ms as seconds left (None: the service's default deadline)."""
+    if timeout_ms is not None and timeout_ms <= 0:
+        raise invalid("X-Request-Timeout-Ms must be a positive number of milliseconds")
+    return timeout_ms / 1000.0 if timeout_ms is not None else None
+
+
+async def _localize_upload(
+    request: Request,
+    map_id: str,
+    params: LocalizeParams,
+    settings: Settings,
+    localizer: Localizer,
+    rid: str,
+    received_at: float,
+) -> LocalizeOutcome:
+    """Deadline, map, body, scan and priors, then the localization: the map is asked for
+    before the body is read, so a bad one costs no upload."""
+    deadline_at = localizer.deadline_at(_remaining_s(params.timeout_ms))
+    localizer.require_map(map_id)
+    body = await read_body(request, settings.max_message_bytes)
+    t_dec = time.monotonic()
+    # The priors (gravity, pose, motion: query and headers above) are read there, beside the body's.
+    points, priors = await scan_from_request(request, body, localizer, params.format)
+    scan = Scan(points, None, elapsed_ms(t_dec))
+    fut = submit_scan(
+        localizer,
+        map_id,
+        scan,
+        priors,
+        request_id=rid,
+        deadline_at=deadline_at,
+        version=params.version,
+        received_at=received_at,
+    )
+    return await localizer.outcome(fut, deadline_at)
