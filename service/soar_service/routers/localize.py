@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Header, Query, Request
 from fastapi.responses import JSONResponse
@@ -15,7 +15,7 @@ from soar_service.errors import ServiceError, invalid
 from soar_service.localizer import Localizer
 from soar_service.rest_deps import LocalizerDep, MetricsDep, RequestIdDep, SettingsDep
 from soar_service.rest_errors import error_response
-from soar_service.rest_models import LocalizeResponseModel
+from soar_service.rest_models import ErrorBody, LocalizeResponseModel
 from soar_service.rest_scans import SCAN_CONTENT_TYPE, read_body, scan_from_request
 from soar_service.results import LocalizeOutcome
 from soar_service.routers.responses import ERROR_RESPONSES
@@ -77,6 +77,16 @@ LOCALIZE_BODY = {
 }
 
 
+LOCALIZE_RESPONSES: dict[int | str, dict[str, Any]] = {
+    **ERROR_RESPONSES,
+    409: {
+        "model": ErrorBody,
+        "description": "FAILED_PRECONDITION: a pinned version that is not served, or a sensor-range "
+        "scan naming a sensor id whose intrinsics the server lacks (resend them)",
+    },
+}
+
+
 @dataclass(frozen=True)
 class LocalizeParams:
     """What the route itself reads of its query parameters and headers."""
@@ -127,7 +137,7 @@ def localize_params(
 @router.post(
     "/{map_id}/localize",
     response_model=LocalizeResponseModel,
-    responses=ERROR_RESPONSES,
+    responses=LOCALIZE_RESPONSES,
     openapi_extra=LOCALIZE_BODY,
     summary="Localize one scan in a map",
 )
