@@ -551,6 +551,31 @@ def peek_header(
     payload: bytes, *, max_points: int = DEFAULT_MAX_POINTS, max_bytes: int = DEFAULT_MAX_BYTES
 ) -> Header:
     """Parse and check the header (and range-image dimensions) without touching the body."""
+    total = _checked_length(payload, max_bytes)
+    magic, version, enc_id, flags, n, step, plen, blen = _HEADER.unpack_from(payload, 0)
+    encoding = _checked_fixed_fields(magic, version, enc_id, flags, n, plen, blen, total, max_points)
+    if encoding != "raw-f32":
+        _check_step_decoded(step)
+    time_step, time_bytes, off = _time_descriptor(payload, flags, plen, blen)
+    own = plen - (off - HEADER_BYTES)  # the encoding's own parameters
+    beams = columns = 0
+    if encoding == "range-image":
+        beams, columns = _range_image_dims(payload, off, own, flags, n)
+    elif encoding == "sensor-range":
+        sid, beams, columns, rbytes, fbytes = _sensor_range_params(
+            payload, off, own, flags, n, blen, time_bytes
+        )
+        return Header(
+            encoding, version, flags, n, step, plen, blen, total, beams, columns, time_step, time_bytes,
+            sid, rbytes, fbytes,
+        )  # fmt: skip
+    elif own != 0:
+        raise CodecError(f"{encoding} takes no parameters, got {own} bytes")
+    return Header(encoding, version, flags, n, step, plen, blen, total, beams, columns, time_step, time_bytes)
+
+
+def _checked_length(payload: bytes, max_bytes: int) -> int:
+    """The payload's length: bytes-like, within ``max_bytes``, holding at least a header."""
     if not isinstance(payload, bytes | bytearray | memoryview):
         raise CodecError(f"payload must be bytes, got {type(payload).__name__}")
     total = len(payload)
@@ -558,7 +583,21 @@ def peek_header(
         raise CodecError(f"payload of {total} bytes exceeds the limit of {max_bytes}")
     if total < HEADER_BYTES:
         raise CodecError(f"payload of {total} bytes is shorter than the {HEADER_BYTES}-byte header")
-    magic, version, enc_id, flags, n, step, plen, blen = _HEADER.unpack_from(payload, 0)
+    return total
+
+
+def _checked_fixed_fields(
+    magic: bytes,
+    version: int,
+    enc_id: int,
+    flags: int,
+    n: int,
+    plen: int,
+    blen: int,
+    total: int,
+    max_points: int,
+) -> str:
+    """The fixed header's fields checked against this decoder and the payload -> the encoding."""
     if magic != MAGIC:
         raise CodecError(f"bad magic {bytes(magic)!r}; not a SOAR scan payload")
     if version != VERSION:
@@ -574,56 +613,62 @@ def peek_header(
     encoding = ENCODINGS[enc_id]
     if encoding != "sensor-range" and flags & (FLAG_INTRINSICS | FLAG_COLUMN_TIMES | FLAG_REFLECTIVITY):
         raise CodecError(f"flags 0x{flags:04x} are for sensor-range payloads only")
-    if encoding != "raw-f32":
-        _check_step_decoded(step)
-    time_step, time_bytes, off = 0.0, 0, HEADER_BYTES
-    if flags & FLAG_TIMES:
-        if plen < _TIMES.size:
-            raise CodecError("time channel descriptor is truncated")
-        time_step, time_bytes = _TIMES.unpack_from(payload, HEADER_BYTES)
-        if not math.isfinite(time_step) or time_step <= 0.0:
-            raise CodecError(f"time step {time_step} is not a positive finite number")
-        if time_bytes > blen:
-            raise CodecError(f"time channel of {time_bytes} bytes is longer than the {blen}-byte body")
-        off += _TIMES.size
-    own = plen - (off - HEADER_BYTES)  # the encoding's own parameters
-    beams = columns = 0
-    if encoding == "range-image":
-        if own < _RI_DIMS.size:
-            raise CodecError("range-image parameters are truncated")
-        beams, columns = _RI_DIMS.unpack_from(payload, off)
-        az_len = _RI_UNIFORM.size if flags & FLAG_UNIFORM_AZIMUTH else 4 * columns
-        az_len += _RI_ROTATION.size if flags & FLAG_ROTATED else 0
-        if beams == 0 or columns == 0:
-            raise CodecError(f"range image of {beams} x {columns} cells is empty")
-        if own != _RI_DIMS.size + 4 * beams + az_len:
-            raise CodecError(f"range-image parameters are {own} bytes, {beams} x {columns} needs more")
-        if n > beams * columns:
-            raise CodecError(f"{n} points do not fit a {beams} x {columns} range image")
-    elif encoding == "sensor-range":
-        if own < _SR_PARAMS.size:
-            raise CodecError("sensor-range parameters are truncated")
-        sid, beams, columns, rbytes, fbytes = _SR_PARAMS.unpack_from(payload, off)
-        block = sensor_image.block_bytes(beams) if flags & FLAG_INTRINSICS else 0
-        if beams == 0 or columns == 0:
-            raise CodecError(f"range image of {beams} x {columns} cells is empty")
-        if own != _SR_PARAMS.size + block:
-            raise CodecError(f"sensor-range parameters are {own} bytes, expected {_SR_PARAMS.size + block}")
-        if rbytes + fbytes + time_bytes != blen:
-            raise CodecError(
-                f"sensor-range channels declare {rbytes + fbytes + time_bytes} bytes, body is {blen}"
-            )
-        if bool(fbytes) != bool(flags & FLAG_REFLECTIVITY):
-            raise CodecError("sensor-range reflectivity flag and length disagree")
-        if n > beams * columns:
-            raise CodecError(f"{n} points do not fit a {beams} x {columns} range image")
-        return Header(
-            encoding, version, flags, n, step, plen, blen, total, beams, columns, time_step, time_bytes,
-            sid, rbytes, fbytes,
-        )  # fmt: skip
-    elif own != 0:
-        raise CodecError(f"{encoding} takes no parameters, got {own} bytes")
-    return Header(encoding, version, flags, n, step, plen, blen, total, beams, columns, time_step, time_bytes)
+    return encoding
+
+
+def _time_descriptor(payload: bytes, flags: int, plen: int, blen: int) -> tuple[float, int, int]:
+    """(time step, time channel bytes, where the encoding's parameters start); (0, 0, header)
+    without a time channel."""
+    if not flags & FLAG_TIMES:
+        return 0.0, 0, HEADER_BYTES
+    if plen < _TIMES.size:
+        raise CodecError("time channel descriptor is truncated")
+    time_step, time_bytes = _TIMES.unpack_from(payload, HEADER_BYTES)
+    if not math.isfinite(time_step) or time_step <= 0.0:
+        raise CodecError(f"time step {time_step} is not a positive finite number")
+    if time_bytes > blen:
+        raise CodecError(f"time channel of {time_bytes} bytes is longer than the {blen}-byte body")
+    return time_step, time_bytes, HEADER_BYTES + _TIMES.size
+
+
+def _range_image_dims(payload: bytes, off: int, own: int, flags: int, n: int) -> tuple[int, int]:
+    """A range image's (beams, columns), checked against its parameters' length and ``n``."""
+    if own < _RI_DIMS.size:
+        raise CodecError("range-image parameters are truncated")
+    beams, columns = _RI_DIMS.unpack_from(payload, off)
+    az_len = _RI_UNIFORM.size if flags & FLAG_UNIFORM_AZIMUTH else 4 * columns
+    az_len += _RI_ROTATION.size if flags & FLAG_ROTATED else 0
+    if beams == 0 or columns == 0:
+        raise CodecError(f"range image of {beams} x {columns} cells is empty")
+    if own != _RI_DIMS.size + 4 * beams + az_len:
+        raise CodecError(f"range-image parameters are {own} bytes, {beams} x {columns} needs more")
+    if n > beams * columns:
+        raise CodecError(f"{n} points do not fit a {beams} x {columns} range image")
+    return beams, columns
+
+
+def _sensor_range_params(
+    payload: bytes, off: int, own: int, flags: int, n: int, blen: int, time_bytes: int
+) -> tuple[int, int, int, int, int]:
+    """A sensor range image's (sensor id, beams, columns, range bytes, reflectivity bytes),
+    checked against its parameters' length (the intrinsics block when flagged) and the body."""
+    if own < _SR_PARAMS.size:
+        raise CodecError("sensor-range parameters are truncated")
+    sid, beams, columns, rbytes, fbytes = _SR_PARAMS.unpack_from(payload, off)
+    block = sensor_image.block_bytes(beams) if flags & FLAG_INTRINSICS else 0
+    if beams == 0 or columns == 0:
+        raise CodecError(f"range image of {beams} x {columns} cells is empty")
+    if own != _SR_PARAMS.size + block:
+        raise CodecError(f"sensor-range parameters are {own} bytes, expected {_SR_PARAMS.size + block}")
+    if rbytes + fbytes + time_bytes != blen:
+        raise CodecError(
+            f"sensor-range channels declare {rbytes + fbytes + time_bytes} bytes, body is {blen}"
+        )
+    if bool(fbytes) != bool(flags & FLAG_REFLECTIVITY):
+        raise CodecError("sensor-range reflectivity flag and length disagree")
+    if n > beams * columns:
+        raise CodecError(f"{n} points do not fit a {beams} x {columns} range image")
+    return sid, beams, columns, rbytes, fbytes
 
 
 def _check_step_decoded(step: float) -> None:
