@@ -152,6 +152,26 @@ def prepare_query(
     a voxel mean carries its members' mean time."""
     arr = np.asarray(points)
     organized = arr.ndim == 3 and arr.shape[2] == 3 and arr.shape[0] > 1
+    encoding = _checked_encoding(encoding, organized, sensor)
+    fast = bandwidth_kbps is not None and bandwidth_kbps >= FAST_LINK_KBPS
+    if sensor is not None and organized and (encoding == "sensor-range" or (encoding is None and not fast)):
+        return _sensor_query(arr, ranges, info if prepare else None, sensor, times)
+    flat, t = _cloud(arr, times, info, prepare)
+    slow = bandwidth_kbps is not None and bandwidth_kbps < SLOW_LINK_KBPS
+    level = 15 if slow else 3  # measured: level 15 is ~3 % smaller than 3 on os1-128 scans, +20 ms
+    if encoding is None and fast:
+        encoding = "raw-f32"
+    if encoding == "raw-f32" or encoding == "zstd-q":
+        return Prepared(codec.encode(flat, encoding, step=step, level=level, times=t), encoding, len(flat))
+    candidates = [] if encoding == "range-image" else [("zstd-q", flat, t)]
+    if organized and (encoding == "range-image" or encoding is None):
+        cell_t = None if times is None else np.asarray(times, np.float64).reshape(arr.shape[:2])
+        candidates.append(("range-image", _organized_crop(arr, info if prepare else None), cell_t))
+    return _smallest(candidates, encoding, step, level)
+
+
+def _checked_encoding(encoding: str | None, organized: bool, sensor: SensorEncoder | None) -> str | None:
+    """The encoding asked for, None for the automatic choice; one the scan cannot take is refused."""
     encoding = None if encoding == AUTO else encoding
     if encoding is not None and encoding not in codec.ENCODINGS:
         raise CodecError(f"unknown encoding {encoding!r}; expected one of {', '.join(codec.ENCODINGS)}")
@@ -161,10 +181,14 @@ def prepare_query(
         raise CodecError(
             "sensor-range needs an organized (beams, columns, 3) scan and the sensor's intrinsics"
         )
-    fast = bandwidth_kbps is not None and bandwidth_kbps >= FAST_LINK_KBPS
-    if sensor is not None and organized and (encoding == "sensor-range" or (encoding is None and not fast)):
-        return _sensor_query(arr, ranges, info if prepare else None, sensor, times)
+    return encoding
 
+
+def _cloud(
+    arr: np.ndarray, times: np.ndarray | None, info: MapInfo | None, prepare: bool
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """The scan as (N, 3) points with their times: prepared, the finite points in the map's
+    range, one mean per voxel of its size."""
     flat, t = _flat_times(arr, times)
     if prepare:
         # No-return rows (NaN, inf) are not points: a prepared query drops them.
@@ -175,18 +199,14 @@ def prepare_query(
         flat, t = voxel_mean_times(flat[keep], None if t is None else t[keep], info.voxel_size_m)
     if not np.isfinite(flat).all():
         raise CodecError("points contain NaN or inf")
+    return flat, t
 
-    slow = bandwidth_kbps is not None and bandwidth_kbps < SLOW_LINK_KBPS
-    level = 15 if slow else 3  # measured: level 15 is ~3 % smaller than 3 on os1-128 scans, +20 ms
-    if encoding is None and bandwidth_kbps is not None and bandwidth_kbps >= FAST_LINK_KBPS:
-        encoding = "raw-f32"
-    if encoding == "raw-f32" or encoding == "zstd-q":
-        return Prepared(codec.encode(flat, encoding, step=step, level=level, times=t), encoding, len(flat))
 
-    candidates = [] if encoding == "range-image" else [("zstd-q", flat, t)]
-    if organized and (encoding == "range-image" or encoding is None):
-        cell_t = None if times is None else np.asarray(times, np.float64).reshape(arr.shape[:2])
-        candidates.append(("range-image", _organized_crop(arr, info if prepare else None), cell_t))
+def _smallest(
+    candidates: list[tuple[str, np.ndarray, np.ndarray | None]], encoding: str | None, step: float, level: int
+) -> Prepared:
+    """The smallest payload of the candidate (encoding, data, times); one that cannot encode
+    its data is skipped unless it was asked for."""
     best: Prepared | None = None
     for name, data, data_t in candidates:
         try:
