@@ -215,13 +215,26 @@ def _read_pcd(data: bytes) -> np.ndarray:
 # --------------------------------------------------------------------------- PLY
 
 
+# A PLY element: its name, its record count and its properties (name, type, list count type).
+_PlyElement = tuple[str, int, list[tuple[str, str, str | None]]]
+
+
 def _read_ply(data: bytes) -> np.ndarray:
     if not data.startswith(b"ply"):
         raise PointFileError("ply: missing 'ply' magic")
     lines, body_start = _split_header(data, b"end_header", "ply")
-    encoding = None
-    elements: list[tuple[str, int, list[tuple[str, str, str | None]]]] = []  # name, count, props
-    for line in lines[1:]:
+    encoding, elements = _ply_header(lines[1:])
+    vertex_index = _ply_vertex_index(elements)
+    if encoding == "ascii":
+        return _ply_ascii_vertices(data[body_start:], elements, vertex_index)
+    return _ply_binary_vertices(data, body_start, encoding == "binary_little_endian", elements, vertex_index)
+
+
+def _ply_header(lines: list[str]) -> tuple[str, list[_PlyElement]]:
+    """The header's format and elements (the lines after the magic), their types checked."""
+    encoding: str | None = None
+    elements: list[_PlyElement] = []
+    for line in lines:
         parts = line.split()
         if not parts or parts[0] in ("comment", "obj_info"):
             continue
@@ -244,40 +257,55 @@ def _read_ply(data: bytes) -> np.ndarray:
             raise PointFileError(f"ply: malformed header line {line!r}") from exc
         except ValueError as exc:
             raise PointFileError(f"ply: malformed header line {line!r} ({exc})") from exc
-    if encoding not in ("ascii", "binary_little_endian", "binary_big_endian"):
+    if encoding is None or encoding not in ("ascii", "binary_little_endian", "binary_big_endian"):
         raise PointFileError(f"ply: unknown format {encoding!r}")
     for _name, _count, props in elements:
         for pname, ptype, ctype in props:
             if ptype not in _PLY_TYPES or (ctype is not None and ctype not in _PLY_TYPES):
                 raise PointFileError(f"ply: unknown property type for {pname!r}")
+    return encoding, elements
+
+
+def _ply_vertex_index(elements: list[_PlyElement]) -> int:
+    """Which element holds the vertices: one with x, y, z and no list properties."""
     names = [e[0] for e in elements]
     if "vertex" not in names:
         raise PointFileError("ply: no vertex element")
     vertex_index = names.index("vertex")
-    _, n_vertex, vprops = elements[vertex_index]
+    vprops = elements[vertex_index][2]
     vnames = [p[0] for p in vprops]
     if not {"x", "y", "z"} <= set(vnames):
         raise PointFileError(f"ply: vertex element has no x, y, z (has {vnames})")
     if any(p[2] is not None for p in vprops):
         raise PointFileError("ply: list properties in the vertex element are not supported")
+    return vertex_index
 
-    if encoding == "ascii":
-        # One line per record: skip the records of the elements before the vertices.
-        skip = sum(e[1] for e in elements[:vertex_index])
-        body = data[body_start:].split(b"\n", skip + n_vertex)
-        rows = [r for r in body[skip : skip + n_vertex] if r.strip()]
-        if len(rows) < n_vertex:
-            raise PointFileError(f"ply: header declares {n_vertex} vertices, body has {len(rows)} lines")
-        tokens = b" ".join(rows).split()
-        if len(tokens) != n_vertex * len(vprops):
-            raise PointFileError("ply: ascii vertex lines do not match the declared properties")
-        try:
-            table = np.array(tokens, dtype=np.float64).reshape(n_vertex, len(vprops))
-        except ValueError as exc:
-            raise PointFileError(f"ply: non-numeric value in ascii data ({exc})") from exc
-        return table[:, [vnames.index(a) for a in "xyz"]]
 
-    order = "<" if encoding == "binary_little_endian" else ">"
+def _ply_ascii_vertices(body: bytes, elements: list[_PlyElement], vertex_index: int) -> np.ndarray:
+    """The vertices' x, y, z of an ascii body: one line per record, earlier elements skipped."""
+    _, n_vertex, vprops = elements[vertex_index]
+    vnames = [p[0] for p in vprops]
+    skip = sum(e[1] for e in elements[:vertex_index])
+    lines = body.split(b"\n", skip + n_vertex)
+    rows = [r for r in lines[skip : skip + n_vertex] if r.strip()]
+    if len(rows) < n_vertex:
+        raise PointFileError(f"ply: header declares {n_vertex} vertices, body has {len(rows)} lines")
+    tokens = b" ".join(rows).split()
+    if len(tokens) != n_vertex * len(vprops):
+        raise PointFileError("ply: ascii vertex lines do not match the declared properties")
+    try:
+        table = np.array(tokens, dtype=np.float64).reshape(n_vertex, len(vprops))
+    except ValueError as exc:
+        raise PointFileError(f"ply: non-numeric value in ascii data ({exc})") from exc
+    return table[:, [vnames.index(a) for a in "xyz"]]
+
+
+def _ply_binary_vertices(
+    data: bytes, body_start: int, little: bool, elements: list[_PlyElement], vertex_index: int
+) -> np.ndarray:
+    """The vertices' x, y, z of a binary body, after the fixed-size records before them."""
+    _, n_vertex, vprops = elements[vertex_index]
+    order = "<" if little else ">"
     offset = body_start
     for name, count, props in elements[:vertex_index]:
         if any(p[2] is not None for p in props):
