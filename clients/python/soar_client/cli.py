@@ -337,8 +337,35 @@ def cmd_replay(args: argparse.Namespace) -> int:
 # ---------------------------------------------------------------- parser
 
 
+# The subcommands' registry argparse hands out (its type is private to argparse).
+_Commands = argparse._SubParsersAction
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="soar-client", description="Query a SOAR relocalization server.")
+    _link_options(p)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    m = sub.add_parser("maps", help="list the server's maps")
+    m.add_argument("--json", action="store_true")
+    m.set_defaults(fn=cmd_maps)
+
+    h = sub.add_parser("health", help="health of the server or of one service name")
+    h.add_argument("service", nargs="?", default="")
+    h.set_defaults(fn=cmd_health)
+
+    lo = sub.add_parser("localize", help="localize one scan file (.pcd, .ply, KITTI .bin, .npy)")
+    _query_options(lo)
+    lo.add_argument("scan", help="scan file")
+    lo.set_defaults(fn=cmd_localize)
+
+    _stream_command(sub)
+    _replay_command(sub)
+    return p
+
+
+def _link_options(p: argparse.ArgumentParser) -> None:
+    """How to reach the server: every command's options, before the command."""
     p.add_argument(
         "--target",
         default=os.environ.get("SOAR_TARGET", "127.0.0.1:50051"),
@@ -354,48 +381,40 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--tls", action="store_true", help="use TLS")
     p.add_argument("--root-cert", help="PEM root certificates for TLS")
-    sub = p.add_subparsers(dest="command", required=True)
 
-    m = sub.add_parser("maps", help="list the server's maps")
-    m.add_argument("--json", action="store_true")
-    m.set_defaults(fn=cmd_maps)
 
-    h = sub.add_parser("health", help="health of the server or of one service name")
-    h.add_argument("service", nargs="?", default="")
-    h.set_defaults(fn=cmd_health)
+def _query_options(q: argparse.ArgumentParser) -> None:
+    """What localize and stream share: the map, the encoding and the priors."""
+    q.add_argument("--map", required=True, help="map id")
+    q.add_argument("--encoding", choices=ENCODINGS, help="force an encoding (default: by bandwidth)")
+    q.add_argument("--bandwidth-kbps", type=float, help="link speed hint that picks the encoding")
+    q.add_argument("--no-prepare", action="store_true", help="send every point (no crop, no voxel mean)")
+    g = q.add_mutually_exclusive_group()
+    g.add_argument("--gravity", metavar="X,Y,Z", help="IMU gravity prior: down vector, sensor frame")
+    g.add_argument(
+        "--roll-pitch", metavar="R,P", help="IMU gravity prior as roll,pitch in degrees (Z-Y-X attitude)"
+    )
+    q.add_argument("--gravity-sigma-deg", type=float, default=1.0, help="1-sigma of the prior, degrees")
+    q.add_argument(
+        "--pose-prior", metavar="X,Y,Z", help="rough sensor position in the map frame: track near it"
+    )
+    q.add_argument("--pose-sigma-m", type=float, default=20.0, help="1-sigma of --pose-prior, metres")
+    q.add_argument("--pose-yaw-deg", type=float, help="heading prior, degrees (with --pose-prior)")
+    q.add_argument("--pose-yaw-sigma-deg", type=float, help="1-sigma of the heading prior, degrees")
+    q.add_argument("--json", action="store_true")
 
-    def query_options(q: argparse.ArgumentParser) -> None:
-        q.add_argument("--map", required=True, help="map id")
-        q.add_argument("--encoding", choices=ENCODINGS, help="force an encoding (default: by bandwidth)")
-        q.add_argument("--bandwidth-kbps", type=float, help="link speed hint that picks the encoding")
-        q.add_argument("--no-prepare", action="store_true", help="send every point (no crop, no voxel mean)")
-        g = q.add_mutually_exclusive_group()
-        g.add_argument("--gravity", metavar="X,Y,Z", help="IMU gravity prior: down vector, sensor frame")
-        g.add_argument(
-            "--roll-pitch", metavar="R,P", help="IMU gravity prior as roll,pitch in degrees (Z-Y-X attitude)"
-        )
-        q.add_argument("--gravity-sigma-deg", type=float, default=1.0, help="1-sigma of the prior, degrees")
-        q.add_argument(
-            "--pose-prior", metavar="X,Y,Z", help="rough sensor position in the map frame: track near it"
-        )
-        q.add_argument("--pose-sigma-m", type=float, default=20.0, help="1-sigma of --pose-prior, metres")
-        q.add_argument("--pose-yaw-deg", type=float, help="heading prior, degrees (with --pose-prior)")
-        q.add_argument("--pose-yaw-sigma-deg", type=float, help="1-sigma of the heading prior, degrees")
-        q.add_argument("--json", action="store_true")
 
-    lo = sub.add_parser("localize", help="localize one scan file (.pcd, .ply, KITTI .bin, .npy)")
-    query_options(lo)
-    lo.add_argument("scan", help="scan file")
-    lo.set_defaults(fn=cmd_localize)
-
+def _stream_command(sub: _Commands) -> None:
     st = sub.add_parser("stream", help="stream a folder of scans, in name order, as a live stream")
-    query_options(st)
+    _query_options(st)
     st.add_argument("dir", help="folder of scan files")
     st.add_argument("--window", type=int, default=8, help="scans in flight")
     st.add_argument("--rate", type=float, default=0.0, help="pace the scans at this many per second")
     st.add_argument("--quiet", action="store_true", help="no progress bar")
     st.set_defaults(fn=cmd_stream)
 
+
+def _replay_command(sub: _Commands) -> None:
     rp = sub.add_parser(
         "replay", help="stream a recorded flight with its IMU gravity: live table, plot, summary"
     )
@@ -409,7 +428,6 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--plot", help="trajectory PNG (default: <recording>-replay.png here)")
     rp.add_argument("--json", action="store_true", help="one JSON line per scan, then the summary")
     rp.set_defaults(fn=cmd_replay)
-    return p
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
