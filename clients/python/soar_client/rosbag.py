@@ -445,6 +445,50 @@ def cloud_message(points: np.ndarray, times: np.ndarray | None, stamp: float, fr
     }
 
 
+def tf_static_message(stamp: float, body_frame: str, lidar_frame: str, lidar_to_body: np.ndarray) -> dict:
+    """The body -> LiDAR extrinsic as a TFMessage dict (what ``/tf_static`` carries)."""
+    trans, rot = _pose_dict(lidar_to_body)
+    return {"transforms": [{
+        "header": _header(stamp, body_frame), "child_frame_id": lidar_frame,
+        "transform": {"translation": trans, "rotation": rot},
+    }]}  # fmt: skip
+
+
+def imu_message(stamp: float, down: np.ndarray, frame: str) -> dict:
+    """An Imu dict with no orientation and the specific force of a level attitude: 9.81 m/s^2
+    against ``down`` (the gravity direction in ``frame``)."""
+    acc = -np.asarray(down, np.float64) / np.linalg.norm(down) * 9.81
+    return {
+        "header": _header(stamp, frame),
+        "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 0.0},
+        "orientation_covariance": [-1.0] + [0.0] * 8,  # no orientation: use the acceleration
+        "angular_velocity": {"x": 0.0, "y": 0.0, "z": 0.0},
+        "angular_velocity_covariance": [0.0] * 9,
+        "linear_acceleration": {"x": acc[0], "y": acc[1], "z": acc[2]},
+        "linear_acceleration_covariance": [0.0] * 9,
+    }
+
+
+def odometry_message(stamp: float, body_frame: str, body_pose: np.ndarray) -> dict:
+    """An Odometry dict: the body's pose in ``map``, no twist."""
+    position, orientation = _pose_dict(np.asarray(body_pose, np.float64))
+    return {
+        "header": _header(stamp, "map"),
+        "child_frame_id": body_frame,
+        "pose": {
+            "pose": {"position": position, "orientation": orientation},
+            "covariance": [0.0] * 36,
+        },
+        "twist": {
+            "twist": {
+                "linear": {"x": 0.0, "y": 0.0, "z": 0.0},
+                "angular": {"x": 0.0, "y": 0.0, "z": 0.0},
+            },
+            "covariance": [0.0] * 36,
+        },
+    }
+
+
 def write_bag(
     path: str | Path,
     clouds: Sequence[tuple[float, np.ndarray, np.ndarray | None]],
@@ -471,23 +515,10 @@ def write_bag(
         w = Writer(f)
         schemas = {name: w.register_msgdef(name, text) for name, text in MSGDEFS.items()}
         t0 = clouds[0][0] if clouds else 0.0
-        trans, rot = _pose_dict(ext)
-        tf = {"transforms": [{
-            "header": _header(t0, body_frame), "child_frame_id": lidar_frame,
-            "transform": {"translation": trans, "rotation": rot},
-        }]}  # fmt: skip
+        tf = tf_static_message(t0, body_frame, lidar_frame, ext)
         w.write_message("/tf_static", schemas[TF], tf, log_time=int(t0 * 1e9), publish_time=int(t0 * 1e9))
         for stamp, down in imu or []:
-            acc = -np.asarray(down, np.float64) / np.linalg.norm(down) * 9.81
-            msg = {
-                "header": _header(stamp, body_frame),
-                "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 0.0},
-                "orientation_covariance": [-1.0] + [0.0] * 8,  # no orientation: use the acceleration
-                "angular_velocity": {"x": 0.0, "y": 0.0, "z": 0.0},
-                "angular_velocity_covariance": [0.0] * 9,
-                "linear_acceleration": {"x": acc[0], "y": acc[1], "z": acc[2]},
-                "linear_acceleration_covariance": [0.0] * 9,
-            }
+            msg = imu_message(stamp, down, body_frame)
             w.write_message(
                 "/imu", schemas[IMU], msg, log_time=int(stamp * 1e9), publish_time=int(stamp * 1e9)
             )
@@ -497,22 +528,8 @@ def write_bag(
                 cloud_topic, schemas[CLOUD], cloud_message(points, times, stamp, lidar_frame), ns, ns
             )
             if body_poses is not None:
-                position, orientation = _pose_dict(np.asarray(body_poses[i], np.float64))
-                odom = {
-                    "header": _header(stamp, "map"),
-                    "child_frame_id": body_frame,
-                    "pose": {
-                        "pose": {"position": position, "orientation": orientation},
-                        "covariance": [0.0] * 36,
-                    },
-                    "twist": {
-                        "twist": {
-                            "linear": {"x": 0.0, "y": 0.0, "z": 0.0},
-                            "angular": {"x": 0.0, "y": 0.0, "z": 0.0},
-                        },
-                        "covariance": [0.0] * 36,
-                    },
-                }
-                w.write_message("/odom", schemas[ODOMETRY], odom, ns, ns)
+                w.write_message(
+                    "/odom", schemas[ODOMETRY], odometry_message(stamp, body_frame, body_poses[i]), ns, ns
+                )
         w.finish()
     return path
