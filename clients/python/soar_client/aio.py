@@ -15,17 +15,18 @@ import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from soar_client.base import ClientBase
+from soar_client.calls import Query
 from soar_client.codec import CodecError
-from soar_client.core import Action, Fail, Reconnect, StreamCore, UnaryRetry
-from soar_client.errors import PreconditionError, from_rpc_error
+from soar_client.core import Action, Fail, Reconnect, StreamCore
+from soar_client.errors import PreconditionError
 from soar_client.gravity import gravity_message
 from soar_client.options import ClientOptions
 from soar_client.priors import motion_message, pose_prior_message
 from soar_client.proto import localization_pb2 as pb
 from soar_client.proto import localization_pb2_grpc as pb_grpc
-from soar_client.results import LocalizeResult, MapInfo, StreamItem, map_from_proto, result_from_proto
+from soar_client.results import LocalizeResult, MapInfo, StreamItem
 from soar_client.sensor_image import SensorIntrinsics
-from soar_client.stream import ScanInput, scan_gravity, split_scan
+from soar_client.stream import ScanInput, split_scan
 
 _POLL_S = 0.05
 
@@ -50,22 +51,16 @@ class AsyncClient(ClientBase):
         )
         self._stub = pb_grpc.LocalizationServiceStub(self._channel)
         self._health = health_pb2_grpc.HealthStub(self._channel)
-        self._maps: dict[str, MapInfo] = {}
 
     async def _call(
         self, fn: Callable[..., Awaitable[T]], request: object, timeout: float | None, map_id: str = ""
     ) -> T:
-        deadline = self._deadline(timeout)
-        metadata = self._routed(map_id)
-        retry = UnaryRetry(self.options, time.monotonic())
+        deadline, metadata, retry = self._unary(timeout, map_id, time.monotonic())
         while True:
             try:
                 return await fn(request, timeout=deadline, metadata=metadata)
             except grpc.RpcError as err:
-                wait = retry.after(err.code(), time.monotonic())
-                if wait is None:
-                    raise from_rpc_error(err) from None
-                await asyncio.sleep(wait)
+                await asyncio.sleep(self._retry_wait(retry, err, time.monotonic()))
 
     async def close(self) -> None:
         await self._channel.close()
@@ -77,19 +72,18 @@ class AsyncClient(ClientBase):
         await self.close()
 
     async def list_maps(self, *, timeout: float | None = None) -> list[MapInfo]:
-        resp = await self._call(self._stub.ListMaps, pb.ListMapsRequest(), timeout)
-        return [map_from_proto(m) for m in resp.maps]
+        return self._map_list(await self._call(self._stub.ListMaps, pb.ListMapsRequest(), timeout))
 
     async def get_map(self, map_id: str, *, refresh: bool = False, timeout: float | None = None) -> MapInfo:
-        if map_id in self._maps and not refresh:
-            return self._maps[map_id]
+        cached = self._cached_map(map_id, refresh)
+        if cached is not None:
+            return cached
         resp = await self._call(self._stub.GetMap, pb.GetMapRequest(map_id=map_id), timeout, map_id)
-        self._maps[map_id] = info = map_from_proto(resp.map)
-        return info
+        return self._keep_map(map_id, resp)
 
     async def health(self, service: str = "", *, timeout: float | None = None) -> str:
         resp = await self._call(self._health.Check, health_pb2.HealthCheckRequest(service=service), timeout)
-        return health_pb2.HealthCheckResponse.ServingStatus.Name(resp.status)
+        return self._serving_name(resp)
 
     async def localize(
         self,
@@ -118,25 +112,19 @@ class AsyncClient(ClientBase):
         prior = gravity_message(gravity, roll_pitch_deg, gravity_sigma_deg)  # bad input fails here
         near = pose_prior_message(pose_prior, pose_sigma_m, pose_yaw_deg, pose_yaw_sigma_deg)
         motion = motion_message(angular_rate, velocity)
+        query = Query(map_id, encoding, bandwidth_kbps, prepare, map_version, prior, near, motion)
         info = await self.get_map(map_id, timeout=timeout) if prepare else None
-        enc = self._sensor_encoder(sensor, points, encoding)
-        rid = request_id or uuid.uuid4().hex
-        args = (points, info, encoding, bandwidth_kbps, prepare, enc, ranges)
-        q = await asyncio.to_thread(self._prepare, *args)
-        req = self._localize_request(map_id, rid, q, map_version, prior, near, motion)
-        sent = req.ByteSize()
+        call = self._localize_call(query, points, info, request_id, sensor, ranges)
+        req = await asyncio.to_thread(call.request)
         t0 = time.perf_counter()
         try:
             resp = await self._call(self._stub.Localize, req, timeout, map_id)
         except PreconditionError as err:
-            if not self._resend_intrinsics(err, q, enc):
+            if not call.resend(err):
                 raise
-            q = await asyncio.to_thread(self._prepare, *args)
-            req = self._localize_request(map_id, rid, q, map_version, prior, near, motion)
-            sent += req.ByteSize()
+            req = await asyncio.to_thread(call.request)
             resp = await self._call(self._stub.Localize, req, timeout, map_id)
-        latency = (time.perf_counter() - t0) * 1000.0
-        return result_from_proto(resp.result, bytes_sent=sent, encoding=q.encoding, latency_ms=latency)
+        return call.result(resp, (time.perf_counter() - t0) * 1000.0)
 
     async def localize_stream(
         self,
@@ -161,32 +149,14 @@ class AsyncClient(ClientBase):
     ) -> AsyncIterator[StreamItem]:
         """As ``Client.localize_stream``: one answer per scan, resumed across link drops."""
         prior = gravity_message(gravity, roll_pitch_deg, gravity_sigma_deg)  # one prior for every scan
-        # The pose prior goes with the first scan only: after it the server tracks the stream's
-        # own fixes (a scan resent after a reconnect carries it again, harmlessly).
+        # The pose prior goes with the first scan only (StreamRequests).
         near = pose_prior_message(pose_prior, pose_sigma_m, pose_yaw_deg, pose_yaw_sigma_deg)
         motion = motion_message(angular_rate, velocity)
-        first: list[str] = []
+        query = Query(map_id, encoding, bandwidth_kbps, prepare, map_version, prior, near, motion)
         info = await self.get_map(map_id, timeout=timeout) if prepare else None
-
-        def build(rid: str, scan: Any) -> tuple[pb.LocalizeStreamRequest, int]:
-            points, gravity_here = scan_gravity(scan, prior)
-            q = self._prepare(points, info, encoding, bandwidth_kbps, prepare)
-            if not first:
-                first.append(rid)
-            req = pb.LocalizeStreamRequest(
-                map_id=map_id,
-                request_id=rid,
-                scan=pb.Scan(payload=q.payload),
-                map_version=map_version,
-                gravity=gravity_here,
-                pose_prior=near if rid == first[0] else None,
-                motion=motion,
-            )
-            return req, req.ByteSize()
-
         stream = _AsyncResumableStream(
             open_call=lambda: self._stub.LocalizeStream(metadata=self._routed(map_id)),
-            build=build,
+            build=self._stream_requests(query, info),
             scans=scans,
             core=self._stream_core(window, timeout),
         )

@@ -1,21 +1,27 @@
-"""What the blocking and the asyncio client share: settings, call metadata, the channel."""
+"""What the blocking and the asyncio client share: settings, the channel, call metadata,
+and every step of a call that is not I/O (its request, what its answer or failure means,
+the cached maps and sensor encoders), so the two clients differ only in how they wait."""
 
 from __future__ import annotations
 
 import threading
+import uuid
 from collections.abc import Callable
 from typing import Any
 
+import grpc
 import numpy as np
+from grpc_health.v1 import health_pb2
 
+from soar_client.calls import LocalizeCall, PrepareFn, Query, StreamRequests
 from soar_client.codec import SensorEncoder
-from soar_client.core import StreamCore
-from soar_client.errors import PreconditionError
+from soar_client.core import StreamCore, UnaryRetry
+from soar_client.errors import from_rpc_error
 from soar_client.link import channel_options, make_credentials
 from soar_client.options import ClientOptions
 from soar_client.prepare import AUTO, Prepared, prepare_query
 from soar_client.proto import localization_pb2 as pb
-from soar_client.results import MapInfo
+from soar_client.results import MapInfo, map_from_proto
 from soar_client.sensor_image import SensorIntrinsics
 
 
@@ -41,6 +47,9 @@ class ClientBase:
         # sensor carries its intrinsics, later ones its id alone (the server caches them).
         self._sensors: dict[int, SensorEncoder] = {}
         self._sensors_lock = threading.Lock()
+        # Map descriptions, read once per map (``get_map(refresh=True)`` reads again).
+        self._maps: dict[str, MapInfo] = {}
+        self._maps_lock = threading.Lock()
         args = channel_options(opts.keepalive_time_ms, opts.keepalive_timeout_ms, opts.channel_options)
         creds = make_credentials(opts.tls, opts.root_certificates)
         if creds is None:
@@ -50,27 +59,40 @@ class ClientBase:
     def _deadline(self, timeout: float | None) -> float:
         return self.options.timeout if timeout is None else float(timeout)
 
-    def _prepare(
+    def _preparer(self, query: Query, info: MapInfo | None, ranges: np.ndarray | None = None) -> PrepareFn:
+        """How the call's scans are cropped, reduced and encoded for ``info``'s map with this
+        client's step (given a sensor encoder, or None)."""
+
+        def prepare(points: Any, sensor: SensorEncoder | None) -> Prepared:
+            return prepare_query(
+                points,
+                info,
+                encoding=query.encoding,
+                bandwidth_kbps=query.bandwidth_kbps,
+                prepare=query.prepare,
+                step=self.options.step,
+                sensor=sensor,
+                ranges=ranges,
+            )
+
+        return prepare
+
+    def _localize_call(
         self,
+        query: Query,
         points: np.ndarray,
         info: MapInfo | None,
-        encoding: str | None,
-        bandwidth_kbps: float | None,
-        prepare: bool,
-        sensor: SensorEncoder | None = None,
-        ranges: np.ndarray | None = None,
-    ) -> Prepared:
-        """One scan cropped, reduced and encoded for ``info``'s map with this client's step."""
-        return prepare_query(
-            points,
-            info,
-            encoding=encoding,
-            bandwidth_kbps=bandwidth_kbps,
-            prepare=prepare,
-            step=self.options.step,
-            sensor=sensor,
-            ranges=ranges,
-        )
+        request_id: str | None,
+        sensor: SensorIntrinsics | None,
+        ranges: np.ndarray | None,
+    ) -> LocalizeCall:
+        """One unary localization of ``points`` (with this client's encoder for ``sensor``)."""
+        enc = self._sensor_encoder(sensor, points, query.encoding)
+        rid = request_id or uuid.uuid4().hex
+        return LocalizeCall(query, points, rid, self._preparer(query, info, ranges), enc)
+
+    def _stream_requests(self, query: Query, info: MapInfo | None) -> StreamRequests:
+        return StreamRequests(query, self._preparer(query, info))
 
     def _sensor_encoder(
         self, sensor: SensorIntrinsics | None, points: np.ndarray, encoding: str | None
@@ -89,32 +111,40 @@ class ClientBase:
                 self._sensors[sensor.sensor_id] = enc = SensorEncoder(sensor)
             return enc
 
-    @staticmethod
-    def _resend_intrinsics(err: PreconditionError, sent: Prepared, sensor: SensorEncoder | None) -> bool:
-        """Whether a refused scan is the server asking for the intrinsics it lost (restarted,
-        or its cache moved on): then the encoder forgets that it sent them, so the next
-        payload carries them. Only a scan that went with the id alone is worth resending."""
-        if sensor is None or sent.encoding != "sensor-range" or sent.with_intrinsics:
-            return False
-        if not err.unknown_sensor:
-            return False
-        sensor.forget()
-        return True
+    # ---- the unary calls' non-I/O halves -----------------------------------------------
+
+    def _unary(self, timeout: float | None, map_id: str, now: float) -> tuple[float, Any, UnaryRetry]:
+        """A unary call's deadline, metadata and retry books, the call starting at ``now``."""
+        return self._deadline(timeout), self._routed(map_id), UnaryRetry(self.options, now)
 
     @staticmethod
-    def _localize_request(
-        map_id: str, request_id: str, q: Prepared, map_version: str, gravity: Any, near: Any, motion: Any
-    ) -> pb.LocalizeRequest:
-        """The unary request for one prepared scan and its priors (messages or None)."""
-        return pb.LocalizeRequest(
-            map_id=map_id,
-            request_id=request_id,
-            scan=pb.Scan(payload=q.payload),
-            map_version=map_version,
-            gravity=gravity,
-            pose_prior=near,
-            motion=motion,
-        )
+    def _retry_wait(retry: UnaryRetry, err: grpc.RpcError, now: float) -> float:
+        """Seconds to wait before trying a failed call again; its SoarError is raised when it
+        is not to be retried (not UNAVAILABLE, or the retries or their budget spent)."""
+        wait = retry.after(err.code(), now)
+        if wait is None:
+            raise from_rpc_error(err) from None
+        return wait
+
+    def _cached_map(self, map_id: str, refresh: bool) -> MapInfo | None:
+        if refresh:
+            return None
+        with self._maps_lock:
+            return self._maps.get(map_id)
+
+    def _keep_map(self, map_id: str, resp: pb.GetMapResponse) -> MapInfo:
+        info = map_from_proto(resp.map)
+        with self._maps_lock:
+            self._maps[map_id] = info
+        return info
+
+    @staticmethod
+    def _map_list(resp: pb.ListMapsResponse) -> list[MapInfo]:
+        return [map_from_proto(m) for m in resp.maps]
+
+    @staticmethod
+    def _serving_name(resp: health_pb2.HealthCheckResponse) -> str:
+        return health_pb2.HealthCheckResponse.ServingStatus.Name(resp.status)
 
     def _routed(self, map_id: str) -> tuple[tuple[str, str], ...]:
         """Call metadata; ``x-soar-map-id`` lets a load balancer route gRPC by map (deploy/haproxy.cfg)."""

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import threading
 import time
-import uuid
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from typing import Any, TypeVar
 
@@ -13,16 +11,16 @@ import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from soar_client.base import ClientBase
-from soar_client.core import UnaryRetry
-from soar_client.errors import PreconditionError, from_rpc_error
+from soar_client.calls import Query
+from soar_client.errors import PreconditionError
 from soar_client.gravity import gravity_message
 from soar_client.options import ClientOptions
 from soar_client.priors import motion_message, pose_prior_message
 from soar_client.proto import localization_pb2 as pb
 from soar_client.proto import localization_pb2_grpc as pb_grpc
-from soar_client.results import LocalizeResult, MapInfo, StreamItem, map_from_proto, result_from_proto
+from soar_client.results import LocalizeResult, MapInfo, StreamItem
 from soar_client.sensor_image import SensorIntrinsics
-from soar_client.stream import ResumableStream, ScanInput, scan_gravity
+from soar_client.stream import ResumableStream, ScanInput
 
 T = TypeVar("T")
 
@@ -47,23 +45,16 @@ class Client(ClientBase):
         )
         self._stub = pb_grpc.LocalizationServiceStub(self._channel)
         self._health = health_pb2_grpc.HealthStub(self._channel)
-        self._maps: dict[str, MapInfo] = {}
-        self._maps_lock = threading.Lock()
 
     # ------------------------------------------------------------ plumbing
 
     def _call(self, fn: Callable[..., T], request: object, timeout: float | None, map_id: str = "") -> T:
-        deadline = self._deadline(timeout)
-        metadata = self._routed(map_id)
-        retry = UnaryRetry(self.options, time.monotonic())
+        deadline, metadata, retry = self._unary(timeout, map_id, time.monotonic())
         while True:
             try:
                 return fn(request, timeout=deadline, metadata=metadata)
             except grpc.RpcError as err:
-                wait = retry.after(err.code(), time.monotonic())
-                if wait is None:
-                    raise from_rpc_error(err) from None
-                time.sleep(wait)
+                time.sleep(self._retry_wait(retry, err, time.monotonic()))
 
     def close(self) -> None:
         self._channel.close()
@@ -77,25 +68,20 @@ class Client(ClientBase):
     # ------------------------------------------------------------ maps
 
     def list_maps(self, *, timeout: float | None = None) -> list[MapInfo]:
-        resp = self._call(self._stub.ListMaps, pb.ListMapsRequest(), timeout)
-        return [map_from_proto(m) for m in resp.maps]
+        return self._map_list(self._call(self._stub.ListMaps, pb.ListMapsRequest(), timeout))
 
     def get_map(self, map_id: str, *, refresh: bool = False, timeout: float | None = None) -> MapInfo:
         """The map's description, read once and cached (``refresh`` reads it again)."""
-        with self._maps_lock:
-            cached = self._maps.get(map_id)
-        if cached is not None and not refresh:
+        cached = self._cached_map(map_id, refresh)
+        if cached is not None:
             return cached
         resp = self._call(self._stub.GetMap, pb.GetMapRequest(map_id=map_id), timeout, map_id)
-        info = map_from_proto(resp.map)
-        with self._maps_lock:
-            self._maps[map_id] = info
-        return info
+        return self._keep_map(map_id, resp)
 
     def health(self, service: str = "", *, timeout: float | None = None) -> str:
         """ "SERVING", "NOT_SERVING", ... for the server ("") or one map (its id)."""
         resp = self._call(self._health.Check, health_pb2.HealthCheckRequest(service=service), timeout)
-        return health_pb2.HealthCheckResponse.ServingStatus.Name(resp.status)
+        return self._serving_name(resp)
 
     # ------------------------------------------------------------ localization
 
@@ -141,24 +127,18 @@ class Client(ClientBase):
         prior = gravity_message(gravity, roll_pitch_deg, gravity_sigma_deg)  # bad input fails here
         near = pose_prior_message(pose_prior, pose_sigma_m, pose_yaw_deg, pose_yaw_sigma_deg)
         motion = motion_message(angular_rate, velocity)
+        query = Query(map_id, encoding, bandwidth_kbps, prepare, map_version, prior, near, motion)
         info = self.get_map(map_id, timeout=timeout) if prepare else None
-        enc = self._sensor_encoder(sensor, points, encoding)
-        rid = request_id or uuid.uuid4().hex
-        q = self._prepare(points, info, encoding, bandwidth_kbps, prepare, enc, ranges)
-        req = self._localize_request(map_id, rid, q, map_version, prior, near, motion)
-        sent = req.ByteSize()
+        call = self._localize_call(query, points, info, request_id, sensor, ranges)
+        req = call.request()
         t0 = time.perf_counter()
         try:
             resp = self._call(self._stub.Localize, req, timeout, map_id)
         except PreconditionError as err:
-            if not self._resend_intrinsics(err, q, enc):
+            if not call.resend(err):
                 raise
-            q = self._prepare(points, info, encoding, bandwidth_kbps, prepare, enc, ranges)
-            req = self._localize_request(map_id, rid, q, map_version, prior, near, motion)
-            sent += req.ByteSize()
-            resp = self._call(self._stub.Localize, req, timeout, map_id)
-        latency = (time.perf_counter() - t0) * 1000.0
-        return result_from_proto(resp.result, bytes_sent=sent, encoding=q.encoding, latency_ms=latency)
+            resp = self._call(self._stub.Localize, call.request(), timeout, map_id)
+        return call.result(resp, (time.perf_counter() - t0) * 1000.0)
 
     def localize_stream(
         self,
@@ -187,32 +167,14 @@ class Client(ClientBase):
         answer. ``window`` bounds the scans in flight; ``timeout`` is how long a sent scan
         may wait for its answer before the stream counts as stalled and reconnects."""
         prior = gravity_message(gravity, roll_pitch_deg, gravity_sigma_deg)  # one prior for every scan
-        # The pose prior goes with the first scan only: after it the server tracks the stream's
-        # own fixes (a scan resent after a reconnect carries it again, harmlessly).
+        # The pose prior goes with the first scan only (StreamRequests).
         near = pose_prior_message(pose_prior, pose_sigma_m, pose_yaw_deg, pose_yaw_sigma_deg)
         motion = motion_message(angular_rate, velocity)
-        first: list[str] = []
+        query = Query(map_id, encoding, bandwidth_kbps, prepare, map_version, prior, near, motion)
         info = self.get_map(map_id, timeout=timeout) if prepare else None
-
-        def build(rid: str, scan: Any) -> tuple[pb.LocalizeStreamRequest, int]:
-            points, gravity_here = scan_gravity(scan, prior)
-            q = self._prepare(points, info, encoding, bandwidth_kbps, prepare)
-            if not first:
-                first.append(rid)
-            req = pb.LocalizeStreamRequest(
-                map_id=map_id,
-                request_id=rid,
-                scan=pb.Scan(payload=q.payload),
-                map_version=map_version,
-                gravity=gravity_here,
-                pose_prior=near if rid == first[0] else None,
-                motion=motion,
-            )
-            return req, req.ByteSize()
-
         stream = ResumableStream(
             open_call=lambda requests: self._stub.LocalizeStream(requests, metadata=self._routed(map_id)),
-            build=build,
+            build=self._stream_requests(query, info),
             scans=scans,
             core=self._stream_core(window, timeout),
         )
