@@ -87,3 +87,12 @@ def test_a_damaged_entry_is_rebuilt_not_served(layer_file, tmp_path, monkeypatch
     _same(layer, SurfaceLayer.decode(path))
     assert isinstance(layer.keys, np.memmap)
     assert np.load(entry / "normal.npy").shape == (len(layer), 3)
+
+
+def test_a_user_without_a_home_gets_no_cache(monkeypatch) -> None:
+    monkeypatch.delenv("SOAR_CACHE_DIR", raising=False)
+    monkeypatch.delenv("XDG_CACHE_HOME", raising=False)
+    monkeypatch.setattr(surface_cache.os.path, "expanduser", lambda p: p)  # no HOME, no passwd entry
+    assert surface_cache.cache_root() is None
+    monkeypatch.setenv("XDG_CACHE_HOME", "/somewhere")
+    assert surface_cache.cache_root() == Path("/somewhere/soar/surface")

@@ -40,8 +40,12 @@ def cache_root() -> Path | None:
     if env:
         return Path(env) / "surface"
     xdg = os.environ.get("XDG_CACHE_HOME", "").strip()
-    base = Path(xdg) if xdg else Path.home() / ".cache"
-    return base / "soar" / "surface"
+    if xdg:
+        return Path(xdg) / "soar" / "surface"
+    home = os.path.expanduser("~")
+    if home.startswith("~") or home == "/":  # a user with no home (an image's numeric uid): off
+        return None
+    return Path(home) / ".cache" / "soar" / "surface"
 
 
 def entry_dir(root: Path, key: str) -> Path:
