@@ -15,7 +15,7 @@ import time
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -183,6 +183,99 @@ def _batch_targets(
     return head.cell_logits(h, cells), inverse[: len(y)]
 
 
+@dataclass
+class _HeadRun:
+    """One training run of the head: the rows as tensors, the optimizer, the loss, the seeded batch
+    generator and where the run stands (steps taken, the last batch's two losses)."""
+
+    head: CellHead
+    opts: HeadTraining
+    x: torch.Tensor
+    y: torch.Tensor
+    o: torch.Tensor
+    opt: torch.optim.Optimizer
+    ce: nn.Module
+    gen: torch.Generator
+    step: int = 0
+    loss_c: torch.Tensor = field(default_factory=lambda: torch.zeros(()))
+    loss_o: torch.Tensor = field(default_factory=lambda: torch.zeros(()))
+
+    @classmethod
+    def start(
+        cls,
+        features: np.ndarray,
+        classes: np.ndarray,
+        offsets: np.ndarray,
+        head: CellHead,
+        opts: HeadTraining,
+    ) -> _HeadRun:
+        return cls(
+            head,
+            opts,
+            torch.from_numpy(np.ascontiguousarray(features, dtype=np.float32)),
+            torch.from_numpy(np.ascontiguousarray(classes, dtype=np.int64)),
+            torch.from_numpy(np.ascontiguousarray(offsets, dtype=np.float32)),
+            torch.optim.AdamW(head.parameters(), lr=opts.lr, weight_decay=opts.weight_decay),
+            nn.CrossEntropyLoss(label_smoothing=opts.label_smoothing),
+            torch.Generator().manual_seed(opts.seed),
+        )
+
+    @property
+    def steps_per_epoch(self) -> int:
+        return max(1, len(self.x) // self.opts.batch)
+
+    def going(self, t0: float) -> bool:
+        """Steps left to take and the time cap not reached."""
+        return self.step < self.opts.steps and time.perf_counter() - t0 <= self.opts.max_minutes * 60.0
+
+    def epoch(self, t0: float, bar: Any) -> None:
+        """One pass over the rows in a fresh order from the run's generator (stopping early at the
+        step count or the time cap). The order draw comes before the batches' sampled cells: the
+        generator's sequence, and so the weights, depend on it."""
+        perm = torch.randperm(len(self.x), generator=self.gen)
+        batch = self.opts.batch
+        for b in range(self.steps_per_epoch):
+            if not self.going(t0):
+                break
+            self.train_step(perm[b * batch : (b + 1) * batch])
+            if self.step % 50 == 0:
+                bar.update(50)
+                bar.set_postfix(ce=f"{self.loss_c.item():.2f}", off=f"{self.loss_o.item():.3f}")
+
+    def train_step(self, idx: torch.Tensor) -> None:
+        """One optimizer step on the rows ``idx``: cell classification plus the offset's L1."""
+        head, opts = self.head, self.opts
+        for g in self.opt.param_groups:
+            g["lr"] = _lr_at(self.step, opts.steps, opts.warmup, opts.lr)
+        h = head.features(self.x[idx])
+        logits, target = _batch_targets(head, h, self.y[idx], opts.sampled_cells, self.gen)
+        self.loss_c = self.ce(logits, target)
+        self.loss_o = (head.offsets_for(h, self.y[idx]) - self.o[idx]).abs().sum(dim=1).mean()
+        loss = self.loss_c + head.cfg.offset_weight * self.loss_o
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt.step()
+        self.step += 1
+
+    def log(self, seconds: float) -> dict[str, Any]:
+        opts, step = self.opts, self.step
+        return {
+            "rows": len(self.x),
+            "epochs": round(step / self.steps_per_epoch, 2),
+            "steps": step,
+            "steps_planned": opts.steps,
+            "cut_short": step < opts.steps,
+            "max_minutes": opts.max_minutes,
+            "seconds": seconds,
+            "steps_per_s": step / seconds if seconds > 0 else None,
+            "threads": opts.threads,
+            "seed": opts.seed,
+            "sampled_cells": opts.sampled_cells,
+            "final_ce": float(self.loss_c.item()),
+            "final_offset_l1": float(self.loss_o.item()),
+        }
+
+
 def train_head(
     features: np.ndarray,
     classes: np.ndarray,
@@ -205,68 +298,26 @@ def train_head(
         raise ValueError(
             f"head training needs steps >= 1 and max_minutes > 0, got {opts.steps}, {opts.max_minutes}"
         )
-    x = torch.from_numpy(np.ascontiguousarray(features, dtype=np.float32))
-    y = torch.from_numpy(np.ascontiguousarray(classes, dtype=np.int64))
-    o = torch.from_numpy(np.ascontiguousarray(offsets, dtype=np.float32))
-    n = len(x)
-    steps_per_epoch = max(1, n // opts.batch)
-    opt = torch.optim.AdamW(head.parameters(), lr=opts.lr, weight_decay=opts.weight_decay)
-    ce = nn.CrossEntropyLoss(label_smoothing=opts.label_smoothing)
-    gen = torch.Generator().manual_seed(opts.seed)
-    cap_s = opts.max_minutes * 60.0
-    step = 0
-    loss_c = loss_o = torch.zeros(())
+    run = _HeadRun.start(features, classes, offsets, head, opts)
     head.train()
     with (
         _reproducible(opts.threads),
         tqdm(total=opts.steps, desc="head", unit="step", disable=not progress, leave=False) as bar,
     ):
         t0 = time.perf_counter()
-        while step < opts.steps and time.perf_counter() - t0 <= cap_s:
-            perm = torch.randperm(n, generator=gen)
-            for b in range(steps_per_epoch):
-                if step >= opts.steps or time.perf_counter() - t0 > cap_s:
-                    break
-                idx = perm[b * opts.batch : (b + 1) * opts.batch]
-                for g in opt.param_groups:
-                    g["lr"] = _lr_at(step, opts.steps, opts.warmup, opts.lr)
-                h = head.features(x[idx])
-                logits, target = _batch_targets(head, h, y[idx], opts.sampled_cells, gen)
-                loss_c = ce(logits, target)
-                loss_o = (head.offsets_for(h, y[idx]) - o[idx]).abs().sum(dim=1).mean()
-                loss = loss_c + head.cfg.offset_weight * loss_o
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                step += 1
-                if step % 50 == 0:
-                    bar.update(50)
-                    bar.set_postfix(ce=f"{loss_c.item():.2f}", off=f"{loss_o.item():.3f}")
+        while run.going(t0):
+            run.epoch(t0, bar)
         seconds = time.perf_counter() - t0
     head.eval()
-    cut_short = step < opts.steps
-    if cut_short:
+    log = run.log(seconds)
+    if log["cut_short"]:
         warnings.warn(
-            f"head training stopped by its {opts.max_minutes:g}-minute cap after {step} of {opts.steps} "
+            f"head training stopped by its {opts.max_minutes:g}-minute cap after {run.step} of {opts.steps} "
             "steps: this map is not the one its seed defines (raise --max-minutes)",
             RuntimeWarning,
             stacklevel=2,
         )
-    return {
-        "rows": n,
-        "epochs": round(step / steps_per_epoch, 2),
-        "steps": step,
-        "steps_planned": opts.steps,
-        "cut_short": cut_short,
-        "max_minutes": opts.max_minutes,
-        "seconds": seconds,
-        "steps_per_s": step / seconds if seconds > 0 else None,
-        "threads": opts.threads,
-        "seed": opts.seed,
-        "sampled_cells": opts.sampled_cells,
-        "final_ce": float(loss_c.item()),
-        "final_offset_l1": float(loss_o.item()),
-    }
+    return log
 
 
 @torch.no_grad()
