@@ -99,10 +99,7 @@ def build_cell_map(
     """
     import torch
 
-    from soar.buildsteps import Phase, flat_metrics, sensor_of
-    from soar.cellmap.dataset import extract_rows
-    from soar.data.sequence import open_sequence
-    from soar.evaluate import run_evaluation
+    from soar.buildsteps import Phase, sensor_of
     from soar.package import write_map_package
 
     timings: dict[str, float] = {}
@@ -110,10 +107,7 @@ def build_cell_map(
     torch.manual_seed(opts.seed)
     train_paths = [scene / s for s in train_seqs]
     with Phase(timings, "descriptors"):
-        frames = _frames(train_paths, opts.holdout_every, held_out=False, region=opts.region)
-        if not frames:
-            raise ValueError(f"no training frames in {[str(p) for p in train_paths]}")
-        rows = extract_rows(frames, opts.descriptors, copies=opts.copies, seed=opts.seed)
+        frames, rows = _training_rows(train_paths, opts)
     with Phase(timings, "head"):
         head, centre, training = _train_cells(rows, opts)
     training = {"scene": scene.name, "sequences": train_seqs, "frames": len(frames), **training}
@@ -121,39 +115,94 @@ def build_cell_map(
         extra: dict[str, Path] = {}
         if opts.surface_voxel > 0:
             with Phase(timings, "surface"):
-                layer = surface_of(frames, centre, opts.surface_voxel)
-                extra[SURFACE_FILE] = layer.save(Path(tmp) / SURFACE_FILE)
-                training["surface"] = {"voxels": len(layer), "voxel_m": layer.voxel, "bytes": layer.nbytes()}
+                extra[SURFACE_FILE] = _surface_file(frames, centre, opts.surface_voxel, Path(tmp), training)
         with Phase(timings, "export"):
             sensor = sensor_of(scene, train_seqs[0])
             draft = _export_draft(head, centre, rows, opts, map_id, sensor, training, extra, Path(tmp))
             model = load(draft)
         with Phase(timings, "calibrate"):
-            conf4, conf6, calib, threshold = calibrate_cells(model, train_paths, opts)
-        summary: dict[str, Any] = {"sequences": {}, "calibration": {}}
-        if test_seqs:
-            with Phase(timings, "evaluate"):
-                seqs = [open_sequence(scene / s) for s in test_seqs]
-                summary = run_evaluation(
-                    model, seqs, work / "eval", every=opts.eval_every, confidence=conf4, gravity="imu"
-                )
+            calibration = calibrate_cells(model, train_paths, opts)
+        summary = _evaluate(model, scene, test_seqs, opts, calibration[0], work, timings)
         with Phase(timings, "package"):
-            manifest = dict(model.manifest)
-            manifest["confidence"] = conf4.to_dict()
-            manifest["confidence_6dof"] = conf6.to_dict()
-            manifest["calibration"] = calib
-            manifest["confidence_threshold"] = threshold  # soar.pose.confidence.choose_threshold
-            manifest["metrics"] = flat_metrics(summary) if summary["sequences"] else {}
-            manifest["evaluation"] = {
-                "sequences": test_seqs,
-                "every": opts.eval_every,
-                "gravity": "imu",
-                "per_sequence": summary["sequences"],
-            }
-            manifest["build_seconds"] = dict(timings)
+            manifest = _final_manifest(model.manifest, calibration, summary, test_seqs, opts, timings)
             extra = {name: draft / name for name in manifest.get("files", {})}
             path = write_map_package(store, manifest, draft / "model.onnx", extra_files=extra)
     return path, summary, timings
+
+
+def _training_rows(train_paths: list[Path], opts: CellBuildOptions) -> tuple[list[Any], Any]:
+    """The training frames (held-out ones and those outside ``opts.region`` left out) and their
+    descriptor rows, augmented copies included."""
+    from soar.cellmap.dataset import extract_rows
+
+    frames = _frames(train_paths, opts.holdout_every, held_out=False, region=opts.region)
+    if not frames:
+        raise ValueError(f"no training frames in {[str(p) for p in train_paths]}")
+    return frames, extract_rows(frames, opts.descriptors, copies=opts.copies, seed=opts.seed)
+
+
+def _surface_file(
+    frames: list[Any], centre: np.ndarray, voxel: float, tmp: Path, training: dict[str, Any]
+) -> Path:
+    """The surface layer written under ``tmp``; its size goes into the training record (``training``
+    is updated in place, before the draft's manifest is written from it)."""
+    layer = surface_of(frames, centre, voxel)
+    path = layer.save(tmp / SURFACE_FILE)
+    training["surface"] = {"voxels": len(layer), "voxel_m": layer.voxel, "bytes": layer.nbytes()}
+    return path
+
+
+def _evaluate(
+    model: Any,
+    scene: Path,
+    test_seqs: list[str],
+    opts: CellBuildOptions,
+    confidence: Any,
+    work: Path,
+    timings: dict[str, float],
+) -> dict[str, Any]:
+    """The paper's metrics on the test sequences through the exported map, levelled with the IMU's
+    gravity (an empty summary, and no evaluate phase, without test sequences)."""
+    from soar.buildsteps import Phase
+    from soar.data.sequence import open_sequence
+    from soar.evaluate import run_evaluation
+
+    if not test_seqs:
+        return {"sequences": {}, "calibration": {}}
+    with Phase(timings, "evaluate"):
+        seqs = [open_sequence(scene / s) for s in test_seqs]
+        return run_evaluation(
+            model, seqs, work / "eval", every=opts.eval_every, confidence=confidence, gravity="imu"
+        )
+
+
+def _final_manifest(
+    draft: dict[str, Any],
+    calibration: tuple[Any, Any, dict[str, Any], float],
+    summary: dict[str, Any],
+    test_seqs: list[str],
+    opts: CellBuildOptions,
+    timings: dict[str, float],
+) -> dict[str, Any]:
+    """The draft's manifest with the calibration (``calibrate_cells``), the metrics and the phase
+    timings so far."""
+    from soar.buildsteps import flat_metrics
+
+    conf4, conf6, calib, threshold = calibration
+    manifest = dict(draft)
+    manifest["confidence"] = conf4.to_dict()
+    manifest["confidence_6dof"] = conf6.to_dict()
+    manifest["calibration"] = calib
+    manifest["confidence_threshold"] = threshold  # soar.pose.confidence.choose_threshold
+    manifest["metrics"] = flat_metrics(summary) if summary["sequences"] else {}
+    manifest["evaluation"] = {
+        "sequences": test_seqs,
+        "every": opts.eval_every,
+        "gravity": "imu",
+        "per_sequence": summary["sequences"],
+    }
+    manifest["build_seconds"] = dict(timings)
+    return manifest
 
 
 def _train_cells(rows: Any, opts: CellBuildOptions) -> tuple[Any, np.ndarray, dict[str, Any]]:
@@ -311,7 +360,9 @@ class _Decoy:
         )
 
 
-def calibrate_cells(model: Any, train_paths: list[Path], opts: CellBuildOptions):
+def calibrate_cells(
+    model: Any, train_paths: list[Path], opts: CellBuildOptions
+) -> tuple[Any, Any, dict[str, Any], float]:
     """Confidence models (4-DoF with IMU gravity, 6-DoF without) on the held-out training frames:
     (conf4, conf6, report, the confidence threshold for the manifest).
 
@@ -320,11 +371,6 @@ def calibrate_cells(model: Any, train_paths: list[Path], opts: CellBuildOptions)
     and perturbed copies (soar.data.perturb: IMU error, changed objects, an undeskewed sweep, a
     sparser sensor) what the world does to a map after it is built.
     """
-    import typer
-
-    from soar.data.perturb import perturb
-    from soar.evaluate import evaluate_frame
-    from soar.pose import Confidence
     from soar.pose.confidence import choose_threshold
 
     held = _frames(train_paths, opts.holdout_every, held_out=True, region=opts.region)
@@ -332,44 +378,68 @@ def calibrate_cells(model: Any, train_paths: list[Path], opts: CellBuildOptions)
     models = []
     scored: list[tuple[float, bool]] = []
     for gravity, frames in (("imu", held), ("none", held[:: max(1, len(held) // opts.calib_6dof_frames)])):
-        recs = [evaluate_frame(model, f, seed=opts.seed, gravity=gravity) for f in frames]
-        # Perturbed copies (IMU error, removed and added objects, an undeskewed sweep, a sparser
-        # sensor; their own seed): what the world does to a map after it is built.
-        rng = np.random.default_rng([opts.seed, 0xCA1])
-        perturbed = [
-            evaluate_frame(model, perturb(f, rng), seed=opts.seed, gravity=gravity)
-            for f in frames[:: max(1, opts.calib_perturbed_every)]
-        ]
-        recs = recs + perturbed
-        decoys = [evaluate_frame(model, _Decoy.of(f), seed=opts.seed, gravity=gravity) for f in frames]
-        for d in decoys:
-            d["success"] = False  # no pose of a mirrored scan is right
-        conf = Confidence()
-        both = recs + decoys
-        if both:
-            conf.fit_auto([r["stats"] for r in both], [bool(r["success"]) for r in both])
-        ok = sum(r["success"] for r in recs[: len(frames)])
-        solved_decoys = sum(bool(d["solved"]) for d in decoys)
-        typer.echo(
-            f"confidence ({gravity}) fitted on {len(frames)} held-out frames ({ok} successes), "
-            f"{len(perturbed)} perturbed copies and "
-            f"{len(decoys)} mirrored decoys ({solved_decoys} solved, all wrong)",
-            err=True,
-        )
-        conf_all = conf.predict_many([r["stats"] for r in both])
-        scored += [
-            (float(c) if r["solved"] else 0.0, bool(r["success"]))
-            for c, r in zip(conf_all, both, strict=True)
-        ]
-        report[gravity] = {
-            "frames": len(frames),
-            "perturbed": len(perturbed),
-            "perturbed_successes": int(sum(r["success"] for r in perturbed)),
-            "successes": int(ok),
-            "decoys": len(decoys),
-            "decoys_solved": int(solved_decoys),
-            "model": conf.kind,
-        }
+        conf, report[gravity], route_scored = _calibrate_route(model, frames, gravity, opts)
+        scored += route_scored
         models.append(conf)
     probs, outcomes = zip(*scored, strict=True) if scored else ((), ())
     return models[0], models[1], report, choose_threshold(probs, outcomes)
+
+
+def _calibration_records(
+    model: Any, frames: list[Any], gravity: str, opts: CellBuildOptions
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]], list[dict[str, Any]]]:
+    """Evaluation records of the frames, of perturbed copies of every ``calib_perturbed_every``-th
+    one and of their mirrored decoys (each marked a failure): (clean, perturbed, decoys)."""
+    from soar.data.perturb import perturb
+    from soar.evaluate import evaluate_frame
+
+    clean = [evaluate_frame(model, f, seed=opts.seed, gravity=gravity) for f in frames]
+    # Perturbed copies (IMU error, removed and added objects, an undeskewed sweep, a sparser
+    # sensor; their own seed, the same for each route): what the world does to a map after it is built.
+    rng = np.random.default_rng([opts.seed, 0xCA1])
+    perturbed = [
+        evaluate_frame(model, perturb(f, rng), seed=opts.seed, gravity=gravity)
+        for f in frames[:: max(1, opts.calib_perturbed_every)]
+    ]
+    decoys = [evaluate_frame(model, _Decoy.of(f), seed=opts.seed, gravity=gravity) for f in frames]
+    for d in decoys:
+        d["success"] = False  # no pose of a mirrored scan is right
+    return clean, perturbed, decoys
+
+
+def _calibrate_route(
+    model: Any, frames: list[Any], gravity: str, opts: CellBuildOptions
+) -> tuple[Any, dict[str, Any], list[tuple[float, bool]]]:
+    """One gravity route's confidence, fitted on its records (``_calibration_records``): (the model,
+    its report, (confidence, success) of every record for the threshold; 0 where unsolved)."""
+    import typer
+
+    from soar.pose import Confidence
+
+    clean, perturbed, decoys = _calibration_records(model, frames, gravity, opts)
+    conf = Confidence()
+    both = clean + perturbed + decoys
+    if both:
+        conf.fit_auto([r["stats"] for r in both], [bool(r["success"]) for r in both])
+    ok = sum(r["success"] for r in clean)
+    solved_decoys = sum(bool(d["solved"]) for d in decoys)
+    typer.echo(
+        f"confidence ({gravity}) fitted on {len(frames)} held-out frames ({ok} successes), "
+        f"{len(perturbed)} perturbed copies and "
+        f"{len(decoys)} mirrored decoys ({solved_decoys} solved, all wrong)",
+        err=True,
+    )
+    conf_all = conf.predict_many([r["stats"] for r in both])
+    scored = [
+        (float(c) if r["solved"] else 0.0, bool(r["success"])) for c, r in zip(conf_all, both, strict=True)
+    ]
+    report = {
+        "frames": len(frames),
+        "perturbed": len(perturbed),
+        "perturbed_successes": int(sum(r["success"] for r in perturbed)),
+        "successes": int(ok),
+        "decoys": len(decoys),
+        "decoys_solved": int(solved_decoys),
+        "model": conf.kind,
+    }
+    return conf, report, scored
