@@ -179,7 +179,6 @@ def _build_tiled(
     when it finds every tile staged, the assembly."""
     from soar.cellmap import tilebuild
     from soar.data.sequence import DatasetError
-    from soar.mappkg import load_map
 
     timings: dict[str, float] = {}
     try:
@@ -188,49 +187,104 @@ def _build_tiled(
         tiles = tilebuild.plan_scene(scene, train_seqs, tiling.size, tiling.overlap)
         tiling.staging.mkdir(parents=True, exist_ok=True)
         if tiling.index is not None:
-            if not 0 <= tiling.index < len(tiles):
-                raise ValueError(
-                    f"--tile-index {tiling.index}: the plan has {len(tiles)} tiles (0-{len(tiles) - 1})"
-                )
-            with Phase(timings, f"tile {tiles[tiling.index].name}"):
-                tilebuild.build_tile(
-                    scene, tiles[tiling.index], map_id, train_seqs, opts, tiling.staging, load_map
-                )
-            packages = [tilebuild.staged_tile(tiling.staging, t, map_id) for t in tiles]
-            missing = [t.name for t, p in zip(tiles, packages, strict=True) if p is None]
-            if missing or not tilebuild.claim_assembly(tiling.staging):
-                typer.echo(
-                    f"staged tile {tiles[tiling.index].name}; waiting for {missing or 'the assembler'}",
-                    err=True,
-                )
-                return
+            packages = _stage_one_tile(scene, tiles, tiling.index, map_id, train_seqs, opts, tiling, timings)
+            if packages is None:
+                return  # another tile is still building, or another caller assembles
         else:
-            typer.echo(f"{len(tiles)} tiles of {tiling.size:g} m, {tiling.workers} at a time", err=True)
-            with Phase(timings, "tiles"):
-                tilebuild.build_tiles(
-                    scene, tiles, map_id, train_seqs, opts, tiling.staging, load_map, tiling.workers
-                )
-            packages = [tilebuild.staged_tile(tiling.staging, t, map_id) for t in tiles]
-        record = tilebuild.plan_record(tiles, tiling.size, tiling.overlap, tiling.workers)
-        record.update({"scene": scene.name, "sequences": train_seqs})
-        with Phase(timings, "assemble"):
-            path, summary = tilebuild.assemble(
-                store,
-                map_id,
-                tiles,
-                [p for p in packages if p is not None],
-                scene,
-                test_seqs,
-                opts,
-                work,
-                record,
-                timings,
-                load_map,
-            )
+            packages = _stage_every_tile(scene, tiles, map_id, train_seqs, opts, tiling, timings)
+        path, summary = _assemble_tiles(
+            scene, store, map_id, train_seqs, test_seqs, opts, work, tiling, tiles, packages, timings
+        )
     except (ValueError, FileNotFoundError, DatasetError) as exc:
         typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
         raise typer.Exit(2) from None
     report(path, summary, timings, time.perf_counter() - t0)
+
+
+def _stage_one_tile(
+    scene: Path,
+    tiles: list[Any],
+    index: int,
+    map_id: str,
+    train_seqs: list[str],
+    opts: Any,
+    tiling: _Tiling,
+    timings: dict[str, float],
+) -> list[Path | None] | None:
+    """`--tile-index`: build tile ``index`` into the staging directory (one pod of an Indexed Job).
+    Returns every tile's staged package when this caller is the one to assemble them, else None
+    (after saying what it waits for)."""
+    from soar.cellmap import tilebuild
+    from soar.mappkg import load_map
+
+    if not 0 <= index < len(tiles):
+        raise ValueError(f"--tile-index {index}: the plan has {len(tiles)} tiles (0-{len(tiles) - 1})")
+    tile = tiles[index]
+    with Phase(timings, f"tile {tile.name}"):
+        tilebuild.build_tile(scene, tile, map_id, train_seqs, opts, tiling.staging, load_map)
+    packages = [tilebuild.staged_tile(tiling.staging, t, map_id) for t in tiles]
+    missing = [t.name for t, p in zip(tiles, packages, strict=True) if p is None]
+    # Claimed only once every tile is staged: of the pods that find them all, exactly one assembles.
+    if missing or not tilebuild.claim_assembly(tiling.staging):
+        typer.echo(f"staged tile {tile.name}; waiting for {missing or 'the assembler'}", err=True)
+        return None
+    return packages
+
+
+def _stage_every_tile(
+    scene: Path,
+    tiles: list[Any],
+    map_id: str,
+    train_seqs: list[str],
+    opts: Any,
+    tiling: _Tiling,
+    timings: dict[str, float],
+) -> list[Path | None]:
+    """Every tile built here, ``tiling.workers`` at a time; their staged packages."""
+    from soar.cellmap import tilebuild
+    from soar.mappkg import load_map
+
+    typer.echo(f"{len(tiles)} tiles of {tiling.size:g} m, {tiling.workers} at a time", err=True)
+    with Phase(timings, "tiles"):
+        tilebuild.build_tiles(
+            scene, tiles, map_id, train_seqs, opts, tiling.staging, load_map, tiling.workers
+        )
+    return [tilebuild.staged_tile(tiling.staging, t, map_id) for t in tiles]
+
+
+def _assemble_tiles(
+    scene: Path,
+    store: Path,
+    map_id: str,
+    train_seqs: list[str],
+    test_seqs: list[str],
+    opts: Any,
+    work: Path,
+    tiling: _Tiling,
+    tiles: list[Any],
+    packages: list[Path | None],
+    timings: dict[str, float],
+) -> tuple[Path, dict[str, Any]]:
+    """The staged tiles as one tiled map in the store, evaluated on the test sequences."""
+    from soar.cellmap import tilebuild
+    from soar.mappkg import load_map
+
+    record = tilebuild.plan_record(tiles, tiling.size, tiling.overlap, tiling.workers)
+    record.update({"scene": scene.name, "sequences": train_seqs})
+    with Phase(timings, "assemble"):
+        return tilebuild.assemble(
+            store,
+            map_id,
+            tiles,
+            [p for p in packages if p is not None],
+            scene,
+            test_seqs,
+            opts,
+            work,
+            record,
+            timings,
+            load_map,
+        )
 
 
 def tiles_cmd(
