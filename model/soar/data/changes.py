@@ -203,6 +203,26 @@ def _scaffold(rng: np.random.Generator, building: np.ndarray, ground: float):
     return _merge(parts)
 
 
+@dataclass
+class _Edit:
+    """A change of a scene under way: the editable world, where new objects may go, the one
+    generator every change draws from, the amounts and the scene's area in units of 10 ha."""
+
+    scene: Scene
+    world: _World
+    free: _Free
+    rng: np.random.Generator
+    amounts: ChangeAmounts
+    scale: float
+
+    def ground_at(self, p: np.ndarray) -> float:
+        return float(self.scene.ground_height(np.atleast_2d(p))[0])
+
+    def count(self, amount: float) -> int:
+        """``_count`` of a per-10-ha amount for this scene (one draw)."""
+        return _count(amount, self.scale, self.rng)
+
+
 def change_world(scene: Scene, level: str | ChangeAmounts, seed: int) -> ChangedWorld:
     """The scene as a later flight sees it, changed by `level` (a name of LEVELS or amounts)."""
     amounts = LEVELS[level] if isinstance(level, str) else level
@@ -211,140 +231,178 @@ def change_world(scene: Scene, level: str | ChangeAmounts, seed: int) -> Changed
     rng = np.random.default_rng([seed, 0xC4A9])
     world = _World(scene)
     scale = scene.extent**2 / 1e4 / HECTARES_REF
-    free = _Free(world, scene.extent / 2 - 5.0)
+    edit = _Edit(scene, world, _Free(world, scene.extent / 2 - 5.0), rng, amounts, scale)
+    # One generator for every change, in this order: reordering the steps would change every
+    # world drawn from a seed (the benchmark's test flights are recorded from these seeds).
+    vehicles = _change_vehicles(edit)
+    containers = sum(_add_container(edit) for _ in range(edit.count(amounts.containers_added)))
+    trees = _change_trees(edit)
+    buildings = _change_buildings(edit)
+    _change_ground(edit)
     report: dict[str, Any] = {
         "level": level if isinstance(level, str) else "custom",
         "amounts": asdict(amounts),
+        **vehicles,
+        "containers_added": containers,
+        **trees,
+        **buildings,
+        "ground": amounts.ground,
     }
+    verts, faces, owner, objects = world.mesh()
+    return ChangedWorld(verts, faces, owner, objects, report)
 
-    def ground_at(p: np.ndarray) -> float:
-        return float(scene.ground_height(np.atleast_2d(p))[0])
 
-    # Vehicles: remove some, move some of the rest (a few metres along their axis or to a new place).
+def _change_vehicles(e: _Edit) -> dict[str, int]:
+    """Remove some vehicles, move some of the rest (a few metres along their axis or to a new
+    place, following the ground), add new ones; the counts for the report."""
+    world, rng = e.world, e.rng
     vehicles = world.ids("vehicle")
-    removed = _pick(rng, vehicles, amounts.vehicles_removed)
+    removed = _pick(rng, vehicles, e.amounts.vehicles_removed)
     for k in removed:
         world.remove(k)
     rest = [k for k in vehicles if k not in set(removed)]
-    moved = _pick(rng, rest, amounts.vehicles_moved)
+    moved = _pick(rng, rest, e.amounts.vehicles_moved)
     for k in moved:
         v, f = world.parts[k]  # type: ignore[misc]
         shift = rng.normal(0, 6.0, 2)
         c = v[:, :2].mean(0) + shift
-        v = v + np.array([shift[0], shift[1], ground_at(c) - ground_at(c - shift)])
+        v = v + np.array([shift[0], shift[1], e.ground_at(c) - e.ground_at(c - shift)])
         world.parts[k] = (v, f)
-    added_vehicles = 0
-    for _ in range(_count(amounts.vehicles_added, scale, rng)):
-        p = free.place(rng, 3.0)
-        if p is None:
-            continue
-        length = rng.uniform(4.0, 5.2) if rng.random() < 0.85 else rng.uniform(7, 12)
-        width, body = (1.8, 0.8) if length < 6 else (2.5, 2.5)
-        z, yaw = ground_at(p) - 0.1, rng.uniform(0, np.pi)
-        parts = [_box_part(p[0], p[1], length, width, yaw, z + 0.3, z + 0.3 + body)]
-        if length < 6:
-            parts.append(_box_part(p[0], p[1], length * 0.5, width * 0.9, yaw, z + 1.1, z + 1.5))
-        world.add("vehicle", *_merge(parts))
-        added_vehicles += 1
-    containers = 0
-    for _ in range(_count(amounts.containers_added, scale, rng)):
-        length = 6.06 if rng.random() < 0.6 else 12.19
-        p = free.place(rng, length / 2 + 1.0)
-        if p is None:
-            continue
-        z, yaw = ground_at(p), rng.uniform(0, np.pi)
-        stack = 1 + int(rng.random() < 0.3)
-        world.add("container", *_box_part(p[0], p[1], length, 2.44, yaw, z - 0.1, z + 2.59 * stack))
-        containers += 1
-    # Trees: fell, grow, leaf-off, plant.
+    added = sum(_add_vehicle(e) for _ in range(e.count(e.amounts.vehicles_added)))
+    return {"vehicles_removed": len(removed), "vehicles_moved": len(moved), "vehicles_added": added}
+
+
+def _add_vehicle(e: _Edit) -> bool:
+    """A car (85 %: body and cabin) or a van/truck on a free spot; False where none was found."""
+    rng = e.rng
+    p = e.free.place(rng, 3.0)
+    if p is None:
+        return False
+    length = rng.uniform(4.0, 5.2) if rng.random() < 0.85 else rng.uniform(7, 12)
+    width, body = (1.8, 0.8) if length < 6 else (2.5, 2.5)
+    z, yaw = e.ground_at(p) - 0.1, rng.uniform(0, np.pi)
+    parts = [_box_part(p[0], p[1], length, width, yaw, z + 0.3, z + 0.3 + body)]
+    if length < 6:
+        parts.append(_box_part(p[0], p[1], length * 0.5, width * 0.9, yaw, z + 1.1, z + 1.5))
+    e.world.add("vehicle", *_merge(parts))
+    return True
+
+
+def _add_container(e: _Edit) -> bool:
+    """A 20 or 40 ft shipping container, stacked two high 30 % of the time; False where no spot."""
+    rng = e.rng
+    length = 6.06 if rng.random() < 0.6 else 12.19
+    p = e.free.place(rng, length / 2 + 1.0)
+    if p is None:
+        return False
+    z, yaw = e.ground_at(p), rng.uniform(0, np.pi)
+    stack = 1 + int(rng.random() < 0.3)
+    e.world.add("container", *_box_part(p[0], p[1], length, 2.44, yaw, z - 0.1, z + 2.59 * stack))
+    return True
+
+
+def _change_trees(e: _Edit) -> dict[str, int]:
+    """Fell, grow, leaf-off, plant; the counts for the report."""
+    world = e.world
     trunks = world.ids("trunk")
     crowns: dict[int, int] = {world.groups[k]: k for k in world.ids("crown", "conifer")}
-    felled = _pick(rng, trunks, amounts.trees_felled)
+    felled = _pick(e.rng, trunks, e.amounts.trees_felled)
     for k in felled:
         world.remove(k)
         if k in crowns:
             world.remove(crowns[k])
     standing = [k for k in trunks if k not in set(felled)]
-    grown = _pick(rng, standing, amounts.trees_grown)
+    grown = _pick(e.rng, standing, e.amounts.trees_grown)
     for k in grown:
-        s = rng.uniform(1.1, 1.3)
-        v, _ = world.parts[k]  # type: ignore[misc]
-        base = np.array([v[:, 0].mean(), v[:, 1].mean(), v[:, 2].min()])
-        for j in (k, crowns.get(k)):
-            if j is not None and world.parts[j] is not None:
-                vj, fj = world.parts[j]  # type: ignore[misc]
-                world.parts[j] = (base + (vj - base) * s, fj)
+        _grow_tree(e, k, crowns.get(k))
     broadleaf = [k for k in standing if k in crowns and world.tags[crowns[k]] == "crown"]
-    leafless = _pick(rng, broadleaf, amounts.leaf_off)
+    leafless = _pick(e.rng, broadleaf, e.amounts.leaf_off)
     for k in leafless:
         j = crowns[k]
         v, _ = world.parts[j]  # type: ignore[misc]
         world.remove(j)
-        world.add("porous_crown", *_porous_crown(rng, v), group=k)
-    planted = 0
-    for _ in range(_count(amounts.trees_added, scale, rng)):
-        r = rng.uniform(1.8, 4.5)
-        p = free.place(rng, r * 0.7)
-        if p is None:
-            continue
-        g, h = ground_at(p), rng.uniform(5, 16)
-        t = world.add("trunk", *mb.cylinder(p[0], p[1], 0.25, g - 0.3, g + h * 0.45, sides=5))
-        rz = h * 0.35
-        world.add("crown", *mb.ellipsoid(p[0], p[1], g + h - rz, r, r * rng.uniform(0.8, 1.2), rz), group=t)
-        planted += 1
-    # Buildings: wrap some in scaffolding, demolish some, build new ones.
+        world.add("porous_crown", *_porous_crown(e.rng, v), group=k)
+    planted = sum(_plant_tree(e) for _ in range(e.count(e.amounts.trees_added)))
+    return {
+        "trees_felled": len(felled),
+        "trees_grown": len(grown),
+        "trees_leaf_off": len(leafless),
+        "trees_added": planted,
+    }
+
+
+def _grow_tree(e: _Edit, trunk: int, crown: int | None) -> None:
+    """A tree (trunk and crown) scaled by 10-30 % about the foot of its trunk."""
+    s = e.rng.uniform(1.1, 1.3)
+    v, _ = e.world.parts[trunk]  # type: ignore[misc]
+    base = np.array([v[:, 0].mean(), v[:, 1].mean(), v[:, 2].min()])
+    for j in (trunk, crown):
+        if j is not None and e.world.parts[j] is not None:
+            vj, fj = e.world.parts[j]  # type: ignore[misc]
+            e.world.parts[j] = (base + (vj - base) * s, fj)
+
+
+def _plant_tree(e: _Edit) -> bool:
+    """A new broadleaf tree (trunk and crown) on a free spot; False where none was found."""
+    rng = e.rng
+    r = rng.uniform(1.8, 4.5)
+    p = e.free.place(rng, r * 0.7)
+    if p is None:
+        return False
+    g, h = e.ground_at(p), rng.uniform(5, 16)
+    t = e.world.add("trunk", *mb.cylinder(p[0], p[1], 0.25, g - 0.3, g + h * 0.45, sides=5))
+    rz = h * 0.35
+    e.world.add("crown", *mb.ellipsoid(p[0], p[1], g + h - rz, r, r * rng.uniform(0.8, 1.2), rz), group=t)
+    return True
+
+
+def _change_buildings(e: _Edit) -> dict[str, int]:
+    """Wrap some buildings in scaffolding, demolish some, build new ones; the counts for the report."""
+    world, rng = e.world, e.rng
     buildings = world.ids("building")
-    scaffolded = 0
-    n_scaffold = min(_count(amounts.scaffolds_added, scale, rng), len(buildings))
-    for k in [buildings[i] for i in rng.permutation(len(buildings))[:n_scaffold]]:
+    n_scaffold = min(e.count(e.amounts.scaffolds_added), len(buildings))
+    wrapped = [buildings[i] for i in rng.permutation(len(buildings))[:n_scaffold]]
+    for k in wrapped:
         v, _ = world.parts[k]  # type: ignore[misc]
-        world.add("scaffold", *_scaffold(rng, v, ground_at(v[:, :2].mean(0))))
-        scaffolded += 1
-    n_demolish = min(_count(amounts.buildings_demolished, scale, rng), len(buildings))
+        world.add("scaffold", *_scaffold(rng, v, e.ground_at(v[:, :2].mean(0))))
+    n_demolish = min(e.count(e.amounts.buildings_demolished), len(buildings))
     demolished = [buildings[i] for i in rng.permutation(len(buildings))[:n_demolish]]
     for k in demolished:
         world.remove(k)
-    built = 0
-    for _ in range(_count(amounts.buildings_added, scale, rng)):
-        length, width = sorted(rng.uniform(12, 35, 2))[::-1]
-        p = free.place(rng, 0.5 * float(np.hypot(length, width)) + 2.0)
-        if p is None:
-            continue
-        yaw = rng.uniform(0, np.pi)
-        corners = mb.footprint_corners(p[0], p[1], length, width, yaw)
-        g = scene.ground_height(corners)
-        world.add(
-            "building",
-            *_box_part(
-                p[0], p[1], length, width, yaw, float(g.min()) - 0.5, float(g.max()) + rng.uniform(6, 20)
-            ),
-        )
-        built += 1
-    # Seasonal ground: the terrain grid's vertices raised (snow) or roughened (long grass).
-    if amounts.ground != "none":
-        for k in world.ids("ground"):
-            v, f = world.parts[k]  # type: ignore[misc]
-            if amounts.ground == "snow":
-                v = v + np.array([0.0, 0.0, rng.uniform(0.2, 0.4)])
-            elif amounts.ground == "long_grass":
-                v = v.copy()
-                v[:, 2] += rng.uniform(0.0, 0.6, len(v))
-            else:
-                raise ValueError(f"unknown ground change {amounts.ground!r}")
-            world.parts[k] = (v, f)
-    report.update(
-        vehicles_removed=len(removed),
-        vehicles_moved=len(moved),
-        vehicles_added=added_vehicles,
-        containers_added=containers,
-        trees_felled=len(felled),
-        trees_grown=len(grown),
-        trees_leaf_off=len(leafless),
-        trees_added=planted,
-        scaffolds_added=scaffolded,
-        buildings_demolished=len(demolished),
-        buildings_added=built,
-        ground=amounts.ground,
-    )
-    verts, faces, owner, objects = world.mesh()
-    return ChangedWorld(verts, faces, owner, objects, report)
+    built = sum(_add_building(e) for _ in range(e.count(e.amounts.buildings_added)))
+    return {
+        "scaffolds_added": len(wrapped),
+        "buildings_demolished": len(demolished),
+        "buildings_added": built,
+    }
+
+
+def _add_building(e: _Edit) -> bool:
+    """A box building 12-35 m a side, 6-20 m above the highest ground under it; False where no spot."""
+    rng = e.rng
+    length, width = sorted(rng.uniform(12, 35, 2))[::-1]
+    p = e.free.place(rng, 0.5 * float(np.hypot(length, width)) + 2.0)
+    if p is None:
+        return False
+    yaw = rng.uniform(0, np.pi)
+    corners = mb.footprint_corners(p[0], p[1], length, width, yaw)
+    g = e.scene.ground_height(corners)
+    top = float(g.max()) + rng.uniform(6, 20)
+    e.world.add("building", *_box_part(p[0], p[1], length, width, yaw, float(g.min()) - 0.5, top))
+    return True
+
+
+def _change_ground(e: _Edit) -> None:
+    """Seasonal ground: the terrain grid's vertices raised (snow) or roughened (long grass)."""
+    if e.amounts.ground == "none":
+        return
+    for k in e.world.ids("ground"):
+        v, f = e.world.parts[k]  # type: ignore[misc]
+        if e.amounts.ground == "snow":
+            v = v + np.array([0.0, 0.0, e.rng.uniform(0.2, 0.4)])
+        elif e.amounts.ground == "long_grass":
+            v = v.copy()
+            v[:, 2] += e.rng.uniform(0.0, 0.6, len(v))
+        else:
+            raise ValueError(f"unknown ground change {e.amounts.ground!r}")
+        e.world.parts[k] = (v, f)
