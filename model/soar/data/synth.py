@@ -6,6 +6,7 @@ import json
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -15,6 +16,11 @@ from soar.data.realism import RealismConfig, remap_altitude
 from soar.data.scenes import KINDS, Scene, build_scene
 from soar.data.sensor import SensorConfig, preset
 from soar_client.pointfiles import write_ply
+
+if TYPE_CHECKING:  # hints only: the realistic route imports these where it uses them
+    from soar.data.imu import ImuError
+    from soar.data.lidar import LidarSimulator
+    from soar.data.sweep import MotionLevel
 
 TRAIN, TEST = ("01", "02"), ("03", "04")
 BATCH = 8  # frames per ray-casting call
@@ -106,18 +112,63 @@ def _kind_id(scene: Scene) -> int:
     return KINDS.index(scene.kind) if scene.kind in KINDS else len(KINDS)
 
 
-def _synth_realistic(scene, sensor, plan, seq, out, cfg, sim, on_frame) -> int:
-    """A test flight with the realism axes of ``cfg.realism`` (soar.data.realism)."""
-    from dataclasses import replace
+def _rng(cfg: SynthConfig, scene: Scene, stream: int, seq: str, *frame: int) -> np.random.Generator:
+    """The generator of one random stream of a sequence (2 the route, 3 a frame's scan, 4 the IMU,
+    5 the sweep motion, 6 the shift outside the map), each seeded on its own: a realism axis
+    that draws more or less leaves the others' draws as they were."""
+    return np.random.default_rng([cfg.seed, _kind_id(scene), stream, int(seq), *frame])
 
-    from soar.data.changes import change_world
-    from soar.data.imu import imu_with_error
-    from soar.data.lidar import LidarSimulator
-    from soar.data.sensor import preset as sensor_preset
-    from soar.data.sweep import MOTION_LEVELS, draw_motion
+
+def _synth_realistic(
+    scene: Scene,
+    sensor: SensorConfig,
+    plan: FlightPlan,
+    seq: str,
+    out: Path,
+    cfg: SynthConfig,
+    sim: LidarSimulator,
+    on_frame: Callable[[], None] | None,
+) -> int:
+    """A test flight with the realism axes of ``cfg.realism`` (soar.data.realism)."""
+    from soar.data.sweep import MOTION_LEVELS
 
     real = cfg.realism
-    kind_id = _kind_id(scene)
+    plan, body, stamps = _realistic_route(scene, plan, seq, cfg)
+    level = MOTION_LEVELS[real.motion]
+    test_sensor = _test_sensor(sensor, real.test_sensor, level)
+    poses = body @ test_sensor.mount_transform
+    gravity, sigmas = _test_imu(poses, real.imu, _rng(cfg, scene, 4, seq))
+    sim, changes = _test_world(scene, real, test_sensor, sim)
+    record: dict = {"realism": real.to_dict()}
+    if changes is not None:
+        record["changes"] = changes
+    meta = test_sensor.to_dict() | {"plan": plan.__dict__, "stored_rate_hz": cfg.rate_hz} | record
+    sweep = level is not None or test_sensor.pattern != "spinning"
+    m_rng = _rng(cfg, scene, 5, seq)
+    total = 0
+    with SequenceWriter(out / seq, meta) as writer:
+        for i, pose in enumerate(poses):
+            frame_rng = _rng(cfg, scene, 3, seq, i)
+            imu = (gravity[i], float(sigmas[i]))
+            if sweep:
+                total += _sweep_frame(writer, sim, pose, stamps[i], imu, test_sensor, level, m_rng, frame_rng)
+            else:
+                pts = sim.scan_batch(pose[None], [frame_rng])[0]
+                writer.add(pts, pose, stamps[i], imu)
+                total += len(pts)
+            if on_frame:
+                on_frame()
+    return total
+
+
+def _realistic_route(
+    scene: Scene, plan: FlightPlan, seq: str, cfg: SynthConfig
+) -> tuple[FlightPlan, np.ndarray, np.ndarray]:
+    """The test flight's (plan, body poses, stamps): its altitudes remapped into the realism's band,
+    the whole flight shifted partly outside the mapped area where the realism says so."""
+    from dataclasses import replace
+
+    real = cfg.realism
     # The flight itself draws from the same seeds as the plain benchmark's: the same route.
     alt_range = (40.0, 85.0)
     if real.altitude is not None:
@@ -127,54 +178,81 @@ def _synth_realistic(scene, sensor, plan, seq, out, cfg, sim, on_frame) -> int:
             alt_end=remap_altitude(plan.alt_end, real.altitude),
         )
         alt_range = real.altitude
-    rng = np.random.default_rng([cfg.seed, kind_id, 2, int(seq)])
+    rng = _rng(cfg, scene, 2, seq)
     body, stamps = fly(
         plan, rng, scene.extent / 2, ground_datum(scene), cfg.frames, cfg.rate_hz, alt_range=alt_range
     )
     if real.outside > 0:
         # Shift the whole flight: part of it leaves the area the mapping flights covered (the
         # scene's terrain reaches its padding past the extent; beyond that the world ends).
-        a = np.random.default_rng([cfg.seed, kind_id, 6, int(seq)]).uniform(0, 2 * np.pi)
+        a = _rng(cfg, scene, 6, seq).uniform(0, 2 * np.pi)
         body = body.copy()
         body[:, :2, 3] += real.outside * scene.extent * np.array([np.cos(a), np.sin(a)])
-    test_sensor = sensor_preset(real.test_sensor) if real.test_sensor else sensor
-    level = MOTION_LEVELS[real.motion]
+    return plan, body, stamps
+
+
+def _test_sensor(sensor: SensorConfig, name: str | None, level: MotionLevel | None) -> SensorConfig:
+    """The test flights' sensor: the preset ``name`` instead of the mapping one where given; a
+    spinning one turns at the motion level's rate."""
+    from dataclasses import replace
+
+    test_sensor = preset(name) if name else sensor
     if level is not None and test_sensor.pattern == "spinning":
         test_sensor = replace(test_sensor, rate_hz=level.spin_hz)
-    poses = body @ test_sensor.mount_transform
-    g_rng = np.random.default_rng([cfg.seed, kind_id, 4, int(seq)])
-    if real.imu is None:
-        gravity, sigmas = imu_gravity(poses, g_rng), np.full(len(poses), IMU_SIGMA_DEG)
-    else:
-        gravity, sigmas, _ = imu_with_error(poses, real.imu, g_rng)
-    record: dict = {"realism": real.to_dict()}
-    vertices, faces = scene.vertices, scene.faces
+    return test_sensor
+
+
+def _test_imu(
+    poses: np.ndarray, imu: ImuError | None, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """The IMU's gravity and reported sigma per frame: the plain benchmark's IMU, or one with the
+    realism's error."""
+    from soar.data.imu import imu_with_error
+
+    if imu is None:
+        return imu_gravity(poses, rng), np.full(len(poses), IMU_SIGMA_DEG)
+    gravity, sigmas, _ = imu_with_error(poses, imu, rng)
+    return gravity, sigmas
+
+
+def _test_world(
+    scene: Scene, real: RealismConfig, test_sensor: SensorConfig, sim: LidarSimulator
+) -> tuple[LidarSimulator, dict | None]:
+    """The simulator of the test flights and the world change's report (None without a change):
+    the mapping flights' simulator where neither the world nor the sensor differs."""
+    from soar.data.changes import change_world
+    from soar.data.lidar import LidarSimulator
+
+    vertices, faces, report = scene.vertices, scene.faces, None
     if real.changes != "none":
         world = change_world(scene, real.changes, real.change_seed)
-        vertices, faces = world.vertices, world.faces
-        record["changes"] = world.report
+        vertices, faces, report = world.vertices, world.faces, world.report
     if real.changes != "none" or test_sensor != sim.sensor:
         sim = LidarSimulator(vertices, faces, test_sensor)
-    sweep = level is not None or test_sensor.pattern != "spinning"
-    m_rng = np.random.default_rng([cfg.seed, kind_id, 5, int(seq)])
-    meta = test_sensor.to_dict() | {"plan": plan.__dict__, "stored_rate_hz": cfg.rate_hz} | record
-    total = 0
-    with SequenceWriter(out / seq, meta) as writer:
-        for i, pose in enumerate(poses):
-            frame_rng = np.random.default_rng([cfg.seed, kind_id, 3, int(seq), i])
-            if sweep:
-                true, reported = draw_motion(pose, level, m_rng) if level is not None else (None, None)
-                frame = round(stamps[i] * test_sensor.rate_hz)
-                pts, times = sim.scan_sweep(pose, frame_rng, frame=frame, motion=true)
-                motion = None if reported is None else np.r_[reported.angular, reported.velocity]
-                writer.add(pts, pose, stamps[i], (gravity[i], float(sigmas[i])), times=times, motion=motion)
-            else:
-                pts = sim.scan_batch(pose[None], [frame_rng])[0]
-                writer.add(pts, pose, stamps[i], (gravity[i], float(sigmas[i])))
-            total += len(pts)
-            if on_frame:
-                on_frame()
-    return total
+    return sim, report
+
+
+def _sweep_frame(
+    writer: SequenceWriter,
+    sim: LidarSimulator,
+    pose: np.ndarray,
+    stamp: float,
+    imu: tuple[np.ndarray, float],
+    sensor: SensorConfig,
+    level: MotionLevel | None,
+    m_rng: np.random.Generator,
+    frame_rng: np.random.Generator,
+) -> int:
+    """One frame scanned over its sweep (a non-spinning pattern, or motion during the sweep): its
+    points with their times, and the motion the flight controller reports; the points written."""
+    from soar.data.sweep import draw_motion
+
+    true, reported = draw_motion(pose, level, m_rng) if level is not None else (None, None)
+    frame = round(stamp * sensor.rate_hz)
+    pts, times = sim.scan_sweep(pose, frame_rng, frame=frame, motion=true)
+    motion = None if reported is None else np.r_[reported.angular, reported.velocity]
+    writer.add(pts, pose, stamp, imu, times=times, motion=motion)
+    return len(pts)
 
 
 def synth_scene(kind: str, out_root: Path, cfg: SynthConfig, on_frame=None, sequences=TRAIN + TEST) -> dict:
