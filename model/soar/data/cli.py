@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -51,12 +52,28 @@ def synth(
     survey_units: str = typer.Option("auto", "--survey-units", help="Survey units: auto, m or ft."),
 ) -> None:
     """Generate scenes, UAV flights (01, 02 train; 03, 04 test) and simulated scans."""
-    import time
+    from soar.data.synth import SynthConfig
 
-    from tqdm import tqdm
+    seqs = _checked_sequences(preset, sequences)
+    if frames is None:
+        from soar.data.flights import coverage
 
+        frames = coverage(extent).frames
+    try:
+        real = _realism(realism, imu_bias, imu_noise, imu_spikes, imu_sigma, motion, changes, change_seed,
+                        test_sensor, altitude, outside)  # fmt: skip
+        kinds = () if survey is not None else tuple(s.strip() for s in scenes.split(",") if s.strip())
+        cfg = SynthConfig(kinds, seed, preset, extent, frames, rate, real)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from exc
+    _synth_all(list(cfg.scenes) if survey is None else [survey], out, cfg, seqs, survey_units)
+
+
+def _checked_sequences(preset: str, sequences: str) -> tuple[str, ...]:
+    """The sequences to write (``--sequences``), once they and ``--preset`` are known to be valid:
+    a usage error comes before any scene is built."""
     from soar.data.sensor import PRESETS
-    from soar.data.synth import TEST, TRAIN, SynthConfig, synth_scene
+    from soar.data.synth import TEST, TRAIN
 
     if preset not in PRESETS:
         raise typer.BadParameter(
@@ -67,44 +84,45 @@ def synth(
         raise typer.BadParameter(
             f"sequences must be among {', '.join(TRAIN + TEST)}", param_hint="--sequences"
         )
-    if frames is None:
-        from soar.data.flights import coverage
+    return seqs
 
-        frames = coverage(extent).frames
-    try:
-        real = _realism(realism, imu_bias, imu_noise, imu_spikes, imu_sigma, motion, changes, change_seed,
-                        test_sensor, altitude, outside)  # fmt: skip
-        kinds = tuple(s.strip() for s in scenes.split(",") if s.strip())
-        if survey is not None:
-            kinds = ()
-        cfg = SynthConfig(kinds, seed, preset, extent, frames, rate, real)
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc)) from exc
+
+def _synth_all(jobs: list[str | Path], out: Path, cfg: Any, seqs: tuple[str, ...], survey_units: str) -> None:
+    """Every job in turn (the scene kinds, or the one survey tile), then what was written in how long."""
+    import time
+
     t0 = time.perf_counter()
-    jobs: list = list(cfg.scenes)
-    if survey is not None:
-        jobs = [survey]
     for kind in jobs:
-        name = kind if isinstance(kind, str) else "survey"
-        with tqdm(total=len(seqs) * cfg.frames, desc=f"{name:>6}", unit="frame") as bar:
-            try:
-                if isinstance(kind, str):
-                    summary = synth_scene(kind, out, cfg, on_frame=bar.update, sequences=seqs)
-                else:
-                    from soar.data.survey import synth_survey
-
-                    summary = synth_survey(
-                        kind, out, cfg, units=survey_units, on_frame=bar.update, sequences=seqs
-                    )
-            except (ValueError, OSError) as exc:
-                raise typer.BadParameter(str(exc)) from exc
-        pts = summary["points"]
-        typer.echo(
-            f"{summary['scene']}: {summary['triangles']} triangles, "
-            + ", ".join(f"{s} {pts[s] / cfg.frames:.0f} pts/frame" for s in seqs)
-        )
+        _synth_one(kind, out, cfg, seqs, survey_units)
     typer.echo(
         f"wrote {len(jobs)} scenes x {len(seqs)} sequences to {out} in {time.perf_counter() - t0:.1f} s"
+    )
+
+
+def _synth_one(kind: str | Path, out: Path, cfg: Any, seqs: tuple[str, ...], survey_units: str) -> None:
+    """One scene kind (or the survey tile, a Path) under ``out`` with its progress bar, then its
+    triangles and points per frame."""
+    from tqdm import tqdm
+
+    from soar.data.synth import synth_scene
+
+    name = kind if isinstance(kind, str) else "survey"
+    with tqdm(total=len(seqs) * cfg.frames, desc=f"{name:>6}", unit="frame") as bar:
+        try:
+            if isinstance(kind, str):
+                summary = synth_scene(kind, out, cfg, on_frame=bar.update, sequences=seqs)
+            else:
+                from soar.data.survey import synth_survey
+
+                summary = synth_survey(
+                    kind, out, cfg, units=survey_units, on_frame=bar.update, sequences=seqs
+                )
+        except (ValueError, OSError) as exc:
+            raise typer.BadParameter(str(exc)) from exc
+    pts = summary["points"]
+    typer.echo(
+        f"{summary['scene']}: {summary['triangles']} triangles, "
+        + ", ".join(f"{s} {pts[s] / cfg.frames:.0f} pts/frame" for s in seqs)
     )
 
 
