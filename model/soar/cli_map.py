@@ -4,8 +4,14 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import typer
+
+if TYPE_CHECKING:  # hints only: the command imports its dependencies when it runs
+    import numpy as np
+
+    from soar.geometry.gravity import GravityPrior
 
 
 def localize_cmd(
@@ -31,37 +37,67 @@ def localize_cmd(
     one, else it is estimated from the scan itself.
     """
     from soar.assets import demo_map_dir
-    from soar.data.recording import is_recording, read_frame
-    from soar.geometry.gravity import GravityPrior
     from soar.mappkg import MapError, open_map
-    from soar_client.codec import CodecError, decode
-    from soar_client.pointfiles import PointFileError, read_points
+    from soar_client.codec import CodecError
+    from soar_client.pointfiles import PointFileError
 
     try:
-        prior = None
-        if gravity and roll_pitch:
-            raise ValueError("give --gravity or --roll-pitch, not both")
-        if gravity:
-            prior = GravityPrior(tuple(float(v) for v in gravity.split(",")), gravity_sigma_deg)
-        elif roll_pitch:
-            roll, pitch = (float(v) for v in roll_pitch.split(","))
-            prior = GravityPrior.from_roll_pitch(roll, pitch, gravity_sigma_deg)
+        prior = _gravity_prior(gravity, roll_pitch, gravity_sigma_deg)
         model = open_map(map_dir or demo_map_dir())
-        if is_recording(scan):
-            recorded = read_frame(scan, frame)
-            points = recorded.points
-            if prior is None and recorded.gravity is not None:
-                prior = GravityPrior(tuple(float(v) for v in recorded.gravity), gravity_sigma_deg)
-        else:
-            points = decode(scan.read_bytes()) if scan.suffix == ".soar" else read_points(scan)
+        points, prior = _read_scan(scan, frame, prior, gravity_sigma_deg)
         result = model.localize(points, gravity=prior)
     except (MapError, CodecError, PointFileError, ValueError, OSError) as exc:
         typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
         raise typer.Exit(2) from None
+    out = _answer(model, result)
+    if as_json:
+        typer.echo(json.dumps(out, indent=2))
+    else:
+        _print_table(out, f"{scan.name} in {model.map_id}@{model.version}")
+    # Exit 0 only for a pose one may act on: UNCERTAIN (below the map's threshold) 4, FAILED 3.
+    code = {"localized": 0, "uncertain": 4}.get(result.status, 3)
+    if code:
+        raise typer.Exit(code)
+
+
+def _gravity_prior(gravity: str | None, roll_pitch: str | None, sigma_deg: float) -> GravityPrior | None:
+    """The IMU's gravity from --gravity (a down vector) or --roll-pitch (degrees); None without either."""
+    from soar.geometry.gravity import GravityPrior
+
+    if gravity and roll_pitch:
+        raise ValueError("give --gravity or --roll-pitch, not both")
+    if gravity:
+        return GravityPrior(tuple(float(v) for v in gravity.split(",")), sigma_deg)
+    if roll_pitch:
+        roll, pitch = (float(v) for v in roll_pitch.split(","))
+        return GravityPrior.from_roll_pitch(roll, pitch, sigma_deg)
+    return None
+
+
+def _read_scan(
+    scan: Path, frame: int, prior: GravityPrior | None, sigma_deg: float
+) -> tuple[np.ndarray, GravityPrior | None]:
+    """The scan's points and the gravity prior to send with them: a recording's own IMU gravity
+    where the command line gave none."""
+    from soar.data.recording import is_recording, read_frame
+    from soar.geometry.gravity import GravityPrior
+    from soar_client.codec import decode
+    from soar_client.pointfiles import read_points
+
+    if is_recording(scan):
+        recorded = read_frame(scan, frame)
+        if prior is None and recorded.gravity is not None:
+            prior = GravityPrior(tuple(float(v) for v in recorded.gravity), sigma_deg)
+        return recorded.points, prior
+    return (decode(scan.read_bytes()) if scan.suffix == ".soar" else read_points(scan)), prior
+
+
+def _answer(model: Any, result: Any) -> dict[str, Any]:
+    """What `soar localize` prints: the map, the outcome, the pose (translation and quaternion)."""
     from soar.rotations import matrix_to_quaternion
 
     q = matrix_to_quaternion(result.pose[:3, :3])
-    out = {
+    return {
         "map_id": model.map_id,
         "map_version": model.version,
         "success": result.success,
@@ -76,14 +112,6 @@ def localize_cmd(
         "gravity_source": result.gravity_source,
         "timings_ms": result.timings,
     }
-    if as_json:
-        typer.echo(json.dumps(out, indent=2))
-    else:
-        _print_table(out, f"{scan.name} in {model.map_id}@{model.version}")
-    # Exit 0 only for a pose one may act on: UNCERTAIN (below the map's threshold) 4, FAILED 3.
-    code = {"localized": 0, "uncertain": 4}.get(result.status, 3)
-    if code:
-        raise typer.Exit(code)
 
 
 def _print_table(out: dict, title: str) -> None:
