@@ -18,6 +18,7 @@ import tempfile
 import time
 import urllib.request
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -129,11 +130,9 @@ def _stop(proc: subprocess.Popen) -> int:
 
 def main() -> None:
     from rich.console import Console
-    from rich.table import Table
 
-    from soar.assets import DEMO_MAP_ID, demo_scans_dir
+    from soar.assets import demo_scans_dir
     from soar.data.sequence import open_sequence
-    from soar_client import Client
 
     console = Console()
     seq = open_sequence(demo_scans_dir())
@@ -147,49 +146,74 @@ def main() -> None:
         t0 = time.perf_counter()
         _wait_ready(f"{http}/readyz", proc)
         console.print(f"ready in {time.perf_counter() - t0:.1f} s")
-        table = Table(title=f"{len(seq)} held-out scans, map '{DEMO_MAP_ID}'")
-        cols = ("scan", "via", "ok", "t err m", "r err °", "inliers", "conf", "gravity", "ms", "bytes")
-        for col in cols:
-            table.add_column(col, justify="right")
-        rows = []
-        with Client(f"127.0.0.1:{grpc_port}", timeout=30.0) as client, tempfile.TemporaryDirectory() as tmp:
-            for i in range(len(seq)):
-                frame = seq[i]
-                for via, name in (("grpc", "gRPC"), ("rest", "curl")):
-                    if via == "grpc":
-                        pose, ok, ratio, conf, ms, size, source = _via_grpc(client, DEMO_MAP_ID, frame)
-                    else:
-                        payload = Path(tmp) / f"{i:06d}.soar"
-                        pose, ok, ratio, conf, ms, size, source = _via_curl(http, DEMO_MAP_ID, frame, payload)
-                    t, r = _errors(frame.pose, pose)
-                    rows.append((via, t, r, ok))
-                    table.add_row(
-                        str(i),
-                        name,
-                        "yes" if ok else "no",
-                        f"{t:.2f}",
-                        f"{r:.2f}",
-                        f"{ratio:.0%}",
-                        f"{conf:.2f}",
-                        {"request": "IMU"}.get(source, source),
-                        f"{ms:.0f}",
-                        str(size),
-                    )
+        table, rows = _localize_scans(seq, grpc_port, http)
         console.print(table)
-        raw = sum(seq[i].points.nbytes for i in range(len(seq))) / len(seq)
-        for via in ("grpc", "rest"):
-            sel = [row for row in rows if row[0] == via]
-            ok = [row[1] <= 5.0 and row[2] <= 5.0 for row in sel]
-            console.print(
-                f"{via}: SR(5 m, 5 deg) {np.mean(ok):.0%}, median error "
-                f"{np.median([row[1] for row in sel]):.2f} m / {np.median([row[2] for row in sel]):.2f} deg"
-            )
-        console.print(f"raw float32 scan: {raw / 1024:.0f} KiB on average")
+        _print_summary(console, seq, rows)
     finally:
         code = _stop(proc)
         console.print(f"server stopped (exit code {code})")
     if code not in (0, -signal.SIGTERM):
         sys.exit(f"the server did not stop cleanly (exit code {code}); see {log_path}")
+
+
+def _localize_scans(seq: Any, grpc_port: int, http: str) -> tuple[Any, list[tuple[str, float, float, bool]]]:
+    """Every bundled scan once over gRPC (the client) and once over REST (curl): the table of
+    answers, and (via, translation error, rotation error, success) per answer."""
+    from rich.table import Table
+
+    from soar.assets import DEMO_MAP_ID
+    from soar_client import Client
+
+    table = Table(title=f"{len(seq)} held-out scans, map '{DEMO_MAP_ID}'")
+    cols = ("scan", "via", "ok", "t err m", "r err °", "inliers", "conf", "gravity", "ms", "bytes")
+    for col in cols:
+        table.add_column(col, justify="right")
+    rows = []
+    with Client(f"127.0.0.1:{grpc_port}", timeout=30.0) as client, tempfile.TemporaryDirectory() as tmp:
+        for i in range(len(seq)):
+            frame = seq[i]
+            for via, name in (("grpc", "gRPC"), ("rest", "curl")):
+                if via == "grpc":
+                    answer = _via_grpc(client, DEMO_MAP_ID, frame)
+                else:
+                    answer = _via_curl(http, DEMO_MAP_ID, frame, Path(tmp) / f"{i:06d}.soar")
+                t, r = _add_row(table, i, name, frame, answer)
+                rows.append((via, t, r, answer[1]))
+    return table, rows
+
+
+def _add_row(
+    table: Any, i: int, name: str, frame: Any, answer: tuple[np.ndarray, bool, float, float, float, int, str]
+) -> tuple[float, float]:
+    """One answer's row (``_via_grpc`` / ``_via_curl``); its translation and rotation errors."""
+    pose, ok, ratio, conf, ms, size, source = answer
+    t, r = _errors(frame.pose, pose)
+    table.add_row(
+        str(i),
+        name,
+        "yes" if ok else "no",
+        f"{t:.2f}",
+        f"{r:.2f}",
+        f"{ratio:.0%}",
+        f"{conf:.2f}",
+        {"request": "IMU"}.get(source, source),
+        f"{ms:.0f}",
+        str(size),
+    )
+    return t, r
+
+
+def _print_summary(console: Any, seq: Any, rows: list[tuple[str, float, float, bool]]) -> None:
+    """Per route the success rate (5 m, 5 degrees) and median errors; the raw scans' size."""
+    raw = sum(seq[i].points.nbytes for i in range(len(seq))) / len(seq)
+    for via in ("grpc", "rest"):
+        sel = [row for row in rows if row[0] == via]
+        ok = [row[1] <= 5.0 and row[2] <= 5.0 for row in sel]
+        console.print(
+            f"{via}: SR(5 m, 5 deg) {np.mean(ok):.0%}, median error "
+            f"{np.median([row[1] for row in sel]):.2f} m / {np.median([row[2] for row in sel]):.2f} deg"
+        )
+    console.print(f"raw float32 scan: {raw / 1024:.0f} KiB on average")
 
 
 if __name__ == "__main__":
