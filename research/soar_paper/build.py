@@ -53,75 +53,124 @@ def package_checkpoint(
     config_name: str = "",
 ) -> tuple[Path, dict[str, Any]]:
     """Phases export -> calibrate -> evaluate -> package for a loaded checkpoint."""
-    from soar.data.sequence import open_sequence
-    from soar.evaluate import evaluate_sequence, run_evaluation
     from soar.package import write_map_package
     from soar.pose import Confidence, RansacParams
     from soar_paper.evaluate import correspondence_frame
-    from soar_paper.export import export_map
     from soar_paper.maps import NetworkMap
 
     net = ckpt.build_model()
-    sensor = {}
-    params = RansacParams()
+    sensor: dict[str, Any] = {}  # the draft's; the package gets the data set's sensor below
     with tempfile.TemporaryDirectory() as tmp:
         with Phase(timings, "export"):
-            draft_dir, result = export_map(
-                net,
-                ckpt.geometry_config,
-                ckpt.scene_centre,
-                Path(tmp),
-                map_id,
-                config_name=config_name,
-                sensor=sensor,
-                training=training or {},
-            )
-            typer.echo(f"ONNX parity vs torch: max |diff| {result.parity_max_abs_m:.2e} m", err=True)
+            draft_dir = _export_draft(net, ckpt, map_id, config_name, sensor, training, Path(tmp))
         model = NetworkMap(draft_dir)
-        frame_fn = correspondence_frame("own", params)
+        frame_fn = correspondence_frame("own", RansacParams())
         confidence = Confidence()
         summary: dict[str, Any] = {"sequences": {}, "calibration": {}}
         if scene_dir is not None:
             sensor = sensor_of(scene_dir, (calib_seqs or eval_seqs)[0])
             with Phase(timings, "calibrate"):
-                frames: list[dict[str, Any]] = []
-                subsets = held_out_subsets([scene_dir / s for s in calib_seqs], holdout_every)
-                for sub in subsets:
-                    _, recs = evaluate_sequence(model, sub, frame_fn=frame_fn)
-                    frames += recs
-                if frames:
-                    confidence = Confidence().fit(
-                        [f["stats"] for f in frames], [bool(f["success"]) for f in frames]
-                    )
-                    ok = sum(f["success"] for f in frames)
-                    typer.echo(
-                        f"confidence fitted on {len(frames)} held-out frames ({ok} successes)", err=True
-                    )
+                confidence = _fit_confidence(model, frame_fn, scene_dir, calib_seqs, holdout_every)
             if eval_seqs:
                 with Phase(timings, "evaluate"):
-                    seqs = [open_sequence(scene_dir / s) for s in eval_seqs]
-                    summary = run_evaluation(
-                        model,
-                        seqs,
-                        out_dir / "eval",
-                        frame_fn=frame_fn,
-                        every=eval_every,
-                        confidence=confidence,
+                    summary = _evaluate(
+                        model, frame_fn, scene_dir, eval_seqs, eval_every, confidence, out_dir
                     )
         with Phase(timings, "package"):
-            manifest = dict(model.manifest)
-            manifest["confidence"] = confidence.to_dict()
-            manifest["sensor"] = sensor
-            manifest["metrics"] = flat_metrics(summary) if summary["sequences"] else {}
-            manifest["evaluation"] = {
-                "sequences": eval_seqs,
-                "every": eval_every,
-                "per_sequence": summary["sequences"],
-                "calibration_frames": summary.get("calibration", {}).get("fit_frames"),
-            }
-            manifest["build_seconds"] = dict(timings)
+            manifest = _final_manifest(
+                model.manifest, confidence, sensor, summary, eval_seqs, eval_every, timings
+            )
             path = write_map_package(store, manifest, draft_dir / "model.onnx", version=version)
     return path, summary
+
+
+def _export_draft(
+    net: Any,
+    ckpt: Any,
+    map_id: str,
+    config_name: str,
+    sensor: dict[str, Any],
+    training: dict[str, Any] | None,
+    tmp: Path,
+) -> Path:
+    """The checkpoint's network ``net`` as ONNX, checked against torch, in a draft package under ``tmp``."""
+    from soar_paper.export import export_map
+
+    draft_dir, result = export_map(
+        net,
+        ckpt.geometry_config,
+        ckpt.scene_centre,
+        tmp,
+        map_id,
+        config_name=config_name,
+        sensor=sensor,
+        training=training or {},
+    )
+    typer.echo(f"ONNX parity vs torch: max |diff| {result.parity_max_abs_m:.2e} m", err=True)
+    return draft_dir
+
+
+def _fit_confidence(
+    model: Any, frame_fn: Any, scene_dir: Path, calib_seqs: list[str], holdout_every: int
+) -> Any:
+    """The confidence fitted on the calibration sequences' held-out frames through the draft map
+    (the prior's, unfitted, when there are none)."""
+    from soar.evaluate import evaluate_sequence
+    from soar.pose import Confidence
+
+    frames: list[dict[str, Any]] = []
+    for sub in held_out_subsets([scene_dir / s for s in calib_seqs], holdout_every):
+        _, recs = evaluate_sequence(model, sub, frame_fn=frame_fn)
+        frames += recs
+    if not frames:
+        return Confidence()
+    confidence = Confidence().fit([f["stats"] for f in frames], [bool(f["success"]) for f in frames])
+    ok = sum(f["success"] for f in frames)
+    typer.echo(f"confidence fitted on {len(frames)} held-out frames ({ok} successes)", err=True)
+    return confidence
+
+
+def _evaluate(
+    model: Any,
+    frame_fn: Any,
+    scene_dir: Path,
+    eval_seqs: list[str],
+    eval_every: int,
+    confidence: Any,
+    out_dir: Path,
+) -> dict[str, Any]:
+    """The paper's metrics on the test sequences through the draft map (reports in OUT/eval)."""
+    from soar.data.sequence import open_sequence
+    from soar.evaluate import run_evaluation
+
+    seqs = [open_sequence(scene_dir / s) for s in eval_seqs]
+    return run_evaluation(
+        model, seqs, out_dir / "eval", frame_fn=frame_fn, every=eval_every, confidence=confidence
+    )
+
+
+def _final_manifest(
+    draft: dict[str, Any],
+    confidence: Any,
+    sensor: dict[str, Any],
+    summary: dict[str, Any],
+    eval_seqs: list[str],
+    eval_every: int,
+    timings: dict[str, float],
+) -> dict[str, Any]:
+    """The draft's manifest with the confidence, the sensor, the metrics and the phase timings so far."""
+    manifest = dict(draft)
+    manifest["confidence"] = confidence.to_dict()
+    manifest["sensor"] = sensor
+    manifest["metrics"] = flat_metrics(summary) if summary["sequences"] else {}
+    manifest["evaluation"] = {
+        "sequences": eval_seqs,
+        "every": eval_every,
+        "per_sequence": summary["sequences"],
+        "calibration_frames": summary.get("calibration", {}).get("fit_frames"),
+    }
+    manifest["build_seconds"] = dict(timings)
+    return manifest
 
 
 def build_network(
