@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -102,43 +103,19 @@ def eval_command(
     """Evaluate a network checkpoint or network map: Recall@1, SR, RTE/RRE, confidence calibration."""
     from rich.console import Console
 
-    from soar.data.sequence import DatasetError, open_sequence
     from soar.evaluate import results_table, run_evaluation
-    from soar.package import MapError
-    from soar.pose import RansacParams
     from soar_paper.evaluate import SOLVERS, correspondence_frame
 
     if solver not in SOLVERS:
         raise typer.BadParameter(f"--solver must be one of {SOLVERS}, got {solver!r}")
     if (checkpoint is None) == (map_dir is None):
         raise typer.BadParameter("give exactly one of --checkpoint or --map")
-    names = [s.strip() for s in seqs.split(",") if s.strip()]
-    try:
-        sequences = [open_sequence(data / name) for name in names]
-    except DatasetError as exc:
-        raise typer.BadParameter(str(exc)) from None
-    confidence, params = None, RansacParams()
+    sequences = _test_sequences(data, seqs)
     if checkpoint is not None:
-        if not checkpoint.is_file():
-            raise typer.BadParameter(f"{checkpoint}: no such checkpoint file")
-        import torch
-
-        from soar_paper.nn.predict import TorchPredictor
-
-        torch.set_num_threads(threads)
-        predictor: object = TorchPredictor(checkpoint)
-        meta = {"checkpoint": str(checkpoint)}
+        predictor, meta, confidence, params = _checkpoint_predictor(checkpoint, threads)
     else:
-        from soar.pose import Confidence
-        from soar_paper.maps import open_network_map
-
-        try:
-            net_map = open_network_map(map_dir)
-        except MapError as exc:
-            raise typer.BadParameter(str(exc)) from None
-        predictor, meta = net_map, {"map": str(map_dir)}
-        confidence = Confidence.from_dict(net_map.manifest["confidence"])
-        params = RansacParams.from_dict(net_map.manifest["ransac"])
+        assert map_dir is not None  # exactly one of the two is given (checked above)
+        predictor, meta, confidence, params = _map_predictor(map_dir)
     summary = run_evaluation(
         predictor,
         sequences,
@@ -150,3 +127,45 @@ def eval_command(
         meta={**meta, "data": str(data), "solver": solver},
     )
     Console().print(results_table(summary["sequences"], title=f"paper network ({solver} solver)"))
+
+
+def _test_sequences(data: Path, seqs: str) -> list[Any]:
+    """The test sequences ``--seqs`` of ``data``, opened (a usage error where one is missing)."""
+    from soar.data.sequence import DatasetError, open_sequence
+
+    names = [s.strip() for s in seqs.split(",") if s.strip()]
+    try:
+        return [open_sequence(data / name) for name in names]
+    except DatasetError as exc:
+        raise typer.BadParameter(str(exc)) from None
+
+
+def _checkpoint_predictor(checkpoint: Path, threads: int) -> tuple[Any, dict[str, str], Any, Any]:
+    """(predictor, meta, confidence, RANSAC parameters) of a training checkpoint run in torch: no
+    fitted confidence (the evaluation fits one) and the default RANSAC parameters."""
+    from soar.pose import RansacParams
+
+    if not checkpoint.is_file():
+        raise typer.BadParameter(f"{checkpoint}: no such checkpoint file")
+    import torch
+
+    from soar_paper.nn.predict import TorchPredictor
+
+    torch.set_num_threads(threads)
+    return TorchPredictor(checkpoint), {"checkpoint": str(checkpoint)}, None, RansacParams()
+
+
+def _map_predictor(map_dir: Path) -> tuple[Any, dict[str, str], Any, Any]:
+    """(predictor, meta, confidence, RANSAC parameters) of a network map package: the confidence
+    and the RANSAC parameters its manifest records."""
+    from soar.package import MapError
+    from soar.pose import Confidence, RansacParams
+    from soar_paper.maps import open_network_map
+
+    try:
+        net_map = open_network_map(map_dir)
+    except MapError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    confidence = Confidence.from_dict(net_map.manifest["confidence"])
+    params = RansacParams.from_dict(net_map.manifest["ransac"])
+    return net_map, {"map": str(map_dir)}, confidence, params
