@@ -14,7 +14,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -245,7 +245,172 @@ def train(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(opts.threads)
-    world, rank = _dist_info()
+    run = _Run.start(source, model_cfg, geom_cfg, opts, out, resume)
+    log = (out / "log.jsonl").open("a") if run.rank == 0 else None
+    bar = tqdm(total=opts.steps, initial=run.step, disable=not opts.progress or run.rank != 0, unit="step")
+    run.t0 = time.monotonic()
+    run.model.train()
+    while True:
+        elapsed = run.elapsed()  # once a step: the budget and the schedule read the same time
+        if budget_spent(opts, run.step, elapsed):
+            break
+        lr = lr_at(opts, run.step, elapsed)
+        total = run.train_step(lr)
+        fps = run.frames_done * run.world / max(time.monotonic() - run.t0, 1e-9)
+        bar.update(1)
+        bar.set_postfix(loss=f"{total:.2f}m", fps=f"{fps:.2f}", lr=f"{lr:.1e}")
+        if log is not None:
+            log.write(json.dumps({"step": run.step, "loss_m": total, "lr": lr, "frames_per_s": fps}) + "\n")
+        if on_step is not None:
+            on_step(run.step, total, run.net)
+        if run.rank == 0 and run.step % opts.ckpt_every == 0:
+            run.save(run.elapsed())
+    bar.close()
+    elapsed = run.elapsed()
+    if run.rank == 0:
+        run.save(elapsed)
+        log.close()
+    if run.world > 1:
+        torch.distributed.destroy_process_group()
+    return run.summary(elapsed)
+
+
+@dataclass
+class _Run:
+    """One rank's training run under way: the network, what trains it and its optimizer, this
+    rank's share of the frames with the generator that orders and augments them, where the run
+    started (step, time already spent) and its counters."""
+
+    source: FrameSource
+    maker: SampleMaker
+    opts: TrainOptions
+    model_cfg: ModelConfig
+    geom_cfg: GeometryConfig
+    ckpt_path: Path
+    device: torch.device
+    world: int
+    rank: int
+    centre: np.ndarray
+    scale: float
+    net: SoarNet
+    model: torch.nn.Module  # the network, or the network in DistributedDataParallel
+    optim: torch.optim.Optimizer
+    rng: np.random.Generator
+    mine: np.ndarray  # the frames of this rank
+    step: int
+    elapsed0: float
+    order: list[int] = field(default_factory=list)
+    t0: float = 0.0
+    frames_done: int = 0
+    last_loss: float = float("nan")
+
+    @classmethod
+    def start(
+        cls,
+        source: FrameSource,
+        model_cfg: ModelConfig,
+        geom_cfg: GeometryConfig,
+        opts: TrainOptions,
+        out: Path,
+        resume: bool,
+    ) -> _Run:
+        world, rank = _dist_info()
+        device = _device(world)
+        maker = SampleMaker(source, geom_cfg, opts.cache_dir)
+        ckpt_path = out / "last.pt"
+        ckpt, centre, scale, step, elapsed0 = _starting_point(ckpt_path, resume, model_cfg, geom_cfg, maker)
+        net, optim, model = _network(model_cfg, geom_cfg, scale, device, ckpt, opts, world)
+        return cls(
+            source=source,
+            maker=maker,
+            opts=opts,
+            model_cfg=model_cfg,
+            geom_cfg=geom_cfg,
+            ckpt_path=ckpt_path,
+            device=device,
+            world=world,
+            rank=rank,
+            centre=centre,
+            scale=scale,
+            net=net,
+            model=model,
+            optim=optim,
+            # Seeded by the step too: a resumed run does not replay the orders and augmentations
+            # of the steps it already took.
+            rng=np.random.default_rng([opts.seed, rank, step]),
+            mine=np.arange(rank, len(source), world),
+            step=step,
+            elapsed0=elapsed0,
+        )
+
+    def elapsed(self) -> float:
+        """Seconds of training, those of the run it continues included."""
+        return self.elapsed0 + time.monotonic() - self.t0
+
+    def train_step(self, lr: float) -> float:
+        """One optimizer step at learning rate ``lr`` over ``opts.batch`` frames (their gradients
+        accumulated); the batch's loss in metres."""
+        for g in self.optim.param_groups:
+            g["lr"] = lr
+        self.optim.zero_grad(set_to_none=True)
+        total = 0.0
+        for _ in range(self.opts.batch):
+            total += self._frame_loss(self._next_frame())
+        self.optim.step()
+        self.step += 1
+        self.frames_done += self.opts.batch
+        self.last_loss = total
+        return total
+
+    def _next_frame(self) -> int:
+        """The next of this rank's frames, in a fresh random order each pass over them."""
+        if not self.order:
+            self.order = list(self.rng.permutation(self.mine))
+        return int(self.order.pop())
+
+    def _frame_loss(self, i: int) -> float:
+        """Frame ``i`` (augmented with probability ``opts.augment``) through the network, its
+        gradient accumulated; its share of the batch's loss."""
+        opts, pose = self.opts, self.source.pose(i)
+        if self.rng.random() < opts.augment:
+            arrays, coarse, pose = self.maker.augmented(i, self.rng, opts.dropout, opts.jitter)
+        else:
+            arrays, coarse = self.maker.clean(i)
+        target = torch.from_numpy(world_targets(coarse, pose, self.centre).astype(np.float32)).to(self.device)
+        pred = self.model(to_tensors(arrays, self.net.input_names, str(self.device)))
+        loss = l1_loss(pred, target) / opts.batch
+        loss.backward()
+        return float(loss.detach())
+
+    def save(self, elapsed: float) -> None:
+        _save(
+            self.ckpt_path,
+            self.net,
+            self.model_cfg,
+            self.geom_cfg,
+            self.centre,
+            self.scale,
+            self.step,
+            self.optim,
+            self.opts,
+            elapsed,
+        )
+
+    def summary(self, elapsed: float) -> dict[str, Any]:
+        return {
+            "step": self.step,
+            "loss_m": self.last_loss,
+            "elapsed_s": elapsed,
+            "checkpoint": str(self.ckpt_path),
+            "frames_per_s": self.frames_done * self.world / max(elapsed - self.elapsed0, 1e-9),
+            "scene_centre": self.centre.tolist(),
+            "target_scale": self.scale,
+        }
+
+
+def _device(world: int) -> torch.device:
+    """This rank's device (its GPU under torchrun, else the CPU), with the process group joined
+    when there are several ranks."""
     device = torch.device(
         f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu"
     )
@@ -253,20 +418,37 @@ def train(
         import torch.distributed as dist
 
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
-    maker = SampleMaker(source, geom_cfg, opts.cache_dir)
+    return device
 
-    ckpt_path = out / "last.pt"
-    start_step, elapsed0, ckpt = 0, 0.0, None
+
+def _starting_point(
+    ckpt_path: Path, resume: bool, model_cfg: ModelConfig, geom_cfg: GeometryConfig, maker: SampleMaker
+) -> tuple[Checkpoint | None, np.ndarray, float, int, float]:
+    """(checkpoint, scene centre, target scale, step, seconds spent) of the run: those of the
+    checkpoint it continues, or a fresh start from the frames' scene statistics."""
     if resume and ckpt_path.exists():
         ckpt = load_checkpoint(ckpt_path)
         if ckpt.model_config != model_cfg or ckpt.geometry_config != geom_cfg:
             raise ValueError(
                 f"{ckpt_path} was trained with another configuration; drop --resume or change --out"
             )
-        centre, scale = ckpt.scene_centre, ckpt.target_scale
-        start_step, elapsed0 = ckpt.step, float(ckpt.extra.get("elapsed_s", 0.0))
-    else:
-        centre, scale = scene_statistics(maker)
+        return ckpt, ckpt.scene_centre, ckpt.target_scale, ckpt.step, float(ckpt.extra.get("elapsed_s", 0.0))
+    centre, scale = scene_statistics(maker)
+    return None, centre, scale, 0, 0.0
+
+
+def _network(
+    model_cfg: ModelConfig,
+    geom_cfg: GeometryConfig,
+    scale: float,
+    device: torch.device,
+    ckpt: Checkpoint | None,
+    opts: TrainOptions,
+    world: int,
+) -> tuple[SoarNet, torch.optim.Optimizer, torch.nn.Module]:
+    """(network, optimizer, what trains it): initial weights drawn from ``opts.seed`` even when the
+    checkpoint's then replace them (torch's generator ends in the same state either way), the
+    checkpoint's weights and optimizer state when continuing, DistributedDataParallel over ranks."""
     torch.manual_seed(opts.seed)
     net = SoarNet(model_cfg, geom_cfg, scale).to(device)
     if ckpt is not None:
@@ -279,76 +461,7 @@ def train(
         model = torch.nn.parallel.DistributedDataParallel(
             net, device_ids=[device.index] if device.type == "cuda" else None
         )
-
-    rng = np.random.default_rng([opts.seed, rank, start_step])
-    mine = np.arange(rank, len(source), world)  # each rank trains on its own share of frames
-    order: list[int] = []
-    log = (out / "log.jsonl").open("a") if rank == 0 else None
-    bar = tqdm(total=opts.steps, initial=start_step, disable=not opts.progress or rank != 0, unit="step")
-    step, t0, frames_done, last_loss = start_step, time.monotonic(), 0, float("nan")
-    model.train()
-    while True:
-        elapsed = elapsed0 + time.monotonic() - t0
-        if budget_spent(opts, step, elapsed):
-            break
-        lr = lr_at(opts, step, elapsed)
-        for g in optim.param_groups:
-            g["lr"] = lr
-        optim.zero_grad(set_to_none=True)
-        total = 0.0
-        for _ in range(opts.batch):
-            if not order:
-                order = list(rng.permutation(mine))
-            i = int(order.pop())
-            pose = source.pose(i)
-            if rng.random() < opts.augment:
-                arrays, coarse, pose = maker.augmented(i, rng, opts.dropout, opts.jitter)
-            else:
-                arrays, coarse = maker.clean(i)
-            target = torch.from_numpy(world_targets(coarse, pose, centre).astype(np.float32)).to(device)
-            loss = l1_loss(model(to_tensors(arrays, net.input_names, str(device))), target) / opts.batch
-            loss.backward()
-            total += float(loss.detach())
-        optim.step()
-        step += 1
-        frames_done += opts.batch
-        last_loss = total
-        fps = frames_done * world / max(time.monotonic() - t0, 1e-9)
-        bar.update(1)
-        bar.set_postfix(loss=f"{total:.2f}m", fps=f"{fps:.2f}", lr=f"{lr:.1e}")
-        if log is not None:
-            log.write(json.dumps({"step": step, "loss_m": total, "lr": lr, "frames_per_s": fps}) + "\n")
-        if on_step is not None:
-            on_step(step, total, net)
-        if rank == 0 and step % opts.ckpt_every == 0:
-            _save(
-                ckpt_path,
-                net,
-                model_cfg,
-                geom_cfg,
-                centre,
-                scale,
-                step,
-                optim,
-                opts,
-                elapsed0 + time.monotonic() - t0,
-            )
-    bar.close()
-    elapsed = elapsed0 + time.monotonic() - t0
-    if rank == 0:
-        _save(ckpt_path, net, model_cfg, geom_cfg, centre, scale, step, optim, opts, elapsed)
-        log.close()
-    if world > 1:
-        torch.distributed.destroy_process_group()
-    return {
-        "step": step,
-        "loss_m": last_loss,
-        "elapsed_s": elapsed,
-        "checkpoint": str(ckpt_path),
-        "frames_per_s": frames_done * world / max(elapsed - elapsed0, 1e-9),
-        "scene_centre": centre.tolist(),
-        "target_scale": scale,
-    }
+    return net, optim, model
 
 
 def _save(
