@@ -5,6 +5,7 @@ and their usage errors. The scans are synthetic, so poses are not asserted."""
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -37,15 +38,24 @@ def scene(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def exported(scene: Path, tmp_path_factory) -> Path:
+def checkpoint(tmp_path_factory) -> Path:
+    """A copy of the demo checkpoint: export writes its evaluation reports next to the checkpoint."""
+    path = tmp_path_factory.mktemp("run") / DEMO_CHECKPOINT.name
+    shutil.copy(DEMO_CHECKPOINT, path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def exported(scene: Path, checkpoint: Path, tmp_path_factory) -> Path:
     store = tmp_path_factory.mktemp("store")
     res = _invoke(
-        "paper", "export", "--checkpoint", DEMO_CHECKPOINT, "--store", store, "--map-id", "net",
+        "paper", "export", "--checkpoint", checkpoint, "--store", store, "--map-id", "net",
         "--data", scene, "--calib-seqs", "01", "--holdout-every", "4", "--eval-seqs", "03",
         "--eval-every", "4", "--version", "v1", "--config", "demo",
     )  # fmt: skip
     assert res.exit_code == 0, res.output
     assert "ONNX parity vs torch" in res.output and "confidence fitted on 2 held-out frames" in res.output
+    assert (checkpoint.parent / "eval" / "summary.json").is_file()
     return store / "net" / "v1"
 
 
@@ -62,8 +72,8 @@ def test_export_with_data_calibrates_evaluates_and_packages(exported: Path) -> N
     assert manifest["training"]["steps"] > 0
 
 
-def test_export_without_data_packages_the_network_alone(tmp_path: Path) -> None:
-    res = _invoke("paper", "export", "--checkpoint", DEMO_CHECKPOINT, "--store", tmp_path, "--map-id", "net",
+def test_export_without_data_packages_the_network_alone(checkpoint: Path, tmp_path: Path) -> None:
+    res = _invoke("paper", "export", "--checkpoint", checkpoint, "--store", tmp_path, "--map-id", "net",
                   "--version", "v1")  # fmt: skip
     assert res.exit_code == 0, res.output
     manifest = json.loads((tmp_path / "net" / "v1" / "manifest.json").read_text())
