@@ -137,3 +137,8 @@ def test_outside_shifts_the_test_flight_off_the_mapped_area(tmp_path: Path) -> N
     np.testing.assert_allclose(np.linalg.norm(b - a, axis=1), 0.25 * 200.0, atol=1e-6)
     with pytest.raises(ValueError, match="outside"):
         RealismConfig(outside=0.9)
+
+
+def test_an_unknown_change_level_is_a_clear_error(scene) -> None:
+    with pytest.raises(ValueError, match="unknown change level 'wild'"):
+        change_world(scene, "wild", seed=1)

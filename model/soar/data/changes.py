@@ -225,9 +225,9 @@ class _Edit:
 
 def change_world(scene: Scene, level: str | ChangeAmounts, seed: int) -> ChangedWorld:
     """The scene as a later flight sees it, changed by `level` (a name of LEVELS or amounts)."""
-    amounts = LEVELS[level] if isinstance(level, str) else level
     if isinstance(level, str) and level not in LEVELS:
         raise ValueError(f"unknown change level {level!r}; expected one of {', '.join(LEVELS)}")
+    amounts = LEVELS[level] if isinstance(level, str) else level
     rng = np.random.default_rng([seed, 0xC4A9])
     world = _World(scene)
     scale = scene.extent**2 / 1e4 / HECTARES_REF
