@@ -142,3 +142,10 @@ def test_outside_shifts_the_test_flight_off_the_mapped_area(tmp_path: Path) -> N
 def test_an_unknown_change_level_is_a_clear_error(scene) -> None:
     with pytest.raises(ValueError, match="unknown change level 'wild'"):
         change_world(scene, "wild", seed=1)
+
+
+def test_a_small_campus_builds() -> None:
+    # Roads of the campus grid can fall wholly outside a small extent; they are dropped.
+    from soar.data.scenes import build_scene
+
+    assert len(build_scene("campus", extent=150, seed=1).faces) > 0

@@ -501,6 +501,8 @@ def build_scene(kind: str, seed: int = 0, extent: float = 320.0, name: str | Non
 
     builder = mb.MeshBuilder()
     roads = [_clip_road(r, half + pad - GRID_STEP) for r in _roads_for(kind, rng, half)]
+    if kind != "road":  # on a small extent a road of the grid may lie wholly outside: drop it
+        roads = [r for r in roads if len(r.xy) >= 2]
     if kind == "road":
         _highway_profiles(rng, roads, raw_height, builder)
         # Carve the lower highway last so it cuts through the embankment under the bridge.
