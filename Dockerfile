@@ -37,8 +37,10 @@ ENTRYPOINT ["tini", "--", "soar", "serve"]
 FROM ${PYTHON_IMAGE} AS mapbuild
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 \
     HOME=/tmp MPLCONFIGDIR=/tmp/matplotlib
-# libusb: open3d's wheels link it. tini: as above.
-RUN apt-get update && apt-get install -y --no-install-recommends tini libusb-1.0-0 \
+# libusb: open3d's wheels link it; so does libOpen3D link libEGL, libGL and libX11 (libgl1
+# brings libx11-6), even for headless ray casting: without them `import open3d` fails.
+# tini: as above.
+RUN apt-get update && apt-get install -y --no-install-recommends tini libusb-1.0-0 libegl1 libgl1 \
     && rm -rf /var/lib/apt/lists/*
 # torch from the CPU index: the default index would pull a multi-GB CUDA build.
 RUN --mount=type=bind,from=wheels,source=/wheels,target=/wheels \
