@@ -6,7 +6,8 @@
 #     REST with curl and must answer status "localized"; a gRPC Health check must answer
 #     SERVING; then SIGTERM stops it (tini forwards it, the service drains).
 #   --mapbuild: the map-build image's entrypoint (`tini -- soar map build`) answers --help,
-#     `soar --help` runs, and torch (a CPU build) and open3d import.
+#     `soar --help` runs, torch is a CPU build (no CUDA libraries either) and open3d casts a
+#     ray headless, as the LiDAR simulator does.
 # Each command runs with `podman run`; where podman run cannot start a container (as in some
 # sandboxes, where crun cannot set RLIMIT_NOFILE) it says so and runs the same command in the
 # image's mounted root instead: chroot as the image's user, with the image's environment (and
@@ -164,13 +165,22 @@ check_mapbuild() {
   local out
   out=$(in_image -- "${START[@]}" --help) || die "'${START[*]} --help' failed"
   grep -q -- "--scene" <<<"$out" || die "the entrypoint's help does not describe 'soar map build' (no --scene)"
-  ok "entrypoint '${START[*]} --help' ran: $(grep -m1 -i usage <<<"$out" | sed 's/^[[:space:]]*//')"
+  ok "entrypoint '${START[*]} --help' ran: $(grep -m1 -i usage <<<"$out" | sed 's/^[[:space:]]*//; s/[[:space:]]*$//')"
   out=$(in_image -- soar --help) || die "'soar --help' failed"
   ok "'soar --help' ran ($(grep -c . <<<"$out") lines)"
   out=$(in_image -- python -c '
-import open3d, torch
+import numpy as np, open3d as o3d, torch
 assert torch.version.cuda is None, f"torch is a CUDA build ({torch.version.cuda})"
-print(f"torch {torch.__version__} (CPU), open3d {open3d.__version__}")') || die "torch (CPU) and open3d do not import"
+assert float(torch.ones(3).sum()) == 3.0
+# Headless ray casting, as the LiDAR simulator does: one ray down onto a unit box.
+scene = o3d.t.geometry.RaycastingScene()
+scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(o3d.geometry.TriangleMesh.create_box()))
+hit = scene.cast_rays(o3d.core.Tensor([[0.5, 0.5, 5.0, 0.0, 0.0, -1.0]], dtype=o3d.core.float32))
+assert abs(float(hit["t_hit"].numpy()[0]) - 4.0) < 1e-5, hit["t_hit"]
+print(f"torch {torch.__version__} (CPU), open3d {o3d.__version__}: a ray cast hits the box at 4.0 m")
+') || die "torch (CPU) and open3d do not work"
+  found=$(find "$MNT/usr" -maxdepth 6 -type d -name nvidia -path '*-packages/*' 2>/dev/null || true)
+  [[ -z $found ]] || die "the map-build image holds CUDA libraries: ${found//$MNT/}"
   ok "$out"
 }
 
