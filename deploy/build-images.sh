@@ -210,7 +210,8 @@ build_target() {  # $1: Dockerfile target, $2: tag
 size_of() {  # "<MB> MB (<bytes> bytes)", MB = 10^6 bytes as `podman images` counts
   local bytes
   bytes=$(podman image inspect --format '{{.Size}}' "$1")
-  awk -v b="$bytes" 'BEGIN { printf "%.0f MB (%d bytes)", b / 1e6, b }'
+  # awk's %d stops at 2^31 - 1 in mawk: the byte count is printed as podman gave it.
+  awk -v b="$bytes" 'BEGIN { printf "%.0f MB (%s bytes)", b / 1e6, b }'
 }
 
 say "repository $REPO"
