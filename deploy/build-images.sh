@@ -148,7 +148,10 @@ EOF
              apt-get clean
              rm -rf /var/lib/apt/lists/* /tmp/build-ca.crt
              ln -sf /usr/bin/python3 /usr/local/bin/python
-             ln -sf /usr/bin/pip3 /usr/local/bin/pip'
+             ln -sf /usr/bin/pip3 /usr/local/bin/pip
+             # The mount point of the build'"'"'s pip settings (below): empty, so pip reads nothing.
+             : >/etc/pip.conf
+             chmod 0644 /etc/pip.conf'
   umount "$ROOTFS/proc"
   : >"$ROOTFS/etc/resolv.conf"
   say "apt-get install: $(since "$t") s"
@@ -181,16 +184,19 @@ if [[ $MAPBUILD == 1 ]] &&
 fi
 
 # pip inside the build: the build machine's CA bundle (a TLS-inspecting proxy's CA, say) and
-# optional local wheels, both mounted into every RUN step, so nothing of this machine ends up
-# in an image layer. Debian's pip reads /etc/pip.conf; each target gets its own.
+# optional local wheels, mounted into every RUN step over paths the base already has (the
+# system CA bundle, the empty /etc/pip.conf and /mnt), so no layer gets a file of this machine
+# nor an empty mount point of its own. Debian's pip reads /etc/pip.conf; each target gets its
+# own. (A RUN step that rewrote the CA bundle, update-ca-certificates, would fail on the
+# read-only mount: none does.)
 PIPDIR=$(mktemp -d "${TMPDIR:-/var/tmp}/soar-pip.XXXXXX")
 chmod 0755 "$PIPDIR"
 pip_conf() {  # $1: Dockerfile target; prints the path of its pip.conf
   local conf="$PIPDIR/$1.conf"
   {
     echo "[global]"
-    echo "cert = /run/soar-build/ca.crt"
-    if [[ -n $SOAR_WHEELS_DIR ]]; then echo "find-links = /run/soar-build/wheels"; fi
+    echo "cert = /etc/ssl/certs/ca-certificates.crt"
+    if [[ -n $SOAR_WHEELS_DIR ]]; then echo "find-links = /mnt"; fi
     # pip retries each index 5 times with back-off for every package it looks up: on the CPU
     # torch index that cannot be reached, that adds minutes. One retry, then it goes on.
     if [[ $1 == mapbuild && $TORCH_INDEX == unreachable ]]; then echo "retries = 1"; fi
@@ -200,8 +206,8 @@ pip_conf() {  # $1: Dockerfile target; prints the path of its pip.conf
 }
 
 build_target() {  # $1: Dockerfile target, $2: tag
-  local mounts=(-v "$(pip_conf "$1"):/etc/pip.conf:ro" -v "$SOAR_CA_BUNDLE:/run/soar-build/ca.crt:ro")
-  if [[ -n $SOAR_WHEELS_DIR ]]; then mounts+=(-v "$SOAR_WHEELS_DIR:/run/soar-build/wheels:ro"); fi
+  local mounts=(-v "$(pip_conf "$1"):/etc/pip.conf:ro" -v "$SOAR_CA_BUNDLE:/etc/ssl/certs/ca-certificates.crt:ro")
+  if [[ -n $SOAR_WHEELS_DIR ]]; then mounts+=(-v "$SOAR_WHEELS_DIR:/mnt:ro"); fi
   podman build --isolation=chroot --network=host --layers=false \
     --build-arg "PYTHON_IMAGE=$SOAR_BASE_IMAGE" "${mounts[@]}" \
     --target "$1" -t "$2" -f "$REPO/Dockerfile" "$REPO"
