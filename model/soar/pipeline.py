@@ -76,10 +76,7 @@ class CellPipeline:
             path = (files or {}).get(surface)
             if path is None:
                 raise ValueError(f"surface layer {surface!r} is not among the package files")
-            # Keyed by the manifest's checksum: each map version maps its own decoded arrays.
-            listed = manifest.get("files", {}).get(surface)
-            digest = listed.get("sha256") if isinstance(listed, dict) else None
-            self.surface = SurfaceLayer.load(path, cache_key=digest)
+            self.surface = SurfaceLayer.load(path, cache=True)
         self.descriptors = DescriptorConfig.from_dict(manifest["descriptors"])
         self.ransac4 = Ransac4Params.from_dict(manifest["ransac4"])
         self.ransac6 = RansacParams.from_dict(manifest["ransac"])

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -14,12 +13,11 @@ from soar.pose.refine import refine_pose
 
 
 @pytest.fixture
-def layer_file(tmp_path: Path) -> tuple[Path, str]:
+def layer_file(tmp_path: Path) -> Path:
     rng = np.random.default_rng(3)
     ground = np.column_stack([rng.uniform(-40, 40, (20000, 2)), rng.normal(0, 0.05, 20000)])
     wall = np.column_stack([rng.uniform(-40, 40, 4000), np.full(4000, 12.0), rng.uniform(0, 8, 4000)])
-    path = build_surface(np.concatenate([ground, wall]), voxel=1.0).save(tmp_path / "surface.npz")
-    return path, hashlib.sha256(path.read_bytes()).hexdigest()
+    return build_surface(np.concatenate([ground, wall]), voxel=1.0).save(tmp_path / "surface.npz")
 
 
 def _same(a: SurfaceLayer, b: SurfaceLayer) -> None:
@@ -29,11 +27,11 @@ def _same(a: SurfaceLayer, b: SurfaceLayer) -> None:
 
 
 def test_second_load_is_memory_mapped_and_equal(layer_file, tmp_path, monkeypatch) -> None:
-    path, digest = layer_file
+    path = layer_file
     monkeypatch.setenv("SOAR_CACHE_DIR", str(tmp_path / "cache"))
     plain = SurfaceLayer.decode(path)
-    first = SurfaceLayer.load(path, cache_key=digest)
-    second = SurfaceLayer.load(path, cache_key=digest)
+    first = SurfaceLayer.load(path, cache=True)
+    second = SurfaceLayer.load(path, cache=True)
     for layer in (first, second):
         assert isinstance(layer.keys, np.memmap) and isinstance(layer.face_neighbours, np.memmap)
         _same(plain, layer)
@@ -51,39 +49,47 @@ def test_second_load_is_memory_mapped_and_equal(layer_file, tmp_path, monkeypatc
 
 
 def test_entries_are_keyed_by_checksum(layer_file, tmp_path, monkeypatch) -> None:
-    path, digest = layer_file
+    path = layer_file
     monkeypatch.setenv("SOAR_CACHE_DIR", str(tmp_path / "cache"))
-    SurfaceLayer.load(path, cache_key=digest)
+    SurfaceLayer.load(path, cache=True)
     other = build_surface(np.random.default_rng(9).uniform(-5, 5, (500, 3)), voxel=1.0)
     other_path = other.save(tmp_path / "other.npz")
-    other_digest = hashlib.sha256(other_path.read_bytes()).hexdigest()
-    _same(SurfaceLayer.load(other_path, cache_key=other_digest), SurfaceLayer.decode(other_path))
+    _same(SurfaceLayer.load(other_path, cache=True), SurfaceLayer.decode(other_path))
     entries = sorted(p.name for p in (tmp_path / "cache" / "surface").iterdir())
     assert len(entries) == 2 and all(not e.startswith(".") for e in entries)
     with pytest.raises(ValueError, match="hex digest"):
-        SurfaceLayer.load(path, cache_key="../../etc")
+        surface_cache.entry_dir(tmp_path, "../../etc")
+
+
+def test_a_file_changed_in_place_is_decoded_afresh(layer_file, tmp_path, monkeypatch) -> None:
+    path = layer_file
+    monkeypatch.setenv("SOAR_CACHE_DIR", str(tmp_path / "cache"))
+    SurfaceLayer.load(path, cache=True)
+    path.write_bytes(path.read_bytes()[:500])  # truncated behind the cache's back
+    with pytest.raises(ValueError, match="unreadable surface layer"):
+        SurfaceLayer.load(path, cache=True)
 
 
 def test_off_and_unwritable_caches_keep_the_layer_in_memory(layer_file, tmp_path, monkeypatch) -> None:
-    path, digest = layer_file
+    path = layer_file
     monkeypatch.setenv("SOAR_CACHE_DIR", "off")
-    layer = SurfaceLayer.load(path, cache_key=digest)
+    layer = SurfaceLayer.load(path, cache=True)
     assert not isinstance(layer.keys, np.memmap)
     blocked = tmp_path / "blocked"
     blocked.write_text("a file where the cache directory should be")
     monkeypatch.setenv("SOAR_CACHE_DIR", str(blocked))
-    layer = SurfaceLayer.load(path, cache_key=digest)
+    layer = SurfaceLayer.load(path, cache=True)
     assert not isinstance(layer.keys, np.memmap)
     _same(layer, SurfaceLayer.decode(path))
 
 
 def test_a_damaged_entry_is_rebuilt_not_served(layer_file, tmp_path, monkeypatch) -> None:
-    path, digest = layer_file
+    path = layer_file
     monkeypatch.setenv("SOAR_CACHE_DIR", str(tmp_path / "cache"))
-    SurfaceLayer.load(path, cache_key=digest)
-    entry = surface_cache.entry_dir(tmp_path / "cache" / "surface", digest)
+    SurfaceLayer.load(path, cache=True)
+    entry = surface_cache.entry_dir(tmp_path / "cache" / "surface", surface_cache.file_digest(path))
     (entry / "normal.npy").write_bytes(b"not an array")
-    layer = SurfaceLayer.load(path, cache_key=digest)  # decoded again, the entry written anew
+    layer = SurfaceLayer.load(path, cache=True)  # decoded again, the entry written anew
     _same(layer, SurfaceLayer.decode(path))
     assert isinstance(layer.keys, np.memmap)
     assert np.load(entry / "normal.npy").shape == (len(layer), 3)

@@ -114,12 +114,14 @@ class SurfaceLayer:
         return layer
 
     @classmethod
-    def load(cls, path: Path, cache_key: str | None = None) -> SurfaceLayer:
-        """The layer in ``path``; with ``cache_key`` (the file's sha256) memory-mapped from the cache,
+    def load(cls, path: Path, cache: bool = False) -> SurfaceLayer:
+        """The layer in ``path``; with ``cache`` memory-mapped from the cache under the file's own
+        sha256 (never a manifest's claim: a file changed behind a package is decoded afresh),
         decoded and written there first when absent (in memory where the cache is off or read-only)."""
-        root = surface_cache.cache_root() if cache_key else None
-        if root is None or cache_key is None:
+        root = surface_cache.cache_root() if cache else None
+        if root is None:
             return cls.decode(path)
+        cache_key = surface_cache.file_digest(path)
         hit = surface_cache.read_entry(root, cache_key)
         if hit is None:
             layer = cls.decode(path)

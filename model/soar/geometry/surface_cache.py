@@ -7,8 +7,9 @@ every cached tile. A query touches only the few thousand voxels under its scan, 
 arrays are written once as ``.npy`` files and then memory-mapped read-only: the kernel pages
 in what queries touch and shares those pages between the processes on a node.
 
-The cache is keyed by the layer file's sha256 (the manifest's), so a new map version never
-reads another's arrays, and it lives outside the map store (which may be read-only):
+The cache is keyed by the layer file's own sha256 (hashed at load: some 20 ms for 20 MB), so
+a new map version never reads another's arrays and a file changed in place is decoded
+again, and it lives outside the map store (which may be read-only):
 ``$SOAR_CACHE_DIR/surface/<sha256>/``, by default ``$XDG_CACHE_HOME/soar`` or ``~/.cache/soar``.
 ``SOAR_CACHE_DIR=off`` (or a directory that cannot be written) keeps the layer in memory.
 A cache entry is written to a hidden sibling directory and renamed into place, so replicas
@@ -17,6 +18,7 @@ that start together never read a half-written entry.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import shutil
@@ -30,6 +32,14 @@ log = logging.getLogger(__name__)
 
 ARRAYS = ("ijk", "keys", "centroid", "normal", "planarity", "faces")
 FORMAT = "1"  # bump when the arrays or their dtypes change
+
+
+def file_digest(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def cache_root() -> Path | None:
