@@ -273,6 +273,8 @@ def put_row(block: dict[str, Any], row: dict[str, Any]) -> None:
 
 
 def table(results: dict[str, Any]) -> str:
+    """SR per level and peer beside the product's, the peers' details, their maps (Markdown)."""
+
     def pct(v: Any) -> str:
         return "-" if v is None else f"{100 * v:.1f} %"
 
@@ -280,35 +282,61 @@ def table(results: dict[str, Any]) -> str:
         return "-" if v is None else f"{v:.{d}f}"
 
     peers = results.get("peers", {})
-    lines = [
-        "| level | scene | product SR | peer | SR | median t / r | answered | frames | query p50 |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
+    names = [n for n in PEERS if n in peers]
     seen: list[tuple[str, str, str]] = []
-    for block in peers.values():
-        for r in block.get("rows", []):
+    for name in names:
+        for r in peers[name].get("rows", []):
             if (r["axis"], r["level"], r["scene"]) not in seen:
                 seen.append((r["axis"], r["level"], r["scene"]))
+    # The product's per-frame successes (bench/realism.py, test flights 03 then 04, every meta.every-th
+    # frame): the same frames as a peer's where the peer's step is a multiple of the product's.
+    stored = json.loads(realism.FRAMES_FILE.read_text()) if realism.FRAMES_FILE.is_file() else {}
+    meta = results.get("meta", {})
+    prod_every, per_flight = int(meta.get("every", 2)), int(meta.get("frames_per_flight", 60))
+    peer_every = max((int(peers[n].get("every", 0)) for n in names), default=0)
+
+    def same_frames_sr(key: str) -> str:
+        ok = stored.get(key, [None, []])[1]
+        n = len(range(0, per_flight, prod_every))
+        if not peer_every or peer_every % prod_every or len(ok) != 2 * n:
+            return "-"
+        step = peer_every // prod_every
+        sub = [ok[f * n + j] for f in (0, 1) for j in range(0, n, step)]
+        return pct(sum(sub) / len(sub))
+
+    order = {(lv[0], lv[1]): i for i, lv in enumerate(realism.LEVELS)}
+    seen.sort(key=lambda k: (k[2], order.get((k[0], k[1]), len(order))))
+    lines = [
+        "| axis | level | scene | product SR | product, peers' frames | "
+        + " | ".join(f"{n} SR" for n in names)
+        + " |",
+        "|---|---|---|---|---|" + "---|" * len(names),
+    ]
     for axis, level, scene in seen:
         prod = [
-            r for r in results.get("axes", {}).get(axis, []) if r["level"] == level and r["scene"] == scene
+            r for r in results.get("axes", {}).get(axis, []) if (r["level"], r["scene"]) == (level, scene)
         ]
-        prod_sr = pct(prod[0]["sr"]) + f" ({prod[0]['frames']})" if prod else "-"
-        for name in PEERS:
-            r = find_row(peers.get(name, {}), axis, level, scene)
+        cells = [pct(prod[0]["sr"]) if prod else "-", same_frames_sr(f"{axis}|{level}|{scene}")]
+        for name in names:
+            r = find_row(peers[name], axis, level, scene)
+            cells.append("-" if r is None else pct(r["sr"]))
+        lines.append(f"| {axis} | {level} | {scene} | " + " | ".join(cells) + " |")
+    lines += ["", "| peer | axis | level | median t / r (answered) | answered | frames | query p50 |"]
+    lines.append("|---|---|---|---|---|---|---|")
+    for name in names:
+        for axis, level, scene in seen:
+            r = find_row(peers[name], axis, level, scene)
             if r is None:
                 continue
+            same = f" (= {r['same_scans_as'].split(': ', 1)[-1]})" if r.get("same_scans_as") else ""
             lines.append(
-                f"| {axis}: {level} | {scene} | {prod_sr} | {name} | {pct(r['sr'])} | "
-                f"{num(r['median_t_m'], 1)} m / {num(r['median_r_deg'], 1)}° | {pct(r.get('solved'))} | "
-                f"{r['frames']} | {num(r['query_p50_ms'], 0)} ms |"
+                f"| {name} | {axis} | {level}{same} | {num(r['median_t_m'], 1)} m / "
+                f"{num(r['median_r_deg'], 1)}° | {pct(r.get('solved'))} | {r['frames']} | "
+                f"{num(r['query_p50_ms'], 0)} ms |"
             )
-    lines.append("")
-    lines.append("| peer | map | build |")
-    lines.append("|---|---|---|")
-    for name in PEERS:
-        if name in peers:
-            lines.append(f"| {name} | {peers[name]['map_mb']:.1f} MB | {peers[name]['build_s']:.0f} s |")
+    lines += ["", "| peer | map | build |", "|---|---|---|"]
+    for name in names:
+        lines.append(f"| {name} | {peers[name]['map_mb']:.1f} MB | {peers[name]['build_s']:.0f} s |")
     return "\n".join(lines)
 
 
