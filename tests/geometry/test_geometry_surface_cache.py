@@ -20,6 +20,11 @@ def layer_file(tmp_path: Path) -> Path:
     return build_surface(np.concatenate([ground, wall]), voxel=1.0).save(tmp_path / "surface.npz")
 
 
+def _mapped(a: np.ndarray) -> bool:
+    """Whether the array's memory is a file mapping (a plain view of an ``np.memmap``)."""
+    return type(a) is np.ndarray and isinstance(a.base, np.memmap)
+
+
 def _same(a: SurfaceLayer, b: SurfaceLayer) -> None:
     assert a.voxel == b.voxel
     for name, x in a.arrays().items():
@@ -33,7 +38,7 @@ def test_second_load_is_memory_mapped_and_equal(layer_file, tmp_path, monkeypatc
     first = SurfaceLayer.load(path, cache=True)
     second = SurfaceLayer.load(path, cache=True)
     for layer in (first, second):
-        assert isinstance(layer.keys, np.memmap) and isinstance(layer.face_neighbours, np.memmap)
+        assert _mapped(layer.keys) and _mapped(layer.face_neighbours)
         _same(plain, layer)
     # The served step gives the same pose from either.
     rng = np.random.default_rng(5)
@@ -74,12 +79,12 @@ def test_off_and_unwritable_caches_keep_the_layer_in_memory(layer_file, tmp_path
     path = layer_file
     monkeypatch.setenv("SOAR_CACHE_DIR", "off")
     layer = SurfaceLayer.load(path, cache=True)
-    assert not isinstance(layer.keys, np.memmap)
+    assert not _mapped(layer.keys)
     blocked = tmp_path / "blocked"
     blocked.write_text("a file where the cache directory should be")
     monkeypatch.setenv("SOAR_CACHE_DIR", str(blocked))
     layer = SurfaceLayer.load(path, cache=True)
-    assert not isinstance(layer.keys, np.memmap)
+    assert not _mapped(layer.keys)
     _same(layer, SurfaceLayer.decode(path))
 
 
@@ -91,7 +96,7 @@ def test_a_damaged_entry_is_rebuilt_not_served(layer_file, tmp_path, monkeypatch
     (entry / "normal.npy").write_bytes(b"not an array")
     layer = SurfaceLayer.load(path, cache=True)  # decoded again, the entry written anew
     _same(layer, SurfaceLayer.decode(path))
-    assert isinstance(layer.keys, np.memmap)
+    assert _mapped(layer.keys)
     assert np.load(entry / "normal.npy").shape == (len(layer), 3)
 
 

@@ -102,15 +102,22 @@ class SurfaceLayer:
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, Any]) -> SurfaceLayer:
+        """A layer over the given arrays; memory maps are viewed as plain arrays (same pages), since
+        every result derived from an ``np.memmap`` would otherwise carry its slower subclass."""
+
+        def plain(name: str) -> np.ndarray:
+            a = arrays[name]
+            return a.view(np.ndarray) if isinstance(a, np.memmap) else a
+
         layer = cls(
             float(arrays["voxel"]),
-            arrays["ijk"],
-            arrays["keys"],
-            arrays["centroid"],
-            arrays["normal"],
-            arrays["planarity"],
+            plain("ijk"),
+            plain("keys"),
+            plain("centroid"),
+            plain("normal"),
+            plain("planarity"),
         )
-        layer._faces = arrays["faces"]
+        layer._faces = plain("faces")
         return layer
 
     @classmethod
