@@ -38,6 +38,7 @@ from soar_client.proto import localization_pb2 as pb
 from soar_client.proto import localization_pb2_grpc as pb_grpc
 
 RESULTS = Path(__file__).resolve().parent / "results" / "fleet.json"
+LOAD_BEFORE = os.getloadavg()[0]
 OWN_CONNECTION = [("grpc.use_local_subchannel_pool", 1)]
 
 
@@ -350,9 +351,10 @@ def main() -> None:
         "global_one_client": single_global,
         "load_generator_cpu_cores": best["global"]["load_generator_cpu_cores"],
         "goals": {"throughput_per_replica": 40.0, "p99_ms_at_16": 250.0, "tracking_p50_ms_served": 15.0},
+        # The load average before the run says whether other work shared the cores.
         "machine": (
-            f"{os.cpu_count()} cores; measured on a busy shared machine (other jobs running), with the "
-            "load generator on the same cores: not an idle-machine figure"
+            f"{os.cpu_count()} cores, load average {LOAD_BEFORE:.2f} before the run; the load generator "
+            "runs on the same cores"
         ),
         "command": "python bench/fleet.py " + " ".join(sys.argv[1:]),
         "scans": "bundled demo scans (os1-32-512, town/03), IMU gravity; tracking prior 10 m off, sigma 10 m",
