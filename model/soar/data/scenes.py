@@ -181,6 +181,13 @@ def _carve_roads(gx, gy, gz, roads: list[Road], recess: float = 0.12, slope: flo
     return z.reshape(gz.shape)
 
 
+def _clipped_roads(kind: str, rng: np.random.Generator, half: float, limit: float) -> list[Road]:
+    """The scene's roads clipped to ``limit``; a grid road wholly outside a small extent is dropped
+    (the road kind keeps its highways in their order: its profiles index them)."""
+    roads = [_clip_road(r, limit) for r in _roads_for(kind, rng, half)]
+    return roads if kind == "road" else [r for r in roads if len(r.xy) >= 2]
+
+
 def _road_profile(road: Road, height_fn, smooth: int = 5) -> np.ndarray:
     """Terrain heights along a road, smoothed so the road does not follow every bump."""
     h = height_fn(road.xy)
@@ -500,9 +507,7 @@ def build_scene(kind: str, seed: int = 0, extent: float = 320.0, name: str | Non
         return _bilinear(*raw, np.atleast_2d(xy))
 
     builder = mb.MeshBuilder()
-    roads = [_clip_road(r, half + pad - GRID_STEP) for r in _roads_for(kind, rng, half)]
-    if kind != "road":  # on a small extent a road of the grid may lie wholly outside: drop it
-        roads = [r for r in roads if len(r.xy) >= 2]
+    roads = _clipped_roads(kind, rng, half, half + pad - GRID_STEP)
     if kind == "road":
         _highway_profiles(rng, roads, raw_height, builder)
         # Carve the lower highway last so it cuts through the embankment under the bridge.
