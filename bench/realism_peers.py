@@ -60,8 +60,13 @@ Resumable: a row already under bench/results/realism.json's "peers" key is kept 
 only that key is rewritten, after every row. ``--table`` prints the Markdown table of
 docs/realism.md (the product's SR beside each peer, from the "axes" rows).
 
+    pip install kiss-matcher==1.0.2 map-closures==2.2.0   # not product dependencies; see below
     python bench/realism_peers.py --scenes campus
     python bench/realism_peers.py --table
+
+The peers are installed by hand, not by an extra: map-closures declares numpy < 2.3 (the
+product runs numpy 2.4), and pip would move numpy down; install them in a separate environment,
+or reinstall numpy 2.4 afterwards and accept pip's warning (the runs above did the latter).
 
 Takes (2 CPU cores shared with other jobs): KISS-Matcher 11-23 s a query (p50 per level; most of
 it Faster-PFH on the whole map cloud, recomputed at every query), MapClosures about 50 s to build
