@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import subprocess
 import sys
 import time
@@ -276,7 +277,8 @@ def main() -> None:
     commands = results.get("meta", {}).get("commands", [])
     results["meta"] = {
         "commands": [*commands, "python " + " ".join(sys.argv)],  # every run that added rows
-        "machine": "2 shared CPU cores, other jobs running: query times are not idle-machine figures",
+        # The load average at the start says whether other work shared the cores with this run.
+        "machine": f"{os.cpu_count()} CPU cores, load {os.getloadavg()[0]:.2f} at the start of the last run",
         "seed": SEED,
         "frames_per_flight": args.frames,
         "every": args.every,
