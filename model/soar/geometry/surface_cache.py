@@ -18,7 +18,6 @@ that start together never read a half-written entry.
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import os
 import shutil
@@ -28,18 +27,16 @@ from typing import Any
 
 import numpy as np
 
+from soar.package import sha256_file
+
 log = logging.getLogger(__name__)
 
 ARRAYS = ("ijk", "keys", "centroid", "normal", "planarity", "faces")
 FORMAT = "1"  # bump when the arrays or their dtypes change
 
 
-def file_digest(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+# The package format's own file hash: one implementation of "the sha256 of a file".
+file_digest = sha256_file
 
 
 def cache_root() -> Path | None:
