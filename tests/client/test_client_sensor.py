@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from support.sensors import spinner
 
 from soar_client import AsyncClient, Client, codec
 from soar_client.sensor_image import SensorIntrinsics, block_bytes
@@ -30,9 +31,7 @@ def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
 def _sensor(seed: float) -> tuple[SensorIntrinsics, np.ndarray]:
     """A 16-beam spinner of its own id (``seed`` turns its encoder) and an organized scan of it:
     the lower half of the beams returns at 30 m."""
-    intr = SensorIntrinsics.from_beam_table(np.linspace(-30, 10, 16), np.zeros(16), 360, encoder0_deg=seed)
-    ranges = np.zeros((16, 360))
-    ranges[:8] = 30.0
+    intr, ranges = spinner(seed)
     grid = intr.points(ranges).astype(np.float32).reshape(16, 360, 3)
     grid[ranges <= 0] = 0.0
     return intr, grid

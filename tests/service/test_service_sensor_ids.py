@@ -11,6 +11,7 @@ import grpc
 import httpx
 import numpy as np
 import pytest
+from support.sensors import spinner
 
 from soar_client import codec
 from soar_client.proto import localization_pb2 as pb
@@ -33,9 +34,7 @@ def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
 
 def _stranger(seed: float) -> tuple[SensorIntrinsics, np.ndarray]:
     """A 16-beam spinner no other test sends (``seed`` shifts its encoder, so its id)."""
-    intr = SensorIntrinsics.from_beam_table(np.linspace(-30, 10, 16), np.zeros(16), 360, encoder0_deg=seed)
-    ranges = np.zeros((16, 360))
-    ranges[:8] = 30.0
+    intr, ranges = spinner(seed)
     assert intr.sensor_id not in codec.SENSORS
     return intr, ranges
 
