@@ -44,10 +44,14 @@ def build_cmd(
     cell_size: float = typer.Option(12.0, help="World cell size in metres."),
     copies: int = typer.Option(2, "--augment-copies", help="Descriptor passes (clean + augmented)."),
     cell_dim: int = typer.Option(
-        0, help="Numbers per cell code (0: a classifier row and an embedding of the width per cell)."
+        None,
+        help="Numbers per cell code (0: a classifier row and an embedding of the width per cell). "
+        "Default: rows up to 2,500 cells, 128-number codes above (docs/scale.md).",
     ),
     sampled_cells: int = typer.Option(
-        0, help="Cells scored per training step besides the batch's own (0: every cell)."
+        None,
+        help="Cells scored per training step besides the batch's own (0: every cell). "
+        "Default: every cell up to 2,500 cells, 2,048 drawn above.",
     ),
     tile_size: float = typer.Option(
         0.0, help="Build a tiled map of tiles this many metres wide (0: one map)."
@@ -147,12 +151,17 @@ def _cell_options(
     )
 
 
-def _head_layout(opts: Any, cell_dim: int, sampled_cells: int) -> None:
-    """The head's per-cell layout (docs/scale.md): cell codes and sampled softmax, off by default."""
-    if cell_dim < 0 or sampled_cells < 0:
+def _head_layout(opts: Any, cell_dim: int | None, sampled_cells: int | None) -> None:
+    """The head's per-cell layout (docs/scale.md). Neither option given: chosen by the map's
+    cell count when the cells are known (``soar.cellmap.build.large_head``); either given: that
+    layout whatever the size (the other option 0)."""
+    if cell_dim is None and sampled_cells is None:
+        return
+    if (cell_dim or 0) < 0 or (sampled_cells or 0) < 0:
         raise typer.BadParameter("--cell-dim and --sampled-cells must be >= 0")
-    opts.head.cell_dim = cell_dim
-    opts.training.sampled_cells = sampled_cells
+    opts.head.cell_dim = cell_dim or 0
+    opts.training.sampled_cells = sampled_cells or 0
+    opts.large_map_cells = 0
 
 
 @dataclass

@@ -95,6 +95,9 @@ def test_build_records_training_calibration_and_evaluation(built) -> None:
     assert set(built["timings"]) == phases
     assert set(manifest["build_seconds"]) == phases - {"package"}  # written while packaging
     assert set(built["summary"]["sequences"]) == {"03"}
+    # A few cells: the head keeps a row and an embedding per cell and scores them all.
+    assert training["head"]["cell_dim"] == 0 and training["fit"]["sampled_cells"] == 0
+    assert training["large_map_cells"] == OPTS.large_map_cells > training["cells"]
 
 
 # --- loading and localizing -------------------------------------------------------------------------
@@ -219,3 +222,21 @@ def test_the_same_flights_and_seed_build_the_same_head(built, tmp_path) -> None:
     fit = json.loads((again / MANIFEST_FILE).read_text())["training"]["fit"]
     assert fit["steps"] == fit["steps_planned"] == OPTS.training.steps and not fit["cut_short"]
     assert fit["seed"] == OPTS.training.seed and fit["threads"] == OPTS.training.threads
+
+
+def test_a_map_above_the_large_map_cells_trains_cell_codes_with_sampled_softmax(built, tmp_path) -> None:
+    from dataclasses import replace
+
+    from soar.cellmap.build import LARGE_CELL_DIM, LARGE_SAMPLED_CELLS
+
+    opts = replace(OPTS, large_map_cells=2)
+    path, _, _ = build_cell_map(
+        built["root"] / "lab", tmp_path / "store", MAP_ID, ["01"], [], opts, tmp_path / "w", load=load_map
+    )
+    training = json.loads((path / MANIFEST_FILE).read_text())["training"]
+    assert training["cells"] > 2
+    assert training["head"]["cell_dim"] == LARGE_CELL_DIM
+    assert training["fit"]["sampled_cells"] == training["schedule"]["sampled_cells"] == LARGE_SAMPLED_CELLS
+    names = set(_onnx_weights(path / "model.onnx"))
+    assert any("codes" in n for n in names) and not any("embed" in n for n in names)
+    assert open_map(path).localize(_frame(built).points).pose.shape == (4, 4)  # it serves

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import tempfile
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +34,13 @@ METHOD = "cells"
 CLIENT_VOXEL = 0.5
 # The gravity-free route: 6-DoF RANSAC over every candidate, with the 4-DoF threshold.
 RANSAC_6DOF = RansacParams(inlier_threshold=2.0, max_iterations=20_000, min_inliers=8)
+# The large-map head layout (large_head): above LARGE_MAP_CELLS cells, one code of
+# LARGE_CELL_DIM numbers a cell and LARGE_SAMPLED_CELLS cells drawn per training step.
+# 2,500 lies between the 320 m scenes (1,250-1,370 cells, built and benchmarked with rows)
+# and a 640 m one (3,556); the measurements behind it are in docs/scale.md.
+LARGE_MAP_CELLS = 2500
+LARGE_CELL_DIM = 128
+LARGE_SAMPLED_CELLS = 2048
 
 
 @dataclass
@@ -52,6 +59,27 @@ class CellBuildOptions:
     seed: int = 0
     # Only the frames flown over this box (xmin, ymin, xmax, ymax; world metres): a tile's build.
     region: tuple[float, float, float, float] | None = None
+    # Above this many cells the head trains as cell codes with sampled softmax (large_head);
+    # 0 keeps ``head`` and ``training`` as given whatever the size (an explicit layout).
+    large_map_cells: int = LARGE_MAP_CELLS
+
+
+def large_head(opts: CellBuildOptions, cells: int) -> tuple[HeadConfig, HeadTraining]:
+    """The head layout a map of ``cells`` cells trains with (docs/scale.md, "The head at scale").
+
+    Up to ``opts.large_map_cells`` (the 320 m scenes have 1,250-1,370) the head keeps a classifier
+    row and an embedding of the width per cell and scores every cell per step, as every map so
+    far. Above it, the per-cell rows would dominate both the package (769 numbers a cell) and a
+    training step (the classifier's product is 78 % of a step at 6,000 cells), so the head keeps
+    one code of LARGE_CELL_DIM numbers a cell and each step scores the batch's cells plus
+    LARGE_SAMPLED_CELLS drawn ones: a step then costs about the same at any size.
+    """
+    if opts.large_map_cells <= 0 or cells <= opts.large_map_cells:
+        return opts.head, opts.training
+    return (
+        replace(opts.head, cell_dim=LARGE_CELL_DIM),
+        replace(opts.training, sampled_cells=LARGE_SAMPLED_CELLS),
+    )
 
 
 def _in_region(pose: np.ndarray, region: tuple[float, float, float, float] | None) -> bool:
@@ -219,15 +247,16 @@ def _train_cells(rows: Any, opts: CellBuildOptions) -> tuple[Any, np.ndarray, di
     classes = grid.classify(rel)
     offsets = grid.offsets(rel, classes)
     mean, std = rows.features.mean(axis=0), rows.features.std(axis=0) + 1e-3
-    torch.manual_seed(opts.training.seed)  # the initial weights: part of what the seed fixes
-    head = CellHead(opts.descriptors.dim, grid.num_classes, grid.ref, grid.size, mean, std, opts.head)
-    fit = train_head(rows.features, classes, offsets, head, opts.training)
+    head_cfg, training = large_head(opts, grid.num_classes)
+    torch.manual_seed(training.seed)  # the initial weights: part of what the seed fixes
+    head = CellHead(opts.descriptors.dim, grid.num_classes, grid.ref, grid.size, mean, std, head_cfg)
+    fit = train_head(rows.features, classes, offsets, head, training)
     if fit["cut_short"]:
         import typer
 
         typer.secho(
             f"warning: the head trained {fit['steps']} of {fit['steps_planned']} steps before its "
-            f"{opts.training.max_minutes:g}-minute cap; the manifest records it (training.fit.cut_short)",
+            f"{training.max_minutes:g}-minute cap; the manifest records it (training.fit.cut_short)",
             fg=typer.colors.YELLOW,
             err=True,
         )
@@ -239,8 +268,9 @@ def _train_cells(rows: Any, opts: CellBuildOptions) -> tuple[Any, np.ndarray, di
         "holdout_every": opts.holdout_every,
         "cells": grid.num_classes,
         "cell_size_m": grid.size,
-        "head": opts.head.to_dict(),
-        "schedule": opts.training.to_dict(),
+        "head": head_cfg.to_dict(),
+        "schedule": training.to_dict(),
+        "large_map_cells": opts.large_map_cells,
         "fit": fit,
     }
     return head, centre, record
