@@ -133,10 +133,14 @@ def cost(args: argparse.Namespace) -> None:
     from soar.cellmap.head import HeadTraining, train_head
 
     rng = np.random.default_rng(0)
+    import os
+
     results = _load()
-    out = results.setdefault("head", {}).setdefault("cost", {})
+    # A fresh record per run: entries of an earlier run on another load would read as this one's.
+    out = results.setdefault("head", {})["cost"] = {}
     out["command"] = "python bench/scale_head.py cost " + " ".join(sys.argv[2:])
-    out["machine"] = "2 cores shared with other work: times are not idle-machine times"
+    # The step times are only comparable at the same load: the 1-minute load average before.
+    out["load_average_before"] = os.getloadavg()[0]
     rows_n = 40_000
     for cells in [int(c) for c in args.cells.split(",")]:
         side = int(np.ceil(np.sqrt(cells)))
