@@ -112,6 +112,27 @@ def test_a_prior_picks_its_tile_and_loads_only_that_one(tiled) -> None:
     assert "tiles_ms" in loc.timings
 
 
+def test_a_prior_stops_at_the_first_tile_that_localizes_and_goes_on_when_it_does_not(tiled) -> None:
+    import dataclasses
+
+    frame = open_sequence(demo_scans_dir())[0]
+    gravity = GravityPrior(tuple(frame.gravity), frame.gravity_sigma_deg)
+    x, y = frame.pose[0, 3], frame.pose[1, 3]
+    near, far = ("west", "east") if x < 0 else ("east", "west")
+    prior = PosePrior((x, y, 50.0), 400.0)  # 3 sigma reaches both tiles
+    model = load_map(tiled)
+    assert model.select(prior) == [near, far]
+    loc = model.localize(frame.points, gravity=gravity, pose_prior=prior)
+    assert loc.status == "localized" and loc.tiles == (near,) and model.loaded == [near]
+
+    tile = model.tile(near)  # the nearest tile now answers "uncertain": the far one is searched too
+    real = tile.localize
+    tile.localize = lambda *a, **k: dataclasses.replace(real(*a, **k), status="uncertain", confidence=0.01)
+    loc = model.localize(frame.points, gravity=gravity, pose_prior=prior)
+    assert loc.status == "localized" and loc.tiles == (far, near)
+    assert sorted(model.loaded) == sorted([near, far])
+
+
 def test_without_a_prior_every_tile_is_searched_and_the_cache_is_bounded(tiled) -> None:
     model = load_map(tiled, cache_size=1)
     frame = open_sequence(demo_scans_dir())[0]

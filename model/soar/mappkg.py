@@ -417,21 +417,27 @@ class TiledMap(ManifestFacts):
         return near or [dist[0][1]]
 
     def localize(self, points: np.ndarray, *, pose_prior: PosePrior | None = None, **kwargs: Any) -> Any:
-        """The best answer of the selected tiles (success, then confidence, then inliers).
+        """The best answer of the tiles searched (success, then confidence, then inliers).
 
-        The prior also goes to each tile (it searches near it first); ``kwargs`` too (deadline,
-        seed, gravity ...)."""
+        With a prior the selected tiles are searched nearest first and the search stops at the
+        first "localized" answer: the tile under the prior almost always holds the scan, so a
+        query costs one tile's search however many tiles 3 sigma reaches. Without a prior every
+        tile is searched. The prior also goes to each tile (it searches near it first); ``kwargs``
+        too (deadline, seed, gravity ...). ``tiles`` names the tiles searched, the answering one
+        first."""
         t0 = time.perf_counter()
         names = self.select(pose_prior)
-        best, best_key = None, None
+        best, best_key, searched = None, None, []
         for name in names:
-            model = self.tile(name)
-            loc = model.localize(points, pose_prior=pose_prior, **kwargs)
+            loc = self.tile(name).localize(points, pose_prior=pose_prior, **kwargs)
+            searched.append(name)
             key = (bool(loc.success), float(loc.confidence), int(loc.num_inliers))
             if best_key is None or key > best_key:
                 best, best_key, answered = loc, key, name
+            if pose_prior is not None and loc.status == "localized":
+                break
         assert best is not None
-        best.tiles = (answered, *(n for n in names if n != answered))
+        best.tiles = (answered, *(n for n in searched if n != answered))
         best.timings = dict(best.timings, tiles_ms=(time.perf_counter() - t0) * 1e3)
         return best
 
