@@ -51,6 +51,9 @@ def test_the_head_layout_follows_the_cell_count_unless_given() -> None:
     _head_layout(opts, 0, None)  # rows, whatever the size
     assert large_head(opts, 10 * LARGE_MAP_CELLS) == (opts.head, opts.training)
     assert opts.head.cell_dim == 0 and opts.training.sampled_cells == 0
+    given = CellBuildOptions()
+    given.head.cell_dim = 32  # codes chosen in Python: kept at any size
+    assert large_head(given, 10 * LARGE_MAP_CELLS)[0].cell_dim == 32
     explicit = CellBuildOptions()
     _head_layout(explicit, 64, 100)
     assert large_head(explicit, 10)[0].cell_dim == 64 and explicit.training.sampled_cells == 100

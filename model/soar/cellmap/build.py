@@ -74,7 +74,8 @@ def large_head(opts: CellBuildOptions, cells: int) -> tuple[HeadConfig, HeadTrai
     one code of LARGE_CELL_DIM numbers a cell and each step scores the batch's cells plus
     LARGE_SAMPLED_CELLS drawn ones: a step then costs about the same at any size.
     """
-    if opts.large_map_cells <= 0 or cells <= opts.large_map_cells:
+    chosen = opts.head.cell_dim > 0 or opts.training.sampled_cells > 0  # a layout given: kept
+    if chosen or opts.large_map_cells <= 0 or cells <= opts.large_map_cells:
         return opts.head, opts.training
     return (
         replace(opts.head, cell_dim=LARGE_CELL_DIM),
