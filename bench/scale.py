@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import subprocess
 import sys
 import time
@@ -124,6 +125,7 @@ def run_scene(extent: float, args: argparse.Namespace) -> dict[str, Any]:
         cmd += ["--tile-size", f"{args.tile_size:g}", "--tile-overlap", f"{args.overlap:g}"]
         cmd += ["--workers", str(args.workers), "--staging", str(Path(args.work) / map_id / "tiles")]
     print(" ".join(cmd[2:]), flush=True)
+    load_before = os.getloadavg()[0]  # timings compare only at the same load
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True, cwd=ROOT)
     wall = time.perf_counter() - t0
@@ -139,6 +141,7 @@ def run_scene(extent: float, args: argparse.Namespace) -> dict[str, Any]:
         "tiles": len(manifest.get("tiles", [])) or 1,
         "build_s": wall,
         "build_phases_s": manifest.get("build_seconds"),
+        "load_average_before": load_before,
         "model_mb": package_mb(version),
         "head": manifest.get("training", {}).get("head")
         or read_manifest(version / "tiles" / manifest["tiles"][0]["name"])["training"]["head"],
@@ -158,6 +161,27 @@ def run_scene(extent: float, args: argparse.Namespace) -> dict[str, Any]:
     return row
 
 
+def _full(r: dict[str, Any]) -> bool:
+    """A map of the build's default training (6,000 steps a head), not a short test head."""
+    steps = r["steps"] if isinstance(r["steps"], list) else [r["steps"]]
+    return min(steps) >= 6000
+
+
+def _groups(rows: list[dict[str, Any]]) -> list[tuple[str, str, list[dict[str, Any]]]]:
+    """(label, style, rows) per kind of point: full or short heads, one map or tiles."""
+    out = []
+    for full in (True, False):
+        for tiled in (False, True):
+            part = [r for r in rows if _full(r) == full and (r["tiles"] > 1) == tiled]
+            what = ("tiled" if tiled else "one map") + (
+                ", 6,000-step heads" if full else ", 100-150-step heads"
+            )
+            style = ("s" if tiled else "o") + ("-" if full else ":")
+            if part:
+                out.append((what, style, part))
+    return out
+
+
 def plot(results: dict[str, Any]) -> None:
     import matplotlib
 
@@ -165,28 +189,49 @@ def plot(results: dict[str, Any]) -> None:
     import matplotlib.pyplot as plt
 
     rows = sorted(results["scenes"].values(), key=lambda r: r["extent_m"])
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.8))
 
     def query_ms(r: dict[str, Any]) -> float:
         return float(np.mean([s["query_p50_ms"] for s in r["sequences"].values()]))
 
+    def prior_ms(r: dict[str, Any]) -> float:
+        return float(np.mean([s["query_p50_ms"] for s in r["sequences_prior"].values()]))
+
+    def worst_sr(r: dict[str, Any]) -> float:
+        return 100 * min(s["sr"] for s in r.get("sequences_prior", r["sequences"]).values())
+
     metrics = [("build time (s)", lambda r: r["build_s"]), ("package (MB)", lambda r: r["model_mb"])]
-    metrics.append(("query p50, no prior (ms)", query_ms))
+    metrics += [("query p50 (ms)", query_ms), ("SR, worst test flight (%)", worst_sr)]
     for ax, (label, value) in zip(axes, metrics, strict=True):
-        for tiled, style in ((False, "o-"), (True, "s--")):
-            part = [r for r in rows if (r["tiles"] > 1) == tiled]
-            if part:
-                name = "tiled" if tiled else "one map"
-                ax.plot([r["area_km2"] for r in part], [value(r) for r in part], style, label=name)
-                for r in part:
-                    note = f"{r['extent_m']:g} m" + (f", {r['tiles']} tiles" if tiled else "")
-                    ax.annotate(note, (r["area_km2"], value(r)))
+        for name, style, part in _groups(rows):
+            line = ax.plot([r["area_km2"] for r in part], [value(r) for r in part], style, label=name)[0]
+            if label.startswith("query"):
+                tiled = [r for r in part if "sequences_prior" in r]
+                if tiled:
+                    x = [r["area_km2"] for r in tiled]
+                    ax.plot(
+                        x,
+                        [prior_ms(r) for r in tiled],
+                        "^",
+                        color=line.get_color(),
+                        label=name + ", 100 m prior",
+                    )
+            for r in part:
+                ax.annotate(
+                    f"{r['extent_m']:g} m" + (f", {r['tiles']} tiles" if r["tiles"] > 1 else ""),
+                    (r["area_km2"], value(r)),
+                )
         ax.set_xlabel("area (km²)")
         ax.set_ylabel(label)
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
-    axes[0].legend(loc="lower right")
-    fig.suptitle("town scenes, seed 4242; 2 shared CPU cores (python bench/scale.py)")
+    axes[2].legend(fontsize=7, loc="upper left")
+    axes[3].set_ylim(0, 105)
+    fig.suptitle(
+        "town scenes, seed 4242, 2 CPU cores (python bench/scale.py; 6,000-step maps idle, short heads on a "
+        "loaded machine; tiled SR with the 100 m prior)",
+        fontsize=9,
+    )
     fig.tight_layout()
     fig.savefig(PLOT, dpi=110)
     print(f"wrote {PLOT}")
