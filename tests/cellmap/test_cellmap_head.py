@@ -242,3 +242,25 @@ def test_export_stores_weights_as_float16_losslessly(trained, tmp_path) -> None:
     # ... and the rounding moves the unrounded head's answers by far less than a centimetre.
     off = parity(head, half, feats)
     assert off["rows_equal"] >= 0.95 and off["xyz_max_abs_m"] <= 5e-3, off
+
+
+def test_a_cell_code_head_exports_its_code_table_once(tmp_path) -> None:
+    pytest.importorskip("onnxruntime")
+    import onnx
+    from onnx import numpy_helper
+
+    from soar.cellmap.export import export_head, parity
+
+    cells, dim = 1500, 32
+    torch.manual_seed(0)
+    ref = np.random.default_rng(0).random((cells, 3)).astype(np.float32)
+    mean, std = np.zeros(20, np.float32), np.ones(20, np.float32)
+    head = CellHead(20, cells, ref, 12.0, mean, std, HeadConfig(width=64, layers=2, cell_dim=dim)).eval()
+    path = export_head(head, tmp_path / "codes.onnx")
+    shapes = [numpy_helper.to_array(t).shape for t in onnx.load(str(path)).graph.initializer]
+    assert sum(1 for s in shapes if sorted(s) == sorted((cells, dim))) == 1, (
+        shapes
+    )  # not a transposed copy too
+    feats = np.random.default_rng(1).normal(size=(200, 20)).astype(np.float32)
+    par = parity(head, path, feats)
+    assert par["rows_equal"] >= 0.99 and par["xyz_max_abs_m"] <= 1e-3, par

@@ -92,6 +92,16 @@ def test_each_tile_trained_on_the_frames_over_it(built) -> None:
         assert 0 < frames < int(sum(1 for i in range(len(xy)) if i % 4 != 3))
 
 
+def test_pool_workers_share_the_head_threads(built) -> None:
+    # Two workers of a 2-thread recipe train on one thread each (two 2-thread trainings on two
+    # cores spin against each other); the manifest says so.
+    assert tilebuild.worker_threads(2, 2) == 1 and tilebuild.worker_threads(2, 1) == 2
+    assert tilebuild.worker_threads(1, 4) == 1 and tilebuild.worker_threads(8, 3) == 2
+    for package in built["packages"]:
+        fit = read_manifest(package)["training"]["fit"]
+        assert fit["threads"] == tilebuild.worker_threads(OPTS.training.threads, 2)
+
+
 def test_a_query_with_a_prior_loads_only_its_tile(built) -> None:
     model = load_map(built["path"])
     assert isinstance(model, TiledMap) and model.loaded == []

@@ -122,10 +122,12 @@ class CellHead(nn.Module):
     def cell_logits(self, h: torch.Tensor, cells: torch.Tensor | None = None) -> torch.Tensor:
         """Scores (M, C) of every cell, or (M, len(cells)) of the given ones (sampled softmax)."""
         if self.cfg.cell_dim > 0:
+            # linear (q W^T + b) rather than q @ codes.T: the ONNX export then reads the one
+            # code table (Gemm, transB) instead of storing a transposed copy beside it.
             q = self.query(h)
             if cells is None:
-                return q @ self.codes.T + self.code_bias
-            return q @ self.codes[cells].T + self.code_bias[cells]
+                return nn.functional.linear(q, self.codes, self.code_bias)
+            return nn.functional.linear(q, self.codes[cells], self.code_bias[cells])
         if cells is None:
             return self.classify(h)
         return h @ self.classify.weight[cells].T + self.classify.bias[cells]

@@ -16,8 +16,9 @@ from __future__ import annotations
 
 import os
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 from dataclasses import replace
 from multiprocessing import get_context
 from pathlib import Path
@@ -87,12 +88,46 @@ def build_tiles(
     load: Callable[..., Any],
     workers: int = 1,
 ) -> list[Path]:
-    """Every tile, ``workers`` at a time in separate processes (spawned: torch and fork mix badly)."""
-    jobs = [(scene, t, map_id, train_seqs, opts, staging, load) for t in tiles]
-    if workers <= 1 or len(jobs) == 1:
-        return [_build_one(j) for j in jobs]
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+    """Every tile, ``workers`` at a time in separate processes (spawned: torch and fork mix badly).
+
+    The head's threads are shared out among the workers (``worker_threads``): two 2-thread
+    trainings on 2 cores ran at a fifth of one's speed each (1.2 s a step against 0.15 s), the
+    threads spinning against each other; split, the pool trains as fast as one build and runs
+    the single-threaded phases (descriptors, calibration) side by side."""
+    if workers <= 1 or len(tiles) == 1:
+        return [build_tile(scene, t, map_id, train_seqs, opts, staging, load) for t in tiles]
+    threads = worker_threads(opts.training.threads, workers)
+    split = replace(opts, training=replace(opts.training, threads=threads))
+    jobs = [(scene, t, map_id, train_seqs, split, staging, load) for t in tiles]
+    with (
+        _thread_env(threads),
+        ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool,
+    ):
         return list(pool.map(_build_one, jobs))
+
+
+def worker_threads(threads: int, workers: int) -> int:
+    """A pool worker's share of the head's training threads: ``threads // workers``, at least one.
+    It follows from the command (not the machine's cores), so the same command trains the same
+    weights on any machine; the manifest records it (``training.fit.threads``)."""
+    return max(1, threads // max(1, workers))
+
+
+@contextmanager
+def _thread_env(threads: int) -> Iterator[None]:
+    """The pool's processes inherit these at spawn: numpy's BLAS, OpenMP and onnxruntime use
+    ``threads`` each instead of every core."""
+    names = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "SOAR_ORT_THREADS")
+    old = {n: os.environ.get(n) for n in names}
+    os.environ.update({n: str(threads) for n in names})
+    try:
+        yield
+    finally:
+        for n, v in old.items():
+            if v is None:
+                os.environ.pop(n, None)
+            else:
+                os.environ[n] = v
 
 
 def assemble(
