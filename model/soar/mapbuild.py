@@ -57,7 +57,10 @@ def build_cmd(
         0.0, help="Build a tiled map of tiles this many metres wide (0: one map)."
     ),
     tile_overlap: float = typer.Option(100.0, help="Tiled: training reaches this far past a tile."),
-    workers: int = typer.Option(1, help="Tiled: tiles built at once (local processes)."),
+    workers: int = typer.Option(
+        1,
+        help="Tiled: tiles built at once (local processes; they share the head's training threads).",
+    ),
     tile_index: int = typer.Option(
         None,
         help="Tiled: build only this tile into --staging (one pod of an Indexed Job); the caller that "
