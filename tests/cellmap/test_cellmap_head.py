@@ -150,10 +150,13 @@ def test_the_thread_count_is_restored_after_training() -> None:
 def test_the_time_cap_cuts_training_short_and_says_so() -> None:
     feats, xyz = _separable_rows(cells=4, per_cell=20)
     head, classes, offsets = _fresh_head(feats, xyz, HeadConfig(width=16, layers=1))
-    opts = HeadTraining(steps=10**7, max_minutes=1e-4, batch=16, warmup=1)  # 6 ms of a day's steps
+    # 0.12 s of a day's steps. How many steps fit in it depends on the machine's load (under a
+    # loaded run none may): only the cut and its record are asserted.
+    opts = HeadTraining(steps=10**7, max_minutes=2e-3, batch=16, warmup=1)
     with pytest.warns(RuntimeWarning, match="cap"):
         log = train_head(feats, classes, offsets, head, opts, progress=False)
-    assert log["cut_short"] and 0 < log["steps"] < log["steps_planned"] == 10**7
+    assert log["cut_short"] and 0 <= log["steps"] < log["steps_planned"] == 10**7
+    assert log["seconds"] >= 0.12
     with pytest.raises(ValueError, match="steps"):
         train_head(feats, classes, offsets, head, HeadTraining(steps=0), progress=False)
 
