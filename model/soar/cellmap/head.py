@@ -327,8 +327,14 @@ def topk_hit_rate(head: CellHead, features: np.ndarray, classes: np.ndarray) -> 
     """Share of rows whose true cell is the top-1 / among the top-k predictions."""
     head.eval()
     x = torch.from_numpy(np.ascontiguousarray(features, dtype=np.float32))
-    logits = head.cell_logits(head.features(x))
-    top = torch.topk(logits, head.cfg.top_k, dim=-1).indices.numpy()
+    # In chunks: all rows' logits at once are rows x cells floats (16 GB for a 2 km tile's
+    # 400 k rows and 10 k cells, which killed a build); a chunk's are at most 0.5 GB.
+    chunk = max(1, (1 << 27) // max(1, head.num_cells))
+    parts = [
+        torch.topk(head.cell_logits(head.features(x[i : i + chunk])), head.cfg.top_k, dim=-1).indices
+        for i in range(0, len(x), chunk)
+    ]
+    top = torch.cat(parts).numpy() if parts else np.zeros((0, head.cfg.top_k), dtype=np.int64)
     y = np.asarray(classes)
     return {
         "top1": float((top[:, 0] == y).mean()),
