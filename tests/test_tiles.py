@@ -180,6 +180,9 @@ def test_the_service_registry_serves_a_tiled_map_under_one_id(tiled) -> None:
     from soar_service.registry import MapRegistry
 
     registry = MapRegistry(tiled.parent.parent)
+    # What the server checks before serving a version (a tiled map's model file is its JSON
+    # index, which no ONNX runtime reads: it was once refused here).
+    assert registry.validate("tiled-demo")
     frame = open_sequence(demo_scans_dir())[0]
     gravity = GravityPrior(tuple(frame.gravity), frame.gravity_sigma_deg)
     with registry.lease("tiled-demo") as model:

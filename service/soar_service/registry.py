@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from soar.mappkg import MapError, MapModel, list_versions, load_map, read_manifest, sha256_file
+from soar.tiles import METHOD as TILED_METHOD
 from soar_client import names
 from soar_service import batching
 from soar_service.errors import ServiceError, invalid, not_found, unavailable
@@ -551,7 +552,10 @@ def _package_problem(path: Path, map_id: str, version: str) -> str | None:
         digest = sha256_file(model)
         if digest != manifest["model"]["sha256"]:
             raise MapError(f"{model}: checksum mismatch (sha256 {digest[:12]}...): the model file is corrupt")
-        _check_graph(model)
+        # A tiled map's model file is its tile index (JSON): each tile's graph is checked when
+        # the tile loads (soar.mappkg.TiledMap.tile), not here.
+        if manifest.get("method") != TILED_METHOD:
+            _check_graph(model)
     except (MapError, OSError, KeyError, TypeError) as exc:
         return str(exc) or type(exc).__name__
     return None
