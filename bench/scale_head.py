@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -133,8 +134,6 @@ def cost(args: argparse.Namespace) -> None:
     from soar.cellmap.head import HeadTraining, train_head
 
     rng = np.random.default_rng(0)
-    import os
-
     results = _load()
     # A fresh record per run: entries of an earlier run on another load would read as this one's.
     out = results.setdefault("head", {})["cost"] = {}

@@ -9,6 +9,7 @@ import pytest
 
 from soar.geometry import surface_cache
 from soar.geometry.surface import SurfaceLayer, build_surface
+from soar.package import sha256_file
 from soar.pose.refine import refine_pose
 
 
@@ -92,7 +93,7 @@ def test_a_damaged_entry_is_rebuilt_not_served(layer_file, tmp_path, monkeypatch
     path = layer_file
     monkeypatch.setenv("SOAR_CACHE_DIR", str(tmp_path / "cache"))
     SurfaceLayer.load(path, cache=True)
-    entry = surface_cache.entry_dir(tmp_path / "cache" / "surface", surface_cache.file_digest(path))
+    entry = surface_cache.entry_dir(tmp_path / "cache" / "surface", sha256_file(path))
     (entry / "normal.npy").write_bytes(b"not an array")
     layer = SurfaceLayer.load(path, cache=True)  # decoded again, the entry written anew
     _same(layer, SurfaceLayer.decode(path))

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from soar.geometry import surface_cache
+from soar.package import sha256_file
 
 KEY_BITS = 21  # per axis: +-1,048 km at 1 m voxels
 _OFFSET = 1 << (KEY_BITS - 1)
@@ -128,7 +129,7 @@ class SurfaceLayer:
         root = surface_cache.cache_root() if cache else None
         if root is None:
             return cls.decode(path)
-        cache_key = surface_cache.file_digest(path)
+        cache_key = sha256_file(path)
         hit = surface_cache.read_entry(root, cache_key)
         if hit is None:
             layer = cls.decode(path)

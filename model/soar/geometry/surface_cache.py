@@ -27,16 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from soar.package import sha256_file
-
 log = logging.getLogger(__name__)
 
 ARRAYS = ("ijk", "keys", "centroid", "normal", "planarity", "faces")
 FORMAT = "1"  # bump when the arrays or their dtypes change
-
-
-# The package format's own file hash: one implementation of "the sha256 of a file".
-file_digest = sha256_file
 
 
 def cache_root() -> Path | None:
