@@ -10,12 +10,12 @@ with the scan's position: this is the paper's constant-input first layer with it
 pitch) positional bias, summed over a metric neighbourhood with fixed kernels instead of a
 curve window with learned ones (docs/model.md).
 
-Cost: every (anchor, neighbour) pair within the radius is binned once. The pairs are
-formed in dense blocks: anchors and neighbours are sorted along the scan's long axis, so a
-block of anchors meets only the contiguous range of neighbours within ``radius`` along
-that axis (an exact prune: a neighbour within r in the plane is within r along any axis),
-and each pair's bin comes from one lookup in a (r^2, dz) table. The anchor and neighbour
-counts are capped, which bounds time and memory per scan whatever its size.
+Cost: every (anchor, neighbour) pair within the radius is binned once, in one compiled pass
+(``soar.jit``): anchors and neighbours are sorted along the scan's long axis, so an anchor
+meets only the contiguous window of neighbours within ``radius`` along that axis (an exact
+prune: a neighbour within r in the plane is within r along any axis), and each pair's bin
+comes from two small lookups on the (r^2, dz) grids. The anchor and neighbour counts are
+capped, which bounds time and memory per scan whatever its size.
 """
 
 from __future__ import annotations
@@ -27,13 +27,13 @@ from functools import lru_cache
 import numpy as np
 
 from soar.geometry.gravity import levelling_rotation
+from soar.jit import njit
 from soar.manifest_params import ManifestParams
 from soar_client.voxels import voxel_means
 
 DZ_EDGES = (0.5, 1.5, 3.0, 5.0, 8.0, 12.0)  # positive edges; mirrored: 11 bins over +-12 m
 DZ_STEP = 0.125  # lookup-table resolution of dz (m)
 R2_STEP = 0.25  # lookup-table resolution of r^2 (m^2)
-BLOCK_PAIRS = 1 << 16  # pairs per dense block (256 kB per float32 array: stays in cache)
 
 
 @dataclass(frozen=True)
@@ -97,26 +97,23 @@ def _subsample(n: int, cap: int) -> np.ndarray | None:
 
 
 @lru_cache(maxsize=8)
-def _bin_table(radius: float, rings: int) -> tuple[np.ndarray, int, int]:
-    """(flat table of bin = ring * dz_bins + dz_bin per (r^2, dz) cell, n_r2, n_dz).
-
-    Pairs beyond the radius land in the trash bin ``rings * dz_bins``; one extra last entry
-    catches r^2 past the table, so a pair's bin is one gather with no mask.
-    """
+def _bin_tables(radius: float, rings: int) -> tuple[np.ndarray, np.ndarray]:
+    """(ring of each r^2 grid cell, -1 beyond the radius and past the table's end; dz bin of each
+    dz grid cell). A pair's bin is ring * dz_bins + dz_bin: two small lookups (48 kB and 193
+    entries, in cache) rather than one in their 9 MB product, whose misses cost more than the
+    rest of the pair's arithmetic."""
     n_r2 = math.ceil(radius * radius / R2_STEP) + 1
     r = np.sqrt(np.arange(n_r2) * R2_STEP)
-    ring = np.minimum((r / radius * rings).astype(np.int64), rings - 1)
+    ring = np.where(r <= radius, np.minimum((r / radius * rings).astype(np.int64), rings - 1), -1)
     top = DZ_EDGES[-1]
     n_dz = round(2 * top / DZ_STEP) + 1
     dz = np.arange(n_dz) * DZ_STEP - top
     edges = np.concatenate([-np.array(DZ_EDGES[::-1]), np.array(DZ_EDGES)])
     dz_bin = np.clip(np.searchsorted(edges, dz, side="right") - 1, 0, len(edges) - 2)
-    nb = len(edges) - 1
-    trash = rings * nb
-    table = np.where((r <= radius)[:, None], ring[:, None] * nb + dz_bin[None, :], trash)
-    flat = np.append(table.reshape(-1), trash).astype(np.int32)
-    flat.setflags(write=False)
-    return flat, n_r2, n_dz
+    out = np.append(ring, -1).astype(np.int32), dz_bin.astype(np.int32)
+    for t in out:
+        t.setflags(write=False)
+    return out
 
 
 def ring_descriptors(anchors: np.ndarray, neighbours: np.ndarray, cfg: DescriptorConfig) -> np.ndarray:
@@ -150,55 +147,58 @@ def _long_axis_order(anchors: np.ndarray, neighbours: np.ndarray):
 def _pair_histograms(
     anchors: np.ndarray, neighbours: np.ndarray, cfg: DescriptorConfig
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(per-anchor counts (A, rings * dz_bins + 1) by table bin, the last the trash bin; height of
-    each anchor above its lowest neighbour within ``low_radius``), pairs formed in dense blocks."""
-    a_n, nb = len(anchors), cfg.dz_bins
-    flat_table, n_r2, n_dz = _bin_table(float(cfg.radius), int(cfg.rings))
-    last = len(flat_table) - 1
-    width_bins = cfg.rings * nb + 1  # + the trash bin
-    a_key, a_order, n_key, nbr = _long_axis_order(anchors, neighbours)
-    hist = np.zeros((a_n, width_bins), dtype=np.float64)
-    low = np.zeros(a_n)
-    low2 = np.float32(cfg.low_radius**2)
-    nx, ny, nz = (np.ascontiguousarray(nbr[:, k], dtype=np.float32) for k in range(3))
-    dz_scale, dz_off, top = np.float32(1.0 / DZ_STEP), np.float32(n_dz // 2 + 0.5), np.float32(DZ_EDGES[-1])
-    r2_scale = np.float32(1.0 / R2_STEP)
-    i = 0
-    while i < a_n:
-        lo = int(np.searchsorted(n_key, a_key[a_order[i]] - cfg.radius, side="left"))
-        width = max(1, int(np.searchsorted(n_key, a_key[a_order[i]] + cfg.radius, side="right")) - lo)
-        step = max(1, min(a_n - i, BLOCK_PAIRS // width))
-        rows = a_order[i : i + step]
-        hi = max(int(np.searchsorted(n_key, a_key[rows[-1]] + cfg.radius, side="right")), lo + 1)
-        a = anchors[rows].astype(np.float32)
-        dx = nx[None, lo:hi] - a[:, 0:1]
-        r2 = np.multiply(dx, dx, out=dx)
-        dy = ny[None, lo:hi] - a[:, 1:2]
-        r2 += np.multiply(dy, dy, out=dy)
-        dz = nz[None, lo:hi] - a[:, 2:3]
-        # Lowest neighbour within low_radius, before dz is turned into its table index.
-        low[rows] = -np.where(r2 < low2, dz, np.float32(np.inf)).min(axis=1)
-        np.clip(dz, -top, top, out=dz)
-        dz *= dz_scale
-        dz += dz_off
-        r2 *= r2_scale
-        r2 += np.float32(0.5)
-        np.minimum(r2, np.float32(n_r2), out=r2)
-        idx = r2.astype(np.int32)
-        idx *= n_dz
-        idx += dz.astype(np.int32)
-        np.minimum(idx, last, out=idx)
-        b = flat_table[idx]
-        b += (np.arange(len(rows), dtype=np.int32) * width_bins)[:, None]
-        hist[rows] = np.bincount(b.reshape(-1), minlength=len(rows) * width_bins).reshape(len(rows), -1)
-        i += step
+    """(per-anchor pair counts (A, rings * dz_bins) by bin; height of each anchor above its lowest
+    neighbour within ``low_radius``)."""
+    ring_of, dz_of = _bin_tables(float(cfg.radius), int(cfg.rings))
+    a_key, _, n_key, nbr = _long_axis_order(anchors, neighbours)
+    # Each anchor's window of the sorted neighbours along the axis: every pair the table counts
+    # (r^2 is rounded to its R2_STEP grid, so r up to sqrt(radius^2 + R2_STEP / 2)), none it drops.
+    reach = math.sqrt(cfg.radius**2 + R2_STEP / 2) + 1e-3
+    lo = np.searchsorted(n_key, a_key - reach, side="left")
+    hi = np.searchsorted(n_key, a_key + reach, side="right")
+    f32 = np.float32
+    scales = np.array(
+        [cfg.low_radius**2, DZ_EDGES[-1], 1.0 / DZ_STEP, len(dz_of) // 2 + 0.5, 1.0 / R2_STEP], f32
+    )
+    return _pair_kernel(
+        anchors.astype(f32), np.ascontiguousarray(nbr, dtype=f32), lo, hi, ring_of, dz_of, scales
+    )
+
+
+@njit
+def _pair_kernel(a, nbr, lo, hi, ring_of, dz_of, scales):  # type: ignore[no-untyped-def]
+    """Every (anchor, neighbour) pair in the anchor's window binned by (r^2, dz) grid cell.
+
+    float32 throughout, each operation as the grids define it (r^2 and dz scaled, offset by half a
+    cell and truncated), so the bins do not depend on the CPU's vector width."""
+    low2, top, dz_scale, dz_off, r2_scale = scales[0], scales[1], scales[2], scales[3], scales[4]
+    nb = dz_of[-1] + 1
+    n_r2 = ring_of.shape[0] - 1
+    r2_top = np.float32(n_r2)
+    half = np.float32(0.5)
+    hist = np.zeros((a.shape[0], (ring_of.max() + 1) * nb), dtype=np.float64)
+    low = np.empty(a.shape[0], dtype=np.float64)
+    for i in range(a.shape[0]):
+        ax, ay, az = a[i, 0], a[i, 1], a[i, 2]
+        lowest = np.float32(np.inf)
+        for j in range(lo[i], hi[i]):
+            dx = nbr[j, 0] - ax
+            dy = nbr[j, 1] - ay
+            r2 = dx * dx + dy * dy
+            dz = nbr[j, 2] - az
+            if r2 < low2 and dz < lowest:
+                lowest = dz
+            ring = ring_of[np.int32(min(r2 * r2_scale + half, r2_top))]
+            if ring >= 0:
+                hist[i, ring * nb + dz_of[np.int32(min(max(dz, -top), top) * dz_scale + dz_off)]] += 1.0
+        low[i] = -np.float64(lowest)
     return hist, low
 
 
 def _features(hist: np.ndarray, low: np.ndarray, cfg: DescriptorConfig) -> np.ndarray:
     """Pair counts -> the descriptor: per-ring dz shape, ring occupancy, height, share below."""
     a_n, nb = len(hist), cfg.dz_bins
-    hist = hist[:, : cfg.rings * nb].reshape(a_n, cfg.rings, nb)
+    hist = hist.reshape(a_n, cfg.rings, nb)
     ring_counts = hist.sum(axis=2)
     shape = hist / np.maximum(ring_counts, 1.0)[:, :, None]
     # Occupancy per ring relative to the ring's area in neighbour voxels, log-compressed.
