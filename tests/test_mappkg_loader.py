@@ -59,7 +59,7 @@ def test_newest_valid_version_is_served(tmp_path: Path) -> None:
     [
         (np.zeros((0, 3)), "empty"),
         (np.zeros((10, 3)), "at least"),
-        (np.full((500, 3), np.nan), "NaN"),
+        (np.full((500, 3), np.nan), "0 finite returns"),
         (np.zeros((500, 2)), "shape"),
     ],
 )

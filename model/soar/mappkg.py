@@ -40,7 +40,7 @@ from soar.package import (
 from soar.pipeline import CellPipeline, DeadlineExceeded, check_deadline
 from soar.pose.confidence import DEFAULT_THRESHOLD, status_for
 from soar.pose.tracking import PosePrior
-from soar.scan import FARTHEST_RETURN_M, check_points, deskew_scan, within_range
+from soar.scan import FARTHEST_RETURN_M, PreparedScan, ScanLimits, prepare_scan
 from soar.tiles import DEFAULT_CACHE, INDEX_FILE, METHOD, PRIOR_SIGMAS, TILES_DIR, Tile
 
 if TYPE_CHECKING:
@@ -58,7 +58,6 @@ __all__ = [
     "MapError",
     "MapModel",
     "TiledMap",
-    "check_points",
     "json_safe",
     "list_map_ids",
     "list_versions",
@@ -71,7 +70,6 @@ __all__ = [
     "sha256_file",
     "validate_manifest",
     "validate_map_id",
-    "within_range",
     "write_map_package",
 ]
 
@@ -101,6 +99,7 @@ class Localization:
     # "global" (searched the whole map) or "tracking" (near a pose prior).
     mode: str = "global"
     deskewed: bool = False
+    points_dropped: int = 0  # returns not used: NaN, infinite or beyond the sensor's range
     # A tiled map's tiles searched, the one that answered first (empty for a single map).
     tiles: tuple[str, ...] = ()
 
@@ -201,9 +200,19 @@ class MapModel(ManifestFacts):
         """Estimate of resident memory: weights (held twice by onnxruntime while optimising) + arenas."""
         return 3 * self.model_bytes + 64 * 1024 * 1024
 
+    def scan_limits(self, max_voxels: int | None = None) -> ScanLimits:
+        """What this map takes of a scan (``max_voxels``: the server's budget, None in process)."""
+        return ScanLimits(
+            int(self.limits["min_points"]),
+            int(self.limits["max_points"]),
+            self.max_range,
+            self.voxel_size,
+            max_voxels,
+        )
+
     def localize(
         self,
-        points: np.ndarray,
+        points: np.ndarray | PreparedScan,
         *,
         deadline: float | None = None,
         seed: int = 0,
@@ -212,24 +221,27 @@ class MapModel(ManifestFacts):
         pose_prior: PosePrior | None = None,
         times: np.ndarray | None = None,
         motion: Any = None,
+        max_voxels: int | None = None,
     ) -> Localization:
         """Scan (sensor frame) -> pose in the map, with inlier ratio, confidence and timings.
 
-        ``gravity`` is the client's prior (IMU). ``gravity_mode``: ``auto`` uses the prior, else the
-        scan's own estimate; ``scan`` ignores the prior; ``none`` solves 6-DoF on the sensor's axes.
+        ``points`` as sent (prepared here: ``soar.scan``) or already a ``PreparedScan``. ``gravity``
+        is the client's prior (IMU). ``gravity_mode``: ``auto`` uses the prior, else the scan's own
+        estimate; ``scan`` ignores the prior; ``none`` solves 6-DoF on the sensor's axes.
         ``pose_prior`` (levelled scans) searches near it first and the whole map when that fails;
         ``Localization.mode`` says which. ``times`` (per-point seconds from the sweep's start) with
         ``motion`` (a soar.geometry.deskew.SweepMotion) deskew the scan before anything else; the
         pose is then the sensor's at per-point time 0 and ``Localization.deskewed`` is set.
         """
-        pts = check_points(points, self.limits)
-        t_d = time.perf_counter()
-        pts, deskewed = deskew_scan(pts, times, motion)
-        deskew_ms = (time.perf_counter() - t_d) * 1e3
-        pts = within_range(pts, self.max_range, self.limits["min_points"])
-        loc = self._localize_cells(pts, deadline, seed, gravity, gravity_mode, pose_prior)
-        loc.deskewed = deskewed
-        loc.timings["deskew_ms"] = deskew_ms
+        scan = points
+        if not isinstance(scan, PreparedScan):
+            scan = prepare_scan(points, self.scan_limits(max_voxels), times=times, motion=motion)
+        loc = self._localize_cells(scan.points, deadline, seed, gravity, gravity_mode, pose_prior)
+        loc.deskewed = scan.deskewed
+        loc.num_points = scan.sent
+        loc.points_dropped = scan.dropped
+        loc.timings["prepare_ms"] = scan.prepare_ms
+        loc.timings["preprocess_ms"] += scan.prepare_ms
         return loc
 
     def _localize_cells(
@@ -416,7 +428,9 @@ class TiledMap(ManifestFacts):
         near = [name for d, name in dist if d <= PRIOR_SIGMAS * sigma]
         return near or [dist[0][1]]
 
-    def localize(self, points: np.ndarray, *, pose_prior: PosePrior | None = None, **kwargs: Any) -> Any:
+    def localize(
+        self, points: np.ndarray | PreparedScan, *, pose_prior: PosePrior | None = None, **kwargs: Any
+    ) -> Any:
         """The best answer of the tiles searched (success, then confidence, then inliers).
 
         With a prior the selected tiles are searched nearest first and the search stops at the
@@ -428,8 +442,14 @@ class TiledMap(ManifestFacts):
         t0 = time.perf_counter()
         names = self.select(pose_prior)
         best, best_key, searched = None, None, []
+        first = self.tile(names[0])
+        # Prepared once with the first tile's limits (a tiled build gives every tile the same).
+        times, motion, max_voxels = (kwargs.pop(k, None) for k in ("times", "motion", "max_voxels"))
+        scan = points
+        if not isinstance(scan, PreparedScan):
+            scan = prepare_scan(points, first.scan_limits(max_voxels), times=times, motion=motion)
         for name in names:
-            loc = self.tile(name).localize(points, pose_prior=pose_prior, **kwargs)
+            loc = self.tile(name).localize(scan, pose_prior=pose_prior, **kwargs)
             searched.append(name)
             key = (bool(loc.success), float(loc.confidence), int(loc.num_inliers))
             if best_key is None or key > best_key:

@@ -1,12 +1,12 @@
 """One localization request, shared by the gRPC and REST front ends:
-scan bytes -> points -> admitted job (lease the map, bound the scan, m.localize with the
-deadline and the gravity prior) -> outcome.
+scan bytes -> points -> admitted job (lease the map, m.localize with the deadline, the
+gravity prior and this server's voxel budget) -> outcome.
 
-Decoding and validation run on the caller's thread and are not counted by admission
-(bad input is answered without taking a worker); the map's work runs in the bounded pool.
-Inside the job the scan is first reduced to one point per voxel of the map's size
-(`scan_budget`), so a request's memory and time follow what the map can use, not how many
-points were sent.
+Decoding and the shape and count checks run on the caller's thread and are not counted by
+admission (bad input is answered without taking a worker); the map's work runs in the bounded
+pool. The decoded points go to the map as they are: its Scan stage (``soar.scan``) drops what
+no sensor returns, deskews, reduces to one point per voxel of the map's size and applies the
+budget, the same way in process and served.
 """
 
 from __future__ import annotations
@@ -28,7 +28,8 @@ import numpy as np
 from soar.geometry.gravity import GravityPrior
 from soar.mappkg import DeadlineExceeded, MapError
 from soar.pose.tracking import PosePrior
-from soar_service import memory, scan_budget
+from soar.scan import ScanTooLarge
+from soar_service import memory
 from soar_service.errors import ServiceError, deadline, failed_precondition, invalid, unavailable
 from soar_service.executor import AdmissionExecutor
 from soar_service.priors import SweepMotion
@@ -66,6 +67,8 @@ def _as_service_errors(points: np.ndarray) -> Iterator[None]:
         raise
     except DeadlineExceeded as exc:
         raise deadline(f"deadline exceeded during localization: {exc}") from exc
+    except ScanTooLarge as exc:
+        raise ServiceError("PAYLOAD_TOO_LARGE", str(exc)) from exc
     except MapError as exc:
         raise unavailable(str(exc)) from exc
     except ValueError as exc:
@@ -93,16 +96,14 @@ class _Job:
     motion: SweepMotion | None
     prior_source: str
 
-    def timings(self, loc: Any, reduce_ms: float, started: float) -> dict[str, float]:
+    def timings(self, loc: Any, started: float) -> dict[str, float]:
         timings = {k: float(v) for k, v in dict(loc.timings).items()}
-        # The voxel reduction is preprocessing the service does on the map's behalf.
-        timings["preprocess_ms"] = timings.get("preprocess_ms", 0.0) + reduce_ms
         timings["decode_ms"] = self.decode_ms
         timings["queue_ms"] = 1000.0 * (started - self.queued_at)
         timings["total_ms"] = 1000.0 * (time.monotonic() - self.received_at)
         return timings
 
-    def outcome(self, map_version: str, loc: Any, reduce_ms: float, started: float) -> LocalizeOutcome:
+    def outcome(self, map_version: str, loc: Any, started: float) -> LocalizeOutcome:
         """The map's localization of this scan as the answer both front ends send."""
         return LocalizeOutcome(
             request_id=self.request_id,
@@ -110,12 +111,13 @@ class _Job:
             map_version=map_version,
             success=bool(loc.success),
             pose=np.asarray(loc.pose, dtype=np.float64).reshape(4, 4),
-            num_points=len(self.points),  # as received; the map saw the bounded scan
+            num_points=len(self.points),  # as received; the map saw the prepared scan
+            points_dropped=int(getattr(loc, "points_dropped", 0)),
             num_correspondences=int(loc.num_correspondences),
             num_inliers=int(loc.num_inliers),
             inlier_ratio=float(loc.inlier_ratio),
             confidence=float(loc.confidence),
-            timings=self.timings(loc, reduce_ms, started),
+            timings=self.timings(loc, started),
             gravity_source=str(getattr(loc, "gravity_source", "none")),
             status=str(getattr(loc, "status", "localized" if loc.success else "failed")),
             mode=str(getattr(loc, "mode", "global")),
@@ -189,8 +191,7 @@ class Localizer:
             raise invalid(f"scan has {n} points, fewer than the minimum {self.settings.min_points}")
         if n > self.settings.max_points:
             raise invalid(f"scan has {n} points, more than the maximum {self.settings.max_points}")
-        if not np.isfinite(arr).all():
-            raise invalid("scan has NaN or infinite coordinates")
+        # NaN, inf and returns beyond range are the map's Scan stage's to drop and count.
         return np.ascontiguousarray(arr)
 
     # ---- execution -------------------------------------------------------------------------
@@ -250,27 +251,19 @@ class Localizer:
         return self.executor.submit(functools.partial(self._run, job), deadline_at)
 
     def _run(self, job: _Job) -> LocalizeOutcome:
-        """One admitted scan on a worker: lease the map, bound the scan, localize."""
+        """One admitted scan on a worker: lease the map, localize."""
         started = time.monotonic()
         with _as_service_errors(job.points), self.registry.lease(job.map_id, job.version) as model:
-            t_red = time.perf_counter()
-            scan, scan_times = scan_budget.bound_timed(
-                job.points,
-                job.times,
-                scan_budget.voxel_size_of(model),
-                self.settings,
-                min_points=scan_budget.min_points_of(model),
-            )
-            reduce_ms = 1000.0 * (time.perf_counter() - t_red)
             loc = model.localize(
-                scan,
+                job.points,
                 deadline=job.deadline_at,
                 gravity=job.gravity,
                 pose_prior=job.pose_prior,
-                times=scan_times,
+                times=job.times,
                 motion=job.motion,
+                max_voxels=self.settings.max_scan_voxels,
             )
-        return job.outcome(model.version, loc, reduce_ms, started)
+        return job.outcome(model.version, loc, started)
 
     async def outcome(self, future: Future[LocalizeOutcome], deadline_at: float) -> LocalizeOutcome:
         """Await the outcome on the event loop until the deadline (then DEADLINE_EXCEEDED).

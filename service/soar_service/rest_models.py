@@ -24,6 +24,7 @@ class TimingsModel(BaseModel):
     total_ms: float = 0.0
     deskew_ms: float = 0.0
     refine_ms: float = Field(0.0, description="point-to-plane refinement, included in solver_ms")
+    prepare_ms: float = Field(0.0, description="the Scan stage (crop, deskew, voxels), in preprocess_ms")
 
 
 class LocalizeResponseModel(BaseModel):
@@ -64,6 +65,7 @@ class LocalizeResponseModel(BaseModel):
                     "status": "localized",
                     "mode": "global",
                     "deskewed": False,
+                    "points_dropped": 0,
                 }
             ]
         }
@@ -97,6 +99,7 @@ class LocalizeResponseModel(BaseModel):
         "last fix) or global (the whole map, also when tracking near a prior failed)"
     )
     deskewed: bool = Field(False, description="the scan was deskewed with per-point time and the motion")
+    points_dropped: int = Field(0, description="returns not used: NaN, infinite or beyond the sensor's range")
 
 
 class MapInfoModel(BaseModel):

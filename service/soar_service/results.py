@@ -20,6 +20,7 @@ TIMING_KEYS = (
     "total_ms",
     "deskew_ms",
     "refine_ms",
+    "prepare_ms",
 )
 STATUS_TO_PROTO = {
     "localized": pb.LOCALIZATION_STATUS_LOCALIZED,
@@ -47,6 +48,7 @@ class LocalizeOutcome:
     mode: str = "global"  # "global" | "tracking": which search gave the pose
     deskewed: bool = False
     prior_source: str = "none"  # "request" | "stream" | "none": where the pose prior came from
+    points_dropped: int = 0  # returns not used: NaN, infinite or beyond the sensor's range
 
     def to_proto(self) -> pb.LocalizeResult:
         q = quaternion_wxyz(self.pose[:3, :3])
@@ -76,6 +78,7 @@ class LocalizeOutcome:
             status=STATUS_TO_PROTO.get(self.status, pb.LOCALIZATION_STATUS_UNSPECIFIED),
             mode=MODE_TO_PROTO.get(self.mode, pb.LOCALIZATION_MODE_UNSPECIFIED),
             deskewed=self.deskewed,
+            points_dropped=self.points_dropped,
         )
 
     def to_json(self) -> dict[str, Any]:
@@ -99,4 +102,5 @@ class LocalizeOutcome:
             "status": self.status,
             "mode": self.mode,
             "deskewed": self.deskewed,
+            "points_dropped": self.points_dropped,
         }

@@ -262,12 +262,13 @@ def test_corrupt_zstd_body() -> None:
         codec.decode(head + b"not zstd!")
 
 
-def test_nan_after_decode_is_refused() -> None:
-    pts = np.zeros((2, 3), np.float32)
+def test_a_raw_nan_point_decodes_as_sent() -> None:
+    """The decoder decodes; dropping what no sensor returns is the map's Scan stage's (soar.scan)."""
+    pts = np.ones((2, 3), np.float32)
     pts_bytes = bytearray(codec.encode(pts, "raw-f32"))
     pts_bytes[HEADER_BYTES : HEADER_BYTES + 4] = np.array([np.nan], "<f4").tobytes()
-    with pytest.raises(CodecError, match="NaN"):
-        codec.decode(bytes(pts_bytes))
+    out = codec.decode(bytes(pts_bytes))
+    assert np.isnan(out[0, 0]) and np.array_equal(out[1], pts[1])
 
 
 def _zstd_q_payload(num_points: int, raw: bytes, *, content_size: bool = True) -> bytes:

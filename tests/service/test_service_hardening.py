@@ -39,14 +39,14 @@ def service(store: Any) -> Iterator[Any]:
     with running_service(store, preload=["tiny"], max_scan_voxels=5000) as svc:
         assert svc.registry.wait_ready(60)
         with svc.registry.lease("tiny") as model:
-            inner = model.localize
+            inner = model.pipeline.localize  # what the map's steps get, after its Scan stage
             svc.seen = []
 
-            def recording(points: Any, **kwargs: Any) -> Any:
+            def recording(points: Any, *args: Any, **kwargs: Any) -> Any:
                 svc.seen.append(len(points))
-                return inner(points, **kwargs)
+                return inner(points, *args, **kwargs)
 
-            model.localize = recording
+            model.pipeline.localize = recording
         yield svc
 
 

@@ -4,6 +4,7 @@ health/readiness/metrics, admin auth, and each error status with the one error b
 from __future__ import annotations
 
 import io
+import json
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -142,14 +143,21 @@ def test_too_few_points_and_nan_scan(http: httpx.Client) -> None:
         400,
         "INVALID_ARGUMENT",
     )
+    # JSON has no Infinity: refused by the parser, with the reason.
     pts = synthetic_points().tolist()
     pts[7][1] = float("inf")
     resp = http.post(
         "/v1/maps/tiny/localize",
-        content=str({"points": pts}).replace("inf", "Infinity"),
+        content=json.dumps({"points": pts}),  # Python's json writes Infinity, as JavaScript does
         headers={"Content-Type": "application/json"},
     )
     _err(resp, 400, "INVALID_ARGUMENT")
+    assert "Infinity" in resp.json()["error"]["message"]
+    # A stray return at 1e20 m is dropped and counted by the map's Scan stage, not refused.
+    pts[7] = [1e20, 0.0, 0.0]
+    resp = http.post("/v1/maps/tiny/localize", json={"points": pts})
+    assert resp.status_code == 200, resp.text
+    assert resp.json()["points_dropped"] == 1
 
 
 def test_unknown_invalid_and_corrupt_maps(http: httpx.Client) -> None:

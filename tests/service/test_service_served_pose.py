@@ -16,7 +16,7 @@ from support.service import running_service
 from soar.assets import DEMO_MAP_ID, demo_scans_dir, maps_store_dir
 from soar.data.sequence import open_sequence
 from soar.metrics import rotation_error, translation_error
-from soar_client.codec import encode
+from soar_client.codec import HEADER_BYTES, encode
 from soar_client.proto import localization_pb2 as pb
 from soar_client.proto import localization_pb2_grpc as pb_grpc
 
@@ -85,3 +85,43 @@ def test_a_moving_sweep_is_deskewed_over_grpc(service) -> None:
         result = pb_grpc.LocalizationServiceStub(channel).Localize(request, timeout=60).result
     assert result.deskewed and result.status == pb.LOCALIZATION_STATUS_LOCALIZED, result
     assert translation_error(frame.pose, _pose(result.pose.matrix)) < 0.5
+
+
+def _raw_f32(points: np.ndarray) -> bytes:
+    """A raw float32 payload that may carry what encode() refuses (NaN): the header of a finite copy."""
+    head = encode(np.nan_to_num(points, nan=1.0), "raw-f32")[:HEADER_BYTES]
+    return head + points.astype("<f4").tobytes()
+
+
+def test_a_served_scan_with_a_1e20_m_and_a_nan_return_localizes_like_the_clean_scan(service) -> None:
+    """The decoded points go to the map's Scan stage as sent: the two bad returns are dropped and
+    counted, over gRPC (raw float32 payload) and REST (the same payload), not refused."""
+    frame = open_sequence(demo_scans_dir())[0]
+    down = [float(v) for v in frame.gravity]
+    dirty = np.vstack([frame.points, [[1e20, 0.0, 0.0], [np.nan, 1.0, 2.0]]]).astype(np.float32)
+    gravity = pb.Gravity(down_x=down[0], down_y=down[1], down_z=down[2], sigma_deg=0.3)
+    with grpc.insecure_channel(service.grpc_target) as channel:
+        stub = pb_grpc.LocalizationServiceStub(channel)
+        results = [
+            stub.Localize(
+                pb.LocalizeRequest(map_id=DEMO_MAP_ID, scan=pb.Scan(payload=_raw_f32(pts)), gravity=gravity),
+                timeout=60,
+            ).result
+            for pts in (frame.points, dirty)
+        ]
+    clean, served = results
+    assert served.status == pb.LOCALIZATION_STATUS_LOCALIZED, served
+    assert served.points_dropped == 2 and clean.points_dropped == 0
+    assert served.num_points == len(frame.points) + 2
+    assert translation_error(_pose(clean.pose.matrix), _pose(served.pose.matrix)) < 1e-6
+    reply = httpx.post(
+        f"{service.http_url}/v1/maps/{DEMO_MAP_ID}/localize",
+        params={"gravity": ",".join(f"{v:.9f}" for v in down), "gravity_sigma_deg": 0.3},
+        headers={"Content-Type": "application/x-soar-scan"},
+        content=_raw_f32(dirty),
+        timeout=60,
+    )
+    assert reply.status_code == 200, reply.text
+    body = reply.json()
+    assert body["status"] == "localized" and body["points_dropped"] == 2
+    assert translation_error(_pose(clean.pose.matrix), _pose(body["pose"]["matrix"])) < 1e-6

@@ -741,8 +741,7 @@ def decode_scan(
         pts = grid[valid].astype(np.float32)
         if pts.shape[0] != h.num_points:
             raise CodecError(f"range image holds {pts.shape[0]} points, the header declares {h.num_points}")
-    if not np.isfinite(pts).all():
-        raise CodecError("decoded points contain NaN or inf")
+    # A raw NaN or inf point decodes as sent: the map's Scan stage drops and counts it.
     times = None
     if h.has_times:
         times = decode_times(bytes(payload[h.point_body.stop :]), h.num_points, h.time_step)

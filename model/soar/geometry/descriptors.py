@@ -166,7 +166,7 @@ def _pair_histograms(
 
 
 @njit
-def _pair_kernel(a, nbr, lo, hi, ring_of, dz_of, scales):  # type: ignore[no-untyped-def]
+def _pair_kernel(a, nbr, lo, hi, ring_of, dz_of, scales):
     """Every (anchor, neighbour) pair in the anchor's window binned by (r^2, dz) grid cell.
 
     float32 throughout, each operation as the grids define it (r^2 and dz scaled, offset by half a

@@ -173,7 +173,7 @@ class Pose(_message.Message):
     def __init__(self, tx: _Optional[float] = ..., ty: _Optional[float] = ..., tz: _Optional[float] = ..., qw: _Optional[float] = ..., qx: _Optional[float] = ..., qy: _Optional[float] = ..., qz: _Optional[float] = ..., matrix: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class Timings(_message.Message):
-    __slots__ = ("decode_ms", "preprocess_ms", "inference_ms", "solver_ms", "queue_ms", "total_ms", "deskew_ms", "refine_ms")
+    __slots__ = ("decode_ms", "preprocess_ms", "inference_ms", "solver_ms", "queue_ms", "total_ms", "deskew_ms", "refine_ms", "prepare_ms")
     DECODE_MS_FIELD_NUMBER: _ClassVar[int]
     PREPROCESS_MS_FIELD_NUMBER: _ClassVar[int]
     INFERENCE_MS_FIELD_NUMBER: _ClassVar[int]
@@ -182,6 +182,7 @@ class Timings(_message.Message):
     TOTAL_MS_FIELD_NUMBER: _ClassVar[int]
     DESKEW_MS_FIELD_NUMBER: _ClassVar[int]
     REFINE_MS_FIELD_NUMBER: _ClassVar[int]
+    PREPARE_MS_FIELD_NUMBER: _ClassVar[int]
     decode_ms: float
     preprocess_ms: float
     inference_ms: float
@@ -190,10 +191,11 @@ class Timings(_message.Message):
     total_ms: float
     deskew_ms: float
     refine_ms: float
-    def __init__(self, decode_ms: _Optional[float] = ..., preprocess_ms: _Optional[float] = ..., inference_ms: _Optional[float] = ..., solver_ms: _Optional[float] = ..., queue_ms: _Optional[float] = ..., total_ms: _Optional[float] = ..., deskew_ms: _Optional[float] = ..., refine_ms: _Optional[float] = ...) -> None: ...
+    prepare_ms: float
+    def __init__(self, decode_ms: _Optional[float] = ..., preprocess_ms: _Optional[float] = ..., inference_ms: _Optional[float] = ..., solver_ms: _Optional[float] = ..., queue_ms: _Optional[float] = ..., total_ms: _Optional[float] = ..., deskew_ms: _Optional[float] = ..., refine_ms: _Optional[float] = ..., prepare_ms: _Optional[float] = ...) -> None: ...
 
 class LocalizeResult(_message.Message):
-    __slots__ = ("request_id", "map_id", "map_version", "success", "pose", "num_points", "num_correspondences", "num_inliers", "inlier_ratio", "confidence", "timings", "gravity_source", "status", "mode", "deskewed")
+    __slots__ = ("request_id", "map_id", "map_version", "success", "pose", "num_points", "num_correspondences", "num_inliers", "inlier_ratio", "confidence", "timings", "gravity_source", "status", "mode", "deskewed", "points_dropped")
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     MAP_ID_FIELD_NUMBER: _ClassVar[int]
     MAP_VERSION_FIELD_NUMBER: _ClassVar[int]
@@ -209,6 +211,7 @@ class LocalizeResult(_message.Message):
     STATUS_FIELD_NUMBER: _ClassVar[int]
     MODE_FIELD_NUMBER: _ClassVar[int]
     DESKEWED_FIELD_NUMBER: _ClassVar[int]
+    POINTS_DROPPED_FIELD_NUMBER: _ClassVar[int]
     request_id: str
     map_id: str
     map_version: str
@@ -224,7 +227,8 @@ class LocalizeResult(_message.Message):
     status: LocalizationStatus
     mode: LocalizationMode
     deskewed: bool
-    def __init__(self, request_id: _Optional[str] = ..., map_id: _Optional[str] = ..., map_version: _Optional[str] = ..., success: _Optional[bool] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., num_points: _Optional[int] = ..., num_correspondences: _Optional[int] = ..., num_inliers: _Optional[int] = ..., inlier_ratio: _Optional[float] = ..., confidence: _Optional[float] = ..., timings: _Optional[_Union[Timings, _Mapping]] = ..., gravity_source: _Optional[_Union[GravitySource, str]] = ..., status: _Optional[_Union[LocalizationStatus, str]] = ..., mode: _Optional[_Union[LocalizationMode, str]] = ..., deskewed: _Optional[bool] = ...) -> None: ...
+    points_dropped: int
+    def __init__(self, request_id: _Optional[str] = ..., map_id: _Optional[str] = ..., map_version: _Optional[str] = ..., success: _Optional[bool] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., num_points: _Optional[int] = ..., num_correspondences: _Optional[int] = ..., num_inliers: _Optional[int] = ..., inlier_ratio: _Optional[float] = ..., confidence: _Optional[float] = ..., timings: _Optional[_Union[Timings, _Mapping]] = ..., gravity_source: _Optional[_Union[GravitySource, str]] = ..., status: _Optional[_Union[LocalizationStatus, str]] = ..., mode: _Optional[_Union[LocalizationMode, str]] = ..., deskewed: _Optional[bool] = ..., points_dropped: _Optional[int] = ...) -> None: ...
 
 class ListMapsRequest(_message.Message):
     __slots__ = ()
