@@ -38,11 +38,18 @@ def test_status_follows_the_manifest_threshold(tmp_path, frame) -> None:
     base = _copy_with_threshold(tmp_path, 0.5)
     loc = base.localize(frame.points, gravity=prior)
     assert loc.success and 0.0 < loc.confidence < 1.0
-    above = _copy_with_threshold(tmp_path, min(loc.confidence + 1e-6, 1.0))
-    below = _copy_with_threshold(tmp_path, loc.confidence - 1e-6)
-    assert above.confidence_threshold > loc.confidence > below.confidence_threshold
+    # A threshold no answer reaches: the first (half-anchor) pass and the full pass both run.
+    full = _copy_with_threshold(tmp_path, 1.0).localize(frame.points, gravity=prior)
+    assert full.status == "uncertain" and full.stats["anchors"] > loc.stats["anchors"]
+    best = max(loc.confidence, full.confidence)
+    above = _copy_with_threshold(tmp_path, min(best + 1e-6, 1.0))
+    below = _copy_with_threshold(tmp_path, best - 1e-6)
+    assert above.confidence_threshold > best > below.confidence_threshold
     assert above.localize(frame.points, gravity=prior).status == "uncertain"
     assert below.localize(frame.points, gravity=prior).status == "localized"
+    for model in (base, above, below):
+        answer = model.localize(frame.points, gravity=prior)
+        assert (answer.status == "localized") == (answer.confidence >= model.confidence_threshold)
     assert status_for(False, 0.99, 0.1) == "failed"
 
 

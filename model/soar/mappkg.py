@@ -76,6 +76,9 @@ __all__ = [
 
 # --- loading and localizing ---------------------------------------------------------------
 
+# The share of a map's anchors a query's first pass describes (``MapModel._localize_cells``).
+EARLY_ANCHOR_SHARE = 0.5
+
 
 @dataclass
 class Localization:
@@ -241,6 +244,7 @@ class MapModel(ManifestFacts):
         loc.num_points = scan.sent
         loc.points_dropped = scan.dropped
         loc.timings["prepare_ms"] = scan.prepare_ms
+        loc.timings["deskew_ms"] = scan.deskew_ms
         loc.timings["preprocess_ms"] += scan.prepare_ms
         return loc
 
@@ -253,11 +257,28 @@ class MapModel(ManifestFacts):
         mode: str,
         pose_prior: PosePrior | None = None,
     ) -> Localization:
+        """Half the anchors first; the whole scan only when that answer is not LOCALIZED.
+
+        An anchor's descriptor depends on the neighbours, not on the other anchors, so the first
+        pass's anchors (an even subset) are described exactly as in the full pass, at half the cost
+        of the descriptors, the head and the scoring. Fewer anchors give fewer inliers, which lower
+        the calibrated confidence (``log_inliers``), never raise it: a first answer that reaches
+        the map's threshold anyway stands; any other is solved again with every anchor, and the
+        request pays for both passes."""
         check_deadline(deadline, "localization")
-        solved = self.pipeline.localize(
-            pts, gravity, mode=mode, seed=seed, deadline=deadline, pose_prior=pose_prior
-        )
+        cfg = self.pipeline.descriptors
+        early = max(cfg.min_anchors, int(cfg.max_anchors * EARLY_ANCHOR_SHARE))
+        kwargs: dict[str, Any] = {"mode": mode, "seed": seed, "deadline": deadline, "pose_prior": pose_prior}
+        first = self.pipeline.localize(pts, gravity, max_anchors=early, **kwargs)
+        loc = self._answer(first, pts)
+        if loc.status != "localized" and len(first.descriptors.anchors) >= early:
+            full = self._answer(self.pipeline.localize(pts, gravity, **kwargs), pts)
+            full.timings = {k: v + loc.timings.get(k, 0.0) for k, v in full.timings.items()}
+            loc = full
         check_deadline(deadline, "the response")
+        return loc
+
+    def _answer(self, solved: Any, pts: np.ndarray) -> Localization:
         res = solved.result
         confidence = self.pipeline.confidence(solved)
         return Localization(
@@ -276,7 +297,7 @@ class MapModel(ManifestFacts):
                 "solver_ms": solved.timings.get("solver_ms", 0.0) + solved.timings.get("refine_ms", 0.0),
                 "refine_ms": solved.timings.get("refine_ms", 0.0),
             },
-            stats=dict(res.stats),
+            stats=dict(res.stats) | {"anchors": float(len(solved.descriptors.anchors))},
             gravity_source=solved.gravity_source,
             mode=solved.mode,
         )

@@ -20,6 +20,7 @@ Training, evaluation and serving all run these same functions.
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -152,8 +153,16 @@ class CellPipeline:
         seed: int = 0,
         deadline: float | None = None,
         pose_prior: PosePrior | None = None,
+        max_anchors: int | None = None,
     ) -> Solved:
-        """The request's steps in order; ``deadline`` (time.monotonic()) is checked between them."""
+        """The request's steps in order; ``deadline`` (time.monotonic()) is checked between them.
+        ``max_anchors`` describes fewer anchors than the map's own cap (an even subset)."""
+        if max_anchors is not None and max_anchors < self.descriptors.max_anchors:
+            fewer = copy.copy(self)
+            fewer.descriptors = replace(self.descriptors, max_anchors=max_anchors)
+            return fewer.localize(
+                points, prior, mode=mode, seed=seed, deadline=deadline, pose_prior=pose_prior
+            )
         t0 = time.perf_counter()
         down, source = self.gravity(points, prior, mode)
         t_g = (time.perf_counter() - t0) * 1e3
@@ -199,7 +208,8 @@ class CellPipeline:
         from the vertical either. So when the first solve is weak, the sensor's axes are tried as a
         second levelling (if they differ from the estimate) and the better solve (more inliers) is
         kept; its inliers give a 6-DoF fit whose vertical is the map's, and the scan is levelled
-        with that and solved again.
+        with that and solved again, unless that vertical lies within ``MIN_PRIOR_DISAGREEMENT_DEG``
+        of the one used (the refinement corrects so little; on flat ground the estimate is that good).
         """
         out = first
         own_down = np.array([0.0, 0.0, -1.0])
@@ -212,6 +222,9 @@ class CellPipeline:
         refined = refit_gravity(out)
         if refined is None:
             return out
+        used = out.descriptors.levelling.T @ own_down
+        if angle_deg(refined, used) <= MIN_PRIOR_DISAGREEMENT_DEG:
+            return out  # within what the 6-DoF refinement corrects: a second pass would not change it
         second = self.run_once(points, refined, "scan", seed, deadline)
         better = second.result.success and second.result.num_inliers >= 0.9 * out.result.num_inliers
         return _keep(second, out, better)

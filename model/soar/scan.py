@@ -51,7 +51,8 @@ class PreparedScan:
     sent: int  # points as received
     dropped: int  # not finite or beyond range
     deskewed: bool
-    prepare_ms: float
+    prepare_ms: float  # the whole stage, deskew included
+    deskew_ms: float = 0.0
 
     def __len__(self) -> int:
         return len(self.points)
@@ -91,10 +92,12 @@ def prepare_scan(points: Any, limits: ScanLimits, *, times: Any = None, motion: 
         arr = arr[keep]
         t = None if t is None else t[keep]
     deskewed = t is not None and motion is not None
+    t_d = time.perf_counter()
     if t is not None and motion is not None:
         from soar.geometry.deskew import deskew
 
         arr = deskew(arr, t, motion).astype(np.float32, copy=False)
+    deskew_ms = (time.perf_counter() - t_d) * 1e3
     if limits.voxel > 0.0:
         arr = voxel_means(arr, limits.voxel)[0].astype(np.float32)
         if limits.max_voxels is not None and len(arr) > limits.max_voxels:
@@ -112,6 +115,5 @@ def prepare_scan(points: Any, limits: ScanLimits, *, times: Any = None, motion: 
             )
     if len(arr) > limits.max_points:  # after the reduction: what the map's steps would take
         raise ValueError(f"the scan keeps {len(arr)} points; this map accepts at most {limits.max_points}")
-    return PreparedScan(
-        np.ascontiguousarray(arr), sent, sent - usable, deskewed, (time.perf_counter() - t0) * 1e3
-    )
+    ms = (time.perf_counter() - t0) * 1e3
+    return PreparedScan(np.ascontiguousarray(arr), sent, sent - usable, deskewed, ms, deskew_ms)
