@@ -191,3 +191,19 @@ def test_the_service_registry_serves_a_tiled_map_under_one_id(tiled) -> None:
             frame.points, gravity=gravity, pose_prior=PosePrior(tuple(frame.pose[:3, 3]), 5.0)
         )
     assert loc.success and loc.status == "localized" and loc.mode == "tracking" and len(loc.tiles) == 1
+
+
+def test_head_micro_batching_reaches_every_tile_a_tiled_map_loads(tiled) -> None:
+    """The service's batching is a session wrapper each loaded tile gets (it once reached the
+    first tile only, so later tiles and reloads ran unbatched)."""
+    from soar_service.batching import HeadBatcher
+    from soar_service.registry import MapRegistry
+
+    registry = MapRegistry(tiled.parent.parent, head_batch_wait_ms=1.0, head_batch_callers=2)
+    frame = open_sequence(demo_scans_dir())[0]
+    gravity = GravityPrior(tuple(frame.gravity), frame.gravity_sigma_deg)
+    with registry.lease("tiled-demo") as model:
+        assert isinstance(model, TiledMap)
+        model.localize(frame.points, gravity=gravity)  # no prior: every tile is searched
+        sessions = [model.tile(name).pipeline.session for name in ("east", "west")]
+    assert all(isinstance(s, HeadBatcher) and s.requests > 0 for s in sessions)

@@ -83,12 +83,7 @@ def _test_sequences(data: Path, seqs: str, gravity: str) -> list[Any]:
 
 def _confidence_for(model: Any, gravity: str) -> Any:
     """The map's confidence model for the route evaluated: the 6-DoF one without gravity."""
-    from soar.pose import Confidence
-
-    confidence = model.confidence
-    if gravity == "none":
-        confidence = Confidence.from_dict(model.manifest.get("confidence_6dof"))
-    return confidence
+    return model.config.confidence6 if gravity == "none" else model.config.confidence4
 
 
 def _print_results(console: Any, summary: dict[str, Any], out: Path) -> None:

@@ -13,12 +13,14 @@ import json
 import os
 import time
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
+from soar.mapconfig import CellMapConfig
 from soar.package import (
     DEFAULT_LIMITS,
     MANIFEST_FILE,
@@ -40,7 +42,7 @@ from soar.package import (
 from soar.pipeline import CellPipeline, DeadlineExceeded, check_deadline
 from soar.pose.confidence import DEFAULT_THRESHOLD, status_for
 from soar.pose.tracking import PosePrior
-from soar.scan import FARTHEST_RETURN_M, PreparedScan, ScanLimits, prepare_scan
+from soar.scan import PreparedScan, ScanLimits, prepare_scan
 from soar.tiles import DEFAULT_CACHE, INDEX_FILE, METHOD, PRIOR_SIGMAS, TILES_DIR, Tile
 
 if TYPE_CHECKING:
@@ -57,6 +59,7 @@ __all__ = [
     "Localization",
     "MapError",
     "MapModel",
+    "ServedMap",
     "TiledMap",
     "json_safe",
     "list_map_ids",
@@ -137,10 +140,16 @@ class MapModel(ManifestFacts):
     """A loaded map: ONNX session + manifest. ``localize`` is the whole query pipeline."""
 
     def __init__(
-        self, version_dir: Path, *, threads: int | None = None, verify: bool = True, optimize: bool = True
+        self,
+        version_dir: Path,
+        *,
+        threads: int | None = None,
+        verify: bool = True,
+        optimize: bool = True,
+        wrap_session: Callable[[Any], Any] | None = None,
     ) -> None:
-        from soar.pose import Confidence, RansacParams
-
+        """``wrap_session`` stands between the pipeline and its onnxruntime session (the service's
+        head micro-batching); a tiled map gives it to every tile it loads."""
         self.path = Path(version_dir)
         self.manifest = read_manifest(self.path)
         method = str(self.manifest.get("method", "network"))
@@ -153,19 +162,16 @@ class MapModel(ManifestFacts):
         self.session = open_session(
             self.path, self.manifest, threads=threads, verify=verify, optimize=optimize
         )
+        if wrap_session is not None:
+            self.session = wrap_session(self.session)
         self.files = self._check_files(verify)
         try:
-            self.ransac = RansacParams.from_dict(self.manifest["ransac"])
-            self.confidence = Confidence.from_dict(self.manifest["confidence"])
-            self.pipeline = CellPipeline(self.session, self.manifest, self.files)
+            self.config = CellMapConfig.from_manifest(self.manifest)
+            self.pipeline = CellPipeline(self.session, self.config, self.files)
         except (TypeError, ValueError, KeyError, OSError) as exc:
             raise MapError(f"{self.path}: bad cell-map parameters ({exc})") from None
-        self.centre = np.asarray(self.manifest["scene_centre"], dtype=np.float64)
-        self.limits = {**DEFAULT_LIMITS, **self.manifest["limits"]}
-        sensor_range = float(self.manifest.get("sensor", {}).get("max_range", 0.0) or 0.0)
-        self.max_range = min(sensor_range, FARTHEST_RETURN_M) if sensor_range > 0 else FARTHEST_RETURN_M
         # Confidence at or above which a pose is "localized" (the map build writes it).
-        self.confidence_threshold = float(self.manifest.get("confidence_threshold", DEFAULT_THRESHOLD))
+        self.confidence_threshold = self.config.confidence_threshold
 
     def _check_files(self, verify: bool) -> dict[str, Path]:
         """The package's extra files (name -> path), present and, with ``verify``, matching their sha256."""
@@ -205,13 +211,7 @@ class MapModel(ManifestFacts):
 
     def scan_limits(self, max_voxels: int | None = None) -> ScanLimits:
         """What this map takes of a scan (``max_voxels``: the server's budget, None in process)."""
-        return ScanLimits(
-            int(self.limits["min_points"]),
-            int(self.limits["max_points"]),
-            self.max_range,
-            self.voxel_size,
-            max_voxels,
-        )
+        return replace(self.config.scan, max_voxels=max_voxels)
 
     def localize(
         self,
@@ -306,10 +306,50 @@ class MapModel(ManifestFacts):
         """One full query on a synthetic scan, so the first real request pays no start-up cost."""
         from soar.warmup import synthetic_scan
 
-        self.localize(synthetic_scan(max(self.limits["min_points"], 4000), seed=0))
+        self.localize(synthetic_scan(max(self.config.scan.min_points, 4000), seed=0))
 
 
-def load_map(version_dir: Path, **kwargs: Any) -> MapModel:
+class ServedMap(Protocol):
+    """What the service, evaluation and the CLI use of a loaded map, single or tiled."""
+
+    path: Path
+    manifest: dict[str, Any]
+    confidence_threshold: float
+
+    @property
+    def map_id(self) -> str: ...
+    @property
+    def version(self) -> str: ...
+    @property
+    def voxel_size(self) -> float: ...
+    @property
+    def sensor(self) -> dict[str, Any]: ...
+    @property
+    def metrics(self) -> dict[str, float]: ...
+    @property
+    def config_name(self) -> str: ...
+    @property
+    def model_bytes(self) -> int: ...
+    @property
+    def pipeline(self) -> Any: ...
+    def memory_bytes(self) -> int: ...
+    def localize(
+        self,
+        points: np.ndarray | PreparedScan,
+        *,
+        deadline: float | None = None,
+        seed: int = 0,
+        gravity: GravityPrior | None = None,
+        gravity_mode: str = "auto",
+        pose_prior: PosePrior | None = None,
+        times: np.ndarray | None = None,
+        motion: Any = None,
+        max_voxels: int | None = None,
+    ) -> Localization: ...
+    def warmup(self) -> None: ...
+
+
+def load_map(version_dir: Path, **kwargs: Any) -> ServedMap:
     """Load and validate one map version; raises MapError with a clear message.
 
     A tiled map (manifest method ``tiles``) gives a ``TiledMap``, which loads its
@@ -318,11 +358,11 @@ def load_map(version_dir: Path, **kwargs: Any) -> MapModel:
     if not version_dir.is_dir():
         raise MapError(f"{version_dir}: no such map version")
     if read_manifest(version_dir).get("method") == "tiles":
-        return TiledMap(version_dir, **kwargs)  # type: ignore[return-value]
+        return TiledMap(version_dir, **kwargs)
     return MapModel(version_dir, **kwargs)
 
 
-def load_newest(store: Path, map_id: str, **kwargs: Any) -> MapModel:
+def load_newest(store: Path, map_id: str, **kwargs: Any) -> ServedMap:
     """The newest version of a map that validates (older ones are tried in turn)."""
     errors = []
     for version in reversed(list_versions(store, map_id)):
@@ -335,7 +375,7 @@ def load_newest(store: Path, map_id: str, **kwargs: Any) -> MapModel:
     raise MapError(f"no valid version of map {map_id!r}: " + "; ".join(errors))
 
 
-def open_map(path: Path, **kwargs: Any) -> MapModel:
+def open_map(path: Path, **kwargs: Any) -> ServedMap:
     """A map version directory, or a map directory (its newest valid version, as the service picks)."""
     path = Path(path)
     if (path / MANIFEST_FILE).is_file():
@@ -432,7 +472,7 @@ class TiledMap(ManifestFacts):
             digest = sha256_file(tile_dir / MANIFEST_FILE) if (tile_dir / MANIFEST_FILE).is_file() else None
             if digest != entry["sha256"].get(MANIFEST_FILE):
                 raise MapError(f"{tile_dir}: tile manifest missing or its checksum differs from the index")
-        model = load_map(tile_dir, verify=self.verify, **self.tile_kwargs)
+        model = MapModel(tile_dir, verify=self.verify, **self.tile_kwargs)
         self.loads += 1
         self._cache[name] = model
         while len(self._cache) > self.cache_size:
@@ -450,27 +490,43 @@ class TiledMap(ManifestFacts):
         return near or [dist[0][1]]
 
     def localize(
-        self, points: np.ndarray | PreparedScan, *, pose_prior: PosePrior | None = None, **kwargs: Any
-    ) -> Any:
+        self,
+        points: np.ndarray | PreparedScan,
+        *,
+        deadline: float | None = None,
+        seed: int = 0,
+        gravity: GravityPrior | None = None,
+        gravity_mode: str = "auto",
+        pose_prior: PosePrior | None = None,
+        times: np.ndarray | None = None,
+        motion: Any = None,
+        max_voxels: int | None = None,
+    ) -> Localization:
         """The best answer of the tiles searched (success, then confidence, then inliers).
 
         With a prior the selected tiles are searched nearest first and the search stops at the
         first "localized" answer: the tile under the prior almost always holds the scan, so a
         query costs one tile's search however many tiles 3 sigma reaches. Without a prior every
-        tile is searched. The prior also goes to each tile (it searches near it first); ``kwargs``
-        too (deadline, seed, gravity ...). ``tiles`` names the tiles searched, the answering one
-        first."""
+        tile is searched. The scan is prepared once; the prior also goes to each tile (it searches
+        near it first), with the deadline, seed and gravity. ``tiles`` names the tiles searched,
+        the answering one first."""
         t0 = time.perf_counter()
         names = self.select(pose_prior)
         best, best_key, searched = None, None, []
         first = self.tile(names[0])
         # Prepared once with the first tile's limits (a tiled build gives every tile the same).
-        times, motion, max_voxels = (kwargs.pop(k, None) for k in ("times", "motion", "max_voxels"))
         scan = points
         if not isinstance(scan, PreparedScan):
             scan = prepare_scan(points, first.scan_limits(max_voxels), times=times, motion=motion)
         for name in names:
-            loc = self.tile(name).localize(scan, pose_prior=pose_prior, **kwargs)
+            loc = self.tile(name).localize(
+                scan,
+                deadline=deadline,
+                seed=seed,
+                gravity=gravity,
+                gravity_mode=gravity_mode,
+                pose_prior=pose_prior,
+            )
             searched.append(name)
             key = (bool(loc.success), float(loc.confidence), int(loc.num_inliers))
             if best_key is None or key > best_key:

@@ -27,13 +27,14 @@ from typing import Any
 
 import numpy as np
 
-from soar.geometry.descriptors import DescriptorConfig, ScanDescriptors, describe
+from soar.geometry.descriptors import ScanDescriptors, describe
 from soar.geometry.gravity import GravityPrior, angle_deg, estimate_gravity
 from soar.geometry.surface import SurfaceLayer
-from soar.pose import Confidence, PoseResult, RansacParams, kabsch, solve_pose
-from soar.pose.ransac4 import Ransac4Params, solve_pose_4dof
-from soar.pose.refine import RefineParams, refine_pose
-from soar.pose.tracking import PosePrior, TrackingParams, accept, restrict
+from soar.mapconfig import CellMapConfig
+from soar.pose import PoseResult, kabsch, solve_pose
+from soar.pose.ransac4 import solve_pose_4dof
+from soar.pose.refine import refine_pose
+from soar.pose.tracking import PosePrior, accept, restrict
 
 INPUT = "descriptors"
 OUTPUTS = ("xyz", "prob")
@@ -68,22 +69,17 @@ class Solved:
 class CellPipeline:
     """The steps of a cell map; ``session`` is an onnxruntime session of the map's head."""
 
-    def __init__(self, session: Any, manifest: dict[str, Any], files: dict[str, Any] | None = None) -> None:
+    def __init__(self, session: Any, config: CellMapConfig, files: dict[str, Any] | None = None) -> None:
         self.session = session
+        self.config = config
         self.surface = None
-        self.refine = RefineParams.from_dict(manifest.get("refine", {}))
-        surface = manifest.get("surface")
-        if surface is not None:
-            path = (files or {}).get(surface)
+        if config.surface is not None:
+            path = (files or {}).get(config.surface)
             if path is None:
-                raise ValueError(f"surface layer {surface!r} is not among the package files")
+                raise ValueError(f"surface layer {config.surface!r} is not among the package files")
             self.surface = SurfaceLayer.load(path, cache=True)
-        self.descriptors = DescriptorConfig.from_dict(manifest["descriptors"])
-        self.ransac4 = Ransac4Params.from_dict(manifest["ransac4"])
-        self.ransac6 = RansacParams.from_dict(manifest["ransac"])
-        self.confidence4 = Confidence.from_dict(manifest["confidence"])
-        self.confidence6 = Confidence.from_dict(manifest.get("confidence_6dof"))
-        self.centre = np.asarray(manifest["scene_centre"], dtype=np.float64)
+        self.descriptors = config.descriptors  # a first pass may describe fewer anchors (localize)
+        self.centre = config.centre
 
     # -- the steps ------------------------------------------------------------------------------
     def gravity(
@@ -109,14 +105,14 @@ class CellPipeline:
     def solve(self, desc: ScanDescriptors, xyz: np.ndarray, prob: np.ndarray, levelled: bool, seed: int):
         """(PoseResult, pose sensor -> world)."""
         if levelled:
-            res = solve_pose_4dof(desc.anchors, xyz, prob, self.ransac4, seed=seed)
+            res = solve_pose_4dof(desc.anchors, xyz, prob, self.config.ransac4, seed=seed)
             pose = np.eye(4)
             pose[:3, :3] = res.pose[:3, :3] @ desc.levelling
             pose[:3, 3] = res.pose[:3, 3]
             return res, pose
         k = xyz.shape[1]
         src = np.repeat(desc.anchors @ desc.levelling, k, axis=0)  # levelling is the identity here
-        res = solve_pose(src, xyz.reshape(-1, 3), self.ransac6, seed=seed)
+        res = solve_pose(src, xyz.reshape(-1, 3), self.config.ransac6, seed=seed)
         return res, res.pose
 
     def run_once(
@@ -181,7 +177,7 @@ class CellPipeline:
             check_deadline(deadline, "refinement")
             t1 = time.perf_counter()
             out.pose, st = refine_pose(
-                points, out.pose, self.surface, self.centre, self.refine, four_dof=False
+                points, out.pose, self.surface, self.centre, self.config.refine, four_dof=False
             )
             out.result.stats.update(st)
             out.timings["refine_ms"] = (time.perf_counter() - t1) * 1e3
@@ -275,7 +271,8 @@ class CellPipeline:
     def confidence(self, solved: Solved) -> float:
         if not solved.result.success:
             return 0.0
-        model = self.confidence6 if solved.gravity_source == "none" else self.confidence4
+        cfg = self.config
+        model = cfg.confidence6 if solved.gravity_source == "none" else cfg.confidence4
         return float(model.predict(solved.result.stats))
 
 
@@ -290,14 +287,14 @@ def check_deadline(deadline: float | None, stage: str) -> None:
 
 
 def solve_near_prior(
-    pipeline: Any,
+    pipeline: CellPipeline,
     points: np.ndarray,
     down: np.ndarray,
     source: str,
     prior: PosePrior,
     seed: int,
     deadline: float | None = None,
-) -> Any:
+) -> Solved | None:
     """One pass of a cell pipeline that tries tracking first: a Solved with mode "tracking",
     else the global solve of the same descriptors and head output (mode "global"), else None
     when the scan gives no descriptors or the tracking pass described fewer anchors than the
@@ -307,7 +304,7 @@ def solve_near_prior(
     only when the solve succeeds and lands where the prior allows. The global fallback reuses
     the descriptors and the head's output (the costly steps), so a failed prior costs one
     more RANSAC, not a second request."""
-    params: TrackingParams = getattr(pipeline, "tracking", TrackingParams())
+    params = pipeline.config.tracking
     cfg = pipeline.descriptors
     reduced = cfg.max_anchors > params.max_anchors
     if reduced:

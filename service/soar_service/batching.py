@@ -11,8 +11,10 @@ A caller alone pays at most the wait; under load the session runs fewer, larger 
 
 from __future__ import annotations
 
+import functools
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -97,9 +99,9 @@ class HeadBatcher:
                 j.done.set()
 
 
-def install(model: Any, max_wait_ms: float, max_callers: int = 0) -> None:
-    """Put a HeadBatcher between a loaded cell map's pipeline and its session (no-op otherwise)."""
-    pipeline = getattr(model, "pipeline", None)
-    if pipeline is None or max_wait_ms <= 0 or isinstance(pipeline.session, HeadBatcher):
-        return
-    pipeline.session = HeadBatcher(pipeline.session, max_wait_ms=max_wait_ms, max_callers=max_callers)
+def session_wrapper(max_wait_ms: float, max_callers: int = 0) -> Callable[[Any], Any] | None:
+    """What puts a HeadBatcher in front of each session a loaded map opens (every tile of a tiled
+    map, every reload), or None when micro-batching is off."""
+    if max_wait_ms <= 0:
+        return None
+    return functools.partial(HeadBatcher, max_wait_ms=max_wait_ms, max_callers=max_callers)

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from soar.mappkg import MapError, MapModel, list_versions, load_map, read_manifest, sha256_file
+from soar.mappkg import MapError, ServedMap, list_versions, load_map, read_manifest, sha256_file
 from soar.tiles import METHOD as TILED_METHOD
 from soar_client import names
 from soar_service import batching
@@ -90,7 +90,7 @@ def _version_signature(path: Path) -> tuple[int, ...]:
 class _Entry:
     map_id: str
     load_lock: threading.Lock = field(default_factory=threading.Lock)
-    model: MapModel | None = None
+    model: ServedMap | None = None
     leases: int = 0
     last_used: float = 0.0
     error: str | None = None  # why the last load failed
@@ -111,8 +111,8 @@ class MapRegistry:
         head_batch_callers: int = 0,
     ) -> None:
         self.store = Path(store)
-        self.head_batch_wait_ms = head_batch_wait_ms  # > 0: micro-batch the head (soar_service.batching)
-        self.head_batch_callers = head_batch_callers  # the worker pool's size: a window's most callers
+        # > 0: micro-batch the head (soar_service.batching); the callers: the worker pool's size.
+        self._wrap_session = batching.session_wrapper(head_batch_wait_ms, head_batch_callers)
         self.memory_budget_bytes = memory_budget_bytes
         self.reload_interval_s = reload_interval_s
         self._pins = dict(pinned or {})
@@ -167,7 +167,7 @@ class MapRegistry:
 
     # ---- leases ----------------------------------------------------------------------------
     @contextmanager
-    def lease(self, map_id: str, version: str | None = None) -> Iterator[MapModel]:
+    def lease(self, map_id: str, version: str | None = None) -> Iterator[ServedMap]:
         """Hold the serving model of `map_id` for one request; loads it on first use."""
         entry = self._entry(map_id)
         model = self._acquire(entry)
@@ -186,7 +186,7 @@ class MapRegistry:
             with self._lock:
                 entry.leases -= 1
 
-    def _acquire(self, entry: _Entry) -> MapModel:
+    def _acquire(self, entry: _Entry) -> ServedMap:
         with self._lock:
             if entry.model is not None:
                 return self._take(entry)
@@ -202,14 +202,14 @@ class MapRegistry:
         self._enforce_budget(keep=entry.map_id)
         return model
 
-    def _take(self, entry: _Entry) -> MapModel:
+    def _take(self, entry: _Entry) -> ServedMap:
         assert entry.model is not None
         entry.leases += 1
         entry.last_used = time.monotonic()
         return entry.model
 
     # ---- loading ---------------------------------------------------------------------------
-    def _load(self, entry: _Entry, only_newer_than: str | None = None) -> MapModel:
+    def _load(self, entry: _Entry, only_newer_than: str | None = None) -> ServedMap:
         """Load and warm the version that should serve: the pinned one or the newest valid one."""
         map_id = entry.map_id
         versions = self._versions(map_id)
@@ -232,10 +232,9 @@ class MapRegistry:
                 continue
             try:
                 started = time.monotonic()
-                model = load_map(path)
+                model = load_map(path, wrap_session=self._wrap_session)
                 check_version_name(model.manifest, version)
                 model.warmup()
-                batching.install(model, self.head_batch_wait_ms, self.head_batch_callers)
             except Exception as exc:  # any broken package must fail this map only
                 reason = str(exc) or type(exc).__name__
                 entry.bad_versions[version] = (sig, reason)
@@ -395,7 +394,7 @@ class MapRegistry:
         self._enforce_budget(keep=map_id)
         return self.info(map_id), True, f"swapped {current.version} -> {new.version}"
 
-    def _swap(self, entry: _Entry, model: MapModel) -> None:
+    def _swap(self, entry: _Entry, model: ServedMap) -> None:
         with self._lock:
             entry.model = model  # atomic for readers: leases taken after this see the new model
         self._notify(entry.map_id, "serving")

@@ -27,6 +27,7 @@ from soar.geometry.descriptors import DescriptorConfig
 from soar.pose import RansacParams
 from soar.pose.ransac4 import Ransac4Params
 from soar.pose.refine import RefineParams
+from soar.pose.tracking import TrackingParams
 
 METHOD = "cells"
 # The voxel a client may reduce a scan to before sending (the descriptors' finest voxel is 2 m;
@@ -357,6 +358,7 @@ def cell_manifest(
         "ransac4": opts.ransac4.to_dict(),
         "ransac": RANSAC_6DOF.to_dict(),
         "refine": RefineParams().to_dict(),
+        "tracking": TrackingParams().to_dict(),
         "confidence": Confidence().to_dict(),
         "confidence_6dof": Confidence().to_dict(),
         "sensor": sensor,

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from soar.manifest_params import ManifestParams
+
 DEFAULT_YAW_SIGMA_DEG = 10.0
 
 
@@ -54,7 +56,11 @@ class PosePrior:
 
 
 @dataclass(frozen=True)
-class TrackingParams:
+class TrackingParams(ManifestParams):
+    """How a pose prior restricts the search (the keys of ``manifest["tracking"]``)."""
+
+    KIND = "tracking parameters"
+
     gate_sigmas: float = 3.0  # the region a prior allows: this many sigma around it
     min_gate_m: float = 10.0  # never narrower (the head's cells and offsets are metres-coarse)
     vertical_slack_m: float = 5.0  # a candidate's height may miss the anchor's by this beyond the gate
