@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from soar.jit import njit
 from soar.manifest_params import ManifestParams
 from soar.pose.params import PoseResult, failure, solved
 from soar.pose.support import runner_up_ratio, spread
@@ -77,27 +78,23 @@ def fit_4dof(src: np.ndarray, dst: np.ndarray, w: np.ndarray | None = None) -> t
     return yaw, t
 
 
-def _best_residual2(yaw: np.ndarray, t: np.ndarray, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """(H, M) squared residual of each anchor's best candidate under each hypothesis.
-
-    src (M, 3), dst (M, K, 3), float32; yaw (H,), t (H, 3). One (H, M) pass per candidate,
-    in place, instead of an (H, M, K) temporary: five times faster on two cores.
-    """
-    c, s = np.cos(yaw).astype(np.float32), np.sin(yaw).astype(np.float32)
-    t = t.astype(np.float32)
-    px = c[:, None] * src[None, :, 0] - s[:, None] * src[None, :, 1] + t[:, 0:1]
-    py = s[:, None] * src[None, :, 0] + c[:, None] * src[None, :, 1] + t[:, 1:2]
-    pz = src[None, :, 2] + t[:, 2:3]
-    best = None
-    for k in range(dst.shape[1]):
-        dx = px - dst[None, :, k, 0]
-        d2 = np.multiply(dx, dx, out=dx)
-        dy = py - dst[None, :, k, 1]
-        d2 += np.multiply(dy, dy, out=dy)
-        dz = pz - dst[None, :, k, 2]
-        d2 += np.multiply(dz, dz, out=dz)
-        best = d2 if best is None else np.minimum(best, d2, out=best)
-    return best
+@njit
+def _inlier_counts(
+    yaw: np.ndarray, t: np.ndarray, src: np.ndarray, dst: np.ndarray, thr2: np.float32
+) -> np.ndarray:
+    """(H,) anchors whose best candidate lies within sqrt(thr2) under each hypothesis yaw (H,), t (H, 3);
+    src (M, 3), dst (M, K, 3) float32. Compiled: float32 in numpy's order, no (H, M) residual array."""
+    out, t32 = np.zeros(len(yaw), dtype=np.int64), t.astype(np.float32)
+    for h in range(len(yaw)):
+        c, s = np.float32(math.cos(yaw[h])), np.float32(math.sin(yaw[h]))
+        for i in range(len(src)):
+            px, py = c * src[i, 0] - s * src[i, 1] + t32[h, 0], s * src[i, 0] + c * src[i, 1] + t32[h, 1]
+            pz, best = src[i, 2] + t32[h, 2], np.float32(np.inf)
+            for k in range(dst.shape[1]):
+                dx, dy, dz = px - dst[i, k, 0], py - dst[i, k, 1], pz - dst[i, k, 2]
+                best = min(best, dx * dx + dy * dy + dz * dz)
+            out[h] += best < thr2
+    return out
 
 
 def _sample(
@@ -185,7 +182,7 @@ def _search(
     sc32, dc32 = sc.astype(np.float32), dc.astype(np.float32)
     cum = np.cumsum(w.reshape(-1))
     subset = rng.permutation(m)[: min(m, params.preemptive_subset)]
-    thr2 = params.inlier_threshold**2
+    thr2 = np.float32(params.inlier_threshold**2)  # compared in float32, as numpy 2 compared it
     best_n, best, p_clean = 0, None, 0.0
     pool_yaw, pool_t, pool_n = [], [], []
     rounds = 0
@@ -193,10 +190,10 @@ def _search(
         yaw, t = _sample(rng, cum, params.pairs_per_round, k, sc, dc, params)
         if len(yaw) == 0:
             continue
-        pre = (_best_residual2(yaw, t, sc32[subset], dc32[subset]) < thr2).sum(axis=1)
+        pre = _inlier_counts(yaw, t, sc32[subset], dc32[subset], thr2)
         top = np.argsort(-pre, kind="stable")[: params.full_scored]
         yaw, t = yaw[top], t[top]
-        counts = (_best_residual2(yaw, t, sc32, dc32) < thr2).sum(axis=1)
+        counts = _inlier_counts(yaw, t, sc32, dc32, thr2)
         pool_yaw.append(yaw)
         pool_t.append(t)
         pool_n.append(counts)
@@ -215,14 +212,18 @@ def _search(
     return _Search(best_n, best, cat(pool_yaw), cat(pool_t), cat(pool_n), rounds)
 
 
+@njit
 def _assign(
     sc: np.ndarray, dc: np.ndarray, yaw: float, t: np.ndarray, thr: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(inlier mask, chosen candidate per anchor, its residual) under one pose."""
-    moved = sc @ yaw_matrix(np.array(yaw)).T + t
-    d2 = ((moved[:, None, :] - dc) ** 2).sum(axis=2)
-    pick = d2.argmin(axis=1)
-    r2 = d2[np.arange(len(sc)), pick]
+    """(inlier mask, chosen candidate per anchor, its residual) under one pose (compiled: no (M, K))."""
+    c, s, pick, r2 = math.cos(yaw), math.sin(yaw), np.zeros(len(sc), dtype=np.int64), np.full(len(sc), np.inf)
+    for i in range(len(sc)):
+        x, y = c * sc[i, 0] - s * sc[i, 1] + t[0], s * sc[i, 0] + c * sc[i, 1] + t[1]
+        for k in range(dc.shape[1]):
+            d2 = (x - dc[i, k, 0]) ** 2 + (y - dc[i, k, 1]) ** 2 + (sc[i, 2] + t[2] - dc[i, k, 2]) ** 2
+            if d2 < r2[i]:  # strict: the first of equal residuals, as argmin took
+                r2[i], pick[i] = d2, k
     return r2 < thr * thr, pick, np.sqrt(r2)
 
 

@@ -1,4 +1,4 @@
-"""Point-to-plane refinement of a solved pose against a map's surface layer (numpy only).
+"""Point-to-plane refinement of a solved pose against a map's surface layer (hot loops: numba).
 
 Gauss-Newton on r = n . (p - c) over the scan's voxel centroids, each matched to the
 surface voxel it falls in (or the nearest of its six face neighbours), weighted by that voxel's
@@ -18,6 +18,7 @@ import numpy as np
 
 from soar.geometry.descriptors import voxel_centroids
 from soar.geometry.surface import FACES, SurfaceLayer, voxel_keys
+from soar.jit import njit
 from soar.manifest_params import ManifestParams
 
 
@@ -48,32 +49,48 @@ def _skew_apply(omega: np.ndarray) -> np.ndarray:
     return np.eye(3) + math.sin(theta) * kx + (1 - math.cos(theta)) * (kx @ kx)
 
 
-def _match(layer: SurfaceLayer, p: np.ndarray, max_d2: float) -> tuple[np.ndarray, np.ndarray]:
-    """(point indices, voxel indices): each point's nearest centroid among the voxel it falls in
-    and that voxel's six face neighbours, where one lies within sqrt(max_d2).
+# Compiled for the matching kernel; each axis has its own bit field, so a face neighbour's key is a step away.
+_voxel_keys, _FACE_STEP = njit(voxel_keys), voxel_keys(FACES) - voxel_keys(np.zeros_like(FACES))
 
-    A point in an occupied voxel takes the neighbours from the layer's precomputed table; only
-    points in empty voxels search their six neighbours' keys.
-    """
-    base = np.floor(p / layer.voxel).astype(np.int64)
-    k0 = voxel_keys(base)
-    pos = np.minimum(np.searchsorted(layer.keys, k0), len(layer.keys) - 1)
-    hit = layer.keys[pos] == k0
-    cand = np.full((len(p), 7), -1, dtype=np.int64)
-    cand[hit, 0] = pos[hit]
-    cand[hit, 1:] = layer.face_neighbours[pos[hit]]
-    miss = np.flatnonzero(~hit)
-    for j, off in enumerate(FACES):
-        k = voxel_keys(base[miss] + off)
-        q = np.minimum(np.searchsorted(layer.keys, k), len(layer.keys) - 1)
-        cand[miss, j + 1] = np.where(layer.keys[q] == k, q, -1)
-    valid = cand >= 0
-    d = p[:, None, :] - layer.centroid[np.maximum(cand, 0)]
-    d2 = np.where(valid, np.einsum("nkj,nkj->nk", d, d), np.inf)
-    j = d2.argmin(axis=1)
-    rows = np.arange(len(p))
-    ok = np.flatnonzero(d2[rows, j] < max_d2)
-    return ok, cand[ok, j[ok]]
+
+@njit
+def _find(keys: np.ndarray, key: int) -> int:
+    i = int(np.searchsorted(keys, key))  # binary search in the sorted keys; -1 where absent
+    return i if i < len(keys) and keys[i] == key else -1
+
+
+@njit
+def _match(
+    p: np.ndarray, voxel: float, keys: np.ndarray, faces: np.ndarray, centroid: np.ndarray, max_d2: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(point indices, voxel indices): each point's nearest centroid among the voxel it falls in and
+    that voxel's six face neighbours (``faces``), where one lies within sqrt(max_d2). One pass."""
+    k0, vox = _voxel_keys(np.floor(p / voxel).astype(np.int64)), np.full(len(p), -1, dtype=np.int64)
+    for i in range(len(p)):
+        pos, best, x, y, z = _find(keys, k0[i]), max_d2, p[i, 0], p[i, 1], p[i, 2]
+        for f in range(7):  # the voxel, then its faces: from the table where the voxel is occupied
+            v = pos if f == 0 else faces[pos, f - 1] if pos >= 0 else _find(keys, k0[i] + _FACE_STEP[f - 1])
+            if v >= 0:
+                d2 = (x - centroid[v, 0]) ** 2 + (y - centroid[v, 1]) ** 2 + (z - centroid[v, 2]) ** 2
+                if d2 < best:  # strict: the first of equal distances, as argmin took
+                    best, vox[i] = d2, v
+    return np.flatnonzero(vox >= 0), vox[vox >= 0]
+
+
+@njit
+def _normal_equations(
+    arm: np.ndarray, n: np.ndarray, w: np.ndarray, res: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(J^T W J, J^T W r) of J = [arm x n, n] (N, 6), accumulated in one pass with no J array."""
+    h, g = np.zeros((6, 6)), np.zeros(6)
+    for i in range(len(arm)):
+        (ax, ay, az), (nx, ny, nz) = (arm[i, 0], arm[i, 1], arm[i, 2]), (n[i, 0], n[i, 1], n[i, 2])
+        row = (ay * nz - az * ny, az * nx - ax * nz, ax * ny - ay * nx, nx, ny, nz)  # as np.cross
+        for a in range(6):
+            g[a] += row[a] * (w[i] * res[i])
+            for b in range(6):
+                h[a, b] += row[a] * (w[i] * row[b])
+    return h, g
 
 
 def _step(
@@ -91,16 +108,23 @@ def _step(
     res = np.einsum("ij,ij->i", n, q - c)
     w = layer.planarity[vox] / (1.0 + (res / cauchy) ** 2)
     m = (w[:, None] * q).sum(0) / max(w.sum(), 1e-9)
-    arm = q - m
-    jr = np.cross(arm, n)  # d r / d omega
-    jac = np.column_stack([jr[:, 2], n]) if four_dof else np.column_stack([jr, n])
-    h = jac.T @ (w[:, None] * jac) + 1e-6 * np.eye(jac.shape[1])
-    delta = -np.linalg.solve(h, jac.T @ (w * res))
+    h, g = _normal_equations(q - m, n, w, res)  # d r / d omega = arm x n
+    s = 2 if four_dof else 0  # 4-DoF: of the rotation only the yaw column
+    delta = -np.linalg.solve(h[s:, s:] + 1e-6 * np.eye(6 - s), g[s:])
     omega = np.array([0.0, 0.0, delta[0]]) if four_dof else delta[:3]
     dt = delta[-3:]
     dr = _skew_apply(omega)
     # p' = m + dR (p - m) + dt  =>  R' = dR R, t' = dR (t - m) + m + dt
     return dr @ r, dr @ (t - m) + m + dt, omega, dt
+
+
+def _constraint(normals: np.ndarray) -> float:
+    """How well the matched planes pin a translation down: the smallest eigenvalue of the normals'
+    mean outer product (1/3 for normals in every direction alike, 0 when one direction is free)."""
+    if len(normals) == 0:
+        return 0.0
+    n = np.asarray(normals, dtype=np.float64)
+    return float(np.linalg.eigvalsh(n.T @ n / len(n))[0])
 
 
 def refine_pose(
@@ -129,7 +153,7 @@ def refine_pose(
     while it < len(schedule):
         d_max = schedule[it]
         p = pts @ r.T + t
-        matched, vox = _match(layer, p, d_max * d_max)
+        matched, vox = _match(p, layer.voxel, layer.keys, layer.face_neighbours, layer.centroid, d_max**2)
         if len(matched) < params.min_matches:
             stats["refine_reason"] = 1.0
             return np.asarray(pose, dtype=np.float64), stats | {"refine_matches": float(len(matched))}
@@ -144,7 +168,7 @@ def refine_pose(
             while it < len(schedule) and schedule[it] == d_max:
                 it += 1
     p = pts @ r.T + t
-    matched, vox = _match(layer, p, max_d2)
+    matched, vox = _match(p, layer.voxel, layer.keys, layer.face_neighbours, layer.centroid, max_d2)
     res = np.abs(np.einsum("ij,ij->i", layer.normal[vox], p[matched] - layer.centroid[vox]))
     out = np.eye(4)
     out[:3, :3], out[:3, 3] = r, t + centre
@@ -155,6 +179,7 @@ def refine_pose(
             "refine_fitness": float(len(matched) / max(len(pts), 1)),
             "refine_residual_median": float(np.median(res)) if len(res) else float("nan"),
             "refine_moved_m": moved,
+            "refine_constraint": _constraint(layer.normal[vox]),
         }
     )
     if moved > params.max_correction_m:
