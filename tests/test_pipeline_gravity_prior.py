@@ -13,6 +13,7 @@ pytest.importorskip("open3d")
 
 from soar.geometry.descriptors import DescriptorConfig, ScanDescriptors
 from soar.geometry.gravity import GravityPrior, angle_deg
+from soar.mapconfig import CellMapConfig
 from soar.pipeline import CellPipeline, prior_tolerance_deg
 from soar.pose import RansacParams
 from soar.pose.ransac4 import Ransac4Params
@@ -30,8 +31,9 @@ class OraclePipeline(CellPipeline):
             "ransac": RansacParams().to_dict(),
             "confidence": {},
             "scene_centre": [0.0, 0.0, 0.0],
+            "geometry": {"voxel_size": 0.5},
         }
-        super().__init__(session=None, manifest=manifest)
+        super().__init__(session=None, config=CellMapConfig.from_manifest(manifest))
         self.truth = pose
         self.rng = np.random.default_rng(seed)
 

@@ -33,6 +33,7 @@ class CellMapConfig:
     tracking: TrackingParams
     confidence4: Confidence  # answers levelled with gravity
     confidence6: Confidence  # 6-DoF answers without gravity
+    confidence_track: Confidence | None  # answers registered from a pose prior; None: not calibrated
     confidence_threshold: float  # LOCALIZED at or above it
     centre: np.ndarray  # (3,) float64: the head predicts relative to it
     scan: ScanLimits  # what the Scan stage takes of a request's points
@@ -50,6 +51,9 @@ class CellMapConfig:
             tracking=TrackingParams.from_dict(manifest.get("tracking", {})),
             confidence4=Confidence.from_dict(manifest["confidence"]),
             confidence6=Confidence.from_dict(manifest.get("confidence_6dof")),
+            confidence_track=Confidence.from_dict(manifest["confidence_tracking"])
+            if manifest.get("confidence_tracking")
+            else None,
             confidence_threshold=float(manifest.get("confidence_threshold", DEFAULT_THRESHOLD)),
             centre=np.asarray(manifest["scene_centre"], dtype=np.float64),
             scan=ScanLimits(

@@ -271,8 +271,10 @@ class MapModel(ManifestFacts):
         kwargs: dict[str, Any] = {"mode": mode, "seed": seed, "deadline": deadline, "pose_prior": pose_prior}
         first = self.pipeline.localize(pts, gravity, max_anchors=early, **kwargs)
         loc = self._answer(first, pts)
-        if loc.status != "localized" and len(first.descriptors.anchors) >= early:
-            full = self._answer(self.pipeline.localize(pts, gravity, **kwargs), pts)
+        described = len(first.descriptors.anchors) if first.descriptors is not None else early
+        if loc.status != "localized" and described >= early:
+            # The registration from a prior, if any, was tried by the first pass.
+            full = self._answer(self.pipeline.localize(pts, gravity, register=False, **kwargs), pts)
             full.timings = {k: v + loc.timings.get(k, 0.0) for k, v in full.timings.items()}
             loc = full
         check_deadline(deadline, "the response")
@@ -280,6 +282,7 @@ class MapModel(ManifestFacts):
 
     def _answer(self, solved: Any, pts: np.ndarray) -> Localization:
         res = solved.result
+        anchors = len(solved.descriptors.anchors) if solved.descriptors is not None else 0
         confidence = self.pipeline.confidence(solved)
         return Localization(
             success=bool(res.success),
@@ -294,10 +297,13 @@ class MapModel(ManifestFacts):
                 "preprocess_ms": solved.timings.get("gravity_ms", 0.0)
                 + solved.timings.get("describe_ms", 0.0),
                 "inference_ms": solved.timings.get("inference_ms", 0.0),
-                "solver_ms": solved.timings.get("solver_ms", 0.0) + solved.timings.get("refine_ms", 0.0),
+                "solver_ms": sum(
+                    solved.timings.get(k, 0.0) for k in ("solver_ms", "refine_ms", "register_ms")
+                ),
                 "refine_ms": solved.timings.get("refine_ms", 0.0),
+                "register_ms": solved.timings.get("register_ms", 0.0),
             },
-            stats=dict(res.stats) | {"anchors": float(len(solved.descriptors.anchors))},
+            stats=dict(res.stats) | {"anchors": float(anchors)},
             gravity_source=solved.gravity_source,
             mode=solved.mode,
         )

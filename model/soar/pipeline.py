@@ -28,13 +28,14 @@ from typing import Any
 import numpy as np
 
 from soar.geometry.descriptors import ScanDescriptors, describe
-from soar.geometry.gravity import GravityPrior, angle_deg, estimate_gravity
+from soar.geometry.gravity import GravityPrior, angle_deg, estimate_gravity, levelling_rotation
 from soar.geometry.surface import SurfaceLayer
 from soar.mapconfig import CellMapConfig
 from soar.pose import PoseResult, kabsch, solve_pose
+from soar.pose.params import solved
 from soar.pose.ransac4 import solve_pose_4dof
 from soar.pose.refine import refine_pose
-from soar.pose.tracking import PosePrior, accept, restrict
+from soar.pose.tracking import PosePrior, accept, registered, registrable, restrict, start_pose
 
 INPUT = "descriptors"
 OUTPUTS = ("xyz", "prob")
@@ -59,7 +60,7 @@ class Solved:
 
     result: PoseResult
     pose: np.ndarray
-    descriptors: ScanDescriptors
+    descriptors: ScanDescriptors | None  # None: registered to the surface (CellPipeline.register)
     gravity_source: str
     timings: dict[str, float] = field(default_factory=dict)
     candidates: np.ndarray | None = None  # (M, K, 3) world candidates the solver chose from
@@ -150,20 +151,34 @@ class CellPipeline:
         deadline: float | None = None,
         pose_prior: PosePrior | None = None,
         max_anchors: int | None = None,
+        register: bool = True,
     ) -> Solved:
         """The request's steps in order; ``deadline`` (time.monotonic()) is checked between them.
-        ``max_anchors`` describes fewer anchors than the map's own cap (an even subset)."""
+        ``max_anchors`` describes fewer anchors than the map's own cap (an even subset);
+        ``register`` False skips the registration from a pose prior (a second pass that tried it)."""
         if max_anchors is not None and max_anchors < self.descriptors.max_anchors:
             fewer = copy.copy(self)
             fewer.descriptors = replace(self.descriptors, max_anchors=max_anchors)
             return fewer.localize(
-                points, prior, mode=mode, seed=seed, deadline=deadline, pose_prior=pose_prior
+                points,
+                prior,
+                mode=mode,
+                seed=seed,
+                deadline=deadline,
+                pose_prior=pose_prior,
+                register=register,
             )
         t0 = time.perf_counter()
         down, source = self.gravity(points, prior, mode)
         t_g = (time.perf_counter() - t0) * 1e3
-        # Near a pose prior first (tracking); the whole map when that finds nothing it allows.
-        out = None
+        # Near a pose prior first (tracking): registration to the surface, else the head's search
+        # near the prior; the whole map when neither finds what the prior allows.
+        out, register_ms = None, 0.0
+        if pose_prior is not None and down is not None and register and self.config.confidence_track:
+            out, register_ms = self.register(points, down, source, pose_prior)
+            if out is not None:
+                out.timings["gravity_ms"] = t_g
+                return out
         if pose_prior is not None and down is not None:
             out = solve_near_prior(self, points, down, source, pose_prior, seed, deadline)
         if out is None:
@@ -173,6 +188,7 @@ class CellPipeline:
         elif source == "request" and prior is not None and out.mode == "global":
             out = self._check_prior(points, prior, out, seed, deadline)
         out.timings["gravity_ms"] = t_g
+        out.timings["register_ms"] = register_ms
         if out.result.success and self.surface is not None:
             check_deadline(deadline, "refinement")
             t1 = time.perf_counter()
@@ -182,6 +198,34 @@ class CellPipeline:
             out.result.stats.update(st)
             out.timings["refine_ms"] = (time.perf_counter() - t1) * 1e3
         return out
+
+    def register(
+        self, points: np.ndarray, down: np.ndarray, source: str, prior: PosePrior
+    ) -> tuple[Solved | None, float]:
+        """Tracking without descriptors or the head: the scan registered to the surface layer from
+        the prior (robust point-to-plane, ``soar.pose.refine``), kept when it converges where the
+        prior allows (``soar.pose.tracking.registered``): (the answer or None, its time in ms).
+
+        ``localize`` tries it only for a map whose build calibrated a confidence on such answers
+        (``confidence_track``); a prior without a heading, or too loose for the refinement's reach,
+        is not tried."""
+        cfg = self.config
+        if self.surface is None or not registrable(prior, cfg.tracking):
+            return None, 0.0
+        t0 = time.perf_counter()
+        start = start_pose(levelling_rotation(down), prior)
+        pose, st = refine_pose(points, start, self.surface, self.centre, cfg.refine, four_dof=False)
+        ms = (time.perf_counter() - t0) * 1e3
+        if not registered(st, pose, prior, cfg.tracking):
+            return None, ms
+        n = int(st["refine_matches"])
+        stats = st | {
+            "num_inliers": float(n),
+            "inlier_ratio": st["refine_fitness"],
+            "residual_median": st["refine_residual_median"],
+        }
+        res = solved(pose, np.ones(n, dtype=bool), stats)
+        return Solved(res, pose, None, source, {"register_ms": ms}, None, mode="tracking"), ms
 
     def _compete(
         self,
@@ -209,6 +253,7 @@ class CellPipeline:
         """
         out = first
         own_down = np.array([0.0, 0.0, -1.0])
+        assert first.descriptors is not None  # a global solve
         used = first.descriptors.levelling.T @ own_down
         weak = not first.result.success or first.result.inlier_ratio < WEAK_INLIER_RATIO
         if weak and float(used @ own_down) < np.cos(np.radians(1.0)):
@@ -218,6 +263,7 @@ class CellPipeline:
         refined = refit_gravity(out)
         if refined is None:
             return out
+        assert out.descriptors is not None
         used = out.descriptors.levelling.T @ own_down
         if angle_deg(refined, used) <= MIN_PRIOR_DISAGREEMENT_DEG:
             return out  # within what the 6-DoF refinement corrects: a second pass would not change it
@@ -272,6 +318,8 @@ class CellPipeline:
         if not solved.result.success:
             return 0.0
         cfg = self.config
+        if solved.descriptors is None and cfg.confidence_track is not None:
+            return float(cfg.confidence_track.predict(solved.result.stats))
         model = cfg.confidence6 if solved.gravity_source == "none" else cfg.confidence4
         return float(model.predict(solved.result.stats))
 
@@ -346,6 +394,8 @@ def _keep(new: Solved, old: Solved, take_new: bool) -> Solved:
 def refit_gravity(solved: Solved, min_inliers: int = 6) -> np.ndarray | None:
     """Gravity (down, sensor frame) from a 6-DoF least-squares fit of a levelled solve's inliers."""
     res, desc = solved.result, solved.descriptors
+    if desc is None:
+        return None
     if not res.success or res.chosen is None or res.num_inliers < min_inliers:
         return None
     idx = np.flatnonzero(res.inlier_mask)

@@ -7,6 +7,7 @@ and how a loaded map behaves.
 from __future__ import annotations
 
 import json
+import math
 import shutil
 
 import numpy as np
@@ -24,6 +25,8 @@ from soar.geometry.descriptors import DescriptorConfig
 from soar.geometry.gravity import GravityPrior
 from soar.geometry.surface import SurfaceLayer
 from soar.mappkg import MANIFEST_FILE, MapError, load_map, open_map, sha256_file
+from soar.metrics import rotation_error, translation_error
+from soar.pose.tracking import PosePrior
 
 # Builds a map or trains/exports a network: `make test-fast` leaves these out.
 pytestmark = pytest.mark.slow
@@ -83,7 +86,11 @@ def test_build_records_training_calibration_and_evaluation(built) -> None:
     assert training["frames"] == 9  # 12 frames, every 4th held out
     assert training["rows"] > 0 and training["cells"] > 1
     assert {"top1", "top3"} <= set(training["fit"]["train_hit"])
-    assert set(manifest["calibration"]) == {"imu", "none"}
+    assert set(manifest["calibration"]) == {"imu", "none", "tracking"}
+    # Registrations from near, far and flipped priors and of decoys (the gates refuse most of the
+    # last three on so small a map): a model of their own.
+    track = manifest["calibration"]["tracking"]
+    assert track["answers"] >= track["right"] > 0 and manifest["confidence_tracking"]["kind"] != "prior"
     assert manifest["calibration"]["imu"]["frames"] == 3
     assert manifest["calibration"]["imu"]["perturbed"] == 3  # one perturbed copy of each
     assert 0.5 <= manifest["confidence_threshold"] <= 0.95  # soar.pose.confidence.choose_threshold
@@ -137,6 +144,26 @@ def test_localize_with_the_imu_gravity_levels_with_the_request(built, model) -> 
     _check_answer(loc, len(f.points))
     again = model.localize(f.points, gravity=prior)
     np.testing.assert_array_equal(again.pose, loc.pose)  # same seed, same answer
+
+
+def test_a_near_pose_prior_is_tracked_by_registration_without_the_head(built, model) -> None:
+    """Tracking with a prior of position and heading registers the scan to the surface layer: no
+    anchors described, no head; a heading 180 degrees off is no tracking answer (global search)."""
+    frame = _frame(built)
+    prior = GravityPrior(tuple(frame.gravity), frame.gravity_sigma_deg)
+    heading = math.degrees(math.atan2(frame.pose[1, 0], frame.pose[0, 0]))
+    near = PosePrior(tuple(frame.pose[:3, 3] + [1.0, -0.5, 0.0]), 3.0, heading + 2.0, 5.0)
+    # So small a map calibrates its threshold to the ceiling (0.95), which its tracking model's few
+    # all-right answers (constant, 0.93) do not reach: a map's usual threshold here.
+    model = open_map(built["path"])
+    model.confidence_threshold = 0.5
+    loc = model.localize(frame.points, gravity=prior, pose_prior=near)
+    assert loc.mode == "tracking" and loc.stats["anchors"] == 0 and loc.timings["inference_ms"] == 0.0
+    assert translation_error(frame.pose, loc.pose) < 0.5 and rotation_error(frame.pose, loc.pose) < 1.0
+    assert loc.timings["register_ms"] > 0.0
+    flipped = PosePrior(near.position, 3.0, heading + 180.0, 5.0)
+    loc = model.localize(frame.points, gravity=prior, pose_prior=flipped)
+    assert loc.stats["anchors"] > 0  # the registration refused it: the head searched
 
 
 def test_localize_without_a_prior_estimates_gravity_from_the_scan(built, model) -> None:

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from soar.cellmap.head import HeadConfig, HeadTraining
+from soar.cellmap.track_calibration import calibrate_tracking
 from soar.geometry.descriptors import DescriptorConfig
 from soar.pose import RansacParams
 from soar.pose.ransac4 import Ransac4Params
@@ -152,9 +153,14 @@ def build_cell_map(
             model = load(draft)
         with Phase(timings, "calibrate"):
             calibration = calibrate_cells(model, train_paths, opts)
+            held = _frames(train_paths, opts.holdout_every, held_out=True, region=opts.region)
+            decoys = [_Decoy.of(f) for f in held]
+            track_conf, track_report = calibrate_tracking(model, held, decoys, opts.seed)
+            calibration[2]["tracking"] = track_report
         summary = _evaluate(model, scene, test_seqs, opts, calibration[0], work, timings)
         with Phase(timings, "package"):
             manifest = _final_manifest(model.manifest, calibration, summary, test_seqs, opts, timings)
+            manifest["confidence_tracking"] = track_conf.to_dict()  # soar.cellmap.track_calibration
             extra = {name: draft / name for name in manifest.get("files", {})}
             path = write_map_package(store, manifest, draft / "model.onnx", extra_files=extra)
     return path, summary, timings

@@ -70,6 +70,18 @@ class TrackingParams(ManifestParams):
     # anchors suffice, and describing and the head cost in proportion to them; fewer inliers
     # make the calibrated confidence lower, never higher (the safe side of the calibration).
     max_anchors: int = 384
+    # Registration to the surface layer from the prior (``register``): tried when the prior has a
+    # heading and is at most this loose; the refinement's first stage matches within 4 m, so a
+    # prior further off than that rarely converges (and is then refused, not trusted).
+    register_max_sigma_m: float = 10.0
+    register_max_yaw_sigma_deg: float = 20.0
+    # The share of the scan's points on the map's surface (right registrations of the demo scans:
+    # 0.95-1.0; one converged from a prior 7-12 m off: 0.55, which the calibrated confidence sees).
+    register_min_fitness: float = 0.5
+    # The matched surface normals' weakest direction, as the share of the matches constraining it
+    # (the smallest eigenvalue of their mean outer product): below it a translation is unobservable
+    # (flat ground alone leaves the horizontal free, one wall a direction along it).
+    register_min_constraint: float = 0.02
 
 
 def gate_m(prior: PosePrior, params: TrackingParams) -> float:
@@ -122,6 +134,47 @@ def restrict(
     if int((w.sum(axis=1) > 0).sum()) < params.min_anchors:
         return None
     return w
+
+
+def heading_ok(pose: np.ndarray, prior: PosePrior, params: TrackingParams = TrackingParams()) -> bool:
+    """Whether a pose's heading (the sensor's x axis in the map) is one the prior's yaw allows."""
+    if prior.yaw_deg is None:
+        return True
+    heading = math.degrees(math.atan2(pose[1, 0], pose[0, 0]))
+    off = (heading - prior.yaw_deg + 180.0) % 360.0 - 180.0
+    return abs(off) <= params.gate_sigmas * prior.yaw_sigma_deg
+
+
+def start_pose(levelling: np.ndarray, prior: PosePrior) -> np.ndarray:
+    """The pose a registration starts from: levelled by gravity, turned to the prior's heading
+    (``levelling`` keeps the sensor's own heading, so the yaw is applied after it), at its position."""
+    yaw = math.radians(prior.yaw_deg or 0.0)
+    c, s = math.cos(yaw), math.sin(yaw)
+    pose = np.eye(4)
+    pose[:3, :3] = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ levelling
+    pose[:3, 3] = prior.xyz
+    return pose
+
+
+def registrable(prior: PosePrior, params: TrackingParams = TrackingParams()) -> bool:
+    """Whether a registration from this prior is worth its few milliseconds."""
+    return (
+        prior.yaw_deg is not None
+        and prior.sigma_m <= params.register_max_sigma_m
+        and prior.yaw_sigma_deg <= params.register_max_yaw_sigma_deg
+    )
+
+
+def registered(stats: dict[str, float], pose: np.ndarray, prior: PosePrior, params: TrackingParams) -> bool:
+    """Whether a registration's result is a tracking answer: converged on enough surface, with
+    every direction constrained, where the prior allows and facing where it allows."""
+    return (
+        "refine_reason" not in stats
+        and stats.get("refine_fitness", 0.0) >= params.register_min_fitness
+        and stats.get("refine_constraint", 0.0) >= params.register_min_constraint
+        and accept(pose[:3, 3], prior, params)
+        and heading_ok(pose, prior, params)
+    )
 
 
 def accept(position: np.ndarray, prior: PosePrior, params: TrackingParams = TrackingParams()) -> bool:
