@@ -239,7 +239,7 @@ class MapModel(ManifestFacts):
         scan = points
         if not isinstance(scan, PreparedScan):
             scan = prepare_scan(points, self.scan_limits(max_voxels), times=times, motion=motion)
-        loc = self._localize_cells(scan.points, deadline, seed, gravity, gravity_mode, pose_prior)
+        loc = self._localize_cells(scan, deadline, seed, gravity, gravity_mode, pose_prior)
         loc.deskewed = scan.deskewed
         loc.num_points = scan.sent
         loc.points_dropped = scan.dropped
@@ -250,7 +250,7 @@ class MapModel(ManifestFacts):
 
     def _localize_cells(
         self,
-        pts: np.ndarray,
+        pts: PreparedScan,
         deadline: float | None,
         seed: int,
         gravity: GravityPrior | None,
@@ -280,14 +280,14 @@ class MapModel(ManifestFacts):
         check_deadline(deadline, "the response")
         return loc
 
-    def _answer(self, solved: Any, pts: np.ndarray) -> Localization:
+    def _answer(self, solved: Any, pts: PreparedScan) -> Localization:
         res = solved.result
         anchors = len(solved.descriptors.anchors) if solved.descriptors is not None else 0
         confidence = self.pipeline.confidence(solved)
         return Localization(
             success=bool(res.success),
             pose=np.asarray(solved.pose if res.success else np.eye(4), dtype=np.float64),
-            num_points=int(pts.shape[0]),
+            num_points=len(pts),
             num_correspondences=int(res.num_correspondences),
             num_inliers=int(res.num_inliers),
             inlier_ratio=float(res.inlier_ratio),

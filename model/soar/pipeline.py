@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from soar.geometry.descriptors import ScanDescriptors, describe
+from soar.geometry.descriptors import DescriptorConfig, ScanDescriptors, describe
 from soar.geometry.gravity import GravityPrior, angle_deg, estimate_gravity, levelling_rotation
 from soar.geometry.surface import SurfaceLayer
 from soar.mapconfig import CellMapConfig
@@ -36,6 +36,7 @@ from soar.pose.params import solved
 from soar.pose.ransac4 import solve_pose_4dof
 from soar.pose.refine import refine_pose
 from soar.pose.tracking import PosePrior, accept, registered, registrable, restrict, start_pose
+from soar.scan import PreparedScan
 
 INPUT = "descriptors"
 OUTPUTS = ("xyz", "prob")
@@ -84,7 +85,7 @@ class CellPipeline:
 
     # -- the steps ------------------------------------------------------------------------------
     def gravity(
-        self, points: np.ndarray, prior: GravityPrior | None, mode: str
+        self, scan: PreparedScan, prior: GravityPrior | None, mode: str
     ) -> tuple[np.ndarray | None, str]:
         """(down vector or None, source) for a request."""
         if mode not in GRAVITY_MODES:
@@ -93,10 +94,8 @@ class CellPipeline:
             return None, "none"
         if prior is not None and mode == "auto":
             return prior.vector, "request"
-        try:
-            return estimate_gravity(points).vector, "scan"
-        except ValueError:
-            return None, "none"
+        down = scan_gravity(scan)
+        return (None, "none") if down is None else (down, "scan")
 
     def predict(self, desc: ScanDescriptors) -> tuple[np.ndarray, np.ndarray]:
         """(world candidates (M, K, 3) float64, their probabilities (M, K))."""
@@ -118,7 +117,7 @@ class CellPipeline:
 
     def run_once(
         self,
-        points: np.ndarray,
+        scan: PreparedScan,
         down: np.ndarray | None,
         source: str,
         seed: int,
@@ -126,7 +125,7 @@ class CellPipeline:
     ) -> Solved:
         check_deadline(deadline, "the descriptors")
         t0 = time.perf_counter()
-        desc = describe(points, down, self.descriptors)
+        desc = described(scan, down, self.descriptors)
         t1 = time.perf_counter()
         check_deadline(deadline, "inference")
         xyz, prob = self.predict(desc)
@@ -143,7 +142,7 @@ class CellPipeline:
 
     def localize(
         self,
-        points: np.ndarray,
+        points: PreparedScan | np.ndarray,
         prior: GravityPrior | None = None,
         *,
         mode: str = "auto",
@@ -155,12 +154,14 @@ class CellPipeline:
     ) -> Solved:
         """The request's steps in order; ``deadline`` (time.monotonic()) is checked between them.
         ``max_anchors`` describes fewer anchors than the map's own cap (an even subset);
-        ``register`` False skips the registration from a pose prior (a second pass that tried it)."""
+        ``register`` False skips the registration from a pose prior (a second pass that tried it).
+        ``points`` already prepared (``soar.scan``); an array is taken as prepared."""
+        scan = points if isinstance(points, PreparedScan) else PreparedScan.of(points)
         if max_anchors is not None and max_anchors < self.descriptors.max_anchors:
             fewer = copy.copy(self)
             fewer.descriptors = replace(self.descriptors, max_anchors=max_anchors)
             return fewer.localize(
-                points,
+                scan,
                 prior,
                 mode=mode,
                 seed=seed,
@@ -169,38 +170,38 @@ class CellPipeline:
                 register=register,
             )
         t0 = time.perf_counter()
-        down, source = self.gravity(points, prior, mode)
+        down, source = self.gravity(scan, prior, mode)
         t_g = (time.perf_counter() - t0) * 1e3
         # Near a pose prior first (tracking): registration to the surface, else the head's search
         # near the prior; the whole map when neither finds what the prior allows.
         out, register_ms = None, 0.0
         if pose_prior is not None and down is not None and register and self.config.confidence_track:
-            out, register_ms = self.register(points, down, source, pose_prior)
+            out, register_ms = self.register(scan, down, source, pose_prior)
             if out is not None:
                 out.timings["gravity_ms"] = t_g
                 return out
         if pose_prior is not None and down is not None:
-            out = solve_near_prior(self, points, down, source, pose_prior, seed, deadline)
+            out = solve_near_prior(self, scan, down, source, pose_prior, seed, deadline)
         if out is None:
-            out = self.run_once(points, down, source, seed, deadline)
+            out = self.run_once(scan, down, source, seed, deadline)
         if source == "scan" and out.mode == "global":
-            out = self._level_from_map(points, out, seed, deadline)
+            out = self._level_from_map(scan, out, seed, deadline)
         elif source == "request" and prior is not None and out.mode == "global":
-            out = self._check_prior(points, prior, out, seed, deadline)
+            out = self._check_prior(scan, prior, out, seed, deadline)
         out.timings["gravity_ms"] = t_g
         out.timings["register_ms"] = register_ms
         if out.result.success and self.surface is not None:
             check_deadline(deadline, "refinement")
             t1 = time.perf_counter()
             out.pose, st = refine_pose(
-                points, out.pose, self.surface, self.centre, self.config.refine, four_dof=False
+                scan.points, out.pose, self.surface, self.centre, self.config.refine, four_dof=False
             )
             out.result.stats.update(st)
             out.timings["refine_ms"] = (time.perf_counter() - t1) * 1e3
         return out
 
     def register(
-        self, points: np.ndarray, down: np.ndarray, source: str, prior: PosePrior
+        self, scan: PreparedScan, down: np.ndarray, source: str, prior: PosePrior
     ) -> tuple[Solved | None, float]:
         """Tracking without descriptors or the head: the scan registered to the surface layer from
         the prior (robust point-to-plane, ``soar.pose.refine``), kept when it converges where the
@@ -214,7 +215,7 @@ class CellPipeline:
             return None, 0.0
         t0 = time.perf_counter()
         start = start_pose(levelling_rotation(down), prior)
-        pose, st = refine_pose(points, start, self.surface, self.centre, cfg.refine, four_dof=False)
+        pose, st = refine_pose(scan.points, start, self.surface, self.centre, cfg.refine, four_dof=False)
         ms = (time.perf_counter() - t0) * 1e3
         if not registered(st, pose, prior, cfg.tracking):
             return None, ms
@@ -229,7 +230,7 @@ class CellPipeline:
 
     def _compete(
         self,
-        points: np.ndarray,
+        scan: PreparedScan,
         out: Solved,
         down: np.ndarray,
         source: str,
@@ -237,10 +238,10 @@ class CellPipeline:
         deadline: float | None,
     ) -> Solved:
         """Solve again with another levelling; the solve with more inliers is kept (time of both)."""
-        other = self.run_once(points, down, source, seed, deadline)
+        other = self.run_once(scan, down, source, seed, deadline)
         return _keep(other, out, other.result.num_inliers > out.result.num_inliers)
 
-    def _level_from_map(self, points: np.ndarray, first: Solved, seed: int, deadline: float | None) -> Solved:
+    def _level_from_map(self, scan: PreparedScan, first: Solved, seed: int, deadline: float | None) -> Solved:
         """A scan levelled with its own estimate: let the map say where the vertical is.
 
         On hilly ground the estimate is off by several degrees (the terrain's slope), which the
@@ -257,7 +258,7 @@ class CellPipeline:
         used = first.descriptors.levelling.T @ own_down
         weak = not first.result.success or first.result.inlier_ratio < WEAK_INLIER_RATIO
         if weak and float(used @ own_down) < np.cos(np.radians(1.0)):
-            out = self._compete(points, out, own_down, "scan", seed, deadline)
+            out = self._compete(scan, out, own_down, "scan", seed, deadline)
         if not out.result.success:
             return out
         refined = refit_gravity(out)
@@ -267,12 +268,12 @@ class CellPipeline:
         used = out.descriptors.levelling.T @ own_down
         if angle_deg(refined, used) <= MIN_PRIOR_DISAGREEMENT_DEG:
             return out  # within what the 6-DoF refinement corrects: a second pass would not change it
-        second = self.run_once(points, refined, "scan", seed, deadline)
+        second = self.run_once(scan, refined, "scan", seed, deadline)
         better = second.result.success and second.result.num_inliers >= 0.9 * out.result.num_inliers
         return _keep(second, out, better)
 
     def _check_prior(
-        self, points: np.ndarray, prior: GravityPrior, first: Solved, seed: int, deadline: float | None
+        self, scan: PreparedScan, prior: GravityPrior, first: Solved, seed: int, deadline: float | None
     ) -> Solved:
         """The request's gravity against the map's: re-level when they disagree beyond the prior's sigma.
 
@@ -286,12 +287,9 @@ class CellPipeline:
         out = first
         weak = not first.result.success or first.result.inlier_ratio < WEAK_INLIER_RATIO
         if weak:
-            try:
-                est = estimate_gravity(points).vector
-            except ValueError:
-                est = None
+            est = scan_gravity(scan)
             if est is not None and angle_deg(est, prior.vector) > MIN_PRIOR_DISAGREEMENT_DEG:
-                out = self._compete(points, out, est, "request_corrected", seed, deadline)
+                out = self._compete(scan, out, est, "request_corrected", seed, deadline)
         if not out.result.success:
             return out
         refined = refit_gravity(out)
@@ -309,7 +307,7 @@ class CellPipeline:
             level /= np.linalg.norm(level)
             if angle_deg(level, prior.vector) <= MIN_PRIOR_DISAGREEMENT_DEG:
                 return out  # within what the refinement corrects
-        second = self.run_once(points, level, "request_corrected", seed, deadline)
+        second = self.run_once(scan, level, "request_corrected", seed, deadline)
         second.result.stats["prior_disagreement_deg"] = off
         better = second.result.success and second.result.num_inliers >= 0.9 * out.result.num_inliers
         return _keep(second, out, better)
@@ -336,7 +334,7 @@ def check_deadline(deadline: float | None, stage: str) -> None:
 
 def solve_near_prior(
     pipeline: CellPipeline,
-    points: np.ndarray,
+    scan: PreparedScan,
     down: np.ndarray,
     source: str,
     prior: PosePrior,
@@ -360,7 +358,7 @@ def solve_near_prior(
     check_deadline(deadline, "the descriptors")
     t0 = time.perf_counter()
     try:
-        desc = describe(points, down, cfg)
+        desc = described(scan, down, cfg)
     except ValueError:
         return None
     t1 = time.perf_counter()
@@ -381,6 +379,25 @@ def solve_near_prior(
     res, pose = pipeline.solve(desc, xyz, prob, True, seed)
     timings["solver_ms"] = timings.get("solver_ms", 0.0) + (time.perf_counter() - t3) * 1e3
     return Solved(res, pose, desc, source, timings, xyz, mode="global")
+
+
+def described(scan: PreparedScan, down: np.ndarray | None, cfg: DescriptorConfig) -> ScanDescriptors:
+    """``describe`` once per scan, levelling and config: the tiles of a tiled map, and the passes
+    of one request that level alike, share it."""
+    key = ("describe", None if down is None else tuple(float(v) for v in down), cfg)
+    if key not in scan.memo:
+        scan.memo[key] = describe(scan.points, down, cfg)
+    return scan.memo[key]
+
+
+def scan_gravity(scan: PreparedScan) -> np.ndarray | None:
+    """The scan's own gravity estimate (None when it gives none), once per scan."""
+    if "gravity" not in scan.memo:
+        try:
+            scan.memo["gravity"] = estimate_gravity(scan.points).vector
+        except ValueError:
+            scan.memo["gravity"] = None
+    return scan.memo["gravity"]
 
 
 def _keep(new: Solved, old: Solved, take_new: bool) -> Solved:

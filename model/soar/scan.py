@@ -16,7 +16,7 @@ request's memory and time by what the map can use, not by how many points were s
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -53,6 +53,15 @@ class PreparedScan:
     deskewed: bool
     prepare_ms: float  # the whole stage, deskew included
     deskew_ms: float = 0.0
+    # What later steps computed of this scan once (soar.pipeline: the gravity estimate, descriptors
+    # per levelling), shared by every pass and tile of the request.
+    memo: dict[Any, Any] = field(default_factory=dict, compare=False, repr=False)
+
+    @classmethod
+    def of(cls, points: np.ndarray) -> PreparedScan:
+        """Points already prepared (a test's, a calibration's): taken as they are."""
+        pts = np.ascontiguousarray(points, dtype=np.float32)
+        return cls(pts, len(pts), 0, False, 0.0)
 
     def __len__(self) -> int:
         return len(self.points)

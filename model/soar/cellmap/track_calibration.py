@@ -59,11 +59,11 @@ def _records(
     labels: list[bool] = []
     for frames_of, kinds, wrong in ((frames, tuple(PRIORS), False), (decoys, ("near",), True)):
         for frame in frames_of:
-            scan = prepare_scan(frame.points, limits).points
+            scan = prepare_scan(frame.points, limits)
             imu = getattr(frame, "gravity", None)
             downs = [] if imu is None else [np.asarray(imu, dtype=np.float64)]
             with contextlib.suppress(ValueError):  # too few points for an estimate: the IMU's only
-                downs.append(estimate_gravity(scan).vector)
+                downs.append(estimate_gravity(scan.points).vector)
             for down in downs:
                 for kind in kinds:
                     solved, _ = pipeline.register(scan, down, "request", _prior(frame.pose, kind, rng))
