@@ -21,12 +21,11 @@ from collections.abc import Iterator
 from concurrent.futures import Future
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
 from soar.geometry.gravity import GravityPrior
-from soar.mappkg import DeadlineExceeded, MapError
+from soar.mappkg import DeadlineExceeded, Localization, MapError
 from soar.pose.tracking import PosePrior
 from soar.scan import ScanTooLarge
 from soar_service import memory
@@ -96,14 +95,14 @@ class _Job:
     motion: SweepMotion | None
     prior_source: str
 
-    def timings(self, loc: Any, started: float) -> dict[str, float]:
+    def timings(self, loc: Localization, started: float) -> dict[str, float]:
         timings = {k: float(v) for k, v in dict(loc.timings).items()}
         timings["decode_ms"] = self.decode_ms
         timings["queue_ms"] = 1000.0 * (started - self.queued_at)
         timings["total_ms"] = 1000.0 * (time.monotonic() - self.received_at)
         return timings
 
-    def outcome(self, map_version: str, loc: Any, started: float) -> LocalizeOutcome:
+    def outcome(self, map_version: str, loc: Localization, started: float) -> LocalizeOutcome:
         """The map's localization of this scan as the answer both front ends send."""
         return LocalizeOutcome(
             request_id=self.request_id,
@@ -112,16 +111,16 @@ class _Job:
             success=bool(loc.success),
             pose=np.asarray(loc.pose, dtype=np.float64).reshape(4, 4),
             num_points=len(self.points),  # as received; the map saw the prepared scan
-            points_dropped=int(getattr(loc, "points_dropped", 0)),
+            points_dropped=int(loc.points_dropped),
             num_correspondences=int(loc.num_correspondences),
             num_inliers=int(loc.num_inliers),
             inlier_ratio=float(loc.inlier_ratio),
             confidence=float(loc.confidence),
             timings=self.timings(loc, started),
-            gravity_source=str(getattr(loc, "gravity_source", "none")),
-            status=str(getattr(loc, "status", "localized" if loc.success else "failed")),
-            mode=str(getattr(loc, "mode", "global")),
-            deskewed=bool(getattr(loc, "deskewed", False)),
+            gravity_source=loc.gravity_source,
+            status=loc.status,
+            mode=loc.mode,
+            deskewed=loc.deskewed,
             prior_source=self.prior_source if self.pose_prior is not None else "none",
         )
 
