@@ -120,3 +120,25 @@ def test_the_deadline_is_checked_between_stages(monkeypatch) -> None:
         pipeline.localize(frame.points, prior, deadline=5.0)
     clock["now"] = 0.0
     assert pipeline.localize(frame.points, prior, deadline=50.0).result.success
+
+
+def test_a_pose_prior_is_tracked_by_registration_and_a_flipped_heading_is_not_tracking() -> None:
+    """The bundled map's build calibrated its tracking: a prior 2 m and 2 degrees off registers the
+    scan to the surface (no anchors described); the same prior with its heading 180 degrees off
+    is no tracking answer (the heading check) and the global search answers, right."""
+    import math
+
+    from soar.pose.tracking import PosePrior
+
+    model = open_map(demo_map_dir())
+    frame = open_sequence(demo_scans_dir())[1]
+    gravity = GravityPrior(tuple(frame.gravity), 0.3)
+    heading = math.degrees(math.atan2(frame.pose[1, 0], frame.pose[0, 0]))
+    near = PosePrior(tuple(frame.pose[:3, 3] + [2.0, 1.0, 0.0]), 5.0, heading + 2.0, 5.0)
+    loc = model.localize(frame.points, gravity=gravity, pose_prior=near)
+    assert loc.mode == "tracking" and loc.status == "localized" and loc.stats["anchors"] == 0
+    assert translation_error(frame.pose, loc.pose) < 0.1
+    flipped = PosePrior(near.position, 5.0, heading + 180.0, 5.0)
+    loc = model.localize(frame.points, gravity=gravity, pose_prior=flipped)
+    assert loc.mode == "global" and loc.stats["anchors"] > 0 and loc.status == "localized"
+    assert translation_error(frame.pose, loc.pose) < 0.1

@@ -20,7 +20,7 @@ from soar.pose.confidence import DEFAULT_THRESHOLD, THRESHOLD_CEILING, choose_th
 def _copy_with_threshold(tmp_path, threshold: float):
     src = maps_store_dir() / demo_map_dir().name
     version = list_versions(maps_store_dir(), src.name)[-1]
-    dst = tmp_path / f"v{threshold:.6f}"
+    dst = tmp_path / f"v{len(list(tmp_path.iterdir()))}"  # thresholds may print alike
     shutil.copytree(src / version, dst)
     manifest = json.loads((dst / MANIFEST_FILE).read_text())
     manifest["confidence_threshold"] = threshold

@@ -35,7 +35,7 @@ from soar.pose import PoseResult, kabsch, solve_pose
 from soar.pose.params import solved
 from soar.pose.ransac4 import solve_pose_4dof
 from soar.pose.refine import refine_pose
-from soar.pose.tracking import PosePrior, accept, registered, registrable, restrict, start_pose
+from soar.pose.tracking import PosePrior, accept, heading_ok, registered, registrable, restrict, start_pose
 from soar.scan import PreparedScan
 
 INPUT = "descriptors"
@@ -347,9 +347,9 @@ def solve_near_prior(
     global search needs.
 
     describe -> predict -> restrict near the prior -> 4-DoF RANSAC; the tracking answer stands
-    only when the solve succeeds and lands where the prior allows. The global fallback reuses
-    the descriptors and the head's output (the costly steps), so a failed prior costs one
-    more RANSAC, not a second request."""
+    only when the solve succeeds, lands where the prior allows and faces where its heading
+    does. The global fallback reuses the descriptors and the head's output (the costly steps),
+    so a failed prior costs one more RANSAC, not a second request."""
     params = pipeline.config.tracking
     cfg = pipeline.descriptors
     reduced = cfg.max_anchors > params.max_anchors
@@ -371,7 +371,7 @@ def solve_near_prior(
     if weights is not None:
         res, pose = pipeline.solve(desc, xyz, weights, True, seed)
         timings["solver_ms"] = (time.perf_counter() - t2) * 1e3
-        if res.success and accept(pose[:3, 3], prior, params):
+        if res.success and accept(pose[:3, 3], prior, params) and heading_ok(pose, prior, params):
             return Solved(res, pose, desc, source, timings, xyz, mode="tracking")
     if reduced:  # the global search needs every anchor: the caller runs it afresh
         return None
