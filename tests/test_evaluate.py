@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -145,7 +146,8 @@ def test_cli_eval(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     res = runner.invoke(app, ["eval", "--data", str(tmp_path), "--seqs", "03", "--out", str(tmp_path / "o")])
     assert res.exit_code != 0 and "--map" in res.output
     predictor = GroundTruthPredictor(poses)
-    predictor.confidence = Confidence()  # type: ignore[attr-defined]
+    # What the CLI reads of a map: its typed config's confidence models (soar.mapconfig).
+    predictor.config = SimpleNamespace(confidence4=Confidence(), confidence6=Confidence())  # type: ignore[attr-defined]
     predictor.manifest = {"confidence_6dof": None}  # type: ignore[attr-defined]
     monkeypatch.setattr(cli_eval, "_load_map", lambda m: predictor)
     args = ["eval", "--data", str(tmp_path), "--seqs", "03", "--out", str(tmp_path / "o"), "--map", "m"]
