@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from soar.package import DEFAULT_LIMITS, MapError, list_versions, open_session, read_manifest
-from soar.scan import check_points
+from soar.scan import ScanLimits, prepare_scan
 from soar_paper.geometry import Correspondences, GeometryConfig, preprocess
 
 
@@ -44,7 +44,8 @@ class NetworkMap:
 
     def predict(self, points: np.ndarray) -> Correspondences:
         """Scan (sensor frame) -> token positions and their predicted world coordinates."""
-        geo = preprocess(check_points(points, self.limits), self.geometry)
+        limits = ScanLimits(int(self.limits["min_points"]), int(self.limits["max_points"]))
+        geo = preprocess(prepare_scan(points, limits).points, self.geometry)
         arrays = geo.as_arrays()
         feeds = {name: arrays[name] for name in self.input_names}
         (offsets,) = self.session.run(["offsets"], feeds)
