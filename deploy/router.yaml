@@ -16,7 +16,7 @@ spec:
     metadata:
       labels: {app: soar-router}
     spec:
-      terminationGracePeriodSeconds: 30
+      terminationGracePeriodSeconds: 35  # preStop: 5 s + hard-stop-after (25 s) + 5 s to exit
       automountServiceAccountToken: false
       enableServiceLinks: false
       securityContext:
@@ -34,8 +34,8 @@ spec:
         - name: haproxy
           image: haproxy:2.6.12
           imagePullPolicy: IfNotPresent
-          # -W: master-worker, so SIGUSR2 reloads and SIGTERM/SIGUSR1 stop cleanly; -db: stay in
-          # the foreground and log to stdout.
+          # -W: master-worker, so SIGUSR2 reloads, SIGUSR1 stops softly (preStop) and SIGTERM
+          # hard; -db: stay in the foreground and log to stdout.
           command: ["haproxy", "-W", "-db", "-f", "/etc/soar-router/haproxy.cfg"]
           env:
             - name: POD_NAMESPACE
@@ -74,10 +74,12 @@ spec:
             periodSeconds: 10
             failureThreshold: 3
           lifecycle:
-            # Leave the Service's endpoints before HAProxy stops taking connections.
+            # Leave the Service's endpoints, then stop softly (SIGUSR1: calls in flight finish,
+            # bounded by hard-stop-after) and wait for HAProxy to exit, so that the kubelet's
+            # SIGTERM, a hard stop, finds nothing left to cut.
             preStop:
               exec:
-                command: ["sleep", "5"]
+                command: ["/bin/sh", "-c", 'sleep 5; pid=$(cat "$SOAR_ROUTER_PIDFILE"); kill -USR1 "$pid"; while kill -0 "$pid" 2>/dev/null; do sleep 0.5; done']
           # maxconn 1024 x 2 buffers x 256 KiB = 512 MiB at most, plus the process.
           resources:
             requests: {cpu: 250m, memory: 128Mi}

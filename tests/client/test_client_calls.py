@@ -70,3 +70,25 @@ def test_a_stream_sends_the_pose_prior_with_its_first_scan_only() -> None:
     (first, n1), (second, _n2) = build("a", pts), build("b", pts)
     assert first.HasField("pose_prior") and not second.HasField("pose_prior")
     assert n1 == first.ByteSize() and build("a", pts)[0].HasField("pose_prior")  # a resend of the first
+
+
+def test_the_shared_keywords_make_the_query_and_nothing_else_passes() -> None:
+    """``Query.of`` is the one place the four localize methods' keywords are read."""
+    q = Query.of("m", {})
+    assert (q.encoding, q.prepare, q.map_version, q.gravity, q.pose_prior, q.timeout) == (
+        None,
+        True,
+        "",
+        None,
+        None,
+        None,
+    )
+    q = Query.of(
+        "m",
+        {"roll_pitch_deg": (0.0, 0.0), "pose_prior": (1.0, 2.0, 3.0), "pose_sigma_m": 5.0, "timeout": 2.0},
+    )
+    assert q.gravity is not None and q.pose_prior.sigma_m == 5.0 and q.timeout == 2.0
+    with pytest.raises(TypeError, match="gravty"):
+        Query.of("m", {"gravty": (0.0, 0.0, -1.0)})  # type: ignore[typeddict-unknown-key]
+    with pytest.raises(ValueError):
+        Query.of("m", {"pose_prior": (1.0, 2.0, 3.0)})  # a prior without its sigma

@@ -15,9 +15,11 @@ import pytest
 
 from soar_client import AsyncClient, Client
 from soar_client.cli import main as cli_main
+from soar_client.core import Retries
 from soar_client.errors import UnavailableError
 from soar_client.gravity import down_from_roll_pitch, gravity_message
-from soar_client.link import RETRY_BUDGET_S, Backoff, retry_delay
+from soar_client.link import RETRY_BUDGET_S, Backoff
+from soar_client.options import ClientOptions
 
 
 @pytest.fixture(scope="module")
@@ -165,10 +167,16 @@ def test_default_retries_ride_out_a_replica_restart(monkeypatch: pytest.MonkeyPa
 
 
 def test_retry_count_and_budget_both_bound() -> None:
-    b = Backoff(base_s=0.1, cap_s=5.0)
-    assert retry_delay(3, 0.5, retries=3, budget_s=10.0, backoff=b) is None
-    assert retry_delay(0, 10.0, retries=None, budget_s=10.0, backoff=b) is None
-    assert 0.0 <= retry_delay(8, 9.9, retries=None, budget_s=10.0, backoff=b) <= 0.1 + 1e-9
+    def after(tries: int, elapsed: float, retries: int | None) -> float | None:
+        opts = ClientOptions(retries=retries, retry_budget_s=10.0, backoff=Backoff(base_s=0.1, cap_s=5.0))
+        books = Retries(opts, started=0.0)
+        books.attempt = tries
+        return books.wait(elapsed)
+
+    assert after(3, 0.5, retries=3) is None
+    assert after(0, 10.0, retries=None) is None
+    wait = after(8, 9.9, retries=None)
+    assert wait is not None and 0.0 <= wait <= 0.1 + 1e-9
     with pytest.raises(ValueError):
         Client("127.0.0.1:1", retry_budget_s=-1)
 

@@ -7,21 +7,19 @@ import contextlib
 import itertools
 import time
 import uuid
-from collections.abc import AsyncIterable, AsyncIterator, Awaitable, Callable, Iterable, Sequence
-from typing import Any, TypeVar
+from collections.abc import AsyncIterable, AsyncIterator, Awaitable, Callable, Iterable
+from typing import Any, TypeVar, Unpack
 
 import grpc
 import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from soar_client.base import ClientBase
-from soar_client.calls import Query
+from soar_client.calls import Query, QueryKeywords
 from soar_client.codec import CodecError
 from soar_client.core import Action, Fail, Reconnect, StreamCore
 from soar_client.errors import PreconditionError
-from soar_client.gravity import gravity_message
 from soar_client.options import ClientOptions
-from soar_client.priors import motion_message, pose_prior_message
 from soar_client.proto import localization_pb2 as pb
 from soar_client.proto import localization_pb2_grpc as pb_grpc
 from soar_client.results import LocalizeResult, MapInfo, StreamItem
@@ -90,40 +88,24 @@ class AsyncClient(ClientBase):
         map_id: str,
         points: np.ndarray,
         *,
-        encoding: str | None = None,
-        bandwidth_kbps: float | None = None,
-        prepare: bool = True,
         request_id: str | None = None,
-        timeout: float | None = None,
-        map_version: str = "",
-        gravity: Sequence[float] | None = None,
-        roll_pitch_deg: Sequence[float] | None = None,
-        gravity_sigma_deg: float = 1.0,
-        pose_prior: Sequence[float] | None = None,
-        pose_sigma_m: float | None = None,
-        pose_yaw_deg: float | None = None,
-        pose_yaw_sigma_deg: float | None = None,
-        angular_rate: Sequence[float] | None = None,
-        velocity: Sequence[float] | None = None,
         sensor: SensorIntrinsics | None = None,
         ranges: np.ndarray | None = None,
+        **kw: Unpack[QueryKeywords],
     ) -> LocalizeResult:
         """As ``Client.localize``; preparing the scan runs in a worker thread."""
-        prior = gravity_message(gravity, roll_pitch_deg, gravity_sigma_deg)  # bad input fails here
-        near = pose_prior_message(pose_prior, pose_sigma_m, pose_yaw_deg, pose_yaw_sigma_deg)
-        motion = motion_message(angular_rate, velocity)
-        query = Query(map_id, encoding, bandwidth_kbps, prepare, map_version, prior, near, motion)
-        info = await self.get_map(map_id, timeout=timeout) if prepare else None
+        query = Query.of(map_id, kw)  # bad input fails here
+        info = await self.get_map(map_id, timeout=query.timeout) if query.prepare else None
         call = self._localize_call(query, points, info, request_id, sensor, ranges)
         req = await asyncio.to_thread(call.request)
         t0 = time.perf_counter()
         try:
-            resp = await self._call(self._stub.Localize, req, timeout, map_id)
+            resp = await self._call(self._stub.Localize, req, query.timeout, map_id)
         except PreconditionError as err:
             if not call.resend(err):
                 raise
             req = await asyncio.to_thread(call.request)
-            resp = await self._call(self._stub.Localize, req, timeout, map_id)
+            resp = await self._call(self._stub.Localize, req, query.timeout, map_id)
         return call.result(resp, (time.perf_counter() - t0) * 1000.0)
 
     async def localize_stream(
@@ -131,34 +113,17 @@ class AsyncClient(ClientBase):
         map_id: str,
         scans: Iterable[ScanInput] | AsyncIterable[ScanInput],
         *,
-        encoding: str | None = None,
-        bandwidth_kbps: float | None = None,
-        prepare: bool = True,
         window: int = 8,
-        timeout: float | None = None,
-        map_version: str = "",
-        gravity: Sequence[float] | None = None,
-        roll_pitch_deg: Sequence[float] | None = None,
-        gravity_sigma_deg: float = 1.0,
-        pose_prior: Sequence[float] | None = None,
-        pose_sigma_m: float | None = None,
-        pose_yaw_deg: float | None = None,
-        pose_yaw_sigma_deg: float | None = None,
-        angular_rate: Sequence[float] | None = None,
-        velocity: Sequence[float] | None = None,
+        **kw: Unpack[QueryKeywords],
     ) -> AsyncIterator[StreamItem]:
         """As ``Client.localize_stream``: one answer per scan, resumed across link drops."""
-        prior = gravity_message(gravity, roll_pitch_deg, gravity_sigma_deg)  # one prior for every scan
-        # The pose prior goes with the first scan only (StreamRequests).
-        near = pose_prior_message(pose_prior, pose_sigma_m, pose_yaw_deg, pose_yaw_sigma_deg)
-        motion = motion_message(angular_rate, velocity)
-        query = Query(map_id, encoding, bandwidth_kbps, prepare, map_version, prior, near, motion)
-        info = await self.get_map(map_id, timeout=timeout) if prepare else None
+        query = Query.of(map_id, kw)  # one prior for every scan; the pose prior with the first only
+        info = await self.get_map(map_id, timeout=query.timeout) if query.prepare else None
         stream = _AsyncResumableStream(
             open_call=lambda: self._stub.LocalizeStream(metadata=self._routed(map_id)),
             build=self._stream_requests(query, info),
             scans=scans,
-            core=self._stream_core(window, timeout),
+            core=self._stream_core(window, query.timeout),
         )
         async for item in stream.run():
             yield item
@@ -254,6 +219,11 @@ class _AsyncResumableStream:
             await self._events.put(("end", attempt, None))
         except grpc.RpcError as err:
             await self._events.put(("end", attempt, err))
+        except asyncio.CancelledError:
+            # grpc.aio's word for a call cancelled in this process: by the caller closing
+            # the channel (never resumed), by _open replacing it, or this task cancelled.
+            self._events.put_nowait(("cancelled", attempt, None))
+            raise
 
     def _open(self) -> None:
         """Drop the current stream (if any) and open the next; unanswered scans go first."""
@@ -289,7 +259,9 @@ class _AsyncResumableStream:
                 elif kind == "fail":
                     raise value
                 elif kind == "end":
-                    action = core.stream_ended(attempt, value)
+                    action = core.stream_ended(attempt, value, time.monotonic())
+                elif kind == "cancelled":
+                    action = core.cancelled_here(attempt)
                 elif kind == "tick":
                     action = core.tick(time.monotonic())
                 if isinstance(action, Fail):

@@ -15,7 +15,7 @@ from grpc_health.v1 import health_pb2
 
 from soar_client.calls import LocalizeCall, PrepareFn, Query, StreamRequests
 from soar_client.codec import SensorEncoder
-from soar_client.core import StreamCore, UnaryRetry
+from soar_client.core import Retries, StreamCore
 from soar_client.errors import from_rpc_error
 from soar_client.link import channel_options, make_credentials
 from soar_client.options import ClientOptions
@@ -113,12 +113,12 @@ class ClientBase:
 
     # ---- the unary calls' non-I/O halves -----------------------------------------------
 
-    def _unary(self, timeout: float | None, map_id: str, now: float) -> tuple[float, Any, UnaryRetry]:
+    def _unary(self, timeout: float | None, map_id: str, now: float) -> tuple[float, Any, Retries]:
         """A unary call's deadline, metadata and retry books, the call starting at ``now``."""
-        return self._deadline(timeout), self._routed(map_id), UnaryRetry(self.options, now)
+        return self._deadline(timeout), self._routed(map_id), Retries(self.options, now)
 
     @staticmethod
-    def _retry_wait(retry: UnaryRetry, err: grpc.RpcError, now: float) -> float:
+    def _retry_wait(retry: Retries, err: grpc.RpcError, now: float) -> float:
         """Seconds to wait before trying a failed call again; its SoarError is raised when it
         is not to be retried (not UNAVAILABLE, or the retries or their budget spent)."""
         wait = retry.after(err.code(), now)
@@ -153,9 +153,4 @@ class ClientBase:
 
     def _stream_core(self, window: int, timeout: float | None) -> StreamCore:
         """The books of one resumable stream: ``timeout`` is how long a scan waits for its answer."""
-        return StreamCore(
-            window=window,
-            answer_timeout=self._deadline(timeout),
-            retries=self.options.stream_retries,
-            backoff=self.options.backoff,
-        )
+        return StreamCore(self.options, window=window, answer_timeout=self._deadline(timeout))

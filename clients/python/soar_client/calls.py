@@ -1,26 +1,49 @@
 """What a localization call is, without I/O: the part the blocking and the asyncio client
-share (as ``core`` is for streams and retries). ``Query`` holds a call's options and its
-priors as messages; ``LocalizeCall`` makes a unary call's request, says whether a refusal is
-to be answered by sending it again (a server that lost a sensor's intrinsics) and turns the
-answer into a ``LocalizeResult``; ``StreamRequests`` builds a stream's requests. The clients'
-methods only send, await and sleep around them."""
+share (as ``core`` is for streams and retries). ``Query`` holds a call's options (the
+``QueryKeywords`` every localize method takes) and its priors as messages; ``LocalizeCall``
+makes a unary call's request, says whether a refusal is to be answered by sending it again
+(a server that lost a sensor's intrinsics) and turns the answer into a ``LocalizeResult``;
+``StreamRequests`` builds a stream's requests. The clients' methods only send, await and
+sleep around them."""
 
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypedDict
 
 from soar_client.codec import SensorEncoder
 from soar_client.errors import PreconditionError
+from soar_client.gravity import gravity_message
 from soar_client.prepare import Prepared
+from soar_client.priors import motion_message, pose_prior_message
 from soar_client.proto import localization_pb2 as pb
 from soar_client.results import LocalizeResult, result_from_proto
 from soar_client.stream import scan_gravity
 
 # One scan cropped, reduced and encoded for its map, with the given sensor encoder (or None).
 PrepareFn = Callable[[Any, SensorEncoder | None], Prepared]
+
+
+class QueryKeywords(TypedDict, total=False):
+    """The keywords that ``localize`` and ``localize_stream`` share, blocking and asyncio
+    alike (``Client.localize`` says what each means): written once, not four times."""
+
+    encoding: str | None
+    bandwidth_kbps: float | None
+    prepare: bool  # default True
+    timeout: float | None
+    map_version: str
+    gravity: Sequence[float] | None
+    roll_pitch_deg: Sequence[float] | None
+    gravity_sigma_deg: float  # default 1.0
+    pose_prior: Sequence[float] | None
+    pose_sigma_m: float | None
+    pose_yaw_deg: float | None
+    pose_yaw_sigma_deg: float | None
+    angular_rate: Sequence[float] | None
+    velocity: Sequence[float] | None
 
 
 @dataclass(frozen=True)
@@ -36,6 +59,31 @@ class Query:
     gravity: pb.Gravity | None
     pose_prior: pb.PosePrior | None
     motion: pb.SweepMotion | None
+    timeout: float | None = None
+
+    @classmethod
+    def of(cls, map_id: str, kw: QueryKeywords) -> Query:
+        """The query of a call given ``kw``: bad priors fail here, before anything is sent,
+        and so does a keyword no localize method takes (a TypeError, as for any function)."""
+        unknown = kw.keys() - QueryKeywords.__optional_keys__
+        if unknown:
+            raise TypeError(f"unexpected keyword argument(s): {', '.join(sorted(unknown))}")
+        return cls(
+            map_id,
+            kw.get("encoding"),
+            kw.get("bandwidth_kbps"),
+            kw.get("prepare", True),
+            kw.get("map_version", ""),
+            gravity_message(kw.get("gravity"), kw.get("roll_pitch_deg"), kw.get("gravity_sigma_deg", 1.0)),
+            pose_prior_message(
+                kw.get("pose_prior"),
+                kw.get("pose_sigma_m"),
+                kw.get("pose_yaw_deg"),
+                kw.get("pose_yaw_sigma_deg"),
+            ),
+            motion_message(kw.get("angular_rate"), kw.get("velocity")),
+            kw.get("timeout"),
+        )
 
 
 class LocalizeCall:

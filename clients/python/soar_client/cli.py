@@ -19,6 +19,7 @@ from typing import TextIO
 
 import numpy as np
 
+from soar_client.calls import QueryKeywords
 from soar_client.client import Client
 from soar_client.codec import ENCODINGS, CodecError
 from soar_client.errors import SoarError
@@ -41,18 +42,22 @@ def _client(args: argparse.Namespace) -> Client:
     )
 
 
-def _gravity_args(args: argparse.Namespace) -> dict[str, object]:
-    """--gravity x,y,z | --roll-pitch r,p [--gravity-sigma-deg s], --pose-prior x,y,z
-    --pose-sigma-m s [--pose-yaw-deg a [--pose-yaw-sigma-deg b]] -> the client's keywords."""
-    return {
-        "gravity": parse_numbers(args.gravity, 3, "--gravity") if args.gravity else None,
-        "roll_pitch_deg": parse_numbers(args.roll_pitch, 2, "--roll-pitch") if args.roll_pitch else None,
-        "gravity_sigma_deg": args.gravity_sigma_deg,
-        "pose_prior": parse_numbers(args.pose_prior, 3, "--pose-prior") if args.pose_prior else None,
-        "pose_sigma_m": args.pose_sigma_m if args.pose_prior else None,
-        "pose_yaw_deg": args.pose_yaw_deg,
-        "pose_yaw_sigma_deg": args.pose_yaw_sigma_deg,
-    }
+def _query_args(args: argparse.Namespace) -> QueryKeywords:
+    """--encoding, --bandwidth-kbps, --no-prepare, --gravity x,y,z | --roll-pitch r,p
+    [--gravity-sigma-deg s], --pose-prior x,y,z --pose-sigma-m s [--pose-yaw-deg a
+    [--pose-yaw-sigma-deg b]] -> the keywords of localize and localize_stream."""
+    return QueryKeywords(
+        encoding=args.encoding,
+        bandwidth_kbps=args.bandwidth_kbps,
+        prepare=not args.no_prepare,
+        gravity=parse_numbers(args.gravity, 3, "--gravity") if args.gravity else None,
+        roll_pitch_deg=parse_numbers(args.roll_pitch, 2, "--roll-pitch") if args.roll_pitch else None,
+        gravity_sigma_deg=args.gravity_sigma_deg,
+        pose_prior=parse_numbers(args.pose_prior, 3, "--pose-prior") if args.pose_prior else None,
+        pose_sigma_m=args.pose_sigma_m if args.pose_prior else None,
+        pose_yaw_deg=args.pose_yaw_deg,
+        pose_yaw_sigma_deg=args.pose_yaw_sigma_deg,
+    )
 
 
 # Flags whose value is a comma-separated list that may start with a minus sign.
@@ -215,17 +220,10 @@ def cmd_health(args: argparse.Namespace) -> int:
 
 
 def cmd_localize(args: argparse.Namespace) -> int:
-    prior = _gravity_args(args)
+    kw = _query_args(args)  # a bad prior fails before the scan is read
     points = _read_scan(Path(args.scan))
     with _client(args) as c:
-        res = c.localize(
-            args.map,
-            points,
-            encoding=args.encoding,
-            bandwidth_kbps=args.bandwidth_kbps,
-            prepare=not args.no_prepare,
-            **prior,  # type: ignore[arg-type]
-        )
+        res = c.localize(args.map, points, **kw)
     if args.json:
         print(json.dumps(res.to_dict(), indent=2))
     else:
@@ -246,7 +244,7 @@ def _scan_files(folder: Path) -> list[Path]:
 
 
 def cmd_stream(args: argparse.Namespace) -> int:
-    prior = _gravity_args(args)
+    kw = _query_args(args)
     files = _scan_files(Path(args.dir))
     period = 1.0 / args.rate if args.rate > 0 else 0.0
 
@@ -263,15 +261,7 @@ def cmd_stream(args: argparse.Namespace) -> int:
     items: list[StreamItem] = []
     t0 = time.monotonic()
     with _client(args) as c:
-        stream = c.localize_stream(
-            args.map,
-            scans(),
-            encoding=args.encoding,
-            bandwidth_kbps=args.bandwidth_kbps,
-            prepare=not args.no_prepare,
-            window=args.window,
-            **prior,  # type: ignore[arg-type]
-        )
+        stream = c.localize_stream(args.map, scans(), window=args.window, **kw)
         try:
             for it in stream:
                 items.append(it)

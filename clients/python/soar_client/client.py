@@ -3,19 +3,17 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
-from typing import Any, TypeVar
+from collections.abc import Callable, Iterable, Iterator
+from typing import Any, TypeVar, Unpack
 
 import grpc
 import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from soar_client.base import ClientBase
-from soar_client.calls import Query
+from soar_client.calls import Query, QueryKeywords
 from soar_client.errors import PreconditionError
-from soar_client.gravity import gravity_message
 from soar_client.options import ClientOptions
-from soar_client.priors import motion_message, pose_prior_message
 from soar_client.proto import localization_pb2 as pb
 from soar_client.proto import localization_pb2_grpc as pb_grpc
 from soar_client.results import LocalizeResult, MapInfo, StreamItem
@@ -90,26 +88,15 @@ class Client(ClientBase):
         map_id: str,
         points: np.ndarray,
         *,
-        encoding: str | None = None,
-        bandwidth_kbps: float | None = None,
-        prepare: bool = True,
         request_id: str | None = None,
-        timeout: float | None = None,
-        map_version: str = "",
-        gravity: Sequence[float] | None = None,
-        roll_pitch_deg: Sequence[float] | None = None,
-        gravity_sigma_deg: float = 1.0,
-        pose_prior: Sequence[float] | None = None,
-        pose_sigma_m: float | None = None,
-        pose_yaw_deg: float | None = None,
-        pose_yaw_sigma_deg: float | None = None,
-        angular_rate: Sequence[float] | None = None,
-        velocity: Sequence[float] | None = None,
         sensor: SensorIntrinsics | None = None,
         ranges: np.ndarray | None = None,
+        **kw: Unpack[QueryKeywords],
     ) -> LocalizeResult:
         """Localize one scan ((N, 3) or organized (B, C, 3) float metres, sensor frame).
 
+        ``encoding`` (None: automatic), ``bandwidth_kbps``, ``prepare`` (crop and reduce for
+        the map, default True), ``timeout`` and ``map_version`` (pin one) shape the call.
         ``gravity`` is the IMU's down vector in the sensor frame, or give ``roll_pitch_deg``
         (roll, pitch of a Z-Y-X attitude) instead; ``gravity_sigma_deg`` is its 1-sigma.
         Without either the server estimates gravity from the scan (``gravity_source``).
@@ -124,59 +111,36 @@ class Client(ClientBase):
         after that; ``ranges`` (beams, columns) metres spare measuring them from the points.
         A server that answers that it lacks them (restarted) gets the scan again with them,
         once; ``bytes_sent`` then counts both requests."""
-        prior = gravity_message(gravity, roll_pitch_deg, gravity_sigma_deg)  # bad input fails here
-        near = pose_prior_message(pose_prior, pose_sigma_m, pose_yaw_deg, pose_yaw_sigma_deg)
-        motion = motion_message(angular_rate, velocity)
-        query = Query(map_id, encoding, bandwidth_kbps, prepare, map_version, prior, near, motion)
-        info = self.get_map(map_id, timeout=timeout) if prepare else None
+        query = Query.of(map_id, kw)  # bad input fails here
+        info = self.get_map(map_id, timeout=query.timeout) if query.prepare else None
         call = self._localize_call(query, points, info, request_id, sensor, ranges)
         req = call.request()
         t0 = time.perf_counter()
         try:
-            resp = self._call(self._stub.Localize, req, timeout, map_id)
+            resp = self._call(self._stub.Localize, req, query.timeout, map_id)
         except PreconditionError as err:
             if not call.resend(err):
                 raise
-            resp = self._call(self._stub.Localize, call.request(), timeout, map_id)
+            resp = self._call(self._stub.Localize, call.request(), query.timeout, map_id)
         return call.result(resp, (time.perf_counter() - t0) * 1000.0)
 
     def localize_stream(
-        self,
-        map_id: str,
-        scans: Iterable[ScanInput],
-        *,
-        encoding: str | None = None,
-        bandwidth_kbps: float | None = None,
-        prepare: bool = True,
-        window: int = 8,
-        timeout: float | None = None,
-        map_version: str = "",
-        gravity: Sequence[float] | None = None,
-        roll_pitch_deg: Sequence[float] | None = None,
-        gravity_sigma_deg: float = 1.0,
-        pose_prior: Sequence[float] | None = None,
-        pose_sigma_m: float | None = None,
-        pose_yaw_deg: float | None = None,
-        pose_yaw_sigma_deg: float | None = None,
-        angular_rate: Sequence[float] | None = None,
-        velocity: Sequence[float] | None = None,
+        self, map_id: str, scans: Iterable[ScanInput], *, window: int = 8, **kw: Unpack[QueryKeywords]
     ) -> Iterator[StreamItem]:
         """Stream scans (arrays, or ``(request_id, points)`` pairs) and yield one answer per scan,
-        in the order the answers arrive. When the link drops mid-stream, a new stream is opened
-        and only the scans without an answer are sent again: every scan gets exactly one
-        answer. ``window`` bounds the scans in flight; ``timeout`` is how long a sent scan
-        may wait for its answer before the stream counts as stalled and reconnects."""
-        prior = gravity_message(gravity, roll_pitch_deg, gravity_sigma_deg)  # one prior for every scan
-        # The pose prior goes with the first scan only (StreamRequests).
-        near = pose_prior_message(pose_prior, pose_sigma_m, pose_yaw_deg, pose_yaw_sigma_deg)
-        motion = motion_message(angular_rate, velocity)
-        query = Query(map_id, encoding, bandwidth_kbps, prepare, map_version, prior, near, motion)
-        info = self.get_map(map_id, timeout=timeout) if prepare else None
+        in the order the answers arrive; the keywords are ``localize``'s, one prior for every
+        scan. When the link drops, the replica dies or the router resets the stream mid-way,
+        a new stream is opened and only the scans without an answer are sent again, for as
+        long as ``retry_budget_s`` allows: every scan gets exactly one answer. ``window``
+        bounds the scans in flight; ``timeout`` is how long a sent scan may wait for its
+        answer before the stream counts as stalled and reconnects."""
+        query = Query.of(map_id, kw)  # one prior for every scan; the pose prior with the first only
+        info = self.get_map(map_id, timeout=query.timeout) if query.prepare else None
         stream = ResumableStream(
             open_call=lambda requests: self._stub.LocalizeStream(requests, metadata=self._routed(map_id)),
             build=self._stream_requests(query, info),
             scans=scans,
-            core=self._stream_core(window, timeout),
+            core=self._stream_core(window, query.timeout),
         )
         yield from stream.run()
 

@@ -2,16 +2,16 @@
 
 ``StreamCore`` keeps the books of one resumable localization stream: which scans are
 unanswered, which go (again) on the next stream, what an answer or the end of a stream
-means, and when a broken stream is reopened or given up. ``UnaryRetry`` decides how long a
-unary call waits before its next try. Neither sleeps, reads a clock nor touches a socket:
-the drivers (``stream.ResumableStream`` with threads, ``aio._AsyncResumableStream`` with
-tasks, and the two clients' ``_call``) pass in events and the time, and act on the answer.
+means, and when a broken stream is reopened or given up. ``Retries`` decides how long a
+unary call or a broken stream waits before its next try, within one time budget. Neither
+sleeps, reads a clock nor touches a socket: the drivers (``stream.ResumableStream`` with
+threads, ``aio._AsyncResumableStream`` with tasks, and the two clients' ``_call``) pass in
+events and the time, and act on the answer.
 The core is not thread-safe; the threaded driver holds its lock around every call.
 """
 
 from __future__ import annotations
 
-import random
 from collections import OrderedDict, deque
 from dataclasses import dataclass
 from typing import Any
@@ -19,7 +19,7 @@ from typing import Any
 import grpc
 
 from soar_client.errors import BadScanError, SoarError, UnavailableError, from_rpc_error, from_status_number
-from soar_client.link import Backoff, is_retryable, is_transport_reset, retry_delay
+from soar_client.link import is_retryable, is_stream_break
 from soar_client.options import ClientOptions
 from soar_client.results import StreamItem, result_from_proto
 
@@ -49,28 +49,30 @@ Action = Continue | Reconnect | Fail
 CONTINUE = Continue()
 
 
-class UnaryRetry:
-    """Retries of one unary call: UNAVAILABLE only, bounded by count and by time budget."""
+class Retries:
+    """Tries again after failures, bounded by count (``retries``) and by time
+    (``retry_budget_s`` from the first failure): a unary call's, and a stream's reconnects
+    since its last answer, so both ride out the same outage."""
 
     def __init__(self, options: ClientOptions, started: float) -> None:
         self._options = options
         self._started = started
         self.attempt = 0
 
-    def after(self, code: grpc.StatusCode | None, now: float) -> float | None:
-        """Seconds to wait before trying again after a failure with ``code``, or None: give up."""
-        if not is_retryable(code):
+    def wait(self, now: float) -> float | None:
+        """Seconds to wait before trying again, or None: give up. The wait never ends past
+        the budget, but the last try is made inside it; the budget, not the count, is what
+        spans an outage."""
+        o = self._options
+        remaining = o.retry_budget_s - (now - self._started)
+        if (o.retries is not None and self.attempt >= o.retries) or remaining <= 0:
             return None
-        wait = retry_delay(
-            self.attempt,
-            now - self._started,
-            retries=self._options.retries,
-            budget_s=self._options.retry_budget_s,
-            backoff=self._options.backoff,
-        )
-        if wait is not None:
-            self.attempt += 1
-        return wait
+        self.attempt += 1
+        return min(o.backoff.delay(self.attempt - 1), remaining)
+
+    def after(self, code: grpc.StatusCode | None, now: float) -> float | None:
+        """A unary call's wait after a failure with ``code`` (UNAVAILABLE only), or None."""
+        return self.wait(now) if is_retryable(code) else None
 
 
 class StreamCore:
@@ -78,22 +80,12 @@ class StreamCore:
     request_id arrives; a reopened stream sends every unanswered scan first, in order; a
     response for a scan already answered is dropped, so each scan gets one answer."""
 
-    def __init__(
-        self,
-        *,
-        window: int,
-        answer_timeout: float,
-        retries: int,
-        backoff: Backoff,
-        rng: random.Random | None = None,
-    ) -> None:
+    def __init__(self, options: ClientOptions, *, window: int, answer_timeout: float) -> None:
         if window < 1:
             raise ValueError("window must be >= 1")
+        self.options = options
         self.window = window
         self.answer_timeout = answer_timeout
-        self.retries = retries
-        self.backoff = backoff
-        self._rng = rng
         self.attempt = 0  # the stream now open; events of older ones are stale
         self.input_done = False
         self._unanswered: OrderedDict[str, tuple[Any, int]] = OrderedDict()  # rid -> (request, bytes)
@@ -101,7 +93,7 @@ class StreamCore:
         self._outbox: deque[str] = deque()
         self._sent_at: dict[str, float] = {}
         self._local: deque[StreamItem] = deque()  # answered on this side, not yet yielded
-        self._failures = 0  # consecutive broken streams without an answer in between
+        self._retries: Retries | None = None  # reconnects since the first break after an answer
 
     # ---- the caller's scans ---------------------------------------------------------------
 
@@ -152,7 +144,7 @@ class StreamCore:
         if entry is None:
             return None
         self._answered.add(rid)
-        self._failures = 0
+        self._retries = None
         latency = (now - self._sent_at.pop(rid, now)) * 1000.0
         nbytes = entry[1]
         if resp.WhichOneof("outcome") == "error":
@@ -165,33 +157,41 @@ class StreamCore:
         """An item answered on this side (duplicate id, unencodable scan), in order."""
         return self._local.popleft() if self._local else None
 
-    def stream_ended(self, attempt: int, error: grpc.RpcError | None) -> Action:
+    def stream_ended(self, attempt: int, error: grpc.RpcError | None, now: float) -> Action:
         """Stream ``attempt`` ended, cleanly (``error`` None) or with an RPC error."""
         if attempt != self.attempt:
             return CONTINUE  # an older stream, already replaced
         if error is None:
             if self.input_done and not self._unanswered:
                 return CONTINUE  # done; what is left to yield is local
-            return self._broken(UnavailableError("UNAVAILABLE: stream ended with scans unanswered"))
-        if is_retryable(error.code()) or is_transport_reset(error):
+            return self._broken(UnavailableError("UNAVAILABLE: stream ended with scans unanswered"), now)
+        if is_stream_break(error):
             # Resending is safe: answers are paired by request id and the unanswered ones resent.
-            return self._broken(from_rpc_error(error))
+            return self._broken(from_rpc_error(error), now)
         return Fail(from_rpc_error(error))
+
+    def cancelled_here(self, attempt: int) -> Action:
+        """Stream ``attempt`` was cancelled by this process (the caller closed the channel):
+        never resumed. grpc.aio reports it so, not as an RpcError."""
+        if attempt != self.attempt:
+            return CONTINUE  # the driver cancelled a stream it replaced
+        return Fail(SoarError("CANCELLED: the stream was cancelled here", grpc.StatusCode.CANCELLED))
 
     def tick(self, now: float) -> Action:
         """Time passed without an event: a scan waiting past the answer timeout breaks the stream."""
         oldest = min(self._sent_at.values(), default=None)
         if oldest is not None and now - oldest > self.answer_timeout:
             stalled = f"UNAVAILABLE: no answer within {self.answer_timeout:.1f} s"
-            return self._broken(UnavailableError(stalled))
+            return self._broken(UnavailableError(stalled), now)
         return CONTINUE
 
-    def _broken(self, error: SoarError) -> Action:
-        if self._failures >= self.retries:
-            return Fail(error)
-        delay = self.backoff.delay(self._failures, self._rng)
-        self._failures += 1
-        return Reconnect(delay)
+    def _broken(self, error: SoarError, now: float) -> Action:
+        """Reconnect after a backoff while the retries and their budget last, counted from
+        the first break since the last answer (an outage), as a unary call's from its first try."""
+        if self._retries is None:
+            self._retries = Retries(self.options, now)
+        wait = self._retries.wait(now)
+        return Fail(error) if wait is None else Reconnect(wait)
 
     def reopen(self) -> int:
         """A new stream: every unanswered scan is queued again, oldest first. Returns its attempt."""

@@ -17,11 +17,10 @@ KEEPALIVE_TIMEOUT_MS = 10_000
 INITIAL_RECONNECT_BACKOFF_MS = 100
 MAX_RECONNECT_BACKOFF_MS = 2_000
 MAX_MESSAGE_BYTES = 32 * 1024 * 1024
-# Total time a unary call keeps retrying UNAVAILABLE: a replica restart takes a few seconds
-# to answer again (about 4.4 s seen), so 10 s rides one out with room for a slow one.
+# Total time a unary call keeps retrying UNAVAILABLE, and a broken stream reconnecting: a
+# replica restart takes a few seconds to answer again (about 4.4 s seen), so 10 s rides one
+# out with room for a slow one.
 RETRY_BUDGET_S = 10.0
-# Consecutive reconnects of a stream without an answer in between, when `retries` is None.
-STREAM_RETRIES = 3
 
 
 def channel_options(
@@ -73,28 +72,35 @@ def is_retryable(code: grpc.StatusCode | None) -> bool:
     return code == grpc.StatusCode.UNAVAILABLE
 
 
-# What grpc-core reports when the transport under a stream breaks (a reset connection, an
-# RST_STREAM): INTERNAL by the HTTP/2 mapping, though no server answered anything.
-TRANSPORT_RESETS = ("Internal error from Core", "RST_STREAM")
+# What grpc-core reports when the transport under a stream breaks, though no server answered
+# anything: a reset connection or an RST_STREAM (INTERNAL by the HTTP/2 mapping), or a router
+# ending the stream without a status when its replica's connection dropped (UNKNOWN).
+TRANSPORT_RESETS = ("Internal error from Core", "RST_STREAM", "Stream removed")
+
+
+# grpc's details of a call this process cancelled itself: cancel(), or the caller closing
+# the channel. (grpc.aio's read() raises asyncio.CancelledError for those: aio._read.)
+LOCAL_CANCELS = ("Locally cancelled by application!", "Channel closed!")
+
+
+def _code_details(error: grpc.RpcError) -> tuple[grpc.StatusCode | None, str]:
+    code = error.code() if hasattr(error, "code") else None
+    return code, (error.details() if hasattr(error, "details") else "") or ""
 
 
 def is_transport_reset(error: grpc.RpcError) -> bool:
-    """A stream ended by its link rather than by a server (INTERNAL from the transport itself)."""
-    code = error.code() if hasattr(error, "code") else None
-    details = (error.details() if hasattr(error, "details") else "") or ""
-    return code == grpc.StatusCode.INTERNAL and any(s in details for s in TRANSPORT_RESETS)
+    """A stream ended by its link rather than by a server (INTERNAL or UNKNOWN from the transport)."""
+    code, details = _code_details(error)
+    transport = code in (grpc.StatusCode.INTERNAL, grpc.StatusCode.UNKNOWN)
+    return transport and any(s in details for s in TRANSPORT_RESETS)
 
 
-def retry_delay(
-    attempt: int, elapsed_s: float, *, retries: int | None, budget_s: float, backoff: Backoff
-) -> float | None:
-    """Seconds to wait before retry number `attempt` (0-based), or None to give up: after
-    `retries` retries (None: no count limit), or when the wait would end past `budget_s`
-    seconds since the first try. The budget, not the count, is what spans an outage."""
-    if retries is not None and attempt >= retries:
-        return None
-    remaining = budget_s - elapsed_s
-    if remaining <= 0:
-        return None
-    # Never sleep past the budget, but do make the last try inside it.
-    return min(backoff.delay(attempt), remaining)
+def is_stream_break(error: grpc.RpcError) -> bool:
+    """A stream ended by its link or its replica going away, not by a verdict on it, so it
+    is resumed: UNAVAILABLE, a transport reset, or CANCELLED that this process did not
+    cause. A router answers its replica's death with RST_STREAM(CANCEL), which grpc reports
+    as CANCELLED; a server shutting down cancels its streams the same way."""
+    code, details = _code_details(error)
+    if code == grpc.StatusCode.CANCELLED:
+        return not any(s in details for s in LOCAL_CANCELS)
+    return is_retryable(code) or is_transport_reset(error)

@@ -6,7 +6,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-from soar_client.link import KEEPALIVE_TIME_MS, KEEPALIVE_TIMEOUT_MS, RETRY_BUDGET_S, STREAM_RETRIES, Backoff
+from soar_client.link import KEEPALIVE_TIME_MS, KEEPALIVE_TIMEOUT_MS, RETRY_BUDGET_S, Backoff
 
 
 @dataclass(frozen=True)
@@ -17,8 +17,11 @@ class ClientOptions:
     keywords (on top of ``options`` when both are given)."""
 
     timeout: float = 5.0  # deadline of each call, seconds; a stream's answer timeout
-    retries: int | None = None  # None: as many as retry_budget_s allows
-    retry_budget_s: float = RETRY_BUDGET_S  # total time a unary call retries UNAVAILABLE
+    # None: as many as retry_budget_s allows; for a stream, reconnects without an answer between
+    retries: int | None = None
+    # total time a unary call retries UNAVAILABLE, and a broken stream reconnects (from the
+    # first break after its last answer)
+    retry_budget_s: float = RETRY_BUDGET_S
     token: str | None = None  # bearer token sent as `authorization` metadata
     tls: bool = False
     root_certificates: bytes | None = None  # PEM; implies TLS
@@ -50,11 +53,6 @@ class ClientOptions:
             changes["backoff"] = Backoff()
         base = options or cls()
         return dataclasses.replace(base, **changes) if changes else base
-
-    @property
-    def stream_retries(self) -> int:
-        """Consecutive stream reconnects allowed: ``retries``, or a fixed default when None."""
-        return STREAM_RETRIES if self.retries is None else self.retries
 
     @property
     def metadata(self) -> tuple[tuple[str, str], ...]:

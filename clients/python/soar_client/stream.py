@@ -1,11 +1,12 @@
 """A bidirectional localization stream that survives link drops (blocking, threads).
 
 Every scan the caller hands in is *unanswered* until a response with its request_id
-arrives. When the stream breaks with UNAVAILABLE (or stalls past the answer timeout), a new
-stream is opened and every unanswered scan is sent again, in order, before new ones. A
-response whose request_id has already been answered is dropped, so each scan gets exactly
-one answer however many times the link was cut. The bookkeeping and every decision are
-``core.StreamCore``'s; this module is the threads around it.
+arrives. When the stream breaks (UNAVAILABLE, a reset link, CANCELLED by a router or a
+server, or a stall past the answer timeout), a new stream is opened and every unanswered
+scan is sent again, in order, before new ones. A response whose request_id has already been
+answered is dropped, so each scan gets exactly one answer however many times the link was
+cut. The bookkeeping and every decision are ``core.StreamCore``'s; this module is the
+threads around it.
 """
 
 from __future__ import annotations
@@ -175,7 +176,7 @@ class ResumableStream:
                         self._cond.notify_all()  # room for the feeder
                         action = None
                     elif kind == "end":
-                        item, action = None, core.stream_ended(attempt, value)
+                        item, action = None, core.stream_ended(attempt, value, time.monotonic())
                     elif kind == "tick":
                         item, action = None, core.tick(time.monotonic())
                     else:
