@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import subprocess
 from pathlib import Path
@@ -88,7 +89,9 @@ def main() -> None:
     out = {
         "command": f"python bench/latency.py --scans {args.scans}",
         "commit": commit,
-        "machine": f"{platform.machine()}, {__import__('os').cpu_count()} cores",
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+        # Timings mean something only on an idle machine: what it was doing just before.
+        "load_average_before": [round(v, 2) for v in os.getloadavg()],
         "map": {"version": model.version, "bytes": size, "mb": size / 1e6},
         "configs": {},
         "previous": previous,
