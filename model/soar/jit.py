@@ -1,17 +1,10 @@
 """The route's compiled loops: numba's ``njit`` with the settings every kernel shares.
 
-Why numba (measured in docs/design.md): the descriptors, RANSAC scoring and refinement are loops
-over a few thousand points that numpy can only run as many whole-array passes with temporaries;
-compiled, each is one pass. numba is a wheel on PyPI (no compiler at install time), and its
-kernels are plain Python that reads like the numpy it replaced.
-
-- ``nogil``: the service runs localizations on worker threads; a kernel releases the GIL so two
-  workers use two cores.
-- no ``fastmath``: the same float operations in the same order as written, so the results do not
-  depend on the CPU's vector width (the tests run with numpy's SIMD narrowed too).
-- ``cache``: compiled code is written beside the sources, or under ``NUMBA_CACHE_DIR``; where
-  neither is writable (a read-only image without that variable) the kernels compile on first
-  use instead, which the map's warm-up query pays.
+numba (a PyPI wheel, no compiler at install) turns the loops over a few thousand points that
+numpy ran as many whole-array passes into one pass each. ``nogil``: two service workers use two
+cores. No fastmath: the float operations stay in the order written, so results do not depend on
+the CPU's vector width. ``cache``: compiled code goes beside the sources or under
+``NUMBA_CACHE_DIR``; where neither is writable the kernels compile at the warm-up query.
 """
 
 from __future__ import annotations

@@ -16,7 +16,7 @@ from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -315,46 +315,6 @@ class MapModel(ManifestFacts):
         self.localize(synthetic_scan(max(self.config.scan.min_points, 4000), seed=0))
 
 
-class ServedMap(Protocol):
-    """What the service, evaluation and the CLI use of a loaded map, single or tiled."""
-
-    path: Path
-    manifest: dict[str, Any]
-    confidence_threshold: float
-
-    @property
-    def map_id(self) -> str: ...
-    @property
-    def version(self) -> str: ...
-    @property
-    def voxel_size(self) -> float: ...
-    @property
-    def sensor(self) -> dict[str, Any]: ...
-    @property
-    def metrics(self) -> dict[str, float]: ...
-    @property
-    def config_name(self) -> str: ...
-    @property
-    def model_bytes(self) -> int: ...
-    @property
-    def pipeline(self) -> Any: ...
-    def memory_bytes(self) -> int: ...
-    def localize(
-        self,
-        points: np.ndarray | PreparedScan,
-        *,
-        deadline: float | None = None,
-        seed: int = 0,
-        gravity: GravityPrior | None = None,
-        gravity_mode: str = "auto",
-        pose_prior: PosePrior | None = None,
-        times: np.ndarray | None = None,
-        motion: Any = None,
-        max_voxels: int | None = None,
-    ) -> Localization: ...
-    def warmup(self) -> None: ...
-
-
 def load_map(version_dir: Path, **kwargs: Any) -> ServedMap:
     """Load and validate one map version; raises MapError with a clear message.
 
@@ -496,17 +456,7 @@ class TiledMap(ManifestFacts):
         return near or [dist[0][1]]
 
     def localize(
-        self,
-        points: np.ndarray | PreparedScan,
-        *,
-        deadline: float | None = None,
-        seed: int = 0,
-        gravity: GravityPrior | None = None,
-        gravity_mode: str = "auto",
-        pose_prior: PosePrior | None = None,
-        times: np.ndarray | None = None,
-        motion: Any = None,
-        max_voxels: int | None = None,
+        self, points: np.ndarray | PreparedScan, *, pose_prior: PosePrior | None = None, **kwargs: Any
     ) -> Localization:
         """The best answer of the tiles searched (success, then confidence, then inliers).
 
@@ -514,25 +464,19 @@ class TiledMap(ManifestFacts):
         first "localized" answer: the tile under the prior almost always holds the scan, so a
         query costs one tile's search however many tiles 3 sigma reaches. Without a prior every
         tile is searched. The scan is prepared once; the prior also goes to each tile (it searches
-        near it first), with the deadline, seed and gravity. ``tiles`` names the tiles searched,
-        the answering one first."""
+        near it first), with ``kwargs`` (deadline, seed, gravity ...). ``tiles`` names the tiles
+        searched, the answering one first."""
         t0 = time.perf_counter()
         names = self.select(pose_prior)
         best, best_key, searched = None, None, []
         first = self.tile(names[0])
         # Prepared once with the first tile's limits (a tiled build gives every tile the same).
+        times, motion, max_voxels = (kwargs.pop(k, None) for k in ("times", "motion", "max_voxels"))
         scan = points
         if not isinstance(scan, PreparedScan):
             scan = prepare_scan(points, first.scan_limits(max_voxels), times=times, motion=motion)
         for name in names:
-            loc = self.tile(name).localize(
-                scan,
-                deadline=deadline,
-                seed=seed,
-                gravity=gravity,
-                gravity_mode=gravity_mode,
-                pose_prior=pose_prior,
-            )
+            loc = self.tile(name).localize(scan, pose_prior=pose_prior, **kwargs)
             searched.append(name)
             key = (bool(loc.success), float(loc.confidence), int(loc.num_inliers))
             if best_key is None or key > best_key:
@@ -549,3 +493,7 @@ class TiledMap(ManifestFacts):
 
     def warmup(self) -> None:
         self.tile(self.tiles[0].name).warmup()
+
+
+# What the service, evaluation and the CLI hold of a loaded map: single or tiled, one interface.
+ServedMap = MapModel | TiledMap
