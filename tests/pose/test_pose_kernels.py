@@ -80,7 +80,9 @@ def test_match_finds_the_nearest_of_seven_voxels_like_a_brute_force_oracle() -> 
             if d2[j] < max_d2:
                 want_ok.append(i)
                 want_vox.append(cands[j])
-        ok, vox = refine._match(p, layer.voxel, layer.keys, layer.face_neighbours, layer.centroid, max_d2)
+        ok, vox = refine._match(
+            p, layer.voxel, layer.key_table, layer.face_neighbours, layer.centroid, max_d2
+        )
         np.testing.assert_array_equal(ok, want_ok)
         np.testing.assert_array_equal(vox, want_vox)
     empty = np.array([index.get(tuple(b), -1) for b in np.floor(p / layer.voxel).astype(np.int64)]) < 0
@@ -88,10 +90,21 @@ def test_match_finds_the_nearest_of_seven_voxels_like_a_brute_force_oracle() -> 
 
 
 def test_normal_equations_match_the_dense_jacobian() -> None:
+    """The compiled residuals, weights, centroid and normal equations against numpy's dense form."""
     rng = np.random.default_rng(6)
-    arm, n = rng.normal(0, 5, (500, 3)), rng.normal(0, 1, (500, 3))
-    w, res = rng.uniform(0, 1, 500), rng.normal(0, 0.3, 500)
-    jac = np.column_stack([np.cross(arm, n), n])
-    h, g = refine._normal_equations(arm, n, w, res)
-    np.testing.assert_allclose(h, jac.T @ (w[:, None] * jac), rtol=1e-12, atol=1e-9)
-    np.testing.assert_allclose(g, jac.T @ (w * res), rtol=1e-12, atol=1e-9)
+    v = 200
+    normal = rng.normal(0, 1, (v, 3))
+    normal = (normal / np.linalg.norm(normal, axis=1, keepdims=True)).astype(np.float32)
+    centroid = rng.normal(0, 20, (v, 3)).astype(np.float32)
+    planarity = rng.uniform(0, 1, v).astype(np.float32)
+    vox = rng.integers(0, v, 500)
+    q = centroid[vox].astype(np.float64) + rng.normal(0, 0.5, (500, 3))
+    n, c = normal[vox].astype(np.float64), centroid[vox].astype(np.float64)
+    res = np.einsum("ij,ij->i", n, q - c)
+    w = planarity[vox] / (1.0 + (res / 0.3) ** 2)
+    m = (w[:, None] * q).sum(0) / w.sum()
+    jac = np.column_stack([np.cross(q - m, n), n])
+    h, g, m_k = refine._normal_equations(q, vox, normal, centroid, planarity, 0.3)
+    np.testing.assert_allclose(m_k, m, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(h, jac.T @ (w[:, None] * jac), rtol=1e-10, atol=1e-8)
+    np.testing.assert_allclose(g, jac.T @ (w * res), rtol=1e-10, atol=1e-8)

@@ -1,21 +1,11 @@
 """The confidence of tracking answers registered from a pose prior, calibrated at build time.
 
-A registration (``CellPipeline.register``) has no RANSAC: its statistics are the refinement's
-(matches, the share of the scan on the surface, the residual, how well the planes pin the
-translation). Those mean something else than a global solve's, so its answers get a model of
-their own, fitted like the global one (``Confidence.fit_auto``) on the map's held-out frames,
-each registered from priors a drone would send:
-
-- near: the true position off by a metre or two and the heading by a few degrees (a stream's
-  last fix, a GNSS fix gone stale);
-- far: off by 6-12 m and 10-30 degrees, beyond what the refinement's first stage reaches (a
-  fast drone's last fix): answers that converge there are mostly wrong;
-- a heading 180 degrees off (a compass flipped, a stream's fix confused);
-- mirrored decoys of the frames from the near prior, whose poses are all wrong.
-
-Each with the frame's IMU gravity and with the scan's own estimate. The labels are the truth
-(5 m, 5 degrees); a prior whose registration the gates refuse adds nothing (the global search
-answers those).
+A registration (``CellPipeline.register``) has no RANSAC, so its answers get a model of their
+own, fitted like the global one on the map's held-out frames, each registered (IMU and scan
+gravity) from the priors a drone sends: ``near`` (a stream's last fix), ``far`` (beyond the
+refinement's reach: what converges there is mostly wrong), ``flipped`` (heading 180 degrees
+off), and mirrored decoys, all wrong. Labels are the truth (5 m, 5 degrees); a registration the
+gates refuse adds nothing (the global search answers those).
 """
 
 from __future__ import annotations

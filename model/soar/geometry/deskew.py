@@ -14,7 +14,6 @@ The simulator casts its rays with the same model (``sweep_poses``), so the two c
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -43,10 +42,6 @@ class SweepMotion:
             )
         object.__setattr__(self, "angular", tuple(float(x) for x in w))
         object.__setattr__(self, "velocity", tuple(float(x) for x in v))
-
-    @property
-    def is_still(self) -> bool:
-        return not any(self.angular) and not any(self.velocity)
 
 
 def rotations(times: np.ndarray, angular: np.ndarray) -> np.ndarray:
@@ -95,11 +90,3 @@ def deskew(points: np.ndarray, times: np.ndarray, motion: Any) -> np.ndarray:
     rot, trans = sweep_poses(t, motion)
     out = np.einsum("nij,nj->ni", rot, pts.astype(np.float64)) + trans
     return out.astype(pts.dtype, copy=False)
-
-
-def sweep_span_deg(times: np.ndarray, motion: SweepMotion) -> float:
-    """How far the sensor turns over the sweep, in degrees (for logs and reports)."""
-    t = np.asarray(times, dtype=np.float64)
-    if t.size == 0:
-        return 0.0
-    return math.degrees(float(np.linalg.norm(motion.angular)) * float(t.max() - t.min()))

@@ -6,8 +6,9 @@ of the training flights' points (world frame, relative to the scene centre), the
 integer index, the centroid inside it and the normal of the points around it (the
 smallest eigenvector of the 3x3x3-voxel neighbourhood's scatter), all quantised: 6 + 3 +
 3 bytes a voxel, compressed in ``surface.npz``. Lookup is a binary search over sorted
-int64 keys (numpy only). Loaded with a cache key, the decoded arrays are memory-mapped from
-a cache shared by the processes that serve the map (``soar.geometry.surface_cache``).
+int64 keys, or for refinement a hash table of them (``key_table``). Loaded with a cache key,
+the decoded arrays are memory-mapped from a cache shared by the processes that serve the map
+(``soar.geometry.surface_cache``).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from soar.geometry import surface_cache
+from soar.jit import njit
 from soar.package import sha256_file
 
 KEY_BITS = 21  # per axis: +-1,048 km at 1 m voxels
@@ -32,6 +34,29 @@ FACES = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0
 def voxel_keys(ijk: np.ndarray) -> np.ndarray:
     u = (ijk + _OFFSET).astype(np.int64)
     return (u[:, 0] << (2 * KEY_BITS)) | (u[:, 1] << KEY_BITS) | u[:, 2]
+
+
+HASH = np.uint64(0x9E3779B97F4A7C15)  # Fibonacci hashing: the golden ratio's 64-bit fraction
+
+
+@njit
+def hash_slot(key: int, shift: int) -> np.int64:
+    # In uint64 the product wraps as the hash wants; back in int64 before any mixed arithmetic
+    # (numba makes int64 with uint64 a float).
+    return np.int64((np.uint64(key) * HASH) >> np.uint64(shift))
+
+
+@njit
+def _build_table(keys: np.ndarray, bits: int) -> tuple[np.ndarray, np.ndarray]:
+    slot_key = np.full(1 << bits, -1, dtype=np.int64)
+    slot_idx = np.full(1 << bits, -1, dtype=np.int32)
+    mask = (1 << bits) - 1
+    for i in range(len(keys)):
+        j = hash_slot(keys[i], 64 - bits)
+        while slot_key[j] != -1:  # linear probing; the table is at most half full
+            j = (j + 1) & mask
+        slot_key[j], slot_idx[j] = keys[i], i
+    return slot_key, slot_idx
 
 
 @dataclass
@@ -57,6 +82,18 @@ class SurfaceLayer:
                 pos = np.minimum(np.searchsorted(self.keys, k), len(self.keys) - 1)
                 cached[:, j] = np.where(self.keys[pos] == k, pos, -1)
             self._faces = cached
+        return cached
+
+    @property
+    def key_table(self) -> tuple[np.ndarray, np.ndarray, int]:
+        """(slot keys, -1 where empty; slot voxel index; hash shift): an open-addressing table of
+        the keys, built on first use, so a lookup costs a probe or two instead of a binary search
+        whose first steps miss the cache (``soar.pose.refine``)."""
+        cached = getattr(self, "_table", None)
+        if cached is None:
+            bits = max(4, int(np.ceil(np.log2(max(len(self.keys), 1) * 2))))
+            cached = (*_build_table(self.keys, bits), 64 - bits)
+            self._table = cached
         return cached
 
     def lookup(self, points: np.ndarray) -> np.ndarray:

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from soar.geometry.descriptors import voxel_centroids
-from soar.geometry.surface import FACES, SurfaceLayer, voxel_keys
+from soar.geometry.surface import FACES, SurfaceLayer, hash_slot, voxel_keys
 from soar.jit import njit
 from soar.manifest_params import ManifestParams
 
@@ -54,22 +54,34 @@ _voxel_keys, _FACE_STEP = njit(voxel_keys), voxel_keys(FACES) - voxel_keys(np.ze
 
 
 @njit
-def _find(keys: np.ndarray, key: int) -> int:
-    i = int(np.searchsorted(keys, key))  # binary search in the sorted keys; -1 where absent
-    return i if i < len(keys) and keys[i] == key else -1
+def _find(slot_key: np.ndarray, slot_idx: np.ndarray, shift: int, key: int) -> int:
+    """The voxel index of ``key`` in the layer's hash table (SurfaceLayer.key_table), -1 where absent."""
+    j, mask = hash_slot(key, shift), len(slot_key) - 1
+    while slot_key[j] != -1:
+        if slot_key[j] == key:
+            return slot_idx[j]
+        j = (j + 1) & mask
+    return -1
 
 
 @njit
 def _match(
-    p: np.ndarray, voxel: float, keys: np.ndarray, faces: np.ndarray, centroid: np.ndarray, max_d2: float
+    p: np.ndarray, voxel: float, table: tuple, faces: np.ndarray, centroid: np.ndarray, max_d2: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """(point indices, voxel indices): each point's nearest centroid among the voxel it falls in and
     that voxel's six face neighbours (``faces``), where one lies within sqrt(max_d2). One pass."""
+    sk, si, shift = table
     k0, vox = _voxel_keys(np.floor(p / voxel).astype(np.int64)), np.full(len(p), -1, dtype=np.int64)
     for i in range(len(p)):
-        pos, best, x, y, z = _find(keys, k0[i]), max_d2, p[i, 0], p[i, 1], p[i, 2]
+        pos, best, x, y, z = _find(sk, si, shift, k0[i]), max_d2, p[i, 0], p[i, 1], p[i, 2]
         for f in range(7):  # the voxel, then its faces: from the table where the voxel is occupied
-            v = pos if f == 0 else faces[pos, f - 1] if pos >= 0 else _find(keys, k0[i] + _FACE_STEP[f - 1])
+            v = (
+                pos
+                if f == 0
+                else faces[pos, f - 1]
+                if pos >= 0
+                else _find(sk, si, shift, k0[i] + _FACE_STEP[f - 1])
+            )
             if v >= 0:
                 d2 = (x - centroid[v, 0]) ** 2 + (y - centroid[v, 1]) ** 2 + (z - centroid[v, 2]) ** 2
                 if d2 < best:  # strict: the first of equal distances, as argmin took
@@ -79,18 +91,39 @@ def _match(
 
 @njit
 def _normal_equations(
-    arm: np.ndarray, n: np.ndarray, w: np.ndarray, res: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """(J^T W J, J^T W r) of J = [arm x n, n] (N, 6), accumulated in one pass with no J array."""
+    q: np.ndarray,
+    vox: np.ndarray,
+    normal: np.ndarray,
+    centroid: np.ndarray,
+    planarity: np.ndarray,
+    cauchy: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(J^T W J, J^T W r, the weighted centroid m) of the point-to-plane residuals r = n . (q - c),
+    J = [(q - m) x n, n], W = planarity x Cauchy weight: two passes, no per-point arrays."""
+    n_pts = len(q)
+    res, w = np.empty(n_pts), np.empty(n_pts)
+    m, ws = np.zeros(3), 0.0
+    for i in range(n_pts):
+        v = vox[i]
+        r = 0.0
+        for a in range(3):
+            r += np.float64(normal[v, a]) * (q[i, a] - np.float64(centroid[v, a]))
+        res[i], w[i] = r, planarity[v] / (1.0 + (r / cauchy) ** 2)
+        ws += w[i]
+        for a in range(3):
+            m[a] += w[i] * q[i, a]
+    m /= max(ws, 1e-9)
     h, g = np.zeros((6, 6)), np.zeros(6)
-    for i in range(len(arm)):
-        (ax, ay, az), (nx, ny, nz) = (arm[i, 0], arm[i, 1], arm[i, 2]), (n[i, 0], n[i, 1], n[i, 2])
-        row = (ay * nz - az * ny, az * nx - ax * nz, ax * ny - ay * nx, nx, ny, nz)  # as np.cross
+    for i in range(n_pts):
+        v = vox[i]
+        ax, ay, az = q[i, 0] - m[0], q[i, 1] - m[1], q[i, 2] - m[2]
+        nx, ny, nz = np.float64(normal[v, 0]), np.float64(normal[v, 1]), np.float64(normal[v, 2])
+        row = (ay * nz - az * ny, az * nx - ax * nz, ax * ny - ay * nx, nx, ny, nz)  # (arm x n, n)
         for a in range(6):
             g[a] += row[a] * (w[i] * res[i])
             for b in range(6):
                 h[a, b] += row[a] * (w[i] * row[b])
-    return h, g
+    return h, g, m
 
 
 def _step(
@@ -104,11 +137,7 @@ def _step(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """One weighted Gauss-Newton step on the matched points q (world, relative to the centre):
     (R', t', the rotation vector and the translation it applied)."""
-    n, c = layer.normal[vox].astype(np.float64), layer.centroid[vox].astype(np.float64)
-    res = np.einsum("ij,ij->i", n, q - c)
-    w = layer.planarity[vox] / (1.0 + (res / cauchy) ** 2)
-    m = (w[:, None] * q).sum(0) / max(w.sum(), 1e-9)
-    h, g = _normal_equations(q - m, n, w, res)  # d r / d omega = arm x n
+    h, g, m = _normal_equations(q, vox, layer.normal, layer.centroid, layer.planarity, cauchy)
     s = 2 if four_dof else 0  # 4-DoF: of the rotation only the yaw column
     delta = -np.linalg.solve(h[s:, s:] + 1e-6 * np.eye(6 - s), g[s:])
     omega = np.array([0.0, 0.0, delta[0]]) if four_dof else delta[:3]
@@ -153,7 +182,9 @@ def refine_pose(
     while it < len(schedule):
         d_max = schedule[it]
         p = pts @ r.T + t
-        matched, vox = _match(p, layer.voxel, layer.keys, layer.face_neighbours, layer.centroid, d_max**2)
+        matched, vox = _match(
+            p, layer.voxel, layer.key_table, layer.face_neighbours, layer.centroid, d_max**2
+        )
         if len(matched) < params.min_matches:
             stats["refine_reason"] = 1.0
             return np.asarray(pose, dtype=np.float64), stats | {"refine_matches": float(len(matched))}
@@ -168,7 +199,7 @@ def refine_pose(
             while it < len(schedule) and schedule[it] == d_max:
                 it += 1
     p = pts @ r.T + t
-    matched, vox = _match(p, layer.voxel, layer.keys, layer.face_neighbours, layer.centroid, max_d2)
+    matched, vox = _match(p, layer.voxel, layer.key_table, layer.face_neighbours, layer.centroid, max_d2)
     res = np.abs(np.einsum("ij,ij->i", layer.normal[vox], p[matched] - layer.centroid[vox]))
     out = np.eye(4)
     out[:3, :3], out[:3, 3] = r, t + centre
