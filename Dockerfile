@@ -20,7 +20,8 @@ RUN pip wheel --no-deps --wheel-dir /wheels ./clients/python .
 # ---- the service ------------------------------------------------------------------------
 FROM ${PYTHON_IMAGE} AS runtime
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 \
-    SOAR_HOST=0.0.0.0 SOAR_LOG_FORMAT=json SOAR_CACHE_DIR=/var/cache/soar
+    SOAR_HOST=0.0.0.0 SOAR_LOG_FORMAT=json SOAR_CACHE_DIR=/var/cache/soar \
+    NUMBA_CACHE_DIR=/var/cache/soar/numba
 # tini as PID 1: it forwards SIGTERM to the service (which drains) and reaps zombies.
 RUN apt-get update && apt-get install -y --no-install-recommends tini \
     && rm -rf /var/lib/apt/lists/*
@@ -28,7 +29,8 @@ RUN apt-get update && apt-get install -y --no-install-recommends tini \
 RUN --mount=type=bind,from=wheels,source=/wheels,target=/wheels \
     pip install /wheels/*.whl \
     && rm -f "$(python -c 'import soar, os; print(os.path.dirname(soar.__file__))')/assets/demo_checkpoint.pt"
-# The decoded surface layers' cache (memory-mapped); Kubernetes mounts an emptyDir over it.
+# The decoded surface layers' cache (memory-mapped) and the compiled loops' (soar.jit: the
+# packages are read-only to the service's user); Kubernetes mounts an emptyDir over it.
 RUN useradd --uid 10001 --no-create-home --shell /usr/sbin/nologin soar \
     && install -d -o 10001 -g 10001 /var/cache/soar
 USER 10001
