@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from soar_client.cli import _query_args, parse_args
@@ -25,3 +27,15 @@ def test_negative_first_values_are_values_not_options() -> None:
     assert parse_args(["localize", "--map", "d", "--gravity=-1,0,0", "s.bin"]).gravity == "-1,0,0"
     with pytest.raises(SystemExit):
         parse_args(["localize", "--map", "d", "--gravity", "--json", "s.bin"])
+
+
+def test_json_output_is_json_that_strict_parsers_read() -> None:
+    """`replay --json` wrote Python's bare NaN for an error with no truth (Node's parser refused it)."""
+    from soar_client.cli import json_text
+
+    def strict(constant: str) -> None:
+        raise ValueError(f"not JSON: {constant}")
+
+    row = {"scan": "0001", "error_m": float("nan"), "latency_ms": 12.5, "angles": [1.0, float("inf")]}
+    parsed = json.loads(json_text(row), parse_constant=strict)
+    assert parsed == {"scan": "0001", "error_m": None, "latency_ms": 12.5, "angles": [1.0, None]}

@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import TextIO
+from typing import Any, TextIO
 
 import numpy as np
 
@@ -199,7 +200,7 @@ def cmd_maps(args: argparse.Namespace) -> int:
     with _client(args) as c:
         maps = c.list_maps()
     if args.json:
-        print(json.dumps([m.__dict__ | {"versions": list(m.versions)} for m in maps], indent=2))
+        print(json_text([m.__dict__ | {"versions": list(m.versions)} for m in maps], indent=2))
         return 0
     if not maps:
         print("no maps")
@@ -225,7 +226,7 @@ def cmd_localize(args: argparse.Namespace) -> int:
     with _client(args) as c:
         res = c.localize(args.map, points, **kw)
     if args.json:
-        print(json.dumps(res.to_dict(), indent=2))
+        print(json_text(res.to_dict(), indent=2))
     else:
         _print_result(res, sys.stdout)
     # Exit 0 only for a pose one may act on: UNCERTAIN (a pose below the map's threshold) is 4,
@@ -268,17 +269,33 @@ def cmd_stream(args: argparse.Namespace) -> int:
                 if args.json:
                     line = {"request_id": it.request_id, "ok": it.ok, "bytes_sent": it.bytes_sent}
                     line |= it.result.to_dict() if it.result else {"error": str(it.error)}
-                    sys.stdout.write(json.dumps(line) + "\n")
+                    sys.stdout.write(json_text(line) + "\n")
                 ok = sum(1 for x in items if x.result is not None and x.result.success)
                 bar.update(len(items), f"ok {ok}")
         finally:
             bar.close()
     summary = summarize(items, time.monotonic() - t0)
     if args.json:
-        sys.stdout.write(json.dumps({"summary": summary}) + "\n")
+        sys.stdout.write(json_text({"summary": summary}) + "\n")
     else:
         _table([[k, f"{v:.3f}" if isinstance(v, float) else v] for k, v in summary.items()], sys.stdout)
     return 0 if summary["errors"] == 0 else 3
+
+
+def _finite(obj: Any) -> Any:
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+def json_text(obj: Any, indent: int | None = None) -> str:
+    """JSON that any parser reads: a value that is not a finite number (an error with no truth to
+    measure against) is null, not Python's bare NaN, which JSON has no word for."""
+    return json.dumps(_finite(obj), indent=indent, allow_nan=False)
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
@@ -310,7 +327,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
             row = replay.row_for(it, truth.get(it.request_id))
             rows.append(row)
             if args.json:
-                out.write(json.dumps(row.__dict__) + "\n")
+                out.write(json_text(row.__dict__) + "\n")
             else:
                 replay.print_row(row, out)
     summary = replay.summary(rows, time.monotonic() - t0)
@@ -318,7 +335,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     drawn = replay.plot_trajectory(scans, items, Path(plot))
     summary["plot"] = str(plot) if drawn else "not drawn (matplotlib is not installed)"
     if args.json:
-        out.write(json.dumps({"summary": summary}) + "\n")
+        out.write(json_text({"summary": summary}) + "\n")
     else:
         _table([[k, f"{v:.3f}" if isinstance(v, float) else v] for k, v in summary.items()], out)
     return 0 if all(r.status != "error" for r in rows) else 3
