@@ -109,10 +109,12 @@ class MapRegistry:
         reload_interval_s: float = 0.0,
         head_batch_wait_ms: float = 0.0,
         head_batch_callers: int = 0,
+        ort_threads: int | None = None,
     ) -> None:
         self.store = Path(store)
         # > 0: micro-batch the head (soar_service.batching); the callers: the worker pool's size.
         self._wrap_session = batching.session_wrapper(head_batch_wait_ms, head_batch_callers)
+        self._ort_threads = ort_threads  # None: SOAR_ORT_THREADS, else onnxruntime's own choice
         self.memory_budget_bytes = memory_budget_bytes
         self.reload_interval_s = reload_interval_s
         self._pins = dict(pinned or {})
@@ -232,7 +234,7 @@ class MapRegistry:
                 continue
             try:
                 started = time.monotonic()
-                model = load_map(path, wrap_session=self._wrap_session)
+                model = load_map(path, wrap_session=self._wrap_session, threads=self._ort_threads)
                 check_version_name(model.manifest, version)
                 model.warmup()
             except Exception as exc:  # any broken package must fail this map only

@@ -41,6 +41,7 @@ def build_registry(settings: Settings) -> MapRegistry:
         reload_interval_s=settings.reload_interval_s,
         head_batch_wait_ms=settings.head_batch_wait_ms,
         head_batch_callers=settings.pool_size,
+        ort_threads=settings.ort_threads or max(1, (os.cpu_count() or 1) // settings.pool_size),
     )
 
 

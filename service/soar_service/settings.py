@@ -39,6 +39,10 @@ class Settings(BaseSettings):
     reload_interval_s: float = Field(30.0, ge=0)  # 0 disables polling
 
     pool_size: int = Field(2, ge=1)
+    # onnxruntime threads per map session; 0: the cores shared out among the workers (at least
+    # 1), so pool_size workers do not oversubscribe them (on 2 cores 2 workers x 1 thread served
+    # 37 loc/s at 16 clients, 1 worker x 2 threads 18: bench/results/fleet.json).
+    ort_threads: int = Field(0, ge=0)
     # Requests that may wait for a worker; beyond pool + queue a request is refused at once.
     queue_size: int = Field(8, ge=0)
     # Scans of one stream in flight at once.
