@@ -19,6 +19,7 @@ from soar.metrics import rotation_error, translation_error
 from soar_client.codec import HEADER_BYTES, encode
 from soar_client.proto import localization_pb2 as pb
 from soar_client.proto import localization_pb2_grpc as pb_grpc
+from soar_client.results import result_from_proto
 
 
 @pytest.fixture(scope="module")
@@ -113,6 +114,8 @@ def test_a_served_scan_with_a_1e20_m_and_a_nan_return_localizes_like_the_clean_s
     assert served.status == pb.LOCALIZATION_STATUS_LOCALIZED, served
     assert served.points_dropped == 2 and clean.points_dropped == 0
     assert served.num_points == len(frame.points) + 2
+    # The client's result reads the count too.
+    assert result_from_proto(served).points_dropped == 2
     assert translation_error(_pose(clean.pose.matrix), _pose(served.pose.matrix)) < 1e-6
     reply = httpx.post(
         f"{service.http_url}/v1/maps/{DEMO_MAP_ID}/localize",

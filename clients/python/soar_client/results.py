@@ -53,6 +53,7 @@ class LocalizeResult:
     # Which search gave the pose: "global" or "tracking" (near a pose prior); "" from an older server.
     mode: str = ""
     deskewed: bool = False
+    points_dropped: int = 0  # returns the map did not use (NaN, inf, beyond the sensor's range)
 
     @property
     def localized(self) -> bool:
@@ -81,6 +82,7 @@ class LocalizeResult:
             "status": self.status,
             "mode": self.mode,
             "deskewed": self.deskewed,
+            "points_dropped": self.points_dropped,
         }
 
 
@@ -192,6 +194,7 @@ def result_from_proto(
         status=STATUSES.get(msg.status, ""),
         mode=MODES.get(msg.mode, ""),
         deskewed=msg.deskewed,
+        points_dropped=msg.points_dropped,
     )
 
 
