@@ -17,7 +17,7 @@ import logging
 import threading
 import time
 from collections.abc import AsyncGenerator, AsyncIterator, Callable
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, TypeVar
 
 import grpc
@@ -28,17 +28,17 @@ from soar_client.proto import admin_pb2, admin_pb2_grpc
 from soar_client.proto import localization_pb2 as pb
 from soar_client.proto import localization_pb2_grpc as pb_grpc
 from soar_service.auth import check_bearer
-from soar_service.calls import Priors, Scan, elapsed_ms, record_call, submit_scan
 from soar_service.errors import ServiceError
 from soar_service.executor import AdmissionExecutor
 from soar_service.grpc_extras import DecodeAsInvalidArgument, enable_reflection
-from soar_service.localizer import Localizer, new_request_id
+from soar_service.localizer import Call, Localizer, Scan, elapsed_ms, new_request_id
 from soar_service.metrics import ServiceMetrics
 from soar_service.registry import MapRegistry
 from soar_service.results import LocalizeOutcome
 from soar_service.settings import Settings
 from soar_service.stream_limits import InFlight, StreamLimits
 from soar_service.stream_track import StreamTrack
+from soar_service.wire.priors import Priors
 
 log = logging.getLogger("soar_service.grpc")
 
@@ -72,7 +72,6 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
         self,
         settings: Settings,
         localizer: Localizer,
-        metrics: ServiceMetrics,
         decode_pool: ThreadPoolExecutor,
         streams: StreamLimits,
         inflight: InFlight,
@@ -80,7 +79,6 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
         self.settings = settings
         self.localizer = localizer
         self.registry = localizer.registry
-        self.metrics = metrics
         self.decode_pool = decode_pool
         self.streams = streams
         self.inflight = inflight
@@ -88,69 +86,29 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
     async def _off_loop(self, fn: Callable[..., T], *args: Any) -> T:
         return await asyncio.get_running_loop().run_in_executor(self.decode_pool, fn, *args)
 
-    def _prepare(
-        self, req: Any, request_id: str, deadline_at: float, track: StreamTrack | None
-    ) -> Future[LocalizeOutcome]:
-        """Check, decode and admit one request (runs in the decode pool): the job's future."""
-        received = time.monotonic()
-        self.localizer.require_map(req.map_id)
-        priors, source = Priors.from_proto(req), "request"
-        if priors.pose is None and track is not None:
-            priors.pose, source = track.prior(received), "stream"
+    def _read(self, req: Any) -> Scan:
+        """A request's priors, then its decoded scan (in the decode pool)."""
+        priors = Priors.from_proto(req)
         t0 = time.monotonic()
         points, times = self.localizer.decode_timed(req.scan.payload, req.scan.content_type)
-        scan = Scan(points, times, elapsed_ms(t0))
-        return submit_scan(
-            self.localizer,
-            req.map_id,
-            scan,
-            priors,
-            request_id=request_id,
-            deadline_at=deadline_at,
-            version=req.map_version,
-            received_at=received,
-            prior_source=source,
-        )
+        return Scan(points, times, priors, elapsed_ms(t0))
 
-    async def _localize(
-        self, req: Any, rid: str, remaining_s: float | None, track: StreamTrack | None = None
-    ) -> LocalizeOutcome:
-        deadline_at = self.localizer.deadline_at(remaining_s)
-        fut = await self._off_loop(self._prepare, req, rid, deadline_at, track)
-        outcome = await self.localizer.outcome(fut, deadline_at)
-        if track is not None:
-            track.update(outcome.status, outcome.pose)
-        return outcome
-
-    def _record(
-        self, transport: str, req: Any, rid: str, code: str, outcome: LocalizeOutcome | None, t0: float
-    ) -> None:
-        record_call(self.metrics, log, transport, req.map_id, rid, code, outcome, t0)
+    async def _localize(self, req: Any, call: Call) -> LocalizeOutcome:
+        return await self.localizer.localize(call, lambda: self._off_loop(self._read, req))
 
     async def Localize(
         self, request: pb.LocalizeRequest, context: grpc.aio.ServicerContext
     ) -> pb.LocalizeResponse:
-        t0 = time.monotonic()
         rid = request.request_id or new_request_id()
-        code, outcome = "OK", None
-        remaining = _remaining(context)
         try:
             with self.inflight:
-                outcome = await self._localize(request, rid, remaining)
+                call = Call("grpc", request.map_id, rid, request.map_version, _remaining(context))
+                outcome = await self._localize(request, call)
             context.set_trailing_metadata((("x-request-id", rid),))
             return pb.LocalizeResponse(result=outcome.to_proto())
         except ServiceError as err:
-            code = err.code
             await _abort(context, err, rid)
             raise  # not reached: abort raises
-        except asyncio.CancelledError:
-            # grpc.aio cancels the handler when the client's deadline fires: count that as the
-            # deadline it is (the sync server answered DEADLINE_EXCEEDED itself), else a cancel.
-            expired = remaining is not None and time.monotonic() - t0 >= remaining - 1e-3
-            code = "DEADLINE_EXCEEDED" if expired else "CANCELLED"
-            raise
-        finally:
-            self._record("grpc", request, rid, code, outcome, t0)
 
     async def LocalizeStream(
         self, request_iterator: AsyncIterator[pb.LocalizeStreamRequest], context: grpc.aio.ServicerContext
@@ -191,17 +149,13 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
 
     async def _stream_answer(self, req: Any, track: StreamTrack) -> pb.LocalizeStreamResponse:
         """One stream request's answer: its result, or its error inline (the stream goes on)."""
-        t0 = time.monotonic()
         rid = req.request_id or new_request_id()
         try:
-            outcome = await self._localize(req, rid, None, track)
-            resp = pb.LocalizeStreamResponse(request_id=rid, result=outcome.to_proto())
-            self._record("grpc-stream", req, rid, "OK", outcome, t0)
-            return resp
+            call = Call("grpc-stream", req.map_id, rid, req.map_version, None, track)
+            outcome = await self._localize(req, call)
+            return pb.LocalizeStreamResponse(request_id=rid, result=outcome.to_proto())
         except ServiceError as err:
-            resp = _stream_error(rid, err.grpc_code, err.message)
-            self._record("grpc-stream", req, rid, err.code, None, t0)
-            return resp
+            return _stream_error(rid, err.grpc_code, err.message)
         except Exception as exc:  # internal: still one answer per request
             log.exception("stream request failed")
             return _stream_error(rid, grpc.StatusCode.INTERNAL, f"internal error: {type(exc).__name__}")
@@ -392,9 +346,9 @@ def create_grpc_server(
     server = grpc.aio.server(options=grpc_options(settings), interceptors=[DecodeAsInvalidArgument()])
     decode_pool = ThreadPoolExecutor(max_workers=settings.decode_threads, thread_name_prefix="soar-decode")
     streams = StreamLimits(settings.max_streams, settings.max_streams_per_connection)
-    localizer = Localizer(settings, registry, executor)
+    localizer = Localizer(settings, registry, executor, metrics)
     inflight = InFlight()
-    servicer = LocalizationServicer(settings, localizer, metrics, decode_pool, streams, inflight)
+    servicer = LocalizationServicer(settings, localizer, decode_pool, streams, inflight)
     pb_grpc.add_LocalizationServiceServicer_to_server(servicer, server)
     admin_pb2_grpc.add_AdminServiceServicer_to_server(AdminServicer(settings, registry), server)
     reporter = HealthReporter(registry, loop)

@@ -1,6 +1,8 @@
-"""One localization request, shared by the gRPC and REST front ends:
-scan bytes -> points -> admitted job (lease the map, m.localize with the deadline, the
-gravity prior and this server's voxel budget) -> outcome.
+"""One localization request, the one path of the gRPC and REST front ends: map checked ->
+scan read -> admitted job (lease the map, m.localize with the deadline, the priors and this
+server's voxel budget) -> outcome -> the call counted and logged. Each front end reads its
+wire form into a ``Call`` and a ``Scan`` and writes the outcome back in its own
+(``LocalizeOutcome.to_json`` / ``to_proto``); everything between is ``Localizer.localize``.
 
 Decoding and the shape and count checks run on the caller's thread and are not counted by
 admission (bad input is answered without taking a worker); the map's work runs in the bounded
@@ -17,24 +19,25 @@ import logging
 import math
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Awaitable, Callable, Iterator
 from concurrent.futures import Future
 from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
 
-from soar.geometry.gravity import GravityPrior
 from soar.mappkg import DeadlineExceeded, Localization, MapError
 from soar.pose.tracking import PosePrior
 from soar.scan import ScanTooLarge
 from soar_service import memory
 from soar_service.errors import ServiceError, deadline, failed_precondition, invalid, unavailable
 from soar_service.executor import AdmissionExecutor
-from soar_service.priors import SweepMotion
-from soar_service.registry import MapRegistry, check_map_id
+from soar_service.metrics import ServiceMetrics
+from soar_service.registry import MapRegistry
 from soar_service.results import LocalizeOutcome
 from soar_service.settings import Settings
+from soar_service.stream_track import StreamTrack
+from soar_service.wire.priors import Priors
 
 log = logging.getLogger("soar_service.localizer")
 
@@ -54,6 +57,11 @@ FILE_FORMATS = ("pcd", "ply", "bin", "npy")
 
 def new_request_id() -> str:
     return uuid.uuid4().hex[:16]
+
+
+def elapsed_ms(since: float) -> float:
+    """Milliseconds of ``time.monotonic()`` since ``since``."""
+    return 1000.0 * (time.monotonic() - since)
 
 
 @contextmanager
@@ -78,39 +86,56 @@ def _as_service_errors(points: np.ndarray) -> Iterator[None]:
 
 
 @dataclass(frozen=True)
+class Call:
+    """One localization request as a front end read it from its wire form, its scan aside."""
+
+    transport: str  # "grpc", "grpc-stream" or "rest": what the call is counted and logged as
+    map_id: str
+    request_id: str
+    version: str | None = None  # None or "" (proto3's unset string): the served version
+    remaining_s: float | None = None  # the caller's time left; None: the default deadline
+    track: StreamTrack | None = None  # a stream's last fix: the prior of a scan with none
+
+
+@dataclass(frozen=True)
+class Scan:
+    """A decoded, checked scan: (N, 3) float32 points, per-point times if it carried them, the
+    priors its request gave, and how long decoding took (reported in the answer's timings)."""
+
+    points: np.ndarray
+    times: np.ndarray | None
+    priors: Priors
+    decode_ms: float
+
+
+@dataclass(frozen=True)
 class _Job:
     """One admitted scan and everything its answer reports about it."""
 
-    map_id: str
-    points: np.ndarray
-    times: np.ndarray | None
-    request_id: str
+    call: Call
+    scan: Scan
+    pose_prior: PosePrior | None  # the request's, or its stream's last fix
+    prior_source: str
     deadline_at: float
-    version: str | None
-    decode_ms: float
     received_at: float
     queued_at: float
-    gravity: GravityPrior | None
-    pose_prior: PosePrior | None
-    motion: SweepMotion | None
-    prior_source: str
 
     def timings(self, loc: Localization, started: float) -> dict[str, float]:
         timings = {k: float(v) for k, v in dict(loc.timings).items()}
-        timings["decode_ms"] = self.decode_ms
+        timings["decode_ms"] = self.scan.decode_ms
         timings["queue_ms"] = 1000.0 * (started - self.queued_at)
-        timings["total_ms"] = 1000.0 * (time.monotonic() - self.received_at)
+        timings["total_ms"] = elapsed_ms(self.received_at)
         return timings
 
     def outcome(self, map_version: str, loc: Localization, started: float) -> LocalizeOutcome:
         """The map's localization of this scan as the answer both front ends send."""
         return LocalizeOutcome(
-            request_id=self.request_id,
-            map_id=self.map_id,
+            request_id=self.call.request_id,
+            map_id=self.call.map_id,
             map_version=map_version,
             success=bool(loc.success),
             pose=np.asarray(loc.pose, dtype=np.float64).reshape(4, 4),
-            num_points=len(self.points),  # as received; the map saw the prepared scan
+            num_points=len(self.scan.points),  # as received; the map saw the prepared scan
             points_dropped=int(loc.points_dropped),
             num_correspondences=int(loc.num_correspondences),
             num_inliers=int(loc.num_inliers),
@@ -126,10 +151,13 @@ class _Job:
 
 
 class Localizer:
-    def __init__(self, settings: Settings, registry: MapRegistry, executor: AdmissionExecutor) -> None:
+    def __init__(
+        self, settings: Settings, registry: MapRegistry, executor: AdmissionExecutor, metrics: ServiceMetrics
+    ) -> None:
         self.settings = settings
         self.registry = registry
         self.executor = executor
+        self.metrics = metrics
 
     # ---- input -----------------------------------------------------------------------------
     def decode_payload(self, payload: bytes, content_type: str = "") -> np.ndarray:
@@ -205,66 +233,57 @@ class Localizer:
             remaining_s = s.default_deadline_s
         return time.monotonic() + min(max(0.0, remaining_s), s.max_deadline_s)
 
-    def require_map(self, map_id: str) -> None:
-        """A well-formed id of a map in the store, else INVALID_ARGUMENT / NOT_FOUND: both
-        front ends ask before reading the scan, so a bad map costs no decoding."""
-        check_map_id(map_id)
-        self.registry.require(map_id)
-
-    def submit(
-        self,
-        map_id: str,
-        points: np.ndarray,
-        *,
-        request_id: str,
-        deadline_at: float,
-        version: str | None = None,
-        decode_ms: float = 0.0,
-        received_at: float | None = None,
-        gravity: GravityPrior | None = None,
-        pose_prior: PosePrior | None = None,
-        motion: SweepMotion | None = None,
-        times: np.ndarray | None = None,
-        prior_source: str = "request",
-    ) -> Future[LocalizeOutcome]:
-        """Admit the work for one scan (RESOURCE_EXHAUSTED now when full).
-
-        `pose_prior` (the request's, or a stream's last fix) asks for tracking; `times` (per
-        point, from the payload) with `motion` deskew the sweep before anything else."""
-        self.require_map(map_id)  # NOT_FOUND before taking a place in the queue
-        job = _Job(
-            map_id=map_id,
-            points=points,
-            times=times,
-            request_id=request_id,
-            deadline_at=deadline_at,
-            version=version or None,
-            decode_ms=decode_ms,
-            received_at=received_at if received_at is not None else time.monotonic(),
-            queued_at=time.monotonic(),
-            gravity=gravity,
-            pose_prior=pose_prior,
-            motion=motion,
-            prior_source=prior_source,
-        )
-        return self.executor.submit(functools.partial(self._run, job), deadline_at)
+    async def localize(self, call: Call, read: Callable[[], Awaitable[Scan]]) -> LocalizeOutcome:
+        """One request, whichever front end it came by: the map checked (once, and before
+        ``read``, so a bad map costs no upload or decoding), the scan read, its work admitted
+        (RESOURCE_EXHAUSTED at once when full) and awaited until the deadline, and the call's
+        end counted and logged however it ended."""
+        started = time.monotonic()
+        deadline_at = self.deadline_at(call.remaining_s)
+        code, outcome = "INTERNAL", None
+        try:
+            # INVALID_ARGUMENT / NOT_FOUND, on the loop: a dict lookup for a served map, one
+            # listing of its directory for another, cheaper than a hop to a thread.
+            self.registry.require(call.map_id)
+            scan = await read()
+            pose, source = scan.priors.pose, "request"
+            if pose is None and call.track is not None:
+                pose, source = call.track.prior(started), "stream"
+            job = _Job(call, scan, pose, source, deadline_at, started, time.monotonic())
+            future = self.executor.submit(functools.partial(self._run, job), deadline_at)
+            outcome = await self._wait(future, deadline_at)
+            if call.track is not None:
+                call.track.update(outcome.status, outcome.pose)
+            code = "OK"
+            return outcome
+        except ServiceError as err:
+            code = err.code
+            raise
+        except asyncio.CancelledError:
+            # grpc.aio cancels the handler when the client's deadline fires: count that as the
+            # deadline it is (the sync server answered DEADLINE_EXCEEDED itself), else a cancel.
+            code = "DEADLINE_EXCEEDED" if time.monotonic() >= deadline_at - 1e-3 else "CANCELLED"
+            raise
+        finally:
+            self._record(call, code, outcome, started)
 
     def _run(self, job: _Job) -> LocalizeOutcome:
         """One admitted scan on a worker: lease the map, localize."""
         started = time.monotonic()
-        with _as_service_errors(job.points), self.registry.lease(job.map_id, job.version) as model:
+        call, scan = job.call, job.scan
+        with _as_service_errors(scan.points), self.registry.lease(call.map_id, call.version or None) as model:
             loc = model.localize(
-                job.points,
+                scan.points,
                 deadline=job.deadline_at,
-                gravity=job.gravity,
+                gravity=scan.priors.gravity,
                 pose_prior=job.pose_prior,
-                times=job.times,
-                motion=job.motion,
+                times=scan.times,
+                motion=scan.priors.motion,
                 max_voxels=self.settings.max_scan_voxels,
             )
         return job.outcome(model.version, loc, started)
 
-    async def outcome(self, future: Future[LocalizeOutcome], deadline_at: float) -> LocalizeOutcome:
+    async def _wait(self, future: Future[LocalizeOutcome], deadline_at: float) -> LocalizeOutcome:
         """Await the outcome on the event loop until the deadline (then DEADLINE_EXCEEDED).
 
         A caller that goes away (its task cancelled) cancels the job if it is still queued;
@@ -284,18 +303,20 @@ class Localizer:
             log.exception("localization failed")
             raise ServiceError("INTERNAL", f"internal error: {type(exc).__name__}") from exc
 
-    def wait(self, future: Future[LocalizeOutcome], deadline_at: float) -> LocalizeOutcome:
-        """Block until the outcome or the deadline (then DEADLINE_EXCEEDED; the job stops at
-        its next stage boundary, or is dropped unstarted if still queued)."""
-        import concurrent.futures
-
-        try:
-            return future.result(timeout=max(0.0, deadline_at - time.monotonic()))
-        except concurrent.futures.TimeoutError as exc:
-            future.cancel()
-            raise deadline("deadline exceeded") from exc
-        except ServiceError:
-            raise
-        except Exception as exc:
-            log.exception("localization failed")
-            raise ServiceError("INTERNAL", f"internal error: {type(exc).__name__}") from exc
+    def _record(self, call: Call, code: str, outcome: LocalizeOutcome | None, started: float) -> None:
+        """The end of one call: counted by map, code and transport, and logged once, under its
+        front end's logger ("grpc-stream" is gRPC's) as before the path was shared."""
+        self.metrics.observe(call.transport, call.map_id, code, outcome)
+        logging.getLogger(f"soar_service.{call.transport.split('-')[0]}").info(
+            "localize %s %s",
+            call.map_id,
+            code,
+            extra={
+                "request_id": call.request_id,
+                "map_id": call.map_id,
+                "code": code,
+                "latency_ms": round(elapsed_ms(started), 2),
+                "transport": call.transport,
+                "mode": outcome.mode if outcome is not None else None,
+            },
+        )

@@ -36,8 +36,8 @@ def create_app(
     )
     app.state.settings = settings
     app.state.registry = registry
-    app.state.localizer = Localizer(settings, registry, executor)
-    app.state.metrics = metrics or ServiceMetrics(registry)
+    app.state.metrics = metrics = metrics or ServiceMetrics(registry)
+    app.state.localizer = Localizer(settings, registry, executor, metrics)
     app.state.draining = False  # set on SIGTERM: /readyz answers 503 while the listeners drain
     install_error_handlers(app)
 

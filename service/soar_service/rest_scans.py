@@ -8,8 +8,8 @@ x-kitti-bin | x-npy), multipart upload (field `scan`, the format from the file n
 suffix; no known suffix means a codec payload) and JSON
 `{"points": [[x, y, z], ...], "gravity": {"down": [x, y, z], "sigma_deg": 1.0},
 "pose_prior": {"position": [x, y, z], "sigma_m": 10.0}, "motion": {"angular": [..], "velocity": [..]}}`.
-Beside a binary body the priors come as query parameters or headers (`soar_service.gravity`,
-`soar_service.priors`); given twice (body and query, or query and header) is a 400.
+Beside a binary body the priors come as query parameters or headers (`soar_service.wire`);
+given twice (body and query, or query and header) is a 400.
 
 JSON is read strictly: every coordinate a JSON number (not a boolean or a string), each
 point exactly three of them, and any input that breaks the parser (nesting too deep, a
@@ -19,6 +19,7 @@ number too large) an INVALID_ARGUMENT, never a 500.
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import AsyncGenerator
 from pathlib import PurePath
 
@@ -28,12 +29,9 @@ from starlette.datastructures import UploadFile
 from starlette.formparsers import MultiPartException, MultiPartParser
 from starlette.requests import ClientDisconnect, Request
 
-from soar.geometry.gravity import GravityPrior
-from soar_service import gravity as wire_gravity
-from soar_service import priors as wire_priors
-from soar_service.calls import Priors
 from soar_service.errors import ServiceError, invalid
-from soar_service.localizer import FILE_CONTENT_TYPES, FILE_FORMATS, Localizer
+from soar_service.localizer import FILE_CONTENT_TYPES, FILE_FORMATS, Localizer, Scan, elapsed_ms
+from soar_service.wire.priors import Priors
 
 SCAN_CONTENT_TYPE = "application/x-soar-scan"
 ROS_CONTENT_TYPE = "application/x-ros-pointcloud2+zstd"
@@ -95,11 +93,7 @@ def _json_points(doc: dict) -> np.ndarray:
 
 def _json_scan(body: bytes) -> tuple[np.ndarray, Priors]:
     doc = _json_doc(body)
-    priors = Priors(
-        wire_gravity.from_json(doc.get("gravity")),
-        wire_priors.pose_prior_from_json(doc.get("pose_prior")),
-        wire_priors.motion_from_json(doc.get("motion")),
-    )
+    priors = Priors.from_json(doc)
     return _json_points(doc), priors
 
 
@@ -108,37 +102,19 @@ def format_from_filename(name: str | None) -> str | None:
     return suffix if suffix in FILE_FORMATS else None
 
 
-async def scan_from_request(
-    request: Request, body: bytes, localizer: Localizer, fmt: str | None
-) -> tuple[np.ndarray, Priors]:
-    """Points and the priors the request carries (JSON body, or query and headers)."""
+async def read_scan(request: Request, localizer: Localizer, fmt: str | None, limit: int) -> Scan:
+    """The body (at most ``limit`` bytes), its points and the priors the request carries (the
+    JSON body's, and the query's and headers' beside it)."""
+    body = await read_body(request, limit)
+    t0 = time.monotonic()
     ctype = (request.headers.get("content-type") or "").split(";")[0].strip().lower()
-    outside = _priors_beside_body(request)
+    outside = Priors.beside_body(request.query_params, request.headers)
     if ctype == "application/json":
         pts, inside = await run_in_threadpool(_json_scan, body)
-        return await run_in_threadpool(localizer.check_points, pts), inside.merged(outside)
-    return await points_from_request(request, body, localizer, fmt), outside
-
-
-def _priors_beside_body(request: Request) -> Priors:
-    q, h = request.query_params, request.headers
-    query = wire_priors.pose_prior_from_text(
-        q.get("pose_prior"), q.get("pose_sigma_m"), q.get("pose_yaw_deg"), q.get("pose_yaw_sigma_deg")
-    )
-    header = wire_priors.pose_prior_from_header(h.get("x-pose-prior"))
-    if query is not None and header is not None:
-        raise invalid("pose_prior is given twice: as the pose_prior query parameter and as X-Pose-Prior")
-    motion = wire_priors.motion_from_header(h.get("x-sweep-motion"))
-    return Priors(_gravity_beside_body(request), query or header, motion)
-
-
-def _gravity_beside_body(request: Request) -> GravityPrior | None:
-    q = request.query_params
-    query = wire_gravity.from_text(q.get("gravity"), q.get("gravity_sigma_deg"))
-    header = wire_gravity.from_header(request.headers.get("x-gravity"))
-    if query is not None and header is not None:
-        raise invalid("gravity is given twice: as the gravity query parameter and as X-Gravity")
-    return query or header
+        points, priors = await run_in_threadpool(localizer.check_points, pts), inside.merged(outside)
+    else:
+        points, priors = await points_from_request(request, body, localizer, fmt), outside
+    return Scan(points, None, priors, elapsed_ms(t0))
 
 
 async def points_from_request(
@@ -156,9 +132,6 @@ async def points_from_request(
         return await run_in_threadpool(localizer.decode_file, body, fmt)
     if ctype in FILE_CONTENT_TYPES:
         return await run_in_threadpool(localizer.decode_file, body, FILE_CONTENT_TYPES[ctype])
-    if ctype == "application/json":
-        pts, _unused = await run_in_threadpool(_json_scan, body)
-        return await run_in_threadpool(localizer.check_points, pts)
     if ctype == "multipart/form-data":
         return await _multipart_points(request, body, localizer, fmt)
     accepted = [

@@ -9,7 +9,7 @@ import numpy as np
 
 from soar.rotations import matrix_to_quaternion as quaternion_wxyz
 from soar_client.proto import localization_pb2 as pb
-from soar_service.gravity import to_proto_source
+from soar_service.wire.gravity import to_proto_source
 
 TIMING_KEYS = (
     "decode_ms",

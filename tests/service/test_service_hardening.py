@@ -112,7 +112,7 @@ def test_grpc_call_without_deadline(service: Any) -> None:
 def test_deadline_rule(service: Any) -> None:
     from soar_service.localizer import Localizer
 
-    loc = Localizer(service.settings, service.registry, service.executor)
+    loc = Localizer(service.settings, service.registry, service.executor, service.metrics)
     now = time.monotonic()
     s = service.settings
     for remaining in (None, 1e9, float("inf")):

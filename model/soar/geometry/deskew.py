@@ -84,7 +84,7 @@ def deskew(points: np.ndarray, times: np.ndarray, motion: Any) -> np.ndarray:
     """Points (N, 3) taken at ``times`` (s) -> the sensor frame at time 0 (same dtype as given)."""
     pts = np.asarray(points)
     t = check_times(times, len(pts))
-    # Any object with ``angular`` and ``velocity`` will do (the service reads its own from the wire).
+    # Any object with ``angular`` and ``velocity`` will do (the service builds this SweepMotion).
     if not any(motion.angular) and not any(motion.velocity):
         return pts
     rot, trans = sweep_poses(t, motion)

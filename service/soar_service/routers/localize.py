@@ -2,26 +2,19 @@
 
 from __future__ import annotations
 
-import logging
-import time
 from dataclasses import dataclass
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Header, Query, Request
 from fastapi.responses import JSONResponse
 
-from soar_service.calls import Scan, elapsed_ms, record_call, submit_scan
 from soar_service.errors import ServiceError, invalid
-from soar_service.localizer import Localizer
-from soar_service.rest_deps import LocalizerDep, MetricsDep, RequestIdDep, SettingsDep
+from soar_service.localizer import Call
+from soar_service.rest_deps import LocalizerDep, RequestIdDep, SettingsDep
 from soar_service.rest_errors import error_response
 from soar_service.rest_models import ErrorBody, LocalizeResponseModel
-from soar_service.rest_scans import SCAN_CONTENT_TYPE, read_body, scan_from_request
-from soar_service.results import LocalizeOutcome
+from soar_service.rest_scans import SCAN_CONTENT_TYPE, read_scan
 from soar_service.routers.responses import ERROR_RESPONSES
-from soar_service.settings import Settings
-
-log = logging.getLogger("soar_service.rest")
 
 router = APIRouter(prefix="/v1/maps", tags=["localize"])
 
@@ -93,7 +86,7 @@ class LocalizeParams:
 
     format: str | None
     version: str | None
-    timeout_ms: int | None
+    remaining_s: float | None  # X-Request-Timeout-Ms; None: the service's default deadline
 
 
 def localize_params(
@@ -129,9 +122,13 @@ def localize_params(
     x_request_timeout_ms: Annotated[int | None, Header(description="deadline in milliseconds")] = None,
 ) -> LocalizeParams:
     """The route's query parameters and headers, declared in one place so that OpenAPI
-    documents them and FastAPI checks their types. The priors among them are read where the
-    body's own are (``rest_scans.scan_from_request``), so a prior given twice is refused."""
-    return LocalizeParams(format, version, x_request_timeout_ms)
+    documents them and FastAPI checks their types (a bad one is answered before the map is
+    looked at). The priors among them are read where the body's own are
+    (``rest_scans.read_scan``), so a prior given twice is refused."""
+    if x_request_timeout_ms is not None and x_request_timeout_ms <= 0:
+        raise invalid("X-Request-Timeout-Ms must be a positive number of milliseconds")
+    remaining_s = None if x_request_timeout_ms is None else x_request_timeout_ms / 1000.0
+    return LocalizeParams(format, version, remaining_s)
 
 
 @router.post(
@@ -146,55 +143,15 @@ async def localize(
     map_id: str,
     settings: SettingsDep,
     localizer: LocalizerDep,
-    metrics: MetricsDep,
     rid: RequestIdDep,
     params: Annotated[LocalizeParams, Depends(localize_params)],
 ) -> JSONResponse:
-    t0 = time.monotonic()
-    code, outcome = "OK", None
+    call = Call("rest", map_id, rid, params.version, params.remaining_s)
     try:
-        outcome = await _localize_upload(request, map_id, params, settings, localizer, rid, t0)
+        # The body is read once the map is known, so a bad map costs no upload.
+        outcome = await localizer.localize(
+            call, lambda: read_scan(request, localizer, params.format, settings.max_message_bytes)
+        )
         return JSONResponse(outcome.to_json())
     except ServiceError as err:
-        code = err.code
         return error_response(request, err)
-    finally:
-        record_call(metrics, log, "rest", map_id, rid, code, outcome, t0)
-
-
-def _remaining_s(timeout_ms: int | None) -> float | None:
-    """X-Request-Timeout-Ms as seconds left (None: the service's default deadline)."""
-    if timeout_ms is not None and timeout_ms <= 0:
-        raise invalid("X-Request-Timeout-Ms must be a positive number of milliseconds")
-    return timeout_ms / 1000.0 if timeout_ms is not None else None
-
-
-async def _localize_upload(
-    request: Request,
-    map_id: str,
-    params: LocalizeParams,
-    settings: Settings,
-    localizer: Localizer,
-    rid: str,
-    received_at: float,
-) -> LocalizeOutcome:
-    """Deadline, map, body, scan and priors, then the localization: the map is asked for
-    before the body is read, so a bad one costs no upload."""
-    deadline_at = localizer.deadline_at(_remaining_s(params.timeout_ms))
-    localizer.require_map(map_id)
-    body = await read_body(request, settings.max_message_bytes)
-    t_dec = time.monotonic()
-    # The priors (gravity, pose, motion: query and headers above) are read there, beside the body's.
-    points, priors = await scan_from_request(request, body, localizer, params.format)
-    scan = Scan(points, None, elapsed_ms(t_dec))
-    fut = submit_scan(
-        localizer,
-        map_id,
-        scan,
-        priors,
-        request_id=rid,
-        deadline_at=deadline_at,
-        version=params.version,
-        received_at=received_at,
-    )
-    return await localizer.outcome(fut, deadline_at)

@@ -14,6 +14,7 @@ from typing import Any
 from soar.geometry.gravity import GravityPrior
 from soar_client.proto import localization_pb2 as pb
 from soar_service.errors import invalid
+from soar_service.wire import number, text_number
 
 DEFAULT_SIGMA_DEG = 1.0
 SOURCE_TO_PROTO = {
@@ -24,31 +25,18 @@ SOURCE_TO_PROTO = {
 }
 
 
-def _number(value: object, what: str) -> float:
-    # bool is an int to Python; `true` as a coordinate is a client bug, not 1.0.
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise invalid(f"{what} must be a number, got {value!r}")
-    try:
-        out = float(value)
-    except OverflowError:  # a 400-digit integer
-        raise invalid(f"{what} is out of range") from None
-    if not math.isfinite(out):
-        raise invalid(f"{what} must be finite, got {out}")
-    return out
-
-
 def parse_gravity(down: object, sigma_deg: object = None) -> GravityPrior:
     """A checked prior from a down vector (three numbers) and an optional 1-sigma (degrees)."""
     if not isinstance(down, list | tuple) or len(down) != 3:
         raise invalid(f"gravity must be three numbers x, y, z (a down vector), got {down!r}")
-    vec = tuple(_number(v, "gravity component") for v in down)
+    vec = tuple(number(v, "gravity component") for v in down)
     if math.hypot(*vec) < 1e-6:  # hypot, not sqrt(sum of squares): 1e308 squared overflows
         raise invalid("gravity must not be the zero vector: it is a direction (pointing down)")
     # Only the direction matters: scale by the largest component first, so that a vector of
     # huge components (1e308, 1e308, 1e308) normalises to what it points at instead of 0/inf.
     scale = max(abs(v) for v in vec)
     vec = tuple(v / scale for v in vec)
-    sigma = DEFAULT_SIGMA_DEG if sigma_deg is None else _number(sigma_deg, "gravity sigma_deg")
+    sigma = DEFAULT_SIGMA_DEG if sigma_deg is None else number(sigma_deg, "gravity sigma_deg")
     if not 0.0 <= sigma <= 90.0:
         raise invalid(f"gravity sigma_deg must be in [0, 90] degrees, got {sigma:g}")
     return GravityPrior(down=vec, sigma_deg=sigma)  # type: ignore[arg-type]
@@ -88,12 +76,7 @@ def from_text(down: str | None, sigma: str | None, *, what: str = "gravity") -> 
         if sigma is not None:
             raise invalid("gravity_sigma_deg needs gravity=x,y,z beside it")
         return None
-    sig: float | None = None
-    if sigma is not None:
-        try:
-            sig = float(sigma)
-        except ValueError:
-            raise invalid(f"gravity sigma_deg must be a number, got {sigma!r}") from None
+    sig = None if sigma is None else text_number(sigma, "gravity sigma_deg")
     return parse_gravity(_floats(down.strip(), what), sig)
 
 
