@@ -160,3 +160,11 @@ def test_prepared_organized_scans_carry_cell_times() -> None:
     q = prepare_query(grid, None, encoding="range-image", prepare=False, times=cell_t)
     scan = codec.decode_scan(q.payload)
     assert scan.times is not None and np.abs(scan.times - cell_t[r > 0]).max() <= 1e-6
+
+
+def test_times_that_do_not_fit_name_their_step_in_seconds() -> None:
+    """The quantizer's refusal of per-point times gave their time step in metres."""
+    from soar_client.codec import CodecError, encode_times
+
+    with pytest.raises(CodecError, match=r"step 1e-06 s;"):
+        encode_times(np.array([0.0, 1e5]), 1e-6, 3)

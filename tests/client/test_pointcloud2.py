@@ -156,3 +156,39 @@ def test_corrupt_payloads_raise_codec_errors_only() -> None:
         except CodecError:
             continue
         assert np.isfinite(scan.points).all()
+
+
+def _timed_cloud(name: str, times: np.ndarray) -> SimpleNamespace:
+    """An unorganized float32 x, y, z cloud with a float64 per-point time field ``name``."""
+    rec = np.zeros(len(times), [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), (name, "<f8")])
+    rec["x"], rec[name] = 1.0, times
+    fields = [SimpleNamespace(name=n, offset=4 * i, datatype=7 if i < 3 else 8, count=1) for i, n in
+              enumerate(["x", "y", "z", name])]  # fmt: skip
+    return SimpleNamespace(
+        height=1, width=len(times), fields=fields, is_bigendian=False, point_step=20,
+        row_step=20 * len(times), data=rec.tobytes(), is_dense=True,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("name", "times"),
+    [
+        # Livox's driver: float64 `timestamp` in nanoseconds, absolute (read as seconds, the
+        # sweep spanned 9.99e7 s) or from the sweep's start.
+        ("timestamp", 1.7e18 + np.arange(1000) * 1e5),
+        ("timestamp", np.arange(1000) * 1e5),
+        # An unsynced clock: float64 seconds since the sensor booted.
+        ("time", 991.6 + np.arange(1000) * 1e-4),
+    ],
+    ids=["livox-absolute-ns", "livox-relative-ns", "boot-clock-s"],
+)
+def test_float_times_in_nanoseconds_or_on_another_clock_become_seconds_within_the_sweep(
+    name: str, times: np.ndarray
+) -> None:
+    want = np.arange(1000) * 1e-4  # a 0.1 s sweep
+    msg = _timed_cloud(name, times)
+    forwarded = codec.decode_scan(pointcloud2.from_message(msg), content_type=CT)
+    for scan in (pointcloud2.message_cloud(msg), forwarded):  # a bag's cloud, and one forwarded
+        assert scan.times is not None
+        np.testing.assert_allclose(scan.times, want, atol=1e-6)
+        codec.encode(scan.points, times=scan.times)  # and the time channel takes them

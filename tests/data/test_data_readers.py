@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from soar.data.folder import match_nearest, quat_to_matrix, stamp_from_name
+from soar.data.folder import match_nearest, read_tum, stamp_from_name
 from soar.data.native import SequenceWriter
 from soar.data.sequence import DatasetError, open_scene, open_sequence
 from soar_client.pointfiles import write_pcd, write_ply
@@ -134,12 +134,13 @@ def test_native_sequence_reads_imu_gravity(tmp_path: Path) -> None:
         open_sequence(tmp_path / "s")
 
 
-def test_timestamp_helpers() -> None:
+def test_timestamp_helpers(tmp_path: Path) -> None:
     assert stamp_from_name("1700000000123456789.pcd") == pytest.approx(1700000000.123456789)
     assert stamp_from_name("1700000000123.ply") == pytest.approx(1700000000.123)
     assert stamp_from_name("scan_1700000000.250.pcd") == pytest.approx(1700000000.25)
     assert stamp_from_name("frame.pcd") is None
     m = match_nearest(np.array([0.0, 1.04, 3.0]), np.array([1.0, 0.01, 2.0]), tolerance=0.05)
     np.testing.assert_array_equal(m, [1, 0, -1])
-    r = quat_to_matrix(np.array([[0, 0, np.sin(0.25), np.cos(0.25)]]))[0]
+    (tmp_path / "poses.txt").write_text(f"5 1 2 3 0 0 {np.sin(0.25)} {np.cos(0.25)}\n")  # qx qy qz qw
+    r = read_tum(tmp_path / "poses.txt")[1][0]
     np.testing.assert_allclose(r[:2, :2], [[np.cos(0.5), -np.sin(0.5)], [np.sin(0.5), np.cos(0.5)]])

@@ -204,10 +204,10 @@ def _check_step(step: float) -> float:
     return step
 
 
-def _quantize(values: np.ndarray, step: float, lo: int, hi: int, what: str) -> np.ndarray:
+def _quantize(values: np.ndarray, step: float, lo: int, hi: int, what: str, unit: str = "m") -> np.ndarray:
     q = np.rint(values.astype(np.float64) / step)
     if q.size and (q.min() < lo or q.max() > hi):
-        raise CodecError(f"{what} do not fit the quantizer at step {step} m; use a larger step")
+        raise CodecError(f"{what} do not fit the quantizer at step {step} {unit}; use a larger step")
     return q.astype(np.int64)
 
 
@@ -254,7 +254,7 @@ def encode_times(times: np.ndarray, time_step: float, level: int) -> tuple[float
     time_step = float(time_step)
     if not math.isfinite(time_step) or time_step <= 0.0:
         raise CodecError(f"time_step must be a positive finite number of seconds, got {time_step}")
-    ticks = _quantize(times, time_step, -(2**31) + 1, 2**31 - 1, "times")
+    ticks = _quantize(times, time_step, -(2**31) + 1, 2**31 - 1, "times", unit="s")
     resid = bits.wrap_int32(bits.differences(ticks, 2))
     return time_step, _compress(_shuffle(_zigzag(resid)), level)
 

@@ -19,8 +19,9 @@ it already has, fields and padding as they are. Layout (little-endian):
 
 Fields ``x``, ``y``, ``z`` (FLOAT32 or FLOAT64) are required. The per-point time is the
 first field named ``t``, ``time``, ``timestamp``, ``offset_time`` or ``time_offset``:
-floating fields are seconds, integer fields nanoseconds (Ouster's ``t``, Livox's
-``offset_time``); absolute stamps (past 10^5 s) are made relative to the earliest point, so
+integer fields are nanoseconds (Ouster's ``t``, Livox's ``offset_time``), as are floating ones
+spanning more than a sweep could in seconds (Livox's ``timestamp``), others seconds; a clock's
+stamps (past a sweep's length: epoch, since boot) are made relative to the earliest point, so
 the times are seconds within the sweep. Points with a non-finite coordinate or exactly at
 the origin (no return) are dropped, with their times.
 """
@@ -49,7 +50,7 @@ MAX_DATA_BYTES = 128 * 1024 * 1024
 TIME_FIELDS = ("t", "time", "timestamp", "offset_time", "time_offset")
 # PointField datatypes -> numpy.
 DATATYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
-_ABSOLUTE_S = 1e5
+_SWEEP_S = 10.0  # > any sweep (spinning 0.05-0.2 s, Livox 0.1 s): times past it a clock's, a span ns
 
 
 def encode_buffer(
@@ -228,11 +229,15 @@ def cloud_from_buffer(
     if time_name is not None:
         raw_t = rec[time_name][keep]
         with np.errstate(invalid="ignore", over="ignore"):
-            t = raw_t.astype(np.float64) * (1.0 if raw_t.dtype.kind == "f" else 1e-9)
+            t = raw_t.astype(np.float64)
         if not np.isfinite(t).all():
             raise CodecError(f"PointCloud2 field {time_name!r} holds NaN or inf")
-        if len(t) and np.abs(t).max() > _ABSOLUTE_S:
-            t = t - t.min()  # absolute stamps: seconds since the sweep's first point
+        if raw_t.dtype.kind != "f" or (len(t) and np.ptp(t) > _SWEEP_S):
+            t = t * 1e-9
+        # Made relative, not refused: a clock's stamps would pass for times within the sweep
+        # (991.6 s since boot) or overflow the time channel, and its first point is 0 on any clock.
+        if len(t) and np.abs(t).max() > _SWEEP_S:
+            t = t - t.min()
         times = t.astype(np.float32)
     return DecodedScan(pts, times)
 

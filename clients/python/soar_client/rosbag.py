@@ -19,6 +19,7 @@ Python), imported only when a bag is opened. What a bag gives:
 
 from __future__ import annotations
 
+import bisect
 import struct
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -280,16 +281,18 @@ class BagRecording:
         forwarding it as it is)."""
         if not -len(self) <= index < len(self):
             raise RecordingError(f"{self.path}: no frame {index} ({len(self)} frames)")
-        t = self._index.cloud_times[index % len(self)]
-        for _, _, _, msg in self._messages([self.cloud_topic], start=t, end=t + 1):
-            return msg
+        times = self._index.cloud_times
+        t = times[index % len(self)]
+        # Frames are messages, not log times: the k-th cloud of its time (ties come in file order).
+        k = index % len(self) - bisect.bisect_left(times, t)  # log times come in order
+        for i, (_, _, _, msg) in enumerate(self._messages([self.cloud_topic], start=t, end=t + 1)):
+            if i == k:
+                return msg
         raise RecordingError(f"{self.path}: frame {index} vanished while reading")
 
     def frame(self, index: int) -> BagFrame:
-        if not -len(self) <= index < len(self):
-            raise RecordingError(f"{self.path}: no frame {index} ({len(self)} frames)")
+        msg = self.message(index)  # which checks the index
         index %= len(self)
-        msg = self.message(index)
         try:
             scan = message_cloud(msg)
         except CodecError as exc:
@@ -345,6 +348,7 @@ _HEADER = "builtin_interfaces/Time stamp\nstring frame_id"
 _VEC = "float64 x\nfloat64 y\nfloat64 z"
 _QUAT = "float64 x\nfloat64 y\nfloat64 z\nfloat64 w"
 _SEP = "\n" + "=" * 80 + "\n"
+_ZERO = {"x": 0.0, "y": 0.0, "z": 0.0}
 
 
 def _msgdef(main: str, deps: Sequence[tuple[str, str]]) -> str:
@@ -462,7 +466,7 @@ def imu_message(stamp: float, down: np.ndarray, frame: str) -> dict:
         "header": _header(stamp, frame),
         "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 0.0},
         "orientation_covariance": [-1.0] + [0.0] * 8,  # no orientation: use the acceleration
-        "angular_velocity": {"x": 0.0, "y": 0.0, "z": 0.0},
+        "angular_velocity": _ZERO,
         "angular_velocity_covariance": [0.0] * 9,
         "linear_acceleration": {"x": acc[0], "y": acc[1], "z": acc[2]},
         "linear_acceleration_covariance": [0.0] * 9,
@@ -475,17 +479,8 @@ def odometry_message(stamp: float, body_frame: str, body_pose: np.ndarray) -> di
     return {
         "header": _header(stamp, "map"),
         "child_frame_id": body_frame,
-        "pose": {
-            "pose": {"position": position, "orientation": orientation},
-            "covariance": [0.0] * 36,
-        },
-        "twist": {
-            "twist": {
-                "linear": {"x": 0.0, "y": 0.0, "z": 0.0},
-                "angular": {"x": 0.0, "y": 0.0, "z": 0.0},
-            },
-            "covariance": [0.0] * 36,
-        },
+        "pose": {"pose": {"position": position, "orientation": orientation}, "covariance": [0.0] * 36},
+        "twist": {"twist": {"linear": _ZERO, "angular": _ZERO}, "covariance": [0.0] * 36},
     }
 
 
@@ -518,10 +513,8 @@ def write_bag(
         tf = tf_static_message(t0, body_frame, lidar_frame, ext)
         w.write_message("/tf_static", schemas[TF], tf, log_time=int(t0 * 1e9), publish_time=int(t0 * 1e9))
         for stamp, down in imu or []:
-            msg = imu_message(stamp, down, body_frame)
-            w.write_message(
-                "/imu", schemas[IMU], msg, log_time=int(stamp * 1e9), publish_time=int(stamp * 1e9)
-            )
+            ns = int(stamp * 1e9)
+            w.write_message("/imu", schemas[IMU], imu_message(stamp, down, body_frame), ns, ns)
         for i, (stamp, points, times) in enumerate(clouds):
             ns = int(stamp * 1e9)
             w.write_message(

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from soar.data.base import DatasetError, Sequence
+from soar.rotations import quaternion_to_matrix
 from soar_client.pointfiles import PointFileError, read_points
 
 SCAN_SUFFIXES = (".pcd", ".ply")
@@ -44,20 +45,6 @@ def is_scan_folder(path: Path) -> bool:
     return bool(scan_files(path)) and find_pose_file(path) is not None
 
 
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """(N, 4) quaternions x, y, z, w (normalised here) -> (N, 3, 3)."""
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    x, y, z, w = q.T
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        axis=1,
-    )
-
-
 def read_imu_nearest(path: Path, stamps: np.ndarray, tolerance: float) -> tuple[np.ndarray | None, float]:
     """Gravity per scan from an ``imu.txt`` (timestamp gx gy gz [sigma_deg], gravity pointing down in
     the sensor frame), each scan taking the nearest row in time; (None, 1.0) without the file."""
@@ -69,17 +56,8 @@ def read_imu_nearest(path: Path, stamps: np.ndarray, tolerance: float) -> tuple[
         raise DatasetError(f"{path}: {exc}") from exc
     if table.shape[1] not in (4, 5) or not np.isfinite(table).all() or len(table) == 0:
         raise DatasetError(f"{path}: expected rows of timestamp gx gy gz [sigma_deg]")
-    order = np.argsort(table[:, 0])
-    table = table[order]
-    idx = (
-        np.clip(np.searchsorted(table[:, 0], stamps), 1, len(table) - 1)
-        if len(table) > 1
-        else np.zeros(len(stamps), dtype=np.int64)
-    )
-    if len(table) > 1:
-        prev = idx - 1
-        idx = np.where(np.abs(table[prev, 0] - stamps) <= np.abs(table[idx, 0] - stamps), prev, idx)
-    if (np.abs(table[idx, 0] - stamps) > tolerance).any():
+    idx = match_nearest(stamps, table[:, 0], tolerance)
+    if (idx < 0).any():
         raise DatasetError(f"{path}: some scans have no IMU row within {tolerance} s")
     g = table[idx, 1:4]
     norm = np.linalg.norm(g, axis=1, keepdims=True)
@@ -111,7 +89,7 @@ def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:
     if not np.isfinite(table).all() or (np.linalg.norm(table[:, 4:], axis=1) < 1e-9).any():
         raise DatasetError(f"{path}: non-finite values or zero quaternions")
     poses = np.tile(np.eye(4), (len(table), 1, 1))
-    poses[:, :3, :3] = quat_to_matrix(table[:, 4:])
+    poses[:, :3, :3] = [quaternion_to_matrix(q[[3, 0, 1, 2]]) for q in table[:, 4:]]  # x y z w -> w x y z
     poses[:, :3, 3] = table[:, 1:4]
     return table[:, 0], poses
 

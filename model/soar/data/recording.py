@@ -13,6 +13,8 @@ them); a bag's from its odometry or pose topic, times the LiDAR -> body extrinsi
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -44,21 +46,15 @@ class RecordedFrame:
     sensor: Any = None  # soar_client.sensor_image.SensorIntrinsics for an Ouster frame
 
 
-def _open_ouster(path: Path) -> Any:
-    from soar_client.ouster import OusterRecording, RecordingError
+@contextmanager
+def _reading() -> Iterator[None]:
+    """The client readers' RecordingError (each has its own) as the data tools' DatasetError."""
+    from soar_client.ouster import RecordingError as OusterError
+    from soar_client.rosbag import RecordingError as BagError
 
     try:
-        return OusterRecording(path)
-    except RecordingError as exc:
-        raise DatasetError(str(exc)) from exc
-
-
-def _open_bag(path: Path) -> Any:
-    from soar_client.rosbag import BagRecording, RecordingError
-
-    try:
-        return BagRecording(path)
-    except RecordingError as exc:
+        yield
+    except (OusterError, BagError) as exc:
         raise DatasetError(str(exc)) from exc
 
 
@@ -67,25 +63,17 @@ def read_frame(path: str | Path, index: int = 0) -> RecordedFrame:
     p = Path(path)
     if not is_recording(p):
         raise DatasetError(f"{p}: not a recording ({', '.join(SUFFIXES)})")
-    if p.suffix.lower() in OUSTER_SUFFIXES:
-        from soar_client.ouster import RecordingError
+    from soar_client.ouster import OusterRecording
+    from soar_client.rosbag import BagRecording
 
-        rec = _open_ouster(p)
-        try:
-            f = rec.frame(index)
-        except RecordingError as exc:
-            raise DatasetError(str(exc)) from exc
-        return RecordedFrame(
-            f.points(), f.point_times(), f.timestamp, f.gravity, f.organized_points(), f.ranges, f.intrinsics
-        )
-    from soar_client.rosbag import RecordingError as BagError
-
-    bag = _open_bag(p)
-    try:
-        b = bag.frame(index)
-    except BagError as exc:
-        raise DatasetError(str(exc)) from exc
-    return RecordedFrame(b.scan.points, b.scan.times, b.timestamp, b.gravity)
+    with _reading():
+        if p.suffix.lower() not in OUSTER_SUFFIXES:
+            b = BagRecording(p).frame(index)
+            return RecordedFrame(b.scan.points, b.scan.times, b.timestamp, b.gravity)
+        f = OusterRecording(p).frame(index)
+    return RecordedFrame(
+        f.points(), f.point_times(), f.timestamp, f.gravity, f.organized_points(), f.ranges, f.intrinsics
+    )
 
 
 class OusterSequence(Sequence):
@@ -94,7 +82,10 @@ class OusterSequence(Sequence):
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.name = self.path.stem
-        self.recording = _open_ouster(self.path)
+        from soar_client.ouster import OusterRecording
+
+        with _reading():
+            self.recording = OusterRecording(self.path)
         pose_file = self.path.with_name(self.path.stem + "_poses_kitti.txt")
         if not pose_file.is_file():
             raise DatasetError(f"{self.path}: no ground-truth poses ({pose_file.name} beside it)")
@@ -115,14 +106,8 @@ class OusterSequence(Sequence):
         self._next = 0
 
     def _frames_from(self, start: int) -> Any:
-        from soar_client.ouster import RecordingError
-
-        try:
-            for f in self.recording.frames():
-                if f.index >= start:
-                    yield f
-        except RecordingError as exc:
-            raise DatasetError(str(exc)) from exc
+        with _reading():
+            yield from (f for f in self.recording.frames() if f.index >= start)
 
     def load_points(self, i: int) -> np.ndarray:
         # A pcap has no index to seek by: frames are decoded in order, restarting only when
@@ -142,7 +127,10 @@ class BagSequence(Sequence):
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self.name = self.path.stem
-        self.bag = _open_bag(self.path)
+        from soar_client.rosbag import BagRecording
+
+        with _reading():
+            self.bag = BagRecording(self.path)
         poses = self.bag.poses()
         if poses is None:
             raise DatasetError(
@@ -155,12 +143,8 @@ class BagSequence(Sequence):
         self.sensor = {"format": "mcap", "topic": self.bag.cloud_topic, "frame": self.bag.lidar_frame}
 
     def load_points(self, i: int) -> np.ndarray:
-        from soar_client.rosbag import RecordingError
-
-        try:
+        with _reading():
             return self.bag.frame(i).scan.points
-        except RecordingError as exc:
-            raise DatasetError(str(exc)) from exc
 
 
 def open_recording(path: str | Path) -> Sequence:

@@ -12,6 +12,8 @@ from the file's coordinate system (GeoTIFF keys or WKT) or given with ``units``.
 from __future__ import annotations
 
 import json
+import re
+import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,8 +25,10 @@ from soar.data.base import DatasetError
 
 FOOT = 0.3048
 US_SURVEY_FOOT = 1200.0 / 3937.0
+SCALE = {"m": 1.0, "ft": FOOT, "us-ft": US_SURVEY_FOOT}
 CLEARANCE_M = 12.0  # the lowest flight altitude (40 m above the datum) clears the top by this
 NOISE_CLASSES = (7, 18)  # ASPRS low / high noise
+MIN_DENSITY = 0.5  # points per m², USGS 3DEP's sparsest level (QL3): a sparser DSM is guesswork
 MIN_ALTITUDE = 40.0  # the flights' lowest altitude above their datum (soar.data.flights)
 
 
@@ -32,29 +36,58 @@ MIN_ALTITUDE = 40.0  # the flights' lowest altitude above their datum (soar.data
 class SurveyCloud:
     points: np.ndarray  # (N, 3) float64 metres, centred: x, y about the tile centre, z as surveyed
     origin: np.ndarray  # (3,) what was subtracted (the tile's centre; z 0)
-    units: str  # "m" | "ft" | "us-ft"
-    source: str
+    units: str  # "m" | "ft" | "us-ft", or "horizontal/vertical" where they differ ("m/us-ft")
 
 
-def _las_units(las: Any) -> str:
-    """'m', 'ft' or 'us-ft' from a LAS file's GeoTIFF keys or WKT (metres if it says nothing)."""
-    for vlr in las.header.vlrs:
-        keys = getattr(vlr, "geo_keys", None)
-        if keys:
-            for key in keys:
-                # ProjLinearUnitsGeoKey (3076) / VerticalUnitsGeoKey (4099): 9002 foot, 9003 US survey foot.
-                if key.id in (3076, 4099) and key.value_offset in (9002, 9003):
-                    return "ft" if key.value_offset == 9002 else "us-ft"
+def _wkt_unit(wkt: str) -> str | None:
+    """The last length unit a WKT names, told by its factor to metres: names vary ("Foot_US"),
+    and a compound CRS's name says "(ftUS)" of its vertical part alone."""
+    factors = [float(f) for f in re.findall(r'UNIT\["[^"]*",\s*([-+\d.eE]+)', wkt, re.I)]
+    return next((u for f in reversed(factors) for u, s in SCALE.items() if abs(f / s - 1) < 1e-7), None)
+
+
+def _las_units(header: Any) -> tuple[str, str]:
+    """(across, up) units from GeoTIFF keys or WKT, apart: a compound CRS pairs metres across with
+    US feet up, say. 'deg' across: geographic. Metres if it says nothing; up as across unless told."""
+    codes = {9001: "m", 9002: "ft", 9003: "us-ft"}  # EPSG unit codes
+    across = up = None
+    for vlr in header.vlrs:
+        # GTModelTypeGeoKey (1024) 2: geographic; ProjLinearUnitsGeoKey 3076; VerticalUnitsGeoKey 4099.
+        keys = {key.id: key.value_offset for key in getattr(vlr, "geo_keys", None) or ()}
+        across = across or ("deg" if keys.get(1024) == 2 else codes.get(keys.get(3076, 0)))
+        up = up or codes.get(keys.get(4099, 0))
         wkt = getattr(vlr, "string", None)
-        if isinstance(wkt, bytes):
-            wkt = wkt.decode("ascii", "replace")
-        if isinstance(wkt, str):
-            low = wkt.lower()
-            if "us survey foot" in low or "foot_us" in low or "ftus" in low:
-                return "us-ft"
-            if "foot" in low or "feet" in low:
-                return "ft"
-    return "m"
+        wkt = wkt.decode("ascii", "replace") if isinstance(wkt, bytes) else wkt
+        if isinstance(wkt, str):  # a compound CRS: horizontal, then vertical
+            across_wkt, *up_wkt = re.split(r"VERT(?:_CS|CRS|ICALCRS)\[", wkt, maxsplit=1, flags=re.I)
+            first = re.search(r"\b(PROJ|GEO[GD])\w*\[", across_wkt, re.I)  # PROJCS[... GEOGCS[...]]
+            across = across or ("deg" if first and first[1].upper() != "PROJ" else _wkt_unit(across_wkt))
+            up = up or (_wkt_unit(up_wkt[0]) if up_wkt else None)
+    return across or "m", up or across or "m"
+
+
+def _check_las_header(path: Path) -> None:
+    """Refuse counts that cannot fit the file before laspy reads every VLR declared (laspy.open
+    too) and allocates every point: PDAL's garbage_nVariableLength.las's 1.07e9 VLRs hung past 13 GB."""
+    size = path.stat().st_size
+    with path.open("rb") as f:
+        head = f.read(255)
+    if len(head) < 227 or head[:4] != b"LASF":
+        return  # no header: laspy says what is wrong
+    header_size, first_point, vlrs, fmt, record, points = struct.unpack_from("<HIIBHI", head, 94)
+    first_evlr = evlrs = 0
+    if head[25] >= 4 and len(head) == 255:  # LAS 1.4: extended VLRs, and the 64-bit count laspy takes
+        first_evlr, evlrs, points = struct.unpack_from("<QIQ", head, 235)
+    # A VLR takes >= 54 bytes, an EVLR 60; LAZ points (bit 7) have no size here: read in chunks.
+    if (
+        header_size + 54 * vlrs > first_point
+        or first_point + (fmt < 128) * points * record > size
+        or (evlrs and first_evlr + 60 * evlrs > size)
+    ):
+        raise DatasetError(
+            f"{path}: corrupt LAS header: {vlrs} VLRs, {evlrs} extended VLRs and {points} points of "
+            f"{record} bytes from byte {first_point} do not fit the file's {size} bytes"
+        )
 
 
 def read_survey(path: str | Path, units: str = "auto") -> SurveyCloud:
@@ -70,15 +103,16 @@ def read_survey(path: str | Path, units: str = "auto") -> SurveyCloud:
             import laspy
         except ImportError as exc:  # an optional extra
             raise DatasetError("reading LAS/LAZ needs laspy and lazrs: pip install 'soar[survey]'") from exc
+        _check_las_header(path)
         try:
-            las = laspy.read(str(path))
+            with laspy.open(str(path)) as reader:  # in chunks: see _check_las_header
+                header, chunks = reader.header, list(reader.chunk_iterator(2_000_000))
         except Exception as exc:  # laspy raises its own types (LaspyException, lazrs errors)
             raise DatasetError(f"{path}: cannot read the survey ({exc})") from None
-        pts = np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)]).astype(np.float64)
-        cls = np.asarray(las.classification) if "classification" in las.point_format.dimension_names else None
-        if cls is not None:
-            pts = pts[~np.isin(cls, NOISE_CLASSES)]
-        found = _las_units(las) if units == "auto" else units
+        pts = np.concatenate([np.column_stack([c.x, c.y, c.z]) for c in chunks] or [np.zeros((0, 3))])
+        if chunks:  # every LAS point format has a classification
+            pts = pts[~np.isin(np.concatenate([c.classification for c in chunks]), NOISE_CLASSES)]
+        found = _las_units(header) if units == "auto" else (units, units)
     elif suffix in (".ply", ".pcd"):
         from soar_client.pointfiles import PointFileError, read_points
 
@@ -86,16 +120,19 @@ def read_survey(path: str | Path, units: str = "auto") -> SurveyCloud:
             pts = read_points(path).astype(np.float64)
         except PointFileError as exc:
             raise DatasetError(f"{path}: {exc}") from None
-        found = "m" if units == "auto" else units
+        found = ("m", "m") if units == "auto" else (units, units)
     else:
         raise DatasetError(f"{path}: a survey must be .las, .laz, .ply or .pcd")
     pts = pts[np.isfinite(pts).all(axis=1)]
     if len(pts) < 100:
         raise DatasetError(f"{path}: {len(pts)} points is too few for a survey tile")
-    pts *= {"m": 1.0, "ft": FOOT, "us-ft": US_SURVEY_FOOT}[found]
+    if found[0] == "deg":  # not "0 m across" later
+        fix = "reproject the tile to a projected CRS in metres or feet first (its UTM zone, say, with PDAL)"
+        raise DatasetError(f"{path}: x, y are longitude/latitude degrees (a geographic CRS); {fix}")
+    pts *= [SCALE[found[0]], SCALE[found[0]], SCALE[found[1]]]
     lo, hi = pts[:, :2].min(0), pts[:, :2].max(0)
     origin = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, 0.0])
-    return SurveyCloud(pts - origin, origin, found, str(path))
+    return SurveyCloud(pts - origin, origin, found[0] if found[0] == found[1] else "/".join(found))
 
 
 def dsm(
@@ -107,6 +144,11 @@ def dsm(
     lo, hi = points[:, :2].min(0), points[:, :2].max(0)
     area = float(np.prod(np.maximum(hi - lo, 1.0)))
     density = len(points) / area
+    if density < MIN_DENSITY:  # else a huge mesh of guesses, and scans of nothing
+        raise DatasetError(
+            f"the survey has {density:.2g} points per m² over {area:.0f} m², fewer than a surface needs "
+            f"({MIN_DENSITY}): use a denser survey, or crop the tile to where its points are"
+        )
     if resolution is None:
         resolution = 0.5 if density >= 16 else 1.0  # >= 4 returns per 0.5 m cell on average
     xs = np.arange(lo[0], hi[0] + resolution, resolution)
@@ -121,16 +163,13 @@ def dsm(
     ring[1, 1] = False
     neigh = ndimage.maximum_filter(np.where(empty, -1e9, z), footprint=ring, mode="nearest")
     spikes = ~empty & (neigh > -1e8) & (z > neigh + 5.0)
-    z[spikes] = neigh[spikes]
-    holes = ~np.isfinite(z)
-    if holes.all():
-        raise DatasetError("the survey has no points to make a surface of")
-    _, (ny, nx) = ndimage.distance_transform_edt(holes, return_indices=True)
+    z[spikes] = neigh[spikes]  # finite: cells with points stay so, the empty ones are the holes
+    _, (ny, nx) = ndimage.distance_transform_edt(empty, return_indices=True)
     z = z[ny, nx]
     info = {
         "resolution_m": resolution,
         "density_pts_m2": round(density, 2),
-        "holes_filled": round(float(holes.mean()), 4),
+        "holes_filled": round(float(empty.mean()), 4),
         "spikes_clipped": int(spikes.sum()),
         "cells": [len(ys), len(xs)],
     }
@@ -150,9 +189,8 @@ def survey_scene(path: str | Path, units: str = "auto", resolution: float | None
         raise DatasetError(f"{path}: the tile is {extent:.0f} m across; flights need at least 40 m")
     half = extent / 2
     inner = np.ix_((ys >= -half) & (ys <= half), (xs >= -half) & (xs <= half))
-    datum = float(np.median(z[inner]))
     top = float(z[inner].max())
-    datum = max(datum, top + CLEARANCE_M - MIN_ALTITUDE)
+    datum = max(float(np.median(z[inner])), top + CLEARANCE_M - MIN_ALTITUDE)
     params = {
         "survey": Path(path).name,
         "units": cloud.units,
