@@ -149,10 +149,14 @@ def test_service_health_is_draining_on_stop(store: Path) -> None:
         assert svc.registry.wait_ready(60)
         with grpc.insecure_channel(svc.grpc_target) as ch:
             h = health_pb2_grpc.HealthStub(ch)
-            assert (
-                h.Check(health_pb2.HealthCheckRequest(), timeout=5).status
-                == health_pb2.HealthCheckResponse.SERVING
-            )
+            # Health follows readiness from its own thread through the server's loop: moments
+            # after wait_ready returns (on a busy machine the first Check could come first).
+            deadline = time.monotonic() + 5
+            status = h.Check(health_pb2.HealthCheckRequest(), timeout=5).status
+            while status != health_pb2.HealthCheckResponse.SERVING and time.monotonic() < deadline:
+                time.sleep(0.05)
+                status = h.Check(health_pb2.HealthCheckRequest(), timeout=5).status
+            assert status == health_pb2.HealthCheckResponse.SERVING
         assert httpx.get(f"{svc.http_url}/readyz", timeout=5).status_code == 200
         svc.app.state.draining = True
         assert httpx.get(f"{svc.http_url}/readyz", timeout=5).status_code == 503
