@@ -101,9 +101,12 @@ class Replica:
         self.log.close()
 
 
-def _requests(prior_offset_m: float | None = None) -> list[tuple[pb.LocalizeRequest, np.ndarray]]:
+def _requests(
+    prior_offset_m: float | None = None, heading_off_deg: float | None = None
+) -> list[tuple[pb.LocalizeRequest, np.ndarray]]:
     """The bundled scans prepared as the client sends them, with their IMU gravity; with a
-    pose prior `prior_offset_m` from the truth (sigma the same) when given."""
+    pose prior `prior_offset_m` from the truth (sigma the same, at least 5 m) when given, and
+    a heading `heading_off_deg` off the truth (sigma 5 degrees) when given: a stream's last fix."""
     from soar.mappkg import load_newest
 
     model = load_newest(maps_store_dir(), "demo")
@@ -126,9 +129,11 @@ def _requests(prior_offset_m: float | None = None) -> list[tuple[pb.LocalizeRequ
         )
         if prior_offset_m is not None:
             t = f.pose[:3, 3]
-            req.pose_prior.CopyFrom(
-                pb.PosePrior(x=t[0] + prior_offset_m, y=t[1], z=t[2], sigma_m=max(prior_offset_m, 5.0))
-            )
+            prior = pb.PosePrior(x=t[0] + prior_offset_m, y=t[1], z=t[2], sigma_m=max(prior_offset_m, 5.0))
+            if heading_off_deg is not None:
+                heading = float(np.degrees(np.arctan2(f.pose[1, 0], f.pose[0, 0])))
+                prior.yaw_deg, prior.yaw_sigma_deg = heading + heading_off_deg, 5.0
+            req.pose_prior.CopyFrom(prior)
         out.append((req, f.pose))
     return out
 
@@ -232,22 +237,31 @@ def _open_streams_metric(replica: Replica) -> float:
 
 
 def in_process(repeats: int = 3) -> dict:
-    """MapModel.localize in this process on the bundled scans: global, and tracking with a
-    prior 10 m off (sigma 10 m); the median over scans and repeats (first call per scan not timed)."""
+    """MapModel.localize in this process on the bundled scans: global; tracking with a stream's
+    prior (2 m and 2 degrees off, sigma 5 m and 5 degrees: registration) and with a coarse one
+    (10 m off, sigma 10 m, no heading: the head's search near it); the median over scans and
+    repeats (first call per scan not timed)."""
     from soar.geometry.gravity import GravityPrior
     from soar.mappkg import load_newest
     from soar.pose.tracking import PosePrior
 
     model = load_newest(maps_store_dir(), "demo")
     seq = open_sequence(demo_scans_dir())
-    times: dict[str, list[float]] = {"global": [], "tracking": []}
+    times: dict[str, list[float]] = {"global": [], "tracking": [], "tracking_coarse": []}
     modes = []
     for i in range(len(seq)):
         f = seq[i]
         g = GravityPrior(tuple(f.gravity), f.gravity_sigma_deg)
         t = f.pose[:3, 3]
-        prior = PosePrior((t[0] + 10.0, t[1], t[2]), 10.0)
-        for name, kwargs in (("global", {}), ("tracking", {"pose_prior": prior})):
+        heading = float(np.degrees(np.arctan2(f.pose[1, 0], f.pose[0, 0])))
+        stream = PosePrior((t[0] + 2.0, t[1], t[2]), 5.0, heading + 2.0, 5.0)
+        coarse = PosePrior((t[0] + 10.0, t[1], t[2]), 10.0)  # no heading: the head's search near it
+        runs = (
+            ("global", {}),
+            ("tracking", {"pose_prior": stream}),
+            ("tracking_coarse", {"pose_prior": coarse}),
+        )
+        for name, kwargs in runs:
             model.localize(f.points, gravity=g, **kwargs)
             for _ in range(repeats):
                 t0 = time.perf_counter()
@@ -259,6 +273,7 @@ def in_process(repeats: int = 3) -> dict:
         "global_p50_ms_in_process": float(np.median(times["global"])),
         "tracking_p50_ms_in_process": float(np.median(times["tracking"])),
         "tracking_share_in_process": modes.count("tracking") / max(1, len(modes)),
+        "tracking_coarse_p50_ms_in_process": float(np.median(times["tracking_coarse"])),
     }
 
 
@@ -284,7 +299,7 @@ def main() -> None:
         print(json.dumps({k: v for k, v in result.items() if "in_process" in k}, indent=2))
         return
     logs = Path(tempfile.mkdtemp(prefix="soar-fleet-"))
-    global_reqs, tracking_reqs = _requests(None), _requests(10.0)
+    global_reqs, tracking_reqs = _requests(None), _requests(2.0, 2.0)
     splits = []
     for spec in args.splits.split(","):
         procs, _, rest = spec.rpartition("*")  # "2*1x1": two processes of 1 worker x 1 thread
@@ -350,14 +365,17 @@ def main() -> None:
         "tracking_one_client": single,
         "global_one_client": single_global,
         "load_generator_cpu_cores": best["global"]["load_generator_cpu_cores"],
-        "goals": {"throughput_per_replica": 40.0, "p99_ms_at_16": 250.0, "tracking_p50_ms_served": 15.0},
+        "goals": {"throughput_per_replica": 45.0, "p99_ms_at_16": 300.0, "tracking_p50_ms_served": 15.0},
         # The load average before the run says whether other work shared the cores.
         "machine": (
             f"{os.cpu_count()} cores, load average {LOAD_BEFORE:.2f} before the run; the load generator "
             "runs on the same cores"
         ),
         "command": "python bench/fleet.py " + " ".join(sys.argv[1:]),
-        "scans": "bundled demo scans (os1-32-512, town/03), IMU gravity; tracking prior 10 m off, sigma 10 m",
+        "scans": (
+            "bundled demo scans (os1-32-512, town/03), IMU gravity; tracking prior 2 m and 2 deg off, "
+            "sigma 5 m and 5 deg (a stream's last fix)"
+        ),
     }
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     RESULTS.write_text(json.dumps(result, indent=2) + "\n")

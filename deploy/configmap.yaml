@@ -26,5 +26,5 @@ data:
   # Open LocalizeStream calls (each costs memory, not a thread); past them RESOURCE_EXHAUSTED.
   SOAR_MAX_STREAMS: "4096"
   SOAR_MAX_STREAMS_PER_CONNECTION: "1024"
-  SOAR_HEAD_BATCH_WAIT_MS: "2"
+  SOAR_HEAD_BATCH_WAIT_MS: "0"   # off: it cost throughput on 2 cores (docs/service.md)
   SOAR_ORT_THREADS: "1"       # one inference thread per worker: pool_size workers use pool_size cores

@@ -52,7 +52,10 @@ class Settings(BaseSettings):
     max_streams: int = Field(4096, ge=1)
     max_streams_per_connection: int = Field(1024, ge=1)
     # Concurrent requests' head inputs wait up to this long to run as one ONNX batch (0: off).
-    head_batch_wait_ms: float = Field(2.0, ge=0)
+    # Off by default: with the compiled route a request's head is 8-15 ms of 20-30, and waiting to
+    # batch cost more than it saved (idle, 2 workers x 1 thread, 16 clients: 44.4 loc/s with 2 ms
+    # batching, 58.0 without; bench/results/fleet.json).
+    head_batch_wait_ms: float = Field(0.0, ge=0)
     # Threads that decode and check scans off the gRPC event loop (the map's work has its pool).
     decode_threads: int = Field(2, ge=1)
     # A stream's own pose prior (its last LOCALIZED fix): sigma = track_sigma_m + speed x age,
