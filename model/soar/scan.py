@@ -67,7 +67,7 @@ class PreparedScan:
         return len(self.points)
 
 
-def _checked_array(points: Any, limits: ScanLimits) -> np.ndarray:
+def _checked_array(points: Any) -> np.ndarray:
     arr = np.asarray(points)
     if arr.ndim != 2 or arr.shape[1] != 3:
         raise ValueError(f"points must have shape (N, 3), got {arr.shape}")
@@ -82,7 +82,7 @@ def prepare_scan(points: Any, limits: ScanLimits, *, times: Any = None, motion: 
     """Points as sent (+ per-point times and sweep motion) -> the ``PreparedScan``; ValueError
     (``ScanTooLarge`` over the voxel budget) for a scan the map cannot use."""
     t0 = time.perf_counter()
-    arr = _checked_array(points, limits)
+    arr = _checked_array(points)
     sent = len(arr)
     r2 = np.einsum("ij,ij->i", arr, arr, dtype=np.float64)  # NaN and inf fail the comparison
     keep = r2 <= limits.max_range * limits.max_range
@@ -100,12 +100,11 @@ def prepare_scan(points: Any, limits: ScanLimits, *, times: Any = None, motion: 
     if usable < sent:
         arr = arr[keep]
         t = None if t is None else t[keep]
-    deskewed = t is not None and motion is not None
-    t_d = time.perf_counter()
+    deskewed, t_d = False, time.perf_counter()
     if t is not None and motion is not None:
         from soar.geometry.deskew import deskew
 
-        arr = deskew(arr, t, motion).astype(np.float32, copy=False)
+        arr, deskewed = deskew(arr, t, motion).astype(np.float32, copy=False), True
     deskew_ms = (time.perf_counter() - t_d) * 1e3
     if limits.voxel > 0.0:
         arr = voxel_means(arr, limits.voxel)[0].astype(np.float32)
