@@ -9,6 +9,7 @@ import re
 import shutil
 import socket
 import subprocess
+import sys
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -48,13 +49,9 @@ def one(docs: list[dict[str, Any]], kind: str, name: str) -> dict[str, Any]:
 # ---- the router (deploy/haproxy.cfg) run by the real HAProxy on loopback ---------------------
 
 HAPROXY = shutil.which("haproxy")
-LOOPBACK = "127.0.0.1"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind((LOOPBACK, 0))
-        return s.getsockname()[1]
+# The loopback ports are deploy/smoke/fleet.py's (a directory of scripts, not a package).
+sys.path.insert(0, str(DEPLOY / "smoke"))
+from fleet import LOOPBACK, free_port  # noqa: E402
 
 
 def haproxy_version() -> tuple[int, ...]:
