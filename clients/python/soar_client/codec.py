@@ -130,10 +130,6 @@ class Header:
         return HEADER_BYTES + (_TIMES.size if self.has_times else 0)
 
     @property
-    def point_param_bytes(self) -> int:
-        return self.param_bytes - (_TIMES.size if self.has_times else 0)
-
-    @property
     def point_body(self) -> slice:
         """The slice of the payload that holds the points' body (the time body follows it)."""
         start = HEADER_BYTES + self.param_bytes

@@ -79,11 +79,3 @@ def decompress(body: bytes, expected: int) -> bytes:
     if dobj.unused_data:
         raise CodecError(f"{len(dobj.unused_data)} bytes of trailing data after the zstd frame")
     return out
-
-
-def frame_size(body: bytes) -> int:
-    """The content size a zstd frame declares (-1 when it declares none)."""
-    try:
-        return int(zstandard.frame_content_size(body))
-    except zstandard.ZstdError as exc:
-        raise CodecError(f"body is not a zstd frame: {exc}") from exc

@@ -11,7 +11,6 @@ sensor frame; a hovering drone's specific force points up).
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -210,8 +209,3 @@ class OusterRecording:
             if f.index == index:
                 return f
         raise RecordingError(f"{self.path}: no frame {index}")
-
-    def metadata_json(self) -> dict:
-        if self.metadata is None:
-            raise RecordingError(f"{self.path}: the metadata lives inside this OSF file")
-        return json.loads(self.metadata.read_text())

@@ -41,10 +41,6 @@ class MeshBuilder:
             return np.zeros(0, np.int32)
         return np.repeat(np.array(self._face_object, np.int32), [len(f) for f in self._faces])
 
-    @property
-    def num_triangles(self) -> int:
-        return sum(len(f) for f in self._faces)
-
     def build(self) -> tuple[np.ndarray, np.ndarray]:
         if not self._verts:
             return np.zeros((0, 3)), np.zeros((0, 3), np.int32)

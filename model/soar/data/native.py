@@ -54,12 +54,6 @@ def parse_poses(text: str, source: str) -> tuple[np.ndarray, np.ndarray]:
     return stamps, poses
 
 
-def read_imu(path: Path, frames: int) -> tuple[np.ndarray | None, float]:
-    """(gravity (F, 3) unit vectors, median sigma in degrees) from imu.txt; (None, 1.0) if absent."""
-    g, sigmas = read_imu_frames(path, frames)
-    return g, float(np.median(sigmas)) if sigmas is not None else 1.0
-
-
 def read_motion(path: Path, frames: int) -> np.ndarray | None:
     """(F, 6) sweep motion (wx wy wz vx vy vz) from motion.txt; None if absent."""
     if not path.is_file():

@@ -44,10 +44,6 @@ class SceneData:
     meta: dict
     sequences: dict[str, Sequence]
 
-    @property
-    def mesh_path(self) -> Path:
-        return self.path / "mesh.ply"
-
     def split(self, names: list[str]) -> list[Sequence]:
         missing = [n for n in names if n not in self.sequences]
         if missing:
