@@ -20,8 +20,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from soar_client.jsontext import json_safe  # re-exported: manifests, reports, benchmarks
 from soar_client.names import check_map_id, check_version, is_map_id, is_version
 
 SCHEMA_VERSION = 2
@@ -135,24 +134,6 @@ def read_manifest(version_dir: Path) -> dict[str, Any]:
 
 
 # --- writing ----------------------------------------------------------------------------
-
-
-def json_safe(obj: Any) -> Any:
-    """NaN and infinity (e.g. the median error of a sequence with no solved frame) -> null,
-    recursively, so the JSON is strict. numpy scalars become Python numbers and numpy arrays
-    nested lists first, so ``np.float32("nan")`` is caught too (it is no ``float``).
-    Used for manifests, evaluation reports and benchmarks."""
-    if isinstance(obj, np.ndarray):
-        obj = obj.tolist()
-    elif isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [json_safe(v) for v in obj]
-    return obj
 
 
 @contextmanager

@@ -31,7 +31,7 @@ def test_negative_first_values_are_values_not_options() -> None:
 
 def test_json_output_is_json_that_strict_parsers_read() -> None:
     """`replay --json` wrote Python's bare NaN for an error with no truth (Node's parser refused it)."""
-    from soar_client.cli import json_text
+    from soar_client.jsontext import json_text
 
     def strict(constant: str) -> None:
         raise ValueError(f"not JSON: {constant}")

@@ -9,14 +9,12 @@ soar-client replay RECORDING --map ID [--rate 1|max] [--plot PNG]
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import os
 import sys
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any, TextIO
+from typing import TextIO
 
 import numpy as np
 
@@ -25,6 +23,7 @@ from soar_client.client import Client
 from soar_client.codec import ENCODINGS, CodecError
 from soar_client.errors import SoarError
 from soar_client.gravity import parse_numbers
+from soar_client.jsontext import json_text
 from soar_client.results import LocalizeResult, MapInfo, StreamItem
 
 SCAN_SUFFIXES = (".pcd", ".ply", ".bin", ".npy")
@@ -280,22 +279,6 @@ def cmd_stream(args: argparse.Namespace) -> int:
     else:
         _table([[k, f"{v:.3f}" if isinstance(v, float) else v] for k, v in summary.items()], sys.stdout)
     return 0 if summary["errors"] == 0 else 3
-
-
-def _finite(obj: Any) -> Any:
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_finite(v) for v in obj]
-    return obj
-
-
-def json_text(obj: Any, indent: int | None = None) -> str:
-    """JSON that any parser reads: a value that is not a finite number (an error with no truth to
-    measure against) is null, not Python's bare NaN, which JSON has no word for."""
-    return json.dumps(_finite(obj), indent=indent, allow_nan=False)
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
