@@ -10,14 +10,13 @@ gates refuse adds nothing (the global search answers those).
 
 from __future__ import annotations
 
-import contextlib
 import math
 from typing import Any
 
 import numpy as np
 
-from soar.geometry.gravity import estimate_gravity
 from soar.metrics import is_success, rotation_error, translation_error
+from soar.pipeline import scan_gravity
 from soar.pose import Confidence
 from soar.pose.tracking import PosePrior
 from soar.scan import prepare_scan
@@ -51,12 +50,12 @@ def _records(
         for frame in frames_of:
             scan = prepare_scan(frame.points, limits)
             imu = getattr(frame, "gravity", None)
-            downs = [] if imu is None else [np.asarray(imu, dtype=np.float64)]
-            with contextlib.suppress(ValueError):  # too few points for an estimate: the IMU's only
-                downs.append(estimate_gravity(scan.points).vector)
+            own = scan_gravity(scan)  # None: too few points for an estimate, the IMU's only
+            downs = [d for d in (imu, own) if d is not None]
             for down in downs:
                 for kind in kinds:
-                    solved, _ = pipeline.register(scan, down, "request", _prior(frame.pose, kind, rng))
+                    prior = _prior(frame.pose, kind, rng)
+                    solved, _ = pipeline.register(scan, np.asarray(down, dtype=np.float64), "request", prior)
                     if solved is None:
                         continue
                     t_err = translation_error(frame.pose, solved.pose)
