@@ -98,6 +98,9 @@ spec:
             limits: {memory: 1536Mi}
           volumeMounts:
             - {name: maps, mountPath: /maps, readOnly: true}
+            # The one writable corner of the store: reload markers, so that an admin reload
+            # through the router reaches every replica (docs/service.md, hot reload).
+            - {name: reload-markers, mountPath: /maps/.reload, subPath: .reload}
             - {name: tmp, mountPath: /tmp}
             - {name: cache, mountPath: /var/cache/soar}
           securityContext:
@@ -109,6 +112,8 @@ spec:
       volumes:
         - name: maps
           persistentVolumeClaim: {claimName: soar-maps, readOnly: true}
+        - name: reload-markers
+          persistentVolumeClaim: {claimName: soar-maps}
         - name: tmp
           emptyDir: {sizeLimit: 256Mi}
         # About 72 bytes a surface voxel: 2Gi holds the layers of some 30M voxels.

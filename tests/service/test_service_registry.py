@@ -184,7 +184,7 @@ def test_a_version_signature_covers_every_listed_file(tmp_path: Path) -> None:
 
     from support.maps import make_tiny_map
 
-    from soar_service.registry import _version_signature
+    from soar_service.store import version_signature as _version_signature
 
     version = make_tiny_map(tmp_path, "sig")
     before = _version_signature(version)
@@ -192,3 +192,55 @@ def test_a_version_signature_covers_every_listed_file(tmp_path: Path) -> None:
     st = surface.stat()
     os.utime(surface, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))
     assert _version_signature(version) != before
+
+
+def test_the_candidate_loop_skips_a_bad_newest_version_on_load_and_reload(
+    built: dict[str, Path], tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Load and reload pick through one loop: the newest version that loads, a broken newer one
+    skipped, and once it failed, skipped without trying it again until its files change."""
+
+    def failures() -> list[str]:
+        return [r.getMessage().split()[3] for r in caplog.records if "failed validation" in r.getMessage()]
+
+    _install(built["a1"], tmp_path, "m", "v1")
+    corrupt_copy(built["a1"], tmp_path, "m", "v2")
+    reg = MapRegistry(tmp_path)
+    with reg.lease("m") as m:
+        assert m.version == "v1"  # load: the bad newest v2 skipped
+    _install(built["a2"], tmp_path, "m", "v3")
+    corrupt_copy(built["a1"], tmp_path, "m", "v4")
+    info, swapped, msg = reg.reload("m")
+    assert swapped and info["version"] == "v3" and msg == "swapped v1 -> v3"  # reload: v4 skipped
+    info, swapped, msg = reg.reload("m")
+    assert not swapped and info["version"] == "v3" and "v4: " in msg and "checksum" in msg
+    reg.poll_once()
+    assert failures() == ["v2", "v4"] and reg.loads == 2  # each bad version was tried once
+
+
+def test_a_reload_asked_of_one_replica_reaches_the_others_through_the_store(
+    built: dict[str, Path], tmp_path: Path
+) -> None:
+    """Two replicas over one store, neither polling (reload_interval_s 0): a reload asked of one
+    makes the other serve the new version within seconds, through the store's reload marker."""
+    import time
+
+    _install(built["a1"], tmp_path, "m", "v1")
+    asked, other = MapRegistry(tmp_path), MapRegistry(tmp_path)
+    for reg in (asked, other):
+        reg.start(preload=["m"])
+    try:
+        assert asked.wait_ready(60) and other.wait_ready(60)
+        _install(built["a2"], tmp_path, "m", "v2")
+        info, swapped, _ = asked.reload("m")
+        assert swapped and info["version"] == "v2" and info["versions"] == ["v1", "v2"]
+        deadline = time.monotonic() + 5
+        while other.info("m")["version"] != "v2" and time.monotonic() < deadline:
+            time.sleep(0.05)
+        with other.lease("m") as m:
+            assert m.version == "v2"
+        time.sleep(1.5 * asked.watch_interval_s)  # its own marker: no second reload on the one asked
+        assert asked.loads == 2 and other.loads == 2
+    finally:
+        for reg in (asked, other):
+            reg.stop()
