@@ -1,8 +1,12 @@
-"""Two things grpcio does not do on its own: INVALID_ARGUMENT for a message that does not
-parse, and reflection under grpc.reflection.v1 beside v1alpha (both for grpc.aio).
+"""What grpcio does not do on its own: the service's errors as statuses, INVALID_ARGUMENT
+for a message that does not parse, and reflection under grpc.reflection.v1 beside v1alpha
+(all for grpc.aio).
 
+- `StatusInterceptor` is the one place a `ServiceError` raised by any method becomes its
+  status: the code, the message, and the trailing metadata the handler set (its
+  x-request-id) plus retry-after-ms where the error has one. Handlers just raise.
 - grpcio answers a request it cannot deserialize with INTERNAL ("Exception deserializing
-  request!"), which reads as a server bug. `DecodeAsInvalidArgument` makes every method's
+  request!"), which reads as a server bug. The interceptor makes every method's
   deserializer hand an `Unparsable` marker to a wrapped behaviour, which aborts with
   INVALID_ARGUMENT naming the message type.
 - grpcio-reflection serves only v1alpha; buf curl, grpcurl and newer grpc-js ask for v1
@@ -20,6 +24,8 @@ import grpc
 from google.protobuf import descriptor_pb2, descriptor_pool
 from grpc_reflection.v1alpha import reflection, reflection_pb2
 from grpc_reflection.v1alpha._async import ReflectionServicer as AsyncReflectionServicer
+
+from soar_service.errors import ServiceError
 
 REFLECTION_V1 = "grpc.reflection.v1.ServerReflection"
 
@@ -45,21 +51,35 @@ def _tolerant(deserializer: Callable[[bytes], Any] | None) -> Callable[[bytes], 
     return deserialize
 
 
+async def abort(context: grpc.aio.ServicerContext, err: ServiceError) -> None:
+    """End the call with ``err``'s status, keeping the trailing metadata already set."""
+    trailing = tuple(context.trailing_metadata() or ())
+    if err.retry_after_ms is not None:
+        trailing += (("retry-after-ms", str(err.retry_after_ms)),)
+    await context.abort(err.grpc_code, err.message, trailing_metadata=trailing)
+
+
 def _unary(behavior: Callable[..., Any]) -> Callable[..., Any]:
     if inspect.isasyncgenfunction(behavior):  # unary request, streamed responses
 
         async def run_stream(request: Any, context: grpc.aio.ServicerContext) -> AsyncIterator[Any]:
             if isinstance(request, Unparsable):
                 await context.abort(grpc.StatusCode.INVALID_ARGUMENT, request.message)
-            async for response in behavior(request, context):
-                yield response
+            try:
+                async for response in behavior(request, context):
+                    yield response
+            except ServiceError as err:
+                await abort(context, err)
 
         return run_stream
 
     async def run(request: Any, context: grpc.aio.ServicerContext) -> Any:
         if isinstance(request, Unparsable):
             await context.abort(grpc.StatusCode.INVALID_ARGUMENT, request.message)
-        return await behavior(request, context)
+        try:
+            return await behavior(request, context)
+        except ServiceError as err:
+            await abort(context, err)
 
     return run
 
@@ -78,18 +98,24 @@ def _streaming(behavior: Callable[..., Any]) -> Callable[..., Any]:
     if inspect.isasyncgenfunction(behavior):
 
         async def run_stream(requests: AsyncIterator[Any], context: grpc.aio.ServicerContext) -> Any:
-            async for response in behavior(checked(requests, context), context):
-                yield response
+            try:
+                async for response in behavior(checked(requests, context), context):
+                    yield response
+            except ServiceError as err:
+                await abort(context, err)
 
         return run_stream
 
     async def run(requests: AsyncIterator[Any], context: grpc.aio.ServicerContext) -> Any:
-        return await behavior(checked(requests, context), context)
+        try:
+            return await behavior(checked(requests, context), context)
+        except ServiceError as err:
+            await abort(context, err)
 
     return run
 
 
-class DecodeAsInvalidArgument(grpc.aio.ServerInterceptor):
+class StatusInterceptor(grpc.aio.ServerInterceptor):
     async def intercept_service(
         self,
         continuation: Callable[[grpc.HandlerCallDetails], Awaitable[Any]],

@@ -27,14 +27,14 @@ from grpc_health.v1._async import HealthServicer as AsyncHealthServicer
 from soar_client.proto import admin_pb2, admin_pb2_grpc
 from soar_client.proto import localization_pb2 as pb
 from soar_client.proto import localization_pb2_grpc as pb_grpc
+from soar_client.results import LocalizeResult
 from soar_service.auth import check_bearer
 from soar_service.errors import ServiceError
 from soar_service.executor import AdmissionExecutor
-from soar_service.grpc_extras import DecodeAsInvalidArgument, enable_reflection
+from soar_service.grpc_extras import StatusInterceptor, enable_reflection
 from soar_service.localizer import Call, Localizer, Scan, elapsed_ms, new_request_id
 from soar_service.metrics import ServiceMetrics
 from soar_service.registry import MapRegistry
-from soar_service.results import LocalizeOutcome
 from soar_service.settings import Settings
 from soar_service.stream_limits import InFlight, StreamLimits
 from soar_service.stream_track import StreamTrack
@@ -51,13 +51,6 @@ T = TypeVar("T")
 
 def map_info(info: dict[str, Any]) -> pb.MapInfo:
     return pb.MapInfo(**{k: v for k, v in info.items() if k in MAPINFO_FIELDS and v is not None})
-
-
-async def _abort(context: grpc.aio.ServicerContext, err: ServiceError, request_id: str = "") -> None:
-    trailing = [("x-request-id", request_id)] if request_id else []
-    if err.retry_after_ms is not None:
-        trailing.append(("retry-after-ms", str(err.retry_after_ms)))
-    await context.abort(err.grpc_code, err.message, trailing_metadata=tuple(trailing))
 
 
 def _remaining(context: grpc.aio.ServicerContext) -> float | None:
@@ -93,29 +86,23 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
         points, times = self.localizer.decode_timed(req.scan.payload, req.scan.content_type)
         return Scan(points, times, priors, elapsed_ms(t0))
 
-    async def _localize(self, req: Any, call: Call) -> LocalizeOutcome:
+    async def _localize(self, req: Any, call: Call) -> LocalizeResult:
         return await self.localizer.localize(call, lambda: self._off_loop(self._read, req))
 
     async def Localize(
         self, request: pb.LocalizeRequest, context: grpc.aio.ServicerContext
     ) -> pb.LocalizeResponse:
         rid = request.request_id or new_request_id()
-        try:
-            with self.inflight:
-                call = Call("grpc", request.map_id, rid, request.map_version, _remaining(context))
-                outcome = await self._localize(request, call)
-            context.set_trailing_metadata((("x-request-id", rid),))
-            return pb.LocalizeResponse(result=outcome.to_proto())
-        except ServiceError as err:
-            await _abort(context, err, rid)
-            raise  # not reached: abort raises
+        context.set_trailing_metadata((("x-request-id", rid),))  # answers and errors (StatusInterceptor)
+        with self.inflight:
+            call = Call("grpc", request.map_id, rid, request.map_version, _remaining(context))
+            outcome = await self._localize(request, call)
+        return pb.LocalizeResponse(result=outcome.to_proto())
 
     async def LocalizeStream(
         self, request_iterator: AsyncIterator[pb.LocalizeStreamRequest], context: grpc.aio.ServicerContext
     ) -> AsyncIterator[pb.LocalizeStreamResponse]:
-        held = await self._hold_stream(context)
-        if held is None:
-            return
+        held = self._hold_stream(context)
         try:
             session = _StreamSession(self, self._stream_track(), self.settings.stream_concurrency)
             # aclosing: a client that goes away ends the session's reader and tasks now, not
@@ -126,14 +113,10 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
         finally:
             held.close()
 
-    async def _hold_stream(self, context: grpc.aio.ServicerContext) -> contextlib.ExitStack | None:
-        """This stream's slot and its place among calls in flight, or None: refused (aborted)."""
+    def _hold_stream(self, context: grpc.aio.ServicerContext) -> contextlib.ExitStack:
+        """This stream's slot and its place among calls in flight (RESOURCE_EXHAUSTED: refused)."""
         held = contextlib.ExitStack()
-        try:
-            held.enter_context(self.streams.open(context.peer()))
-        except ServiceError as err:
-            await _abort(context, err)
-            return None
+        held.enter_context(self.streams.open(context.peer()))
         held.enter_context(self.inflight)
         return held
 
@@ -175,12 +158,8 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
         return pb.ListMapsResponse(maps=await asyncio.to_thread(collect))
 
     async def GetMap(self, request: pb.GetMapRequest, context: grpc.aio.ServicerContext) -> pb.GetMapResponse:
-        try:
-            info = await asyncio.to_thread(self.registry.info, request.map_id)
-            return pb.GetMapResponse(map=map_info(info))
-        except ServiceError as err:
-            await _abort(context, err)
-            raise
+        info = await asyncio.to_thread(self.registry.info, request.map_id)
+        return pb.GetMapResponse(map=map_info(info))
 
 
 def _stream_error(rid: str, code: grpc.StatusCode, message: str) -> pb.LocalizeStreamResponse:
@@ -255,12 +234,8 @@ class AdminServicer(admin_pb2_grpc.AdminServiceServicer):
         check_bearer(header, self.settings.admin_token)
 
     async def _call(self, context: grpc.aio.ServicerContext, fn: Callable[[], T]) -> T:
-        try:
-            self._auth(context)
-            return await asyncio.to_thread(fn)  # loading a map takes seconds: off the loop
-        except ServiceError as err:
-            await _abort(context, err)
-            raise
+        self._auth(context)
+        return await asyncio.to_thread(fn)  # loading a map takes seconds: off the loop
 
     async def LoadMap(self, request: admin_pb2.LoadMapRequest, context: grpc.aio.ServicerContext):
         info = await self._call(context, lambda: self.registry.load(request.map_id, request.version or None))
@@ -343,7 +318,7 @@ def create_grpc_server(
     """Build and bind (not start) the asyncio gRPC server; call it on the loop that will run it."""
     loop = asyncio.get_running_loop()
     metrics = metrics or ServiceMetrics(registry)
-    server = grpc.aio.server(options=grpc_options(settings), interceptors=[DecodeAsInvalidArgument()])
+    server = grpc.aio.server(options=grpc_options(settings), interceptors=[StatusInterceptor()])
     decode_pool = ThreadPoolExecutor(max_workers=settings.decode_threads, thread_name_prefix="soar-decode")
     streams = StreamLimits(settings.max_streams, settings.max_streams_per_connection)
     localizer = Localizer(settings, registry, executor, metrics)

@@ -2,7 +2,8 @@
 scan read -> admitted job (lease the map, m.localize with the deadline, the priors and this
 server's voxel budget) -> outcome -> the call counted and logged. Each front end reads its
 wire form into a ``Call`` and a ``Scan`` and writes the outcome back in its own
-(``LocalizeOutcome.to_json`` / ``to_proto``); everything between is ``Localizer.localize``.
+(``LocalizeResult.to_json`` / ``to_proto``, the client's own answer type); everything between
+is ``Localizer.localize``.
 
 Decoding and the shape and count checks run on the caller's thread and are not counted by
 admission (bad input is answered without taking a worker); the map's work runs in the bounded
@@ -28,13 +29,14 @@ import numpy as np
 
 from soar.mappkg import DeadlineExceeded, Localization, MapError
 from soar.pose.tracking import PosePrior
+from soar.rotations import matrix_to_quaternion
 from soar.scan import ScanTooLarge
+from soar_client.results import LocalizeResult, Timings
 from soar_service import memory
 from soar_service.errors import ServiceError, deadline, failed_precondition, invalid, unavailable
 from soar_service.executor import AdmissionExecutor
 from soar_service.metrics import ServiceMetrics
 from soar_service.registry import MapRegistry
-from soar_service.results import LocalizeOutcome
 from soar_service.settings import Settings
 from soar_service.stream_track import StreamTrack
 from soar_service.wire.priors import Priors
@@ -115,26 +117,28 @@ class _Job:
     call: Call
     scan: Scan
     pose_prior: PosePrior | None  # the request's, or its stream's last fix
-    prior_source: str
     deadline_at: float
     received_at: float
     queued_at: float
 
-    def timings(self, loc: Localization, started: float) -> dict[str, float]:
-        timings = {k: float(v) for k, v in dict(loc.timings).items()}
+    def timings(self, loc: Localization, started: float) -> Timings:
+        timings = {k: float(v) for k, v in dict(loc.timings).items() if k in Timings.__dataclass_fields__}
         timings["decode_ms"] = self.scan.decode_ms
         timings["queue_ms"] = 1000.0 * (started - self.queued_at)
         timings["total_ms"] = elapsed_ms(self.received_at)
-        return timings
+        return Timings(**timings)
 
-    def outcome(self, map_version: str, loc: Localization, started: float) -> LocalizeOutcome:
+    def outcome(self, map_version: str, loc: Localization, started: float) -> LocalizeResult:
         """The map's localization of this scan as the answer both front ends send."""
-        return LocalizeOutcome(
+        pose = np.asarray(loc.pose, dtype=np.float64).reshape(4, 4)
+        return LocalizeResult(
             request_id=self.call.request_id,
             map_id=self.call.map_id,
             map_version=map_version,
             success=bool(loc.success),
-            pose=np.asarray(loc.pose, dtype=np.float64).reshape(4, 4),
+            pose=pose,
+            translation=pose[:3, 3].copy(),
+            quaternion=np.asarray(matrix_to_quaternion(pose[:3, :3]), dtype=np.float64),
             num_points=len(self.scan.points),  # as received; the map saw the prepared scan
             points_dropped=int(loc.points_dropped),
             num_correspondences=int(loc.num_correspondences),
@@ -146,7 +150,6 @@ class _Job:
             status=loc.status,
             mode=loc.mode,
             deskewed=loc.deskewed,
-            prior_source=self.prior_source if self.pose_prior is not None else "none",
         )
 
 
@@ -233,7 +236,7 @@ class Localizer:
             remaining_s = s.default_deadline_s
         return time.monotonic() + min(max(0.0, remaining_s), s.max_deadline_s)
 
-    async def localize(self, call: Call, read: Callable[[], Awaitable[Scan]]) -> LocalizeOutcome:
+    async def localize(self, call: Call, read: Callable[[], Awaitable[Scan]]) -> LocalizeResult:
         """One request, whichever front end it came by: the map checked (once, and before
         ``read``, so a bad map costs no upload or decoding), the scan read, its work admitted
         (RESOURCE_EXHAUSTED at once when full) and awaited until the deadline, and the call's
@@ -246,10 +249,10 @@ class Localizer:
             # listing of its directory for another, cheaper than a hop to a thread.
             self.registry.require(call.map_id)
             scan = await read()
-            pose, source = scan.priors.pose, "request"
+            pose = scan.priors.pose
             if pose is None and call.track is not None:
-                pose, source = call.track.prior(started), "stream"
-            job = _Job(call, scan, pose, source, deadline_at, started, time.monotonic())
+                pose = call.track.prior(started)
+            job = _Job(call, scan, pose, deadline_at, started, time.monotonic())
             future = self.executor.submit(functools.partial(self._run, job), deadline_at)
             outcome = await self._wait(future, deadline_at)
             if call.track is not None:
@@ -267,7 +270,7 @@ class Localizer:
         finally:
             self._record(call, code, outcome, started)
 
-    def _run(self, job: _Job) -> LocalizeOutcome:
+    def _run(self, job: _Job) -> LocalizeResult:
         """One admitted scan on a worker: lease the map, localize."""
         started = time.monotonic()
         call, scan = job.call, job.scan
@@ -283,7 +286,7 @@ class Localizer:
             )
         return job.outcome(model.version, loc, started)
 
-    async def _wait(self, future: Future[LocalizeOutcome], deadline_at: float) -> LocalizeOutcome:
+    async def _wait(self, future: Future[LocalizeResult], deadline_at: float) -> LocalizeResult:
         """Await the outcome on the event loop until the deadline (then DEADLINE_EXCEEDED).
 
         A caller that goes away (its task cancelled) cancels the job if it is still queued;
@@ -303,7 +306,7 @@ class Localizer:
             log.exception("localization failed")
             raise ServiceError("INTERNAL", f"internal error: {type(exc).__name__}") from exc
 
-    def _record(self, call: Call, code: str, outcome: LocalizeOutcome | None, started: float) -> None:
+    def _record(self, call: Call, code: str, outcome: LocalizeResult | None, started: float) -> None:
         """The end of one call: counted by map, code and transport, and logged once, under its
         front end's logger ("grpc-stream" is gRPC's) as before the path was shared."""
         self.metrics.observe(call.transport, call.map_id, code, outcome)

@@ -6,8 +6,8 @@ from __future__ import annotations
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, ProcessCollector, generate_latest
 
 from soar_client.names import is_map_id
+from soar_client.results import LocalizeResult
 from soar_service.registry import MapRegistry
-from soar_service.results import LocalizeOutcome
 
 STAGE_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
 STAGES = ("decode", "queue", "preprocess", "inference", "solver", "total")
@@ -60,15 +60,13 @@ class ServiceMetrics:
         """Report the gRPC server's open streams (a StreamLimits) on /metrics."""
         self.open_streams.set_function(lambda: float(getattr(streams, "open_streams", 0)))
 
-    def observe(self, transport: str, map_id: str, code: str, outcome: LocalizeOutcome | None) -> None:
+    def observe(self, transport: str, map_id: str, code: str, outcome: LocalizeResult | None) -> None:
         # Label only ids that name a map in the store, so random ids cannot grow the series.
         label = map_id if is_map_id(map_id) and code != "NOT_FOUND" else "_other"
         self.requests.labels(map_id=label, code=code, transport=transport).inc()
         if outcome is not None:
             for stage in STAGES:
-                ms = outcome.timings.get(f"{stage}_ms")
-                if ms is not None:
-                    self.stage.labels(stage=stage).observe(ms / 1000.0)
+                self.stage.labels(stage=stage).observe(getattr(outcome.timings, f"{stage}_ms") / 1000.0)
             self.inlier_ratio.observe(outcome.inlier_ratio)
 
     def render(self) -> bytes:

@@ -69,6 +69,20 @@ def test_unary_localize(channel: grpc.Channel) -> None:
     assert ("x-request-id", "abc-1") in call.trailing_metadata()
 
 
+def test_an_error_carries_its_request_id_and_the_served_result_parses_back(channel: grpc.Channel) -> None:
+    # Errors become statuses in one interceptor; the request id the handler set travels with them.
+    err = _code(pb_grpc.LocalizationServiceStub(channel).Localize, _req("nope", rid="abc-2"))
+    assert err.code() == grpc.StatusCode.NOT_FOUND
+    assert ("x-request-id", "abc-2") in err.trailing_metadata()
+    # The client reads the served answer with the type the server wrote it with.
+    from soar_client.results import result_from_proto
+
+    resp = pb_grpc.LocalizationServiceStub(channel).Localize(_req(rid="abc-3"), timeout=30)
+    back = result_from_proto(resp.result)
+    assert back.to_proto() == resp.result and back.request_id == "abc-3"
+    assert back.to_json()["pose"]["matrix"] == back.pose.tolist()
+
+
 def test_stream_one_answer_per_request_with_inline_errors(channel: grpc.Channel) -> None:
     stub = pb_grpc.LocalizationServiceStub(channel)
     good = encode(synthetic_points())

@@ -1,8 +1,15 @@
-"""Typed results: what a drone's code reads, with no protobuf in sight."""
+"""Typed results: what a drone's code reads, with no protobuf in sight.
+
+``LocalizeResult`` is the one answer type on both sides of the wire: the service builds it
+from the map's answer and writes it with ``to_proto`` (gRPC) or ``to_json`` (REST); the client
+reads it back with ``result_from_proto``.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -22,6 +29,10 @@ class Timings:
     total_ms: float = 0.0
     deskew_ms: float = 0.0
     refine_ms: float = 0.0  # included in solver_ms
+    prepare_ms: float = 0.0  # the Scan stage (crop, deskew, voxels), included in preprocess_ms
+
+    def as_dict(self) -> dict[str, float]:
+        return {k: float(v) for k, v in self.__dict__.items()}
 
 
 @dataclass(frozen=True)
@@ -60,6 +71,37 @@ class LocalizeResult:
         """True only for a pose the map's threshold accepts (an older server: ``success``)."""
         return self.status == "localized" if self.status else self.success
 
+    def to_proto(self) -> pb.LocalizeResult:
+        t, q = self.translation.tolist(), self.quaternion.tolist()
+        msg = pb.LocalizeResult(
+            request_id=self.request_id,
+            map_id=self.map_id,
+            map_version=self.map_version,
+            success=self.success,
+            pose=pb.Pose(tx=t[0], ty=t[1], tz=t[2], qw=q[0], qx=q[1], qy=q[2], qz=q[3]),
+            num_points=self.num_points,
+            num_correspondences=self.num_correspondences,
+            num_inliers=self.num_inliers,
+            inlier_ratio=self.inlier_ratio,
+            confidence=self.confidence,
+            timings=pb.Timings(**self.timings.as_dict()),
+            gravity_source=_to_proto(GRAVITY_SOURCES, self.gravity_source),
+            status=_to_proto(STATUSES, self.status),
+            mode=_to_proto(MODES, self.mode),
+            deskewed=self.deskewed,
+            points_dropped=self.points_dropped,
+        )
+        msg.pose.matrix.extend(self.pose.reshape(-1).tolist())
+        return msg
+
+    def to_json(self) -> dict:
+        """The REST answer's body."""
+        body = self.to_dict()
+        for key in ("translation", "quaternion_wxyz", "pose", "bytes_sent", "encoding", "latency_ms"):
+            del body[key]
+        pose = {"translation": self.translation.tolist(), "quaternion_wxyz": self.quaternion.tolist()}
+        return {**body, "pose": {**pose, "matrix": self.pose.tolist()}}
+
     def to_dict(self) -> dict:
         return {
             "request_id": self.request_id,
@@ -74,7 +116,7 @@ class LocalizeResult:
             "num_inliers": self.num_inliers,
             "inlier_ratio": self.inlier_ratio,
             "confidence": self.confidence,
-            "timings": self.timings.__dict__,
+            "timings": self.timings.as_dict(),
             "bytes_sent": self.bytes_sent,
             "encoding": self.encoding,
             "latency_ms": self.latency_ms,
@@ -151,6 +193,11 @@ STATUSES = {
 MODES = {pb.LOCALIZATION_MODE_GLOBAL: "global", pb.LOCALIZATION_MODE_TRACKING: "tracking"}
 
 
+def _to_proto(names: Mapping[Any, str], name: str) -> Any:
+    """A name of GRAVITY_SOURCES / STATUSES / MODES -> its enum value (0, UNSPECIFIED, if unknown)."""
+    return next((value for value, known in names.items() if known == name), 0)
+
+
 def result_from_proto(
     msg: pb.LocalizeResult, *, bytes_sent: int = 0, encoding: str = "", latency_ms: float = 0.0
 ) -> LocalizeResult:
@@ -177,16 +224,7 @@ def result_from_proto(
         num_inliers=msg.num_inliers,
         inlier_ratio=msg.inlier_ratio,
         confidence=msg.confidence,
-        timings=Timings(
-            tm.decode_ms,
-            tm.preprocess_ms,
-            tm.inference_ms,
-            tm.solver_ms,
-            tm.queue_ms,
-            tm.total_ms,
-            tm.deskew_ms,
-            tm.refine_ms,
-        ),
+        timings=Timings(**{name: getattr(tm, name) for name in Timings.__dataclass_fields__}),
         bytes_sent=bytes_sent,
         encoding=encoding,
         latency_ms=latency_ms,

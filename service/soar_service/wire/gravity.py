@@ -12,17 +12,10 @@ import math
 from typing import Any
 
 from soar.geometry.gravity import GravityPrior
-from soar_client.proto import localization_pb2 as pb
 from soar_service.errors import invalid
 from soar_service.wire import number, text_number
 
 DEFAULT_SIGMA_DEG = 1.0
-SOURCE_TO_PROTO = {
-    "request": pb.GRAVITY_SOURCE_REQUEST,
-    "scan": pb.GRAVITY_SOURCE_SCAN,
-    "none": pb.GRAVITY_SOURCE_NONE,
-    "request_corrected": pb.GRAVITY_SOURCE_REQUEST_CORRECTED,
-}
 
 
 def parse_gravity(down: object, sigma_deg: object = None) -> GravityPrior:
@@ -86,7 +79,3 @@ def from_header(value: str | None) -> GravityPrior | None:
         return None
     down, _, sigma = value.partition(";")
     return from_text(down, sigma.strip() or None, what="X-Gravity")
-
-
-def to_proto_source(source: str) -> int:
-    return SOURCE_TO_PROTO.get(source, pb.GRAVITY_SOURCE_UNSPECIFIED)
