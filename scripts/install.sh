@@ -12,6 +12,8 @@ dpkg -s libusb-1.0-0 >/dev/null 2>&1 || need_apt+=(libusb-1.0-0)
 command -v npm >/dev/null 2>&1 || need_apt+=(nodejs npm)
 # The map-id router; deploy/smoke.sh runs it in front of three replicas.
 command -v haproxy >/dev/null 2>&1 || need_apt+=(haproxy)
+# The fleet view's browser test (tests/service/test_fleet_view.py) drives it headless.
+command -v chromium >/dev/null 2>&1 || need_apt+=(chromium)
 if [ ${#need_apt[@]} -gt 0 ]; then
   SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO=sudo
   $SUDO apt-get update -qq

@@ -35,6 +35,7 @@ from soar_client.results import LocalizeResult, Timings
 from soar_service import memory
 from soar_service.errors import ServiceError, deadline, failed_precondition, invalid, unavailable
 from soar_service.executor import AdmissionExecutor
+from soar_service.fleet import fleet_for
 from soar_service.metrics import ServiceMetrics
 from soar_service.registry import MapRegistry
 from soar_service.settings import Settings
@@ -161,6 +162,7 @@ class Localizer:
         self.registry = registry
         self.executor = executor
         self.metrics = metrics
+        self.fleet = fleet_for(registry)  # the fleet view's recent fixes, one per service
 
     # ---- input -----------------------------------------------------------------------------
     def decode_payload(self, payload: bytes, content_type: str = "") -> np.ndarray:
@@ -310,6 +312,7 @@ class Localizer:
         """The end of one call: counted by map, code and transport, and logged once, under its
         front end's logger ("grpc-stream" is gRPC's) as before the path was shared."""
         self.metrics.observe(call.transport, call.map_id, code, outcome)
+        self.fleet.record(call, code, outcome, elapsed_ms(started))
         logging.getLogger(f"soar_service.{call.transport.split('-')[0]}").info(
             "localize %s %s",
             call.map_id,

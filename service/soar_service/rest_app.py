@@ -17,7 +17,7 @@ from soar_service.metrics import ServiceMetrics
 from soar_service.registry import MapRegistry
 from soar_service.rest_deps import request_id
 from soar_service.rest_errors import error_response, install_error_handlers
-from soar_service.routers import admin, health, localize, maps
+from soar_service.routers import admin, health, localize, maps, ui
 from soar_service.settings import Settings
 
 __all__ = ["create_app", "error_response"]
@@ -48,6 +48,6 @@ def create_app(
         response.headers["X-Request-Id"] = rid
         return response
 
-    for router in (localize.router, maps.router, health.router, admin.router):
+    for router in (localize.router, maps.router, health.router, admin.router, ui.router):
         app.include_router(router)
     return app
