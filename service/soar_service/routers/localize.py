@@ -8,10 +8,9 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Depends, Header, Query, Request
 from fastapi.responses import JSONResponse
 
-from soar_service.errors import ServiceError, invalid
+from soar_service.errors import invalid
 from soar_service.localizer import Call
 from soar_service.rest_deps import LocalizerDep, RequestIdDep, SettingsDep
-from soar_service.rest_errors import error_response
 from soar_service.rest_models import ErrorBody, LocalizeResponseModel
 from soar_service.rest_scans import SCAN_CONTENT_TYPE, read_scan
 from soar_service.routers.responses import ERROR_RESPONSES
@@ -146,12 +145,8 @@ async def localize(
     rid: RequestIdDep,
     params: Annotated[LocalizeParams, Depends(localize_params)],
 ) -> JSONResponse:
+    # The body is read once the map is known, so a bad map costs no upload; a ServiceError is
+    # answered by the app's one handler (rest_errors), as every route's.
     call = Call("rest", map_id, rid, params.version, params.remaining_s)
-    try:
-        # The body is read once the map is known, so a bad map costs no upload.
-        outcome = await localizer.localize(
-            call, lambda: read_scan(request, localizer, params.format, settings.max_message_bytes)
-        )
-        return JSONResponse(outcome.to_json())
-    except ServiceError as err:
-        return error_response(request, err)
+    read = lambda: read_scan(request, localizer, params.format, settings.max_message_bytes)  # noqa: E731
+    return JSONResponse((await localizer.localize(call, read)).to_json())
