@@ -36,7 +36,7 @@ def build_cmd(
         None,
         help="A safety cap on the head's training time (default 60 min; a build it cuts short says so).",
     ),
-    steps: int = typer.Option(None, help="Head training steps (default 6000, the same on any machine)."),
+    steps: int = typer.Option(None, help="Head training steps (default: 11.1 passes over the rows, 1000-6000; the same on any machine)."),
     holdout_every: int = typer.Option(10, help="Hold out every k-th training frame for the confidence."),
     eval_every: int = typer.Option(1, help="Evaluate every n-th test frame."),
     work: Path = typer.Option(None, help="Reports (default runs/MAP_ID)."),
@@ -139,9 +139,9 @@ def _cell_options(
 ) -> Any:
     """The cell route's options from the command line (one place for single and tiled maps)."""
     from soar.cellmap.build import CellBuildOptions
-    from soar.cellmap.head import DEFAULT_STEPS, HeadTraining
+    from soar.cellmap.head import HeadTraining
 
-    training = HeadTraining(steps=DEFAULT_STEPS if steps is None else steps, seed=seed)
+    training = HeadTraining(steps=steps or 0, seed=seed)
     if minutes is not None:
         training.max_minutes = minutes
     return CellBuildOptions(

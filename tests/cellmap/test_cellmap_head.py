@@ -158,7 +158,7 @@ def test_the_time_cap_cuts_training_short_and_says_so() -> None:
     assert log["cut_short"] and 0 <= log["steps"] < log["steps_planned"] == 10**7
     assert log["seconds"] >= 0.12
     with pytest.raises(ValueError, match="steps"):
-        train_head(feats, classes, offsets, head, HeadTraining(steps=0), progress=False)
+        train_head(feats, classes, offsets, head, HeadTraining(steps=-1), progress=False)
 
 
 def test_sampled_softmax_on_cell_codes_learns_like_the_full_one() -> None:
@@ -267,3 +267,13 @@ def test_a_cell_code_head_exports_its_code_table_once(tmp_path) -> None:
     feats = np.random.default_rng(1).normal(size=(200, 20)).astype(np.float32)
     par = parity(head, path, feats)
     assert par["rows_equal"] >= 0.99 and par["xyz_max_abs_m"] <= 1e-3, par
+
+
+def test_a_default_build_trains_steps_that_follow_its_rows() -> None:
+    from soar.cellmap.head import DEFAULT_STEPS, MIN_STEPS, steps_for
+
+    assert HeadTraining().steps == 0  # resolved by train_head from the rows
+    assert steps_for(552_960, 1024) == DEFAULT_STEPS  # a 320 m scene's 360 frames: as before
+    assert abs(steps_for(276_480, 1024) - 3000) <= 5  # the demo map's 180 frames
+    assert 1600 <= steps_for(100 * 1536, 1024) <= 1700  # ~100 frames of a small recording
+    assert steps_for(5_000, 1024) == MIN_STEPS and steps_for(10_000_000, 1024) == DEFAULT_STEPS

@@ -277,7 +277,7 @@ def _train_cells(rows: Any, opts: CellBuildOptions) -> tuple[Any, np.ndarray, di
         "cells": grid.num_classes,
         "cell_size_m": grid.size,
         "head": head_cfg.to_dict(),
-        "schedule": training.to_dict(),
+        "schedule": {**training.to_dict(), "steps": fit["steps_planned"]},  # 0 resolved: steps_for
         "large_map_cells": opts.large_map_cells,
         "fit": fit,
     }

@@ -15,7 +15,7 @@ import time
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -40,15 +40,26 @@ class HeadConfig:
 # 553 k rows) trained 5,842-6,805 steps in the old 4-minute budget; docs/scale.md has the
 # measurement of held-out accuracy against steps behind this number.
 DEFAULT_STEPS = 6000
+# A build's steps follow its data: the passes over the rows those 320 m builds make
+# (6,000 x 1,024 / 553 k = 11.1), capped at DEFAULT_STEPS (larger maps keep today's training)
+# and at least MIN_STEPS (the warm-up and the cosine need room). ~100 frames of a small scene:
+# about 1,700 steps instead of 6,000.
+EPOCHS = 11.12
+MIN_STEPS = 1000
+
+
+def steps_for(rows: int, batch: int) -> int:
+    """The head's steps for ``rows`` training rows (``HeadTraining.steps`` 0: follow the data)."""
+    return int(min(DEFAULT_STEPS, max(MIN_STEPS, math.ceil(EPOCHS * rows / batch))))
 
 
 @dataclass
 class HeadTraining:
-    """How the head trains: a fixed number of steps from a seed, so a build's result does not
-    depend on how busy its machine is. ``max_minutes`` is only a safety cap: a run it cuts
+    """How the head trains: a number of steps (0: ``steps_for`` the rows) from a seed, so a
+    build's result does not depend on how busy its machine is. ``max_minutes`` is only a safety cap: a run it cuts
     short is recorded as such (``cut_short``) and warned about."""
 
-    steps: int = DEFAULT_STEPS
+    steps: int = 0
     max_minutes: float = 60.0
     batch: int = 1024
     lr: float = 2e-3
@@ -296,6 +307,8 @@ def train_head(
     """
     from tqdm import tqdm
 
+    if opts.steps == 0:
+        opts = replace(opts, steps=steps_for(len(features), opts.batch))
     if opts.steps < 1 or opts.max_minutes <= 0:
         raise ValueError(
             f"head training needs steps >= 1 and max_minutes > 0, got {opts.steps}, {opts.max_minutes}"
