@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import re
 import struct
 import threading
 from collections import OrderedDict
@@ -39,6 +40,19 @@ _INTR_HEAD = struct.Struct("<IIdd12d")
 _ROW = np.dtype([("d", "<f4", 3), ("o", "<f4", 3), ("s", "<i2")])
 SENSOR_ID_BYTES = 8
 DEFAULT_CACHE_SENSORS = 64
+
+
+_OUSTER_PARTS = "sensor_info beam_intrinsics imu_intrinsics lidar_intrinsics config_params lidar_data_format"
+_OUSTER_PARTS += " calibration_status"  # the nested layout's parts: all of them, or none (flat)
+_OUSTER_LIDAR_TO_SENSOR = [-1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, 36.18, 0, 0, 0, 1]  # the SDK's default
+
+
+def _numbers(value: list, what: str, n: int | None = None, kind: type | tuple = (int, float)) -> np.ndarray:
+    """A JSON list of (``n``) numbers, as the SDK takes them: no strings, booleans or nulls."""
+    ok = isinstance(value, list) and n in (None, len(value))
+    if not ok or not all(isinstance(v, kind) and not isinstance(v, bool) for v in value):
+        raise CodecError(f"{what} must be {n or 'some'} numbers, not {str(value)[:50]}")
+    return np.asarray(value, np.float64)
 
 
 class UnknownSensorError(CodecError):
@@ -151,26 +165,42 @@ class SensorIntrinsics:
 
     @classmethod
     def from_ouster(cls, meta: dict) -> SensorIntrinsics:
-        """An Ouster sensor's metadata (the JSON its SDK and ROS driver record, legacy or
-        current layout) -> the same points as the SDK's ``XYZLut`` (sensor frame, metres)."""
-        info = meta.get("lidar_data_format") or meta.get("data_format") or {}
-        intr = meta.get("beam_intrinsics", meta)
-        lidar = meta.get("lidar_intrinsics", meta)
+        """Ouster metadata (the JSON its SDK and ROS driver record, firmware 1.12 on, nested or flat)
+        -> the SDK's ``XYZLut`` points (sensor frame, metres). Read and checked as the SDK does: one
+        layout; a missing data format (1.12, 1.13) from ``lidar_mode`` and the product line."""
+        nested = [k for k in _OUSTER_PARTS.split() if k in meta]
+        if 0 < len(nested) < len(_OUSTER_PARTS.split()):
+            lacks = ", ".join(k for k in _OUSTER_PARTS.split() if k not in meta)
+            raise CodecError(f"Ouster metadata mixes the nested and the flat layout (it lacks {lacks})")
+
+        def part(key: str) -> dict:  # a nested part, or the flat document (1.12: an error string)
+            v = meta.get(key) if nested else meta.get("data_format") if key == "lidar_data_format" else meta
+            return v if isinstance(v, dict) else {}
+
+        intr, fmt, lidar = part("beam_intrinsics"), part("lidar_data_format"), part("lidar_intrinsics")
+        mode, prod = part("config_params").get("lidar_mode"), str(part("sensor_info").get("prod_line") or "")
         try:
-            alt = np.deg2rad(np.asarray(intr["beam_altitude_angles"], np.float64))
-            azi = -np.deg2rad(np.asarray(intr["beam_azimuth_angles"], np.float64))
-            columns = int(info["columns_per_frame"])
-            shift = np.asarray(info["pixel_shift_by_row"], np.int64)
+            columns = int(fmt.get("columns_per_frame") or str(mode).split("x")[0])
+            named = re.match(r"\w+-(?:\d+|DOME)(?:-MAX)?-(\d+)", prod)  # OS-1-16-A0: 16 beams
+            beams = int(fmt.get("pixels_per_column") or (named[1] if named else 64 if mode else 0))
+            beams = beams or len(intr["beam_altitude_angles"])
+            if not (0 < columns <= 4096 and 0 < beams <= 256):  # Ouster's: up to 128 x 4096
+                raise CodecError(f"a {beams} x {columns} frame (beams x columns), beyond 256 x 4096")
+            alt = np.deg2rad(_numbers(intr["beam_altitude_angles"], "beam_altitude_angles", beams))
+            azi = -np.deg2rad(_numbers(intr["beam_azimuth_angles"], "beam_azimuth_angles", beams))
+            k = 3 * columns // 512  # the SDK's default shifts (1.12, 1.13); zeros up to the beam count
+            shift = fmt.get("pixel_shift_by_row", [3 * k, 2 * k, k, 0] * 16 if mode else [])
+            shift = _numbers(shift, "pixel_shift_by_row", kind=int)[:beams].astype(np.int64)
+            shift = np.pad(shift, (0, beams - len(shift)))
+            origin = {"OS-0-": 27.67, "OS-1-": 15.806, "OS-2-": 13.762}.get(prod[:5], 12.163)  # the SDK's
+            bx, bz = float(intr.get("lidar_origin_to_beam_origin_mm", origin)), 0.0
             if "beam_to_lidar_transform" in intr:
-                b2l = np.asarray(intr["beam_to_lidar_transform"], np.float64).reshape(4, 4)
-                bx, bz = float(b2l[0, 3]), float(b2l[2, 3])
-            else:
-                bx, bz = float(intr["lidar_origin_to_beam_origin_mm"]), 0.0
-            l2s = np.asarray(lidar["lidar_to_sensor_transform"], np.float64).reshape(4, 4)
+                bx, bz = _numbers(intr["beam_to_lidar_transform"], "beam_to_lidar_transform", 16)[[3, 11]]
+            l2s = lidar.get("lidar_to_sensor_transform", _OUSTER_LIDAR_TO_SENSOR)
+            l2s = _numbers(l2s, "lidar_to_sensor_transform", 16).reshape(4, 4)
         except (KeyError, TypeError, ValueError) as exc:
-            raise CodecError(f"not Ouster sensor metadata: {exc!r}") from exc
-        if alt.shape != azi.shape or alt.ndim != 1:
-            raise CodecError("Ouster metadata: beam altitude and azimuth tables differ in length")
+            why = exc if isinstance(exc, CodecError) else repr(exc)
+            raise CodecError(f"not Ouster sensor metadata: {why}") from exc
         # The SDK's model (ouster_core xyzlut.cpp): direction (cos(te + ta) cos phi,
         # sin(te + ta) cos phi, sin phi), offset Rz(te) (bx, 0, bz) - n * direction with n
         # the beam origin's distance, te = 2 pi - m 2 pi / columns; millimetres -> metres.
