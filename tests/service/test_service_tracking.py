@@ -95,3 +95,32 @@ def test_async_client_sends_the_prior_and_per_scan_gravity(service: Any) -> None
     by_id = {it.request_id: it.result for it in items}
     assert by_id["a"].gravity_source == by_id["b"].gravity_source == "request"
     assert np.linalg.norm(by_id["b"].translation - b.pose[:3, 3]) < 0.5
+
+
+@pytest.mark.slow
+def test_a_hovering_stream_without_imu_gravity_stays_localized_and_a_flipped_heading_searches(
+    service: Any,
+) -> None:
+    # The scan's own gravity only: a hovering drone's fixes (the same scan again) are tracking
+    # answers a centimetre apart, each LOCALIZED, not UNCERTAIN; a heading prior 180 degrees off
+    # is not taken as tracking (the global search answers it, rightly).
+    frame = open_sequence(demo_scans_dir())[3]
+    truth = frame.pose[:3, 3]
+    heading = float(np.degrees(np.arctan2(frame.pose[1, 0], frame.pose[0, 0])))
+    with Client(service.grpc_target, timeout=60) as client:
+        items = list(client.localize_stream("demo", [frame.points] * 5, window=1))
+        flipped = client.localize(
+            "demo",
+            frame.points,
+            pose_prior=truth,
+            pose_sigma_m=3,
+            pose_yaw_deg=heading + 180,
+            pose_yaw_sigma_deg=5,
+        )
+    results = [it.result for it in items]
+    assert all(r is not None for r in results)
+    assert [r.mode for r in results] == ["global"] + ["tracking"] * 4
+    assert all(r.status == "localized" and r.gravity_source == "scan" for r in results)
+    assert all(np.linalg.norm(r.translation - truth) < 0.5 for r in results)
+    assert flipped.mode == "global" and flipped.status == "localized"
+    assert np.linalg.norm(flipped.translation - truth) < 0.5
