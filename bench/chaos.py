@@ -1,12 +1,13 @@
 """What drones streaming through the router lose while a replica dies and the router restarts.
 
 Starts the loopback fleet of deploy/smoke/fleet.py (three `soar serve` replicas of the demo map
-behind HAProxy on deploy/haproxy.cfg unchanged); N drones stream the bundled demo scans at 2 Hz
-with soar_client's resumable `localize_stream` while a prober calls gRPC Health/Check through the
-router every 100 ms. Mid-run the replica that owns `demo` is killed -9 and restarted a few seconds
-later; then the router is stopped softly (SIGUSR1) and started again. Reports scans sent, fixes
-answered, lost, duplicated, the longest gap between answers per drone, the replica's restart time
-and health latency / failures. Writes bench/results/chaos.json.
+behind HAProxy on deploy/haproxy.cfg unchanged); N drones, each hovering over one of the bundled
+demo scans, stream it at 2 Hz (their clocks spread over the period) with soar_client's resumable
+`localize_stream` while a prober calls gRPC Health/Check through the router every 100 ms. Mid-run
+the replica that owns `demo` is killed -9 and restarted a few seconds later; then the router is
+stopped softly (SIGUSR1) and started again. Reports scans sent, fixes answered, lost, duplicated,
+the longest gap between answers per drone, the replica's restart time and health latency /
+failures. Writes bench/results/chaos.json.
 
     .venv/bin/python bench/chaos.py                  # 16 drones, 60 s
     .venv/bin/python bench/chaos.py --drones 8 --seconds 40
@@ -60,9 +61,10 @@ def scans(target: str) -> list[tuple[np.ndarray, tuple[Any, float]]]:
 
 
 class Drone(threading.Thread):
-    def __init__(self, n: int, target: str, data: list[Any], end: float) -> None:
+    def __init__(self, n: int, target: str, data: list[Any], end: float, phase: float) -> None:
         super().__init__(daemon=True, name=f"drone-{n}")
         self.n, self.target, self.data, self.end = n, target, data, end
+        self.phase = phase  # seconds into the 0.5 s period: drones' clocks are not in step
         self.sent: dict[str, float] = {}
         self.answers: list[tuple[str, float, bool]] = []  # request id, when, ok
         self.failures: list[str] = []  # streams that gave up (retry budget spent)
@@ -70,7 +72,7 @@ class Drone(threading.Thread):
 
     def feed(self, start: int) -> Any:
         # A fixed 2 Hz schedule: a scan the client could not take in time goes late, not skipped.
-        t0 = time.monotonic()
+        t0 = time.monotonic() + (self.phase if start == 0 else 0.0)
         for k in range(start, 10**9):
             wait = t0 + (k - start) * 0.5 - time.monotonic()
             if wait > 0:
@@ -79,7 +81,10 @@ class Drone(threading.Thread):
                 return
             rid = f"d{self.n}-{k}"
             self.sent[rid] = time.monotonic()
-            pts, gravity = self.data[k % len(self.data)]
+            # Each drone holds its position over one demo scan: the 8 scans are 14 s of flight
+            # apart, too far for a stream's own prior, so cycling them would make every fix a
+            # global search, as no drone flying at 2 Hz needs.
+            pts, gravity = self.data[self.n % len(self.data)]
             yield rid, pts, gravity
 
     def run(self) -> None:
@@ -156,7 +161,7 @@ def main() -> None:
         fleet.start()
         data = scans(fleet.router.grpc)
         end = time.monotonic() + args.seconds
-        drones = [Drone(n, fleet.router.grpc, data, end) for n in range(args.drones)]
+        drones = [Drone(n, fleet.router.grpc, data, end, 0.5 * n / args.drones) for n in range(args.drones)]
         prober = threading.Thread(target=probe_health, args=(fleet.router.grpc, end, health), daemon=True)
         for th in [*drones, prober]:
             th.start()
