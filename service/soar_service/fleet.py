@@ -1,6 +1,6 @@
 """The recent fixes of every map for the fleet view (``routers.ui``): a fixed-size ring per
-map, fed by ``Localizer._record``, where every call of either front end ends. One recorder per
-registry (``fleet_for``), so the gRPC and REST front ends' own Localizers share it.
+map, fed by ``Localizer._record``, where every call of either front end ends (the service's one
+Localizer holds it).
 
 A fix's ``client``: ``stream-N`` for the scans of one stream (by its ``StreamTrack``, which
 lives as long as the stream); a unary ``Call`` carries no peer, so its request id, which a
@@ -71,16 +71,3 @@ class FleetRecorder:
         """map id -> its recent fixes, oldest first (copies)."""
         with self._lock:
             return {m: [dict(f) for f in ring] for m, ring in self._maps.items()}
-
-
-_RECORDERS: weakref.WeakKeyDictionary[object, FleetRecorder] = weakref.WeakKeyDictionary()
-_RECORDERS_LOCK = threading.Lock()
-
-
-def fleet_for(registry: object) -> FleetRecorder:
-    """The recorder of this registry's service, made on first use."""
-    with _RECORDERS_LOCK:
-        rec = _RECORDERS.get(registry)
-        if rec is None:
-            rec = _RECORDERS[registry] = FleetRecorder()
-        return rec

@@ -30,10 +30,8 @@ from soar_client.proto import localization_pb2_grpc as pb_grpc
 from soar_client.results import LocalizeResult
 from soar_service.auth import check_bearer
 from soar_service.errors import ServiceError
-from soar_service.executor import AdmissionExecutor
 from soar_service.grpc_extras import StatusInterceptor, enable_reflection
 from soar_service.localizer import Call, Localizer, Scan, elapsed_ms, new_request_id
-from soar_service.metrics import ServiceMetrics
 from soar_service.registry import MapRegistry
 from soar_service.settings import Settings
 from soar_service.stream_limits import InFlight, StreamLimits
@@ -309,19 +307,14 @@ def grpc_options(settings: Settings) -> list[tuple[str, int]]:
     ]
 
 
-def create_grpc_server(
-    settings: Settings,
-    registry: MapRegistry,
-    executor: AdmissionExecutor,
-    metrics: ServiceMetrics | None = None,
-) -> tuple[grpc.aio.Server, int]:
-    """Build and bind (not start) the asyncio gRPC server; call it on the loop that will run it."""
+def create_grpc_server(localizer: Localizer) -> tuple[grpc.aio.Server, int]:
+    """Build and bind (not start) the asyncio gRPC server over the service's one Localizer (REST
+    shares it); call it on the loop that will run it."""
     loop = asyncio.get_running_loop()
-    metrics = metrics or ServiceMetrics(registry)
+    settings, registry, metrics = localizer.settings, localizer.registry, localizer.metrics
     server = grpc.aio.server(options=grpc_options(settings), interceptors=[StatusInterceptor()])
     decode_pool = ThreadPoolExecutor(max_workers=settings.decode_threads, thread_name_prefix="soar-decode")
     streams = StreamLimits(settings.max_streams, settings.max_streams_per_connection)
-    localizer = Localizer(settings, registry, executor, metrics)
     inflight = InFlight()
     servicer = LocalizationServicer(settings, localizer, decode_pool, streams, inflight)
     pb_grpc.add_LocalizationServiceServicer_to_server(servicer, server)
@@ -343,10 +336,8 @@ def create_grpc_server(
 class GrpcRunner:
     """The asyncio gRPC server on its own event loop thread, driven from synchronous code."""
 
-    def __init__(
-        self, settings: Settings, registry: MapRegistry, executor: AdmissionExecutor, metrics: ServiceMetrics
-    ) -> None:
-        self._args = (settings, registry, executor, metrics)
+    def __init__(self, localizer: Localizer) -> None:
+        self.localizer = localizer
         self.loop = asyncio.new_event_loop()
         self._stopped = asyncio.Event()
         self.server: grpc.aio.Server | None = None
@@ -363,7 +354,7 @@ class GrpcRunner:
 
         async def main() -> None:
             try:
-                self.server, self.port = create_grpc_server(*self._args)
+                self.server, self.port = create_grpc_server(self.localizer)
                 await self.server.start()
                 await self._settle()
             except BaseException as exc:
@@ -396,7 +387,7 @@ class GrpcRunner:
         before it has served anything can wait forever for its shutdown to complete (seen
         with grpcio 1.86 when a test stops it right after starting it); after one call it
         stops at once."""
-        host = self._args[0].host
+        host = self.localizer.settings.host
         host = {"0.0.0.0": "127.0.0.1", "::": "::1", "": "127.0.0.1"}.get(host, host)
         target = f"[{host}]:{self.port}" if ":" in host else f"{host}:{self.port}"
         async with grpc.aio.insecure_channel(target) as channel:

@@ -35,7 +35,7 @@ from soar_client.results import LocalizeResult, Timings
 from soar_service import memory
 from soar_service.errors import ServiceError, deadline, failed_precondition, invalid, unavailable
 from soar_service.executor import AdmissionExecutor
-from soar_service.fleet import fleet_for
+from soar_service.fleet import FleetRecorder
 from soar_service.metrics import ServiceMetrics
 from soar_service.registry import MapRegistry
 from soar_service.settings import Settings
@@ -162,7 +162,7 @@ class Localizer:
         self.registry = registry
         self.executor = executor
         self.metrics = metrics
-        self.fleet = fleet_for(registry)  # the fleet view's recent fixes, one per service
+        self.fleet = FleetRecorder()  # the fleet view's recent fixes
 
     # ---- input -----------------------------------------------------------------------------
     def decode_payload(self, payload: bytes, content_type: str = "") -> np.ndarray:

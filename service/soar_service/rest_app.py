@@ -11,33 +11,25 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.responses import Response
 
-from soar_service.executor import AdmissionExecutor
 from soar_service.localizer import Localizer
-from soar_service.metrics import ServiceMetrics
-from soar_service.registry import MapRegistry
 from soar_service.rest_deps import request_id
 from soar_service.rest_errors import error_response, install_error_handlers
 from soar_service.routers import admin, health, localize, maps, ui
-from soar_service.settings import Settings
 
 __all__ = ["create_app", "error_response"]
 
 
-def create_app(
-    settings: Settings,
-    registry: MapRegistry,
-    executor: AdmissionExecutor,
-    metrics: ServiceMetrics | None = None,
-) -> FastAPI:
+def create_app(localizer: Localizer) -> FastAPI:
+    """The REST front end over the service's one Localizer (gRPC shares it)."""
     app = FastAPI(
         title="SOAR localization",
         version="1",
         description="LiDAR relocalization: one scan and a map id in, a 6-DoF pose in that map out.",
     )
-    app.state.settings = settings
-    app.state.registry = registry
-    app.state.metrics = metrics = metrics or ServiceMetrics(registry)
-    app.state.localizer = Localizer(settings, registry, executor, metrics)
+    app.state.settings = localizer.settings
+    app.state.registry = localizer.registry
+    app.state.metrics = localizer.metrics
+    app.state.localizer = localizer
     app.state.draining = False  # set on SIGTERM: /readyz answers 503 while the listeners drain
     install_error_handlers(app)
 

@@ -25,6 +25,7 @@ from soar_service import memory
 from soar_service.executor import AdmissionExecutor
 from soar_service.grpc_server import GrpcRunner
 from soar_service.http_protocol import protocol_for
+from soar_service.localizer import Localizer
 from soar_service.metrics import ServiceMetrics
 from soar_service.registry import MapRegistry
 from soar_service.rest_app import create_app
@@ -55,6 +56,8 @@ class Service:
         self.executor = AdmissionExecutor(settings.pool_size, settings.queue_size)
         self.metrics = ServiceMetrics(self.registry)
         self.metrics.track_executor(self.executor)
+        # One call path for both front ends: one Localizer (its call log, metrics, fleet view).
+        self.localizer = Localizer(settings, self.registry, self.executor, self.metrics)
         self.grpc: GrpcRunner | None = None
         self.grpc_port: int | None = None
         self.http_port: int | None = None
@@ -75,11 +78,11 @@ class Service:
     def start(self) -> None:
         s = self.settings
         if s.enable_grpc:
-            self.grpc = GrpcRunner(s, self.registry, self.executor, self.metrics)
+            self.grpc = GrpcRunner(self.localizer)
             self.grpc_port = self.grpc.start()
             log.info("gRPC listening on %s:%d", s.host, self.grpc_port)
         if s.enable_http:
-            self.app = app = create_app(s, self.registry, self.executor, self.metrics)
+            self.app = app = create_app(self.localizer)
             sock = http_listener(s.host, s.http_port)
             self.http_socket = sock
             self.http_port = sock.getsockname()[1]

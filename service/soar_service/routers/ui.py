@@ -23,8 +23,7 @@ from soar.geometry.surface import SurfaceLayer
 from soar.mapconfig import CellMapConfig
 from soar.package import read_manifest
 from soar_service.errors import ServiceError
-from soar_service.fleet import fleet_for
-from soar_service.rest_deps import RegistryDep, SettingsDep
+from soar_service.rest_deps import LocalizerDep, RegistryDep, SettingsDep
 
 router = APIRouter(prefix="/ui", tags=["ui"], include_in_schema=False)
 PAGE = Path(__file__).resolve().parents[1] / "ui" / "index.html"
@@ -59,8 +58,8 @@ async def top(map_id: str, registry: RegistryDep, settings: SettingsDep) -> dict
 
 
 @router.get("/fixes")
-async def fixes(registry: RegistryDep) -> dict[str, Any]:
-    return {"maps": fleet_for(registry).snapshot()}
+async def fixes(localizer: LocalizerDep) -> dict[str, Any]:
+    return {"maps": localizer.fleet.snapshot()}
 
 
 def surface_layers(version_dir: Path) -> list[tuple[SurfaceLayer, np.ndarray]]:
