@@ -43,7 +43,7 @@ import numpy as np
 
 from soar_client import codec_bits as bits
 from soar_client import range_coder, sensor_image
-from soar_client.codec_bits import CodecError
+from soar_client.codec_bits import CodecError, DecodedScan
 from soar_client.sensor_image import SENSORS, SensorCache, SensorIntrinsics, UnknownSensorError  # noqa: F401
 
 MAGIC = b"SOAR"
@@ -134,17 +134,6 @@ class Header:
         """The slice of the payload that holds the points' body (the time body follows it)."""
         start = HEADER_BYTES + self.param_bytes
         return slice(start, start + self.body_bytes - self.time_bytes)
-
-
-@dataclass(frozen=True)
-class DecodedScan:
-    """A decoded scan: points (N, 3) float32 in the sensor frame and, where the payload
-    carries them, each point's time in seconds within the sweep (N,) float32 (and, from a
-    sensor range image, its reflectivity (N,) uint8)."""
-
-    points: np.ndarray
-    times: np.ndarray | None = None
-    reflectivity: np.ndarray | None = None
 
 
 # ---------------------------------------------------------------- helpers

@@ -1,10 +1,14 @@
-"""The bit-level pieces every scan encoding shares: zigzag, byte planes and bounded zstd.
+"""What every scan encoding shares: the decoded-scan type, its error, zigzag, byte planes and
+bounded zstd.
 
-Kept apart from ``codec`` so that the encodings in other modules (the sensor range image,
-the PointCloud2 payload) use the same checked decompression without importing each other.
+Kept below ``codec`` so that the encodings in other modules (the sensor range image, the
+PointCloud2 payload) use the same checked decompression and answer the same ``DecodedScan``
+without importing ``codec`` (which dispatches to them).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 import zstandard
@@ -12,6 +16,17 @@ import zstandard
 
 class CodecError(ValueError):
     """A payload that cannot be encoded or decoded; the message says why."""
+
+
+@dataclass(frozen=True)
+class DecodedScan:
+    """A decoded scan: points (N, 3) float32 in the sensor frame and, where the payload
+    carries them, each point's time in seconds within the sweep (N,) float32 (and, from a
+    sensor range image, its reflectivity (N,) uint8)."""
+
+    points: np.ndarray
+    times: np.ndarray | None = None
+    reflectivity: np.ndarray | None = None
 
 
 def zigzag(d: np.ndarray) -> np.ndarray:

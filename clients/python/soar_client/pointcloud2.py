@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from soar_client import codec_bits as bits
-from soar_client.codec_bits import CodecError
+from soar_client.codec_bits import CodecError, DecodedScan
 
 CONTENT_TYPE = "application/x-ros-pointcloud2+zstd"
 MAGIC = b"PC2Z"
@@ -201,8 +201,6 @@ def cloud_from_buffer(
     row_step: int,
 ) -> Any:
     """A PointCloud2's data (``height * row_step`` bytes) -> ``DecodedScan``."""
-    from soar_client.codec import DecodedScan
-
     if not 0 < point_step <= MAX_POINT_STEP or row_step < width * point_step:
         raise CodecError(f"point_step {point_step} and row_step {row_step} do not fit {width} points")
     if len(data) != height * row_step:
