@@ -11,7 +11,7 @@ product command (`soar map build`, with `--tile-size` for a tiled map), so build
 and the no-prior figures are those a user gets; they are read back from the manifest. A tiled
 map is then evaluated again in process with a position prior (the frame's true position
 plus noise of the prior's sigma, 100 m by default). Results: bench/results/scale.json,
-"scenes" (other keys, e.g. "head" from bench/scale_head.py, are kept).
+"scenes" (other keys, e.g. "head" from the former bench/scale_head.py, are kept).
 
 Takes: on 2 cores, roughly 10 min at 320 m, 15-25 min at 640 m, an hour or more at 1 km
 (per tile about as long as a 320 m map, tiles two at a time).
