@@ -25,7 +25,7 @@ def test_readers_import_their_libraries_only_when_opened() -> None:
     code = (
         "import sys\n"
         "import soar_client.ouster, soar_client.rosbag\n"
-        "bad = [m for m in ('ouster.sdk', 'mcap', 'mcap_ros2') if m in sys.modules]\n"
+        "bad = [m for m in ('ouster.sdk', 'mcap', 'mcap_ros2', 'rosbags') if m in sys.modules]\n"
         "assert not bad, f'imported {bad}'\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)

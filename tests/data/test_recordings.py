@@ -1,5 +1,6 @@
-"""Recordings as data sets: a ROS 2 bag the test writes (3 demo frames, IMU, /tf_static,
-odometry) and the vendored Ouster frame; the demo map localizes a frame read from the bag."""
+"""Recordings as data sets: ROS bags the test writes (3 demo frames, IMU, /tf_static, odometry;
+MCAP, ROS 1 .bag, a ROS 2 bag folder) and the vendored Ouster frame; the demo map localizes a
+frame read from the bag."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from soar.data.recording import read_frame
 from soar.data.sequence import open_scene, open_sequence
 
 rosbag = pytest.importorskip("soar_client.rosbag")
-pytest.importorskip("mcap_ros2")
+pytest.importorskip("rosbags")
 
 OUSTER = Path(__file__).resolve().parents[1] / "data" / "ouster"
 
@@ -101,22 +102,58 @@ def test_bad_bags_are_clear_errors(tmp_path: Path, bag: tuple[Path, list]) -> No
 
 def test_a_bag_of_clouds_alone(tmp_path: Path) -> None:
     """No /tf_static, IMU or poses: the frames still read, in the cloud's own frame."""
-    from mcap_ros2.writer import Writer
-
-    path = tmp_path / "clouds.mcap"
-    with path.open("wb") as f:
-        w = Writer(f)
-        schema = w.register_msgdef(rosbag.CLOUD, rosbag.MSGDEFS[rosbag.CLOUD])
-        for i in range(2):
-            msg = rosbag.cloud_message(np.full((5, 3), i + 1.0), None, 3.0 + i, "velodyne")
-            w.write_message("/velodyne_points", schema, msg, int((3 + i) * 1e9), int((3 + i) * 1e9))
-        w.finish()
-    bag = rosbag.BagRecording(path)
+    m = rosbag.Messages()
+    clouds = [
+        ("/velodyne_points", 3.0 + i, m.cloud(np.full((5, 3), i + 1.0), None, 3.0 + i, "velodyne"))
+        for i in range(2)
+    ]
+    bag = rosbag.BagRecording(rosbag.write_messages(tmp_path / "clouds.mcap", m.store, clouds))
     assert len(bag) == 2 and bag.lidar_frame == bag.body_frame == "velodyne"
     np.testing.assert_allclose(bag.timestamps, [3.0, 4.0])
     np.testing.assert_array_equal(bag.frame(1).scan.points, np.full((5, 3), 2.0, np.float32))
     assert bag.poses() is None and bag.frame(0).gravity is None
     np.testing.assert_array_equal(bag.extrinsic, np.eye(4))
+
+
+@pytest.mark.parametrize("name", ["05.bag", "05"])
+def test_a_ros1_bag_and_a_ros2_bag_folder_are_sequences(tmp_path: Path, name: str) -> None:
+    """ROS 1 .bag and a ROS 2 bag folder (metadata.yaml + .db3) open as sequences and in a
+    scene (the folder named by itself); soar localize reads a frame of either."""
+    demo = open_sequence(demo_scans_dir())
+    frames = [demo[i] for i in range(2)]
+    clouds = [(20.0 + i, f.points, None) for i, f in enumerate(frames)]
+    rosbag.write_bag(
+        tmp_path / name,
+        clouds,
+        lidar_to_body=EXTRINSIC,
+        body_poses=[f.pose @ np.linalg.inv(EXTRINSIC) for f in frames],
+    )
+    seq = open_sequence(tmp_path / name)
+    assert len(seq) == 2 and seq.name == "05" and seq.sensor["topic"] == "/points"
+    np.testing.assert_allclose(seq[1].pose, frames[1].pose, atol=1e-6)
+    np.testing.assert_array_equal(seq[1].points, frames[1].points)
+    assert list(open_scene(tmp_path).sequences) == ["05"]
+    assert read_frame(tmp_path / name, 1).points.shape == frames[1].points.shape
+
+
+def test_a_bag_of_two_clouds_needs_its_topic(tmp_path: Path) -> None:
+    """Two PointCloud2 topics: an error naming them and --topic; the topic given (read_frame's
+    topic=, or BAG_TOPIC as `soar data stats --topic` sets it) picks one."""
+    from soar.data.recording import BAG_TOPIC
+
+    m = rosbag.Messages()
+    msgs = [(t, 1.0, m.cloud(np.full((n, 3), 1.0), None, 1.0, "lidar")) for t, n in (("/a", 4), ("/b", 6))]
+    path = rosbag.write_messages(tmp_path / "two.mcap", m.store, msgs)
+    with pytest.raises(
+        DatasetError, match="topics /a \\(1 messages\\), /b \\(1 messages\\); name one \\(--topic"
+    ):
+        read_frame(path)
+    assert read_frame(path, topic="/b").points.shape == (6, 3)
+    token = BAG_TOPIC.set("/a")
+    try:
+        assert read_frame(path).points.shape == (4, 3)
+    finally:
+        BAG_TOPIC.reset(token)
 
 
 def test_ouster_recording_as_a_sequence() -> None:

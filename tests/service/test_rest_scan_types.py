@@ -103,7 +103,7 @@ def _pointcloud2_over_grpc(service: object, payload: bytes, frame: object) -> No
 def test_a_bag_frame_localizes_over_grpc_and_rest(
     service: object, http: httpx.Client, tmp_path: Path
 ) -> None:
-    pytest.importorskip("mcap_ros2")
+    pytest.importorskip("rosbags")
     from soar_client import rosbag
 
     demo = open_sequence(demo_scans_dir())
@@ -170,7 +170,7 @@ def test_sensor_range_intrinsics_once_then_by_id(http: httpx.Client) -> None:
 
 
 def test_replay_streams_an_mcap_bag(service: object, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
-    pytest.importorskip("mcap_ros2")
+    pytest.importorskip("rosbags")
     import json
 
     from soar_client import rosbag

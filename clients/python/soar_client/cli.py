@@ -284,7 +284,7 @@ def cmd_stream(args: argparse.Namespace) -> int:
 def cmd_replay(args: argparse.Namespace) -> int:
     from soar_client import replay
 
-    scans = replay.read_recording(Path(args.recording))
+    scans = replay.read_recording(Path(args.recording), topic=args.topic, metadata=args.metadata)
     rate = None if args.rate == "max" else float(args.rate)
     if rate is not None and rate <= 0:
         raise SoarError("--rate must be a positive speed-up or 'max'")
@@ -410,9 +410,12 @@ def _replay_command(sub: _Commands) -> None:
     )
     rp.add_argument(
         "recording",
-        help="native recording folder (scans/, poses.txt, imu.txt), ROS 2 .mcap or Ouster .pcap/.osf",
+        help="native recording folder (scans/, poses.txt, imu.txt), ROS bag (.bag, .db3, .mcap, "
+        "ROS 2 bag folder) or Ouster .pcap/.osf",
     )
     rp.add_argument("--map", required=True, help="map id")
+    rp.add_argument("--topic", help="a bag's PointCloud2 topic (needed where it has several)")
+    rp.add_argument("--metadata", type=Path, help="an Ouster pcap's metadata JSON (default: beside it)")
     rp.add_argument("--rate", default="1", help="1 = the recording's own pace, 2 = twice as fast, max")
     rp.add_argument("--window", type=int, default=2, help="scans in flight")
     rp.add_argument("--plot", help="trajectory PNG (default: <recording>-replay.png here)")

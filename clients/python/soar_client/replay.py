@@ -68,18 +68,22 @@ def read_native(folder: Path) -> list[RecordedScan]:
     return out
 
 
-def read_recording(path: Path) -> list[RecordedScan]:
-    """A native folder (``read_native``), a ROS 2 ``.mcap`` bag or an Ouster ``.pcap``/``.osf``
-    (the client's optional readers: ground truth from the bag's odometry, or from the
-    recording's ``<stem>_poses_kitti.txt``; gravity from their IMU)."""
+def read_recording(path: Path, topic: str | None = None, metadata: Path | None = None) -> list[RecordedScan]:
+    """A native folder (``read_native``), a ROS bag (``.bag``, ``.db3``, ``.mcap``, a ROS 2 bag
+    folder; ``topic``: its cloud topic) or an Ouster ``.pcap``/``.osf`` (``metadata``: its
+    sensor JSON where it is not beside the pcap; the client's optional
+    readers: ground truth from the bag's odometry, or from the recording's
+    ``<stem>_poses_kitti.txt``; gravity from their IMU)."""
+    from soar_client.rosbag import is_bag  # numpy only: rosbags comes when a bag is opened
+
     path = Path(path)
     suffix = path.suffix.lower()
-    if path.is_dir():
+    if path.is_dir() and not is_bag(path):
         return read_native(path)
-    if suffix == ".mcap":
+    if is_bag(path):
         from soar_client.rosbag import BagRecording
 
-        bag = BagRecording(path)
+        bag = BagRecording(path, cloud_topic=topic)
         poses = bag.poses()
         scans = []
         for b in bag.frames():
@@ -93,7 +97,7 @@ def read_recording(path: Path) -> list[RecordedScan]:
         truth = path.with_name(path.stem + "_poses_kitti.txt")
         table = np.loadtxt(truth, ndmin=2) if truth.is_file() else None
         scans = []
-        for f in OusterRecording(path).frames():
+        for f in OusterRecording(path, metadata=metadata).frames():
             pose = None
             if table is not None and f.index < len(table) and table.shape[1] == 12:
                 pose = np.eye(4)
@@ -101,7 +105,7 @@ def read_recording(path: Path) -> list[RecordedScan]:
             g = None if f.gravity is None else (float(f.gravity[0]), float(f.gravity[1]), float(f.gravity[2]))
             scans.append(RecordedScan(f"{f.index:06d}", f.timestamp, f.points(), pose, g))
         return scans
-    raise ValueError(f"{path}: not a recording (a native folder, .mcap, .pcap or .osf)")
+    raise ValueError(f"{path}: not a recording (a native folder, a ROS bag or an Ouster .pcap/.osf)")
 
 
 def paced(

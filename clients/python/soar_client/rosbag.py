@@ -1,56 +1,177 @@
-"""ROS 2 bags in MCAP: point clouds, IMU, ground-truth poses and the LiDAR's extrinsic.
+"""ROS bags: point clouds, IMU, ground-truth poses and the LiDAR's extrinsic.
 
-An optional extra (``pip install 'soar-client[ros]'``: ``mcap`` + ``mcap-ros2-support``, pure
-Python), imported only when a bag is opened. What a bag gives:
+The ``ros`` extra (``pip install 'soar-client[ros]'``: ``rosbags`` + ``mcap``, pure Python),
+imported only when a bag is opened. rosbags reads ROS 1 ``.bag``, ROS 2 ``.db3``/``.mcap`` files
+and bag folders (``metadata.yaml`` + split files); an MCAP it refuses (ROS 1-encoded, or no
+summary: the recorder died) is read in file order by the ``mcap`` library up to its last complete
+record, decoded with rosbags' types. A length past the file's end is refused before allocating;
+any damage is one ``RecordingError``. A bag gives:
 
-- frames: each ``sensor_msgs/msg/PointCloud2`` on the cloud topic (the first such topic unless
-  named), as points in the cloud's frame with per-point times (``soar_client.pointcloud2``'s
-  rules), stamped by its header;
+- frames: each ``sensor_msgs/msg/PointCloud2`` on the cloud topic (the only one; of several,
+  ``cloud_topic=`` names one, else an error lists them): points in the cloud's frame with
+  per-point times (``soar_client.pointcloud2``'s rules), stamped by its header;
 - gravity per frame from ``sensor_msgs/msg/Imu`` (its orientation where it reports one, else
-  the mean linear acceleration within 50 ms; a resting IMU's specific force points up),
-  rotated into the LiDAR frame;
+  the mean linear acceleration within 50 ms: a resting IMU's specific force points up);
 - the LiDAR -> body extrinsic from ``/tf_static`` (the chain from the cloud's frame up to the
   body frame: the odometry's child frame, else ``base_link``, else the tree's root);
 - ground-truth LiDAR poses from ``nav_msgs/msg/Odometry`` or ``geometry_msgs/msg/PoseStamped``
-  (the body pose nearest in time, times the extrinsic), where the bag has them.
-
-``write_bag`` writes such a bag (the tests' recordings; a way to hand SOAR a recording).
+  (the body pose nearest in time, times the extrinsic). ``write_bag`` writes such a bag.
 """
 
 from __future__ import annotations
 
-import bisect
-import struct
+import io
+import os
+import shutil
+import tempfile
+import warnings
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass, field
+from contextlib import contextmanager, suppress
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from soar_client.codec import DecodedScan
-from soar_client.codec_bits import CodecError
+from soar_client.codec_bits import DecodedScan
 from soar_client.pointcloud2 import message_cloud
 
-SUFFIXES = (".mcap",)
+SUFFIXES = (".bag", ".db3", ".mcap")
 CLOUD = "sensor_msgs/msg/PointCloud2"
 IMU = "sensor_msgs/msg/Imu"
 TF = "tf2_msgs/msg/TFMessage"
 ODOMETRY = "nav_msgs/msg/Odometry"
 POSE = "geometry_msgs/msg/PoseStamped"
+# Where a topic is named on the command line (the error for a bag with several clouds says so).
+TOPIC_OPTIONS = "--topic of soar-client replay and soar data stats, cloud_topic= in Python"
 
 
 class RecordingError(ValueError):
     """A bag that cannot be opened or read; the message says why."""
 
 
-def _mcap() -> tuple[Any, Any]:
+class _PastEnd(EOFError):
+    """A read past the end of the file: a corrupt length, or the file was cut short."""
+
+
+def is_bag(path: str | Path) -> bool:
+    """A ``.bag``, ``.db3`` or ``.mcap`` file, or a ROS 2 bag folder (``metadata.yaml``)."""
+    p = Path(path)
+    return (p.is_file() and p.suffix.lower() in SUFFIXES) or (p / "metadata.yaml").is_file()
+
+
+class _Bounded(io.BufferedReader):
+    """A bag file that refuses a read past its end (by more than ``slack``) before allocating."""
+
+    def __init__(self, path: str | Path, slack: int = 0) -> None:
+        super().__init__(io.FileIO(path))
+        self.size, self.slack = os.fstat(self.fileno()).st_size, slack
+
+    def read(self, n: int | None = -1, /) -> bytes:
+        if n is not None and n > self.size - self.tell() + self.slack:
+            raise _PastEnd(f"a record claims {n} bytes at byte {self.tell()} of {self.size}")
+        return super().read(n)
+
+
+class _BoundedPath(type(Path())):  # type: ignore[misc]  # the OS's concrete Path class
+    """A path whose binary reads are ``_Bounded`` (what rosbags' readers open; a stream's buffer,
+    zstd's of a compressed bag folder, may run up to 1 MiB past the end)."""
+
+    def open(self, mode: str = "r", *args: Any, **kwargs: Any) -> Any:
+        return _Bounded(self, 1 << 20) if mode == "rb" else super().open(mode, *args, **kwargs)
+
+
+@contextmanager
+def _failing(path: Path, what: str) -> Iterator[None]:
+    """The libraries' errors (their kinds are many) as one RecordingError naming the bag."""
     try:
-        from mcap.reader import make_reader
-        from mcap_ros2.decoder import DecoderFactory
-    except ImportError as exc:
-        raise RecordingError("reading ROS 2 bags needs mcap: pip install 'soar-client[ros]'") from exc
-    return make_reader, DecoderFactory
+        yield
+    except RecordingError:
+        raise
+    except Exception as exc:  # struct.error, AssertionError, MemoryError, _PastEnd, the readers' own
+        raise RecordingError(f"{path}: {what} ({type(exc).__name__}: {exc})") from exc
+
+
+def _open(path: Path) -> _Rosbags | _Mcap:
+    if path.suffix.lower() != ".mcap":
+        with _failing(path, "not a readable ROS bag"):
+            return _Rosbags(path)
+    try:
+        return _Rosbags(path)
+    except Exception as exc:  # ROS 1-encoded, or no summary: the mcap library reads those
+        with _failing(path, f"not a readable MCAP file (rosbags: {type(exc).__name__}: {exc}); mcap"):
+            return _Mcap(path)
+
+
+class _Rosbags:
+    """A bag through rosbags' AnyReader (``seeks``: ``start=`` skips by the index)."""
+
+    seeks = True
+
+    def __init__(self, path: Path) -> None:
+        from rosbags.highlevel import AnyReader
+        from rosbags.typesys import Stores, get_typestore
+
+        store = get_typestore(Stores.ROS1_NOETIC if path.suffix == ".bag" else Stores.LATEST)
+        self.reader = lambda: AnyReader([_BoundedPath(path)], default_typestore=store)  # a bag without types
+        with self.reader() as r:
+            self.topics = {t: (i.msgtype or "", i.msgcount) for t, i in r.topics.items()}
+
+    def messages(self, topics: Iterable[str], start: int | None = None) -> Iterator[tuple[str, int, Any]]:
+        (reader := self.reader()).open()
+        try:
+            conns = [c for c in reader.connections if c.topic in set(topics)]
+            for c, t, raw in reader.messages(conns, start=start) if conns else ():
+                yield c.topic, t, reader.deserialize(raw, c.msgtype)
+        finally:
+            with suppress(Exception):  # a cursor closed at exit: rosbags' close() imports
+                reader.close()
+
+
+class _Mcap:
+    """An MCAP rosbags refuses, through the mcap library's non-seeking reader (in file order:
+    ``seeks`` False, frames are counted from the start) and decoded with rosbags' types."""
+
+    seeks = False
+
+    def __init__(self, path: Path) -> None:
+        from rosbags.typesys import Stores, get_typestore
+
+        self.path, self.store, self.types = path, get_typestore(Stores.EMPTY), dict[int, str]()
+        counts: dict[str, list] = {}
+        for schema, channel, _ in self._records(None):
+            counts.setdefault(channel.topic, [self._type(schema), 0])[1] += 1
+        if not counts:
+            raise EOFError("not one whole message in it")
+        self.topics = {t: (typ, n) for t, (typ, n) in counts.items()}
+
+    def _type(self, schema: Any) -> str:
+        from rosbags.typesys import get_types_from_msg
+        from rosbags.typesys.msg import normalize_msgtype
+
+        if schema is not None and schema.id not in self.types:
+            self.types[schema.id] = name = normalize_msgtype(schema.name)
+            if schema.encoding in ("ros1msg", "ros2msg"):
+                self.store.register(get_types_from_msg(schema.data.decode(), name))
+        return "" if schema is None else self.types[schema.id]
+
+    def _records(self, topics: list[str] | None) -> Iterator[Any]:
+        from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
+        from mcap.reader import NonSeekingReader
+
+        with _Bounded(self.path) as f:
+            reader = NonSeekingReader(f, record_size_limit=f.size)
+            try:
+                yield from reader.iter_messages(topics, log_time_order=False)
+            except (EndOfFile, RecordLengthLimitExceeded, _PastEnd) as exc:
+                if topics is None:  # once, on opening
+                    warnings.warn(f"{self.path}: cut short, read up to the cut ({exc})", stacklevel=4)
+
+    def messages(self, topics: Iterable[str], start: int | None = None) -> Iterator[tuple[str, int, Any]]:
+        ros1 = {"ros1": self.store.deserialize_ros1}
+        for schema, channel, message in self._records(list(topics)):
+            decode = ros1.get(channel.message_encoding, self.store.deserialize_cdr)
+            yield channel.topic, message.log_time, decode(message.data, self._type(schema))
 
 
 def quaternion_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
@@ -72,13 +193,10 @@ def quaternion_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
 def matrix_quaternion(r: np.ndarray) -> tuple[float, float, float, float]:
     """3 x 3 rotation -> (x, y, z, w), w >= 0."""
     m = np.asarray(r, np.float64)
-    w = np.sqrt(max(0.0, 1.0 + m[0, 0] + m[1, 1] + m[2, 2])) / 2
-    x = np.sqrt(max(0.0, 1.0 + m[0, 0] - m[1, 1] - m[2, 2])) / 2
-    y = np.sqrt(max(0.0, 1.0 - m[0, 0] + m[1, 1] - m[2, 2])) / 2
-    z = np.sqrt(max(0.0, 1.0 - m[0, 0] - m[1, 1] + m[2, 2])) / 2
-    x = float(np.copysign(x, m[2, 1] - m[1, 2]))
-    y = float(np.copysign(y, m[0, 2] - m[2, 0]))
-    z = float(np.copysign(z, m[1, 0] - m[0, 1]))
+    d = np.diag(m) @ np.array([[1, -1, -1, 1], [-1, 1, -1, 1], [-1, -1, 1, 1]]) + 1  # 4x^2 .. 4w^2
+    x, y, z, w = np.sqrt(np.maximum(d, 0.0)) / 2
+    signs = (m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1])
+    x, y, z = (float(np.copysign(v, s)) for v, s in zip((x, y, z), signs, strict=True))
     return x, y, z, float(w)
 
 
@@ -93,19 +211,6 @@ def _stamp(header: Any) -> float:
     return float(header.stamp.sec) + 1e-9 * float(header.stamp.nanosec)
 
 
-def _cdr_header(data: bytes) -> tuple[float, str]:
-    """(stamp s, frame_id) of a ROS 2 message that starts with a std_msgs/Header, read from
-    its CDR bytes: the 4-byte encapsulation, sec (int32), nanosec (uint32), frame_id (string)."""
-    if len(data) < 16 or data[0] != 0 or data[1] not in (0, 1):
-        raise RecordingError("a cloud message is not CDR-encoded")
-    order = "<" if data[1] == 1 else ">"
-    sec, nanosec, n = struct.unpack_from(order + "iII", data, 4)
-    if 16 + n > len(data):
-        raise RecordingError("a cloud message's header is truncated")
-    frame = bytes(data[16 : 16 + n]).rstrip(b"\0").decode("utf-8", errors="replace")
-    return float(sec) + 1e-9 * float(nanosec), frame
-
-
 @dataclass(frozen=True)
 class BagFrame:
     index: int
@@ -115,16 +220,9 @@ class BagFrame:
     gravity: np.ndarray | None = None  # unit, down, LiDAR frame
 
 
-@dataclass
-class _Index:
-    cloud_topic: str
-    cloud_times: list[int] = field(default_factory=list)  # log times, ns
-    cloud_stamps: list[float] = field(default_factory=list)
-    lidar_frame: str = ""
-
-
 class BagRecording:
-    """One LiDAR's frames in a ROS 2 MCAP bag (read lazily: a frame is read when asked for)."""
+    """One LiDAR's frames in a ROS bag (read lazily: a frame is read when asked for; frames
+    asked for in order are read in one pass)."""
 
     def __init__(
         self,
@@ -136,72 +234,63 @@ class BagRecording:
         body_frame: str | None = None,
     ) -> None:
         self.path = Path(path)
-        if self.path.suffix.lower() not in SUFFIXES or not self.path.is_file():
-            raise RecordingError(f"{self.path}: not a ROS 2 bag (.mcap file)")
-        self._make_reader, self._decoders = _mcap()
+        if not is_bag(self.path):
+            raise RecordingError(f"{self.path}: not a ROS bag ({', '.join(SUFFIXES)} or a bag folder)")
         try:
-            with self.path.open("rb") as f:
-                summary = self._make_reader(f).get_summary()
-        except Exception as exc:  # the mcap reader raises its own kinds on a bad file
-            raise RecordingError(f"{self.path}: not a readable MCAP file ({exc})") from exc
-        if summary is None:
-            raise RecordingError(f"{self.path}: MCAP file without a summary (not finished writing?)")
-        schemas = {sid: s.name for sid, s in summary.schemas.items()}
-        self.topics = {c.topic: schemas.get(c.schema_id, "") for c in summary.channels.values()}
-        found = cloud_topic or self._topic_of(CLOUD, required=True)
-        assert found is not None  # required=True raised otherwise
-        self.cloud_topic: str = found
+            import rosbags  # noqa: F401
+        except ImportError as exc:
+            raise RecordingError("reading ROS bags needs rosbags: pip install 'soar-client[ros]'") from exc
+        self._source = _open(self.path)
+        self.topics = {t: typ for t, (typ, _) in self._source.topics.items()}
+        clouds = {t: n for t, (typ, n) in sorted(self._source.topics.items()) if typ == CLOUD}
+        if cloud_topic is None and len(clouds) != 1:
+            if not clouds:
+                raise RecordingError(f"{self.path}: no {CLOUD} topic (has {sorted(self.topics)})")
+            listed = ", ".join(f"{t} ({n} messages)" for t, n in clouds.items())
+            raise RecordingError(f"{self.path}: {CLOUD} topics {listed}; name one ({TOPIC_OPTIONS})")
+        self.cloud_topic: str = cloud_topic or next(iter(clouds))
         self.imu_topic = imu_topic or self._topic_of(IMU)
         self.pose_topic = pose_topic or self._topic_of(ODOMETRY) or self._topic_of(POSE)
         for name, topic in (("cloud", self.cloud_topic), ("IMU", self.imu_topic), ("pose", self.pose_topic)):
             if topic is not None and topic not in self.topics:
                 raise RecordingError(f"{self.path}: no {name} topic {topic!r} (has {sorted(self.topics)})")
-        self._index = _Index(self.cloud_topic)
+        self._times, self._stamps, self._lidar_frame = list[int](), list[float](), ""  # log ns, stamp s
         self._tf: dict[str, tuple[str, np.ndarray]] = {}
         self._imu: list[tuple[float, str, np.ndarray | None, np.ndarray]] = []
         self._poses: list[tuple[float, str, np.ndarray]] = []
-        self._read_all_but_clouds()
+        self._cursor: Iterator[Any] | None = None
+        self._next = 0
+        with _failing(self.path, "a message of an unexpected shape"):
+            self._read_all()
         self.body_frame = body_frame or self._default_body()
-        self.extrinsic = self.transform(self._index.lidar_frame, self.body_frame)  # LiDAR -> body
+        self.extrinsic = self.transform(self._lidar_frame, self.body_frame)  # LiDAR -> body
 
     # ---- reading ---------------------------------------------------------------------------
-    def _topic_of(self, schema: str, required: bool = False) -> str | None:
-        found = sorted(t for t, s in self.topics.items() if s == schema)
-        if not found and required:
-            raise RecordingError(f"{self.path}: no {schema} topic (has {sorted(self.topics)})")
-        return found[0] if found else None
+    def _topic_of(self, schema: str) -> str | None:
+        return next((t for t, s in sorted(self.topics.items()) if s == schema), None)
 
-    def _messages(
-        self, topics: Iterable[str], start: int | None = None, end: int | None = None
-    ) -> Iterator[Any]:
-        try:
-            with self.path.open("rb") as f:
-                reader = self._make_reader(f, decoder_factories=[self._decoders()])
-                yield from reader.iter_decoded_messages(topics=list(topics), start_time=start, end_time=end)
-        except RecordingError:
-            raise
-        except Exception as exc:
-            raise RecordingError(f"{self.path}: cannot decode its messages ({exc})") from exc
+    def _messages(self, topics: Iterable[str], start: int | None = None) -> Iterator[tuple[str, int, Any]]:
+        with _failing(self.path, "cannot decode its messages"):
+            yield from self._source.messages(topics, start)
 
-    def _read_all_but_clouds(self) -> None:
+    def _read_all(self) -> None:
+        """One pass: each cloud's log time, stamp and frame (its points are decoded only when
+        its frame is asked for), the static tree, the IMU and the poses."""
         # Only the static tree: /tf's moving frames (odom -> base_link) are no extrinsic.
         topics = [t for t, s in self.topics.items() if s == TF and t.endswith("tf_static")]
-        topics += [t for t in (self.imu_topic, self.pose_topic) if t]
-        self._index_clouds()
-        for _, channel, _, msg in self._messages(topics) if topics else ():
-            topic = channel.topic
-            if self.topics[topic] == TF:
+        topics += [t for t in (self.cloud_topic, self.imu_topic, self.pose_topic) if t]
+        for topic, log_time, msg in self._messages(topics):
+            if topic == self.cloud_topic:
+                self._times.append(int(log_time))
+                self._stamps.append(_stamp(msg.header))
+                self._lidar_frame = self._lidar_frame or str(msg.header.frame_id)
+            elif self.topics[topic] == TF:
                 for tr in msg.transforms:
-                    t = tr.transform
-                    self._tf[str(tr.child_frame_id)] = (
-                        str(tr.header.frame_id),
-                        _transform(t.translation, t.rotation),
-                    )
+                    parent, t = str(tr.header.frame_id), tr.transform
+                    self._tf[str(tr.child_frame_id)] = (parent, _transform(t.translation, t.rotation))
             elif topic == self.imu_topic:
                 q = msg.orientation
-                has_q = (
-                    msg.orientation_covariance[0] != -1.0 and abs(q.x) + abs(q.y) + abs(q.z) + abs(q.w) > 0
-                )
+                has_q = msg.orientation_covariance[0] != -1.0 and np.abs([q.x, q.y, q.z, q.w]).sum() > 0
                 rot = quaternion_matrix(q.x, q.y, q.z, q.w) if has_q else None
                 acc = msg.linear_acceleration
                 self._imu.append(
@@ -211,23 +300,8 @@ class BagRecording:
                 pose = msg.pose.pose if hasattr(msg.pose, "pose") else msg.pose
                 child = str(getattr(msg, "child_frame_id", "")) or ""
                 self._poses.append((_stamp(msg.header), child, _transform(pose.position, pose.orientation)))
-        if not self._index.cloud_times:
+        if not self._times:
             raise RecordingError(f"{self.path}: no messages on {self.cloud_topic}")
-
-    def _index_clouds(self) -> None:
-        """Each cloud's log time, stamp and frame, from its CDR header alone: the clouds'
-        data (megabytes each) is decoded only when a frame is asked for."""
-        try:
-            with self.path.open("rb") as f:
-                for _, _, message in self._make_reader(f).iter_messages(topics=[self.cloud_topic]):
-                    stamp, frame = _cdr_header(message.data)
-                    self._index.cloud_times.append(int(message.log_time))
-                    self._index.cloud_stamps.append(stamp)
-                    self._index.lidar_frame = self._index.lidar_frame or frame
-        except RecordingError:
-            raise
-        except Exception as exc:
-            raise RecordingError(f"{self.path}: cannot read its {self.cloud_topic} messages ({exc})") from exc
 
     def _default_body(self) -> str:
         children = {c for _, c, _ in self._poses if c}
@@ -236,29 +310,23 @@ class BagRecording:
         frames = set(self._tf) | {p for p, _ in self._tf.values()}
         if "base_link" in frames:
             return "base_link"
-        if self._index.lidar_frame in self._tf:  # the root of the LiDAR's chain
-            frame = self._index.lidar_frame
-            while frame in self._tf:
-                frame = self._tf[frame][0]
-            return frame
-        return self._index.lidar_frame
+        return self._to_root(self._lidar_frame)[-1][0]  # the root of the LiDAR's chain
+
+    def _to_root(self, frame: str) -> list[tuple[str, np.ndarray]]:
+        """(ancestor, frame -> ancestor) for the frame itself and each ancestor."""
+        out, acc, seen = [(frame, np.eye(4))], np.eye(4), {frame}
+        while frame in self._tf:
+            frame, t = self._tf[frame]
+            if frame in seen:
+                raise RecordingError(f"{self.path}: /tf_static has a cycle through {frame!r}")
+            seen.add(frame)
+            acc = t @ acc
+            out.append((frame, acc))
+        return out
 
     def transform(self, child: str, parent: str) -> np.ndarray:
         """child -> parent (4 x 4) through ``/tf_static``; identity for a frame to itself."""
-
-        def to_root(frame: str) -> list[tuple[str, np.ndarray]]:
-            """(ancestor, frame -> ancestor) for the frame itself and each ancestor."""
-            out, acc, seen = [(frame, np.eye(4))], np.eye(4), {frame}
-            while frame in self._tf:
-                frame, t = self._tf[frame]
-                if frame in seen:
-                    raise RecordingError(f"{self.path}: /tf_static has a cycle through {frame!r}")
-                seen.add(frame)
-                acc = t @ acc
-                out.append((frame, acc))
-            return out
-
-        a, b = to_root(child), dict(to_root(parent))
+        a, b = self._to_root(child), dict(self._to_root(parent))
         for name, t_child in a:
             if name in b:
                 return np.linalg.inv(b[name]) @ t_child
@@ -266,43 +334,46 @@ class BagRecording:
 
     # ---- frames ----------------------------------------------------------------------------
     def __len__(self) -> int:
-        return len(self._index.cloud_times)
+        return len(self._times)
 
     @property
     def timestamps(self) -> np.ndarray:
-        return np.asarray(self._index.cloud_stamps, np.float64)
+        return np.asarray(self._stamps, np.float64)
 
     @property
     def lidar_frame(self) -> str:
-        return self._index.lidar_frame
+        return self._lidar_frame
 
     def message(self, index: int) -> Any:
         """Frame ``index``'s PointCloud2 message as decoded (for ``pointcloud2.from_message``:
         forwarding it as it is)."""
         if not -len(self) <= index < len(self):
             raise RecordingError(f"{self.path}: no frame {index} ({len(self)} frames)")
-        times = self._index.cloud_times
-        t = times[index % len(self)]
-        # Frames are messages, not log times: the k-th cloud of its time (ties come in file order).
-        k = index % len(self) - bisect.bisect_left(times, t)  # log times come in order
-        for i, (_, _, _, msg) in enumerate(self._messages([self.cloud_topic], start=t, end=t + 1)):
-            if i == k:
-                return msg
-        raise RecordingError(f"{self.path}: frame {index} vanished while reading")
+        index %= len(self)
+        if self._cursor is None or index != self._next:
+            # Frames are messages, not log times: from the frame's log time on, the clouds
+            # before it at that time (or, where the reader cannot seek, all before it) come first.
+            t = self._times[index] if self._source.seeks else None
+            skip = index if t is None else sum(1 for s in self._times[:index] if s >= t)
+            self._cursor = (msg for _, _, msg in self._messages([self.cloud_topic], start=t))
+            for _ in range(skip):
+                next(self._cursor, None)
+        msg = next(self._cursor, None)
+        if msg is None:
+            self._cursor = None
+            raise RecordingError(f"{self.path}: frame {index} vanished while reading")
+        self._next = index + 1
+        return msg
 
     def frame(self, index: int) -> BagFrame:
         msg = self.message(index)  # which checks the index
         index %= len(self)
-        try:
-            scan = message_cloud(msg)
-        except CodecError as exc:
-            raise RecordingError(f"{self.path}: frame {index}: {exc}") from exc
-        stamp = _stamp(msg.header)
-        return BagFrame(index, stamp, str(msg.header.frame_id), scan, self.gravity_at(stamp))
+        with _failing(self.path, f"frame {index}"):  # a CodecError, or a message of another shape
+            scan, stamp, frame = message_cloud(msg), _stamp(msg.header), str(msg.header.frame_id)
+        return BagFrame(index, stamp, frame, scan, self.gravity_at(stamp))
 
     def frames(self) -> Iterator[BagFrame]:
-        for i in range(len(self)):
-            yield self.frame(i)
+        return (self.frame(i) for i in range(len(self)))
 
     def gravity_at(self, stamp: float) -> np.ndarray | None:
         """Down (unit) in the LiDAR frame at ``stamp`` from the IMU topic; None without one."""
@@ -324,7 +395,7 @@ class BagRecording:
                 return None
             down = -acc
         imu_frame = frame or self.body_frame
-        to_lidar = self.transform(imu_frame, self._index.lidar_frame)[:3, :3]
+        to_lidar = self.transform(imu_frame, self._lidar_frame)[:3, :3]
         d = to_lidar @ down
         return d / np.linalg.norm(d)
 
@@ -334,154 +405,95 @@ class BagRecording:
         if not self._poses:
             return None
         stamps = np.array([s for s, _, _ in self._poses])
-        out = []
-        for s in self._index.cloud_stamps:
-            near = int(np.argmin(np.abs(stamps - s)))
-            out.append(self._poses[near][2] @ self.extrinsic)
-        return np.stack(out)
+        return np.stack(
+            [self._poses[int(np.argmin(np.abs(stamps - s)))][2] @ self.extrinsic for s in self._stamps]
+        )
 
 
 # ---------------------------------------------------------------- writing
 
-_TIME = "int32 sec\nuint32 nanosec"
-_HEADER = "builtin_interfaces/Time stamp\nstring frame_id"
-_VEC = "float64 x\nfloat64 y\nfloat64 z"
-_QUAT = "float64 x\nfloat64 y\nfloat64 z\nfloat64 w"
-_SEP = "\n" + "=" * 80 + "\n"
-_ZERO = {"x": 0.0, "y": 0.0, "z": 0.0}
+
+_G = "geometry_msgs/msg/"
 
 
-def _msgdef(main: str, deps: Sequence[tuple[str, str]]) -> str:
-    return main + "".join(f"{_SEP}MSG: {name}\n{text}" for name, text in deps)
+class Messages:
+    """The messages ``write_bag`` writes, as rosbags' objects: of ROS 1 Noetic's types (with
+    tf2_msgs) or of the latest ROS 2's."""
+
+    def __init__(self, ros1: bool = False) -> None:
+        from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+        self.ros1, self.store = ros1, get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.LATEST)
+        if TF not in self.store.types:
+            self.store.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", TF))
+        self.t = self.store.types
+
+    def header(self, stamp: float, frame: str) -> Any:
+        time = self.t["builtin_interfaces/msg/Time"](*divmod(round(stamp * 1e9), 1_000_000_000))
+        return self.t["std_msgs/msg/Header"](*[0] * self.ros1, time, frame)  # ROS 1's has a seq
+
+    def vector(self, v: Iterable[float], typ: str = _G + "Vector3") -> Any:
+        return self.t[typ](*(float(x) for x in v))
+
+    def pose(self, t: np.ndarray, typ: str = _G + "Vector3") -> tuple[Any, Any]:
+        m = np.asarray(t, np.float64)
+        return self.vector(m[:3, 3], typ), self.vector(matrix_quaternion(m[:3, :3]), _G + "Quaternion")
+
+    def cloud(self, points: np.ndarray, times: np.ndarray | None, stamp: float, frame: str) -> Any:
+        """A PointCloud2: float32 x, y, z [, t uint32 ns as Ouster's driver]."""
+        pts = np.asarray(points, np.float32)
+        names = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")] + ([("t", "<u4")] if times is not None else [])
+        rec = np.zeros(len(pts), names)
+        rec["x"], rec["y"], rec["z"] = pts.T
+        if times is not None:
+            rec["t"] = np.rint(np.asarray(times, np.float64) * 1e9).astype(np.uint32)
+        field, n, step = self.t["sensor_msgs/msg/PointField"], len(pts), rec.dtype.itemsize
+        fields = [field(f, 4 * i, 6 if f == "t" else 7, 1) for i, (f, _) in enumerate(names)]
+        data = np.frombuffer(rec.tobytes(), np.uint8)
+        return self.t[CLOUD](self.header(stamp, frame), 1, n, fields, False, step, step * n, data, True)
+
+    def tf_static(self, stamp: float, body_frame: str, lidar_frame: str, lidar_to_body: np.ndarray) -> Any:
+        """The body -> LiDAR extrinsic as a TFMessage (what ``/tf_static`` carries)."""
+        tr = self.t[_G + "Transform"](*self.pose(lidar_to_body))
+        return self.t[TF]([self.t[_G + "TransformStamped"](self.header(stamp, body_frame), lidar_frame, tr)])
+
+    def imu(self, stamp: float, down: np.ndarray, frame: str) -> Any:
+        """An Imu with no orientation and the specific force of a level attitude: 9.81 m/s^2
+        against ``down`` (the gravity direction in ``frame``)."""
+        acc = -np.asarray(down, np.float64) / np.linalg.norm(down) * 9.81
+        cov, none = np.zeros(9), np.array([-1.0] + [0.0] * 8)  # no orientation: use the acceleration
+        zero, level = self.vector((0, 0, 0)), self.vector((0, 0, 0, 0), _G + "Quaternion")
+        return self.t[IMU](self.header(stamp, frame), level, none, zero, cov, self.vector(acc), cov)
+
+    def odometry(self, stamp: float, body_frame: str, body_pose: np.ndarray) -> Any:
+        """An Odometry: the body's pose in ``map``, no twist."""
+        t, zero = self.t, self.vector((0, 0, 0))
+        pose = t[_G + "PoseWithCovariance"](t[_G + "Pose"](*self.pose(body_pose, _G + "Point")), np.zeros(36))
+        twist = t[_G + "TwistWithCovariance"](t[_G + "Twist"](zero, zero), np.zeros(36))
+        return t[ODOMETRY](self.header(stamp, "map"), body_frame, pose, twist)
 
 
-MSGDEFS = {
-    CLOUD: _msgdef(
-        "std_msgs/Header header\nuint32 height\nuint32 width\nsensor_msgs/PointField[] fields\n"
-        "bool is_bigendian\nuint32 point_step\nuint32 row_step\nuint8[] data\nbool is_dense",
-        [
-            ("std_msgs/Header", _HEADER),
-            ("builtin_interfaces/Time", _TIME),
-            ("sensor_msgs/PointField", "string name\nuint32 offset\nuint8 datatype\nuint32 count"),
-        ],
-    ),
-    IMU: _msgdef(
-        "std_msgs/Header header\ngeometry_msgs/Quaternion orientation\nfloat64[9] orientation_covariance\n"
-        "geometry_msgs/Vector3 angular_velocity\nfloat64[9] angular_velocity_covariance\n"
-        "geometry_msgs/Vector3 linear_acceleration\nfloat64[9] linear_acceleration_covariance",
-        [
-            ("std_msgs/Header", _HEADER),
-            ("builtin_interfaces/Time", _TIME),
-            ("geometry_msgs/Quaternion", _QUAT),
-            ("geometry_msgs/Vector3", _VEC),
-        ],
-    ),
-    TF: _msgdef(
-        "geometry_msgs/TransformStamped[] transforms",
-        [
-            (
-                "geometry_msgs/TransformStamped",
-                "std_msgs/Header header\nstring child_frame_id\ngeometry_msgs/Transform transform",
-            ),
-            ("std_msgs/Header", _HEADER),
-            ("builtin_interfaces/Time", _TIME),
-            (
-                "geometry_msgs/Transform",
-                "geometry_msgs/Vector3 translation\ngeometry_msgs/Quaternion rotation",
-            ),
-            ("geometry_msgs/Vector3", _VEC),
-            ("geometry_msgs/Quaternion", _QUAT),
-        ],
-    ),
-    ODOMETRY: _msgdef(
-        "std_msgs/Header header\nstring child_frame_id\ngeometry_msgs/PoseWithCovariance pose\n"
-        "geometry_msgs/TwistWithCovariance twist",
-        [
-            ("std_msgs/Header", _HEADER),
-            ("builtin_interfaces/Time", _TIME),
-            ("geometry_msgs/PoseWithCovariance", "geometry_msgs/Pose pose\nfloat64[36] covariance"),
-            ("geometry_msgs/Pose", "geometry_msgs/Point position\ngeometry_msgs/Quaternion orientation"),
-            ("geometry_msgs/Point", _VEC),
-            ("geometry_msgs/Quaternion", _QUAT),
-            ("geometry_msgs/TwistWithCovariance", "geometry_msgs/Twist twist\nfloat64[36] covariance"),
-            ("geometry_msgs/Twist", "geometry_msgs/Vector3 linear\ngeometry_msgs/Vector3 angular"),
-            ("geometry_msgs/Vector3", _VEC),
-        ],
-    ),
-}
+def write_messages(path: str | Path, store: Any, messages: Iterable[tuple[str, float, Any]]) -> Path:
+    """Write (topic, log time s, message of ``store``) with rosbags' writers: ``.bag`` ROS 1,
+    ``.mcap`` or ``.db3`` one ROS 2 file, any other path a ROS 2 bag folder (SQLite)."""
+    from rosbags.rosbag1 import Writer as Writer1
+    from rosbags.rosbag2 import StoragePlugin
+    from rosbags.rosbag2 import Writer as Writer2
 
-
-def _header(stamp: float, frame: str) -> dict:
-    sec = int(np.floor(stamp))
-    return {
-        "stamp": {"sec": sec, "nanosec": round((stamp - sec) * 1e9) % 1_000_000_000},
-        "frame_id": frame,
-    }
-
-
-def _pose_dict(t: np.ndarray) -> tuple[dict, dict]:
-    x, y, z, w = matrix_quaternion(t[:3, :3])
-    return {"x": float(t[0, 3]), "y": float(t[1, 3]), "z": float(t[2, 3])}, {"x": x, "y": y, "z": z, "w": w}
-
-
-def cloud_message(points: np.ndarray, times: np.ndarray | None, stamp: float, frame: str) -> dict:
-    """A PointCloud2 as a message dict: float32 x, y, z [, t uint32 ns as Ouster's driver]."""
-    pts = np.asarray(points, np.float32)
-    names = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")] + ([("t", "<u4")] if times is not None else [])
-    rec = np.zeros(len(pts), names)
-    rec["x"], rec["y"], rec["z"] = pts.T
-    if times is not None:
-        rec["t"] = np.rint(np.asarray(times, np.float64) * 1e9).astype(np.uint32)
-    fields = [
-        {"name": n, "offset": 4 * i, "datatype": 7 if n != "t" else 6, "count": 1}
-        for i, (n, _) in enumerate(names)
-    ]
-    return {
-        "header": _header(stamp, frame),
-        "height": 1,
-        "width": len(pts),
-        "fields": fields,
-        "is_bigendian": False,
-        "point_step": rec.dtype.itemsize,
-        "row_step": rec.dtype.itemsize * len(pts),
-        "data": rec.tobytes(),
-        "is_dense": True,
-    }
-
-
-def tf_static_message(stamp: float, body_frame: str, lidar_frame: str, lidar_to_body: np.ndarray) -> dict:
-    """The body -> LiDAR extrinsic as a TFMessage dict (what ``/tf_static`` carries)."""
-    trans, rot = _pose_dict(lidar_to_body)
-    return {"transforms": [{
-        "header": _header(stamp, body_frame), "child_frame_id": lidar_frame,
-        "transform": {"translation": trans, "rotation": rot},
-    }]}  # fmt: skip
-
-
-def imu_message(stamp: float, down: np.ndarray, frame: str) -> dict:
-    """An Imu dict with no orientation and the specific force of a level attitude: 9.81 m/s^2
-    against ``down`` (the gravity direction in ``frame``)."""
-    acc = -np.asarray(down, np.float64) / np.linalg.norm(down) * 9.81
-    return {
-        "header": _header(stamp, frame),
-        "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 0.0},
-        "orientation_covariance": [-1.0] + [0.0] * 8,  # no orientation: use the acceleration
-        "angular_velocity": _ZERO,
-        "angular_velocity_covariance": [0.0] * 9,
-        "linear_acceleration": {"x": acc[0], "y": acc[1], "z": acc[2]},
-        "linear_acceleration_covariance": [0.0] * 9,
-    }
-
-
-def odometry_message(stamp: float, body_frame: str, body_pose: np.ndarray) -> dict:
-    """An Odometry dict: the body's pose in ``map``, no twist."""
-    position, orientation = _pose_dict(np.asarray(body_pose, np.float64))
-    return {
-        "header": _header(stamp, "map"),
-        "child_frame_id": body_frame,
-        "pose": {"pose": {"position": position, "orientation": orientation}, "covariance": [0.0] * 36},
-        "twist": {"twist": {"linear": _ZERO, "angular": _ZERO}, "covariance": [0.0] * 36},
-    }
+    path, suffix = Path(path), Path(path).suffix.lower()
+    with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
+        folder = Path(tmp) / path.stem if suffix in (".mcap", ".db3") else path
+        plugin = StoragePlugin.MCAP if suffix == ".mcap" else StoragePlugin.SQLITE3
+        conns: dict[str, Any] = {}
+        with Writer1(path) if suffix == ".bag" else Writer2(folder, version=9, storage_plugin=plugin) as w:
+            for topic, t, msg in messages:
+                typ = msg.__msgtype__
+                conns[topic] = conns.get(topic) or w.add_connection(topic, typ, typestore=store)
+                raw = store.serialize_ros1(msg, typ) if suffix == ".bag" else store.serialize_cdr(msg, typ)
+                w.write(conns[topic], round(t * 1e9), raw)
+        if folder != path:
+            shutil.move(folder / f"{folder.name}{suffix}", path)
+    return path
 
 
 def write_bag(
@@ -495,34 +507,19 @@ def write_bag(
     imu: Sequence[tuple[float, np.ndarray]] | None = None,
     cloud_topic: str = "/points",
 ) -> Path:
-    """Write an MCAP bag: clouds (stamp s, (N, 3) points, times or None) on ``cloud_topic``,
-    ``/tf_static`` body -> LiDAR, ``/odom`` body poses per cloud, ``/imu`` (stamp, gravity
-    down in the body frame: written as a level attitude's specific force)."""
+    """Write a bag (``write_messages``' formats by suffix): clouds (stamp s, (N, 3) points,
+    times or None) on ``cloud_topic``, ``/tf_static`` body -> LiDAR, ``/odom`` body poses per
+    cloud, ``/imu`` (stamp, gravity down in the body frame: a level attitude's specific force)."""
     try:
-        from mcap_ros2.writer import Writer
+        m = Messages(ros1=Path(path).suffix.lower() == ".bag")
     except ImportError as exc:
-        raise RecordingError(
-            "writing ROS 2 bags needs mcap-ros2-support: pip install 'soar-client[ros]'"
-        ) from exc
+        raise RecordingError("writing ROS bags needs rosbags: pip install 'soar-client[ros]'") from exc
     ext = np.eye(4) if lidar_to_body is None else np.asarray(lidar_to_body, np.float64)
-    path = Path(path)
-    with path.open("wb") as f:
-        w = Writer(f)
-        schemas = {name: w.register_msgdef(name, text) for name, text in MSGDEFS.items()}
-        t0 = clouds[0][0] if clouds else 0.0
-        tf = tf_static_message(t0, body_frame, lidar_frame, ext)
-        w.write_message("/tf_static", schemas[TF], tf, log_time=int(t0 * 1e9), publish_time=int(t0 * 1e9))
-        for stamp, down in imu or []:
-            ns = int(stamp * 1e9)
-            w.write_message("/imu", schemas[IMU], imu_message(stamp, down, body_frame), ns, ns)
-        for i, (stamp, points, times) in enumerate(clouds):
-            ns = int(stamp * 1e9)
-            w.write_message(
-                cloud_topic, schemas[CLOUD], cloud_message(points, times, stamp, lidar_frame), ns, ns
-            )
-            if body_poses is not None:
-                w.write_message(
-                    "/odom", schemas[ODOMETRY], odometry_message(stamp, body_frame, body_poses[i]), ns, ns
-                )
-        w.finish()
-    return path
+    t0 = clouds[0][0] if clouds else 0.0
+    out = [("/tf_static", t0, m.tf_static(t0, body_frame, lidar_frame, ext))]
+    out += [("/imu", stamp, m.imu(stamp, down, body_frame)) for stamp, down in imu or []]
+    for i, (stamp, points, times) in enumerate(clouds):
+        out.append((cloud_topic, stamp, m.cloud(points, times, stamp, lidar_frame)))
+        if body_poses is not None:
+            out.append(("/odom", stamp, m.odometry(stamp, body_frame, body_poses[i])))
+    return write_messages(path, m.store, out)

@@ -166,14 +166,19 @@ def stats(
     scene: str = typer.Option("", "--scene", help="Comma-separated scenes (default: all)."),
     out: Path = typer.Option(None, "--out", help="Where stats.json and the plots go (default DATA/stats)."),
     revisit_radius: float = typer.Option(10.0, help="Revisit: a training frame within this distance (m)."),
+    topic: str = typer.Option(None, "--topic", help="The bags' PointCloud2 topic (where they have several)."),
 ) -> None:
     """Overlap, position/yaw offset, revisit rate and curvature of test vs training sequences."""
+    from soar.data.recording import BAG_TOPIC
     from soar.data.statistics import run_stats
 
+    token = BAG_TOPIC.set(topic)
     try:
         run_stats(data, [s for s in scene.split(",") if s], out, revisit_radius)
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
+    finally:
+        BAG_TOPIC.reset(token)
 
 
 def register(app: typer.Typer) -> None:

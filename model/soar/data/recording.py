@@ -1,4 +1,5 @@
-"""Sensor recordings as sequences: an Ouster pcap/OSF or a ROS 2 MCAP bag, one file each.
+"""Sensor recordings as sequences: an Ouster pcap/OSF, or a ROS bag (``.bag``, ``.db3``, ``.mcap``
+or a ROS 2 bag folder with ``metadata.yaml``).
 
 The readers live in the client (``soar_client.ouster``, ``soar_client.rosbag``: optional
 extras, imported only here and only when such a file is opened); this module gives them
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,12 +27,14 @@ from soar.data.base import DatasetError, Sequence
 from soar.data.native import parse_poses
 
 OUSTER_SUFFIXES = (".pcap", ".osf")
-BAG_SUFFIXES = (".mcap",)
+BAG_SUFFIXES = (".mcap", ".bag", ".db3")  # and ROS 2 bag folders
 SUFFIXES = OUSTER_SUFFIXES + BAG_SUFFIXES
+# The cloud topic of bags with several (`soar data stats --topic`), for the bags opened within.
+BAG_TOPIC: ContextVar[str | None] = ContextVar("bag_topic", default=None)
 
 
 def is_recording(path: Path) -> bool:
-    return path.is_file() and path.suffix.lower() in SUFFIXES
+    return (path.is_file() and path.suffix.lower() in SUFFIXES) or (path / "metadata.yaml").is_file()
 
 
 @dataclass(frozen=True)
@@ -58,8 +62,8 @@ def _reading() -> Iterator[None]:
         raise DatasetError(str(exc)) from exc
 
 
-def read_frame(path: str | Path, index: int = 0) -> RecordedFrame:
-    """Frame ``index`` of a recording (no ground truth needed)."""
+def read_frame(path: str | Path, index: int = 0, topic: str | None = None) -> RecordedFrame:
+    """Frame ``index`` of a recording (no ground truth needed); ``topic``: a bag's cloud topic."""
     p = Path(path)
     if not is_recording(p):
         raise DatasetError(f"{p}: not a recording ({', '.join(SUFFIXES)})")
@@ -68,7 +72,7 @@ def read_frame(path: str | Path, index: int = 0) -> RecordedFrame:
 
     with _reading():
         if p.suffix.lower() not in OUSTER_SUFFIXES:
-            b = BagRecording(p).frame(index)
+            b = BagRecording(p, cloud_topic=topic or BAG_TOPIC.get()).frame(index)
             return RecordedFrame(b.scan.points, b.scan.times, b.timestamp, b.gravity)
         f = OusterRecording(p).frame(index)
     return RecordedFrame(
@@ -89,15 +93,15 @@ class OusterSequence(Sequence):
         pose_file = self.path.with_name(self.path.stem + "_poses_kitti.txt")
         if not pose_file.is_file():
             raise DatasetError(f"{self.path}: no ground-truth poses ({pose_file.name} beside it)")
-        _, self.poses = parse_poses(pose_file.read_text(), str(pose_file))
-        stamps, grav = [], []
+        _, table = parse_poses(pose_file.read_text(), str(pose_file))
+        stamps, grav, self.indices = [], [], []
         for f in self._frames_from(0):
             stamps.append(f.timestamp)
             grav.append(f.gravity)
-        if len(stamps) != len(self.poses):
-            raise DatasetError(
-                f"{self.path}: {len(stamps)} frames but {len(self.poses)} poses in {pose_file.name}"
-            )
+            self.indices.append(f.index)  # its place in the recording: a dropped frame keeps its pose row
+        if (frames := len(stamps) + self.recording.dropped) != len(table):
+            raise DatasetError(f"{self.path}: {frames} frames but {len(table)} poses in {pose_file.name}")
+        self.poses = table[self.indices]
         self.timestamps = np.array(stamps)
         self.gravity = np.stack(grav) if grav and all(g is not None for g in grav) else None
         intr = self.recording.intrinsics
@@ -112,25 +116,26 @@ class OusterSequence(Sequence):
     def load_points(self, i: int) -> np.ndarray:
         # A pcap has no index to seek by: frames are decoded in order, restarting only when
         # asked for one already passed (a sequential pass decodes each frame once).
-        if self._cursor is None or i < self._next:
-            self._cursor, self._next = self._frames_from(i), i
+        at = self.indices[i]
+        if self._cursor is None or at < self._next:
+            self._cursor, self._next = self._frames_from(at), at
         for f in self._cursor:
             self._next = f.index + 1
-            if f.index == i:
+            if f.index == at:
                 return f.points()
         raise DatasetError(f"{self.path}: no frame {i}")
 
 
 class BagSequence(Sequence):
-    """A ROS 2 MCAP bag with an odometry or pose topic."""
+    """A ROS bag with an odometry or pose topic."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, topic: str | None = None) -> None:
         self.path = Path(path)
         self.name = self.path.stem
         from soar_client.rosbag import BagRecording
 
         with _reading():
-            self.bag = BagRecording(self.path)
+            self.bag = BagRecording(self.path, cloud_topic=topic or BAG_TOPIC.get())
         poses = self.bag.poses()
         if poses is None:
             raise DatasetError(
@@ -140,7 +145,7 @@ class BagSequence(Sequence):
         self.timestamps = self.bag.timestamps
         grav = [self.bag.gravity_at(float(s)) for s in self.timestamps]
         self.gravity = np.stack(grav) if grav and all(g is not None for g in grav) else None
-        self.sensor = {"format": "mcap", "topic": self.bag.cloud_topic, "frame": self.bag.lidar_frame}
+        self.sensor = {"format": "rosbag", "topic": self.bag.cloud_topic, "frame": self.bag.lidar_frame}
 
     def load_points(self, i: int) -> np.ndarray:
         with _reading():
@@ -151,6 +156,6 @@ def open_recording(path: str | Path) -> Sequence:
     p = Path(path)
     if p.suffix.lower() in OUSTER_SUFFIXES:
         return OusterSequence(p)
-    if p.suffix.lower() in BAG_SUFFIXES:
+    if is_recording(p):
         return BagSequence(p)
     raise DatasetError(f"{p}: not a recording ({', '.join(SUFFIXES)})")
