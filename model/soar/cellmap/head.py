@@ -56,8 +56,8 @@ def steps_for(rows: int, batch: int) -> int:
 @dataclass
 class HeadTraining:
     """How the head trains: a number of steps (0: ``steps_for`` the rows) from a seed, so a
-    build's result does not depend on how busy its machine is. ``max_minutes`` is only a safety cap: a run it cuts
-    short is recorded as such (``cut_short``) and warned about."""
+    build's result does not depend on how busy its machine is. ``max_minutes`` is only a
+    safety cap: a run it cuts short is recorded as such (``cut_short``) and warned about."""
 
     steps: int = 0
     max_minutes: float = 60.0
