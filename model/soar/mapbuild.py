@@ -30,13 +30,20 @@ def build_cmd(
         help="Instead of --scene: a survey tile (LAS/LAZ/PLY/PCD); flights are simulated over it.",
     ),
     survey_units: str = typer.Option("auto", "--survey-units", help="With --survey: auto, m, ft or us-ft."),
+    recording: Path = typer.Option(None, help="Instead of --scene: a log (pcap/OSF, bag, scan folder)."),
+    trajectory: Path = typer.Option(None, help="With --recording: its poses from a TUM or KITTI file."),
+    map_share: float = typer.Option(0.7, help="With --recording: the share of frames mapped (the first)."),
+    refine: bool = typer.Option(True, help="With --recording: refine the map's poses by scan-to-map ICP."),
     train_seqs: str = typer.Option("01,02", help="Training sequences."),
     test_seqs: str = typer.Option("03,04", help="Test sequences for the metrics in the manifest."),
     minutes: float = typer.Option(
         None,
         help="A safety cap on the head's training time (default 60 min; a build it cuts short says so).",
     ),
-    steps: int = typer.Option(None, help="Head training steps (default: 11.1 passes over the rows, 1000-6000; the same on any machine)."),
+    steps: int = typer.Option(
+        None,
+        help="Head training steps (default: 11.1 passes over the rows, 1000-6000; the same on any machine).",
+    ),
     holdout_every: int = typer.Option(10, help="Hold out every k-th training frame for the confidence."),
     eval_every: int = typer.Option(1, help="Evaluate every n-th test frame."),
     work: Path = typer.Option(None, help="Reports (default runs/MAP_ID)."),
@@ -73,10 +80,13 @@ def build_cmd(
 
     store, map_id = out.parent, validate_map_id(out.name)
     work = work or Path("runs") / map_id
-    if (scene is None) == (survey is None):
-        raise typer.BadParameter("give exactly one of --scene and --survey")
+    if sum(p is not None for p in (scene, survey, recording)) != 1:
+        raise typer.BadParameter("give exactly one of --scene, --survey and --recording")
     if survey is not None:
         scene = survey_flights(survey, survey_units, work, seed)
+    if recording is not None:
+        scene = recording_scene(recording, trajectory, map_share, refine, work)
+        train_seqs, test_seqs = "01", "02"
     t0 = time.perf_counter()
     opts = _cell_options(minutes, steps, cell_size, copies, holdout_every, eval_every, seed)
     _head_layout(opts, cell_dim, sampled_cells)
@@ -102,6 +112,24 @@ def survey_flights(survey: Path, units: str, work: Path, seed: int) -> Path:
         f"survey {survey.name}: {summary['triangles']} triangles, flights in {summary['path']}", err=True
     )
     return Path(summary["path"])
+
+
+def recording_scene(log: Path, trajectory: Path | None, share: float, refine: bool, work: Path) -> Path:
+    """`--recording`: the log split in time into WORK/recording/01 (the map) and 02 (the test)."""
+    from soar.data.fromlog import prepare_recording
+
+    try:
+        s = prepare_recording(log, work / "recording", trajectory, share, refine)
+    except (ValueError, OSError) as exc:  # DatasetError is a ValueError
+        raise typer.BadParameter(str(exc), param_hint="--recording") from None
+    n, skipped, r = s["frames"], s["skipped_without_pose"], s.get("refine")
+    typer.echo(f"{log.name}: {n['01']} map + {n['02']} test frames, {skipped} without a pose", err=True)
+    if r:
+        t, a = r["shift_m"], r["turn_deg"]
+        change = f"median {100 * t['median']:.1f} cm {a['median']:.2f} deg, max {100 * t['max']:.1f} cm"
+        change += f" {a['max']:.2f} deg ({work / 'recording' / 'refine.json'})"
+        typer.echo(f"refined {r['refined']}/{r['frames']} map poses: {change}", err=True)
+    return work / "recording"
 
 
 def _build_cells(

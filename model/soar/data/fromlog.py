@@ -1,0 +1,122 @@
+"""`soar map build --recording`: a user's log (and SLAM trajectory) as a scene of two sequences.
+
+``--trajectory`` replaces the log's poses: TUM (8 columns) by the nearest time, KITTI (12) one
+per frame. The first ``map_share`` of the frames in time are the map (``01``), the rest the test
+(``02``), in the native layout; ``refine_poses`` then registers each map frame to its neighbours.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import shutil
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from soar.data.base import DatasetError, Sequence
+from soar.data.folder import match_nearest, read_tum
+from soar.data.native import NativeSequence, SequenceWriter, format_poses, parse_poses
+from soar.metrics import rotation_error, translation_error
+
+TOLERANCE = 0.05  # s: a frame without a TUM pose this near in time is left out
+# A frame's ICP correction is kept when at least MIN_FITNESS of its voxel points found the local
+# map within the correspondence distance and it moves the pose by no more than a SLAM error could
+# (MAX_SHIFT m, MAX_TURN deg): a worse fit or a larger jump is a failed registration.
+MIN_FITNESS, MAX_SHIFT, MAX_TURN = 0.5, 0.5, 2.0
+
+
+def read_trajectory(path: Path, seq: Sequence) -> tuple[np.ndarray, np.ndarray, int]:
+    """(indices of the frames kept, their poses, frames skipped) from a TUM or KITTI file."""
+    width = 0
+    for line in path.read_text().splitlines():
+        with contextlib.suppress(ValueError):
+            width = width or len([float(v) for v in line.split("#", 1)[0].replace(",", " ").split()])
+    if width == 12:
+        _, poses = parse_poses(path.read_text(), str(path))
+        if len(poses) != len(seq):
+            raise DatasetError(f"{path}: {len(poses)} KITTI poses for the {len(seq)} frames of {seq.name}")
+        return np.arange(len(seq)), poses, 0
+    if width != 8:
+        raise DatasetError(f"{path}: expected 8 columns (TUM) or 12 (KITTI) per line, found {width}")
+    stamps, poses = read_tum(path)
+    t = np.asarray(seq.timestamps, dtype=np.float64)
+    match = match_nearest(t, stamps, TOLERANCE)
+    if (match < 0).all():
+        span = f"{t.min():.3f}-{t.max():.3f} s; the poses {stamps.min():.3f}-{stamps.max():.3f} s"
+        raise DatasetError(f"{path}: no frame of {seq.name} ({span}) has a pose within {TOLERANCE} s")
+    keep = np.flatnonzero(match >= 0)
+    return keep, poses[match[keep]], len(t) - len(keep)
+
+
+def prepare_recording(
+    log: Path, out: Path, trajectory: Path | None = None, map_share: float = 0.7, refine: bool = True
+) -> dict[str, Any]:
+    """Write ``out/01`` (the map) and ``out/02`` (the test) from a log; their summary (scene.json)."""
+    from soar.data.sequence import open_sequence
+
+    seq = open_sequence(log)
+    idx, poses, skipped = np.arange(len(seq)), np.asarray(seq.poses), 0
+    if trajectory is not None:
+        idx, poses, skipped = read_trajectory(trajectory, seq)
+    order = np.argsort(np.asarray(seq.timestamps)[idx], kind="stable")
+    idx, poses, cut = idx[order], poses[order], round(map_share * len(idx))
+    if not 0 < cut < len(idx):
+        raise ValueError(f"--map-share {map_share} of {len(idx)} frames leaves the map or the test empty")
+    shutil.rmtree(out, ignore_errors=True)
+    for name, part in (("01", slice(0, cut)), ("02", slice(cut, None))):
+        with SequenceWriter(out / name, seq.sensor) as w:
+            for i, pose in zip(idx[part], poses[part], strict=True):
+                f = seq[int(i)]
+                g = None if f.gravity is None else (f.gravity, f.gravity_sigma_deg)
+                w.add(f.points, pose, f.timestamp, g, f.times, None if seq.motion is None else seq.motion[i])
+    summary: dict[str, Any] = dict(source=str(log), trajectory=str(trajectory or ""), map_share=map_share)
+    summary.update(frames={"01": cut, "02": len(idx) - cut}, skipped_without_pose=skipped)
+    (out / "scene.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if refine:
+        summary["refine"] = refine_poses(out / "01")
+        (out / "refine.json").write_text(json.dumps(summary["refine"], indent=2) + "\n")
+    return summary
+
+
+def refine_poses(
+    path: Path, window: int = 5, voxel: float = 0.25, max_dist: float = 0.5, passes: int = 2
+) -> dict[str, Any]:
+    """Scan-to-map refinement of a native sequence's poses (rewrites poses.txt): each frame's voxel
+    scan registered point-to-plane, from its pose, to the frames within ``window`` of it put into
+    the world by their current poses; ``passes`` passes in time order. Returns the report."""
+    import open3d as o3d
+    from tqdm import tqdm
+
+    reg, seq = o3d.pipelines.registration, NativeSequence(path)
+    start, poses, n = seq.poses.copy(), seq.poses.copy(), len(seq)
+
+    def cloud(xyz: np.ndarray) -> Any:
+        return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz)).voxel_down_sample(voxel)
+
+    @lru_cache(maxsize=2 * window + 2)  # frames come in order: only the window is kept
+    def scan(i: int) -> np.ndarray:
+        return np.asarray(cloud(seq.load_points(i).astype(np.float64)).points)
+
+    refined, fitness = np.zeros(n, bool), np.zeros(n)
+    for k in tqdm(range(passes * n if n > 1 else 0), desc="refine", unit="frame", leave=False):
+        i = k % n
+        near = [j for j in range(max(0, i - window), min(n, i + window + 1)) if j != i]
+        local = cloud(np.concatenate([scan(j) @ poses[j, :3, :3].T + poses[j, :3, 3] for j in near]))
+        local.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * voxel, max_nn=30))
+        point_to_plane = reg.TransformationEstimationPointToPlane()
+        res = reg.registration_icp(cloud(scan(i)), local, max_dist, poses[i], point_to_plane)
+        new, fitness[i] = np.asarray(res.transformation), res.fitness
+        shift, turn = translation_error(poses[i], new), rotation_error(poses[i], new)
+        if res.fitness >= MIN_FITNESS and shift <= MAX_SHIFT and turn <= MAX_TURN:
+            poses[i], refined[i] = new, True
+    (path / "poses.txt").write_text(format_poses(poses, seq.timestamps))
+    dt, dr = translation_error(start, poses), rotation_error(start, poses)
+    rule = f"ICP fitness >= {MIN_FITNESS}, change <= {MAX_SHIFT} m and {MAX_TURN} deg"
+    return dict(frames=n, refined=int(refined.sum()), fitness_median=float(np.median(fitness)), rule=rule) | {
+        "shift_m": {"median": float(np.median(dt)), "max": float(dt.max())},
+        "turn_deg": {"median": float(np.median(dr)), "max": float(dr.max())},
+        "settings": dict(window=window, voxel_m=voxel, max_correspondence_m=max_dist, passes=passes),
+    }
