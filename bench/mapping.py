@@ -1,19 +1,20 @@
-"""Map building and localization benchmark: per scene the build, its accuracy and its peers.
+"""Map building and localization benchmark: per scene the build and its accuracy.
 
 Each map is built with the product command (`soar map build`, the default cell route), so the
 build time and the IMU-gravity figures are those a user gets; they are read back from the
 package's manifest. The built map is then evaluated in process on the same test frames with
 gravity from the scan, without gravity (6-DoF), and without the surface refinement (the
-head + RANSAC alone). Peers on the same frames: Open3D FPFH + RANSAC against the training
-flights' cloud (6-DoF; 4-DoF with gravity), and an L1 regression head on the same
-descriptors. Resumable: a scene already in bench/results/mapping.json is skipped unless
---force; the file is rewritten after every scene.
+head + RANSAC alone). The peers measured on the same frames (Open3D FPFH + RANSAC against the
+training flights' cloud, an L1 regression head on the same descriptors) stay in the results
+and the table; their study left the tree (`git show c7dd963:bench/peers.py`, run by
+`git show c7dd963:bench/mapping.py`) and a rebuild keeps them. Resumable: a scene already in
+bench/results/mapping.json is skipped unless --force; the file is rewritten after every scene.
 
-    python bench/mapping.py                                  # all scenes, with peers
-    python bench/mapping.py --scenes town --no-peers         # one scene, the map only
+    python bench/mapping.py                                  # all scenes
+    python bench/mapping.py --scenes town                    # one scene
     python bench/mapping.py --table                          # the results as Markdown tables
 
-Takes: about 8 minutes per scene without peers, 15-20 with them, on 2 cores.
+Takes: about 8 minutes per scene on 2 cores.
 (A scene: the 4-minute head, the build's own evaluation and three more evaluations.)
 
 Scenes: lab, campus, town, road of `soar data synth` (seed 0), and the generalisation scenes
@@ -107,30 +108,6 @@ def variants(version: Path, scene: str, args: argparse.Namespace) -> dict[str, A
     return out
 
 
-def peers(scene: str, args: argparse.Namespace) -> dict[str, Any]:
-    import peers as p
-
-    from soar.data.sequence import open_sequence
-    from soar.geometry.descriptors import DescriptorConfig
-
-    d = scene_dir(scene)
-    train = [f for s in ("01", "02") for f in open_sequence(d / s)]
-    test_every = {s: [open_sequence(d / s)[i] for i in range(0, 200, args.eval_every)] for s in ("03", "04")}
-    out: dict[str, Any] = {}
-    cfg = DescriptorConfig(max_anchors=768, max_neighbours=3072)
-    out["l1_regression_head"] = p.run_l1(train[::1], test_every, cfg, args.l1_minutes)
-    print("   l1: " + json.dumps({k: v["sr"] for k, v in out["l1_regression_head"]["sequences"].items()}))
-    sparse = {s: fr[:: max(1, args.fpfh_every // args.eval_every)] for s, fr in test_every.items()}
-    out["open3d_fpfh"] = p.run_fpfh(train[::2], sparse)
-    print(
-        "   fpfh: "
-        + json.dumps(
-            {v: {k: r["sr"] for k, r in s.items()} for v, s in out["open3d_fpfh"]["sequences"].items()}
-        )
-    )
-    return out
-
-
 def _f(v: Any, pct: bool = False, nd: int = 2) -> str:
     if v is None:
         return "-"
@@ -184,10 +161,6 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", default="lab,campus,town,road,gen-town,gen-campus")
     ap.add_argument("--eval-every", type=int, default=4, help="every n-th test frame (200 per sequence)")
-    ap.add_argument("--fpfh-every", type=int, default=20, help="FPFH peers: every n-th test frame (slow)")
-    ap.add_argument("--l1-minutes", type=float, default=3.0)
-    ap.add_argument("--no-peers", action="store_true")
-    ap.add_argument("--peers-only", action="store_true", help="add the peers to scenes already measured")
     ap.add_argument(
         "--variants-only", action="store_true", help="re-measure the variants of the maps already built"
     )
@@ -202,7 +175,7 @@ def main() -> None:
         return
     if "method" not in results or results.get("method") != "cells":
         results = {"method": "cells", "previous": results, "scenes": {}}
-    results["settings"] = {"eval_every": args.eval_every, "fpfh_every": args.fpfh_every}
+    results["settings"] = {**results.get("settings", {}), "eval_every": args.eval_every}
     results["command"] = "python bench/mapping.py"
     for scene in args.scenes.split(","):
         if args.variants_only:
@@ -213,12 +186,6 @@ def main() -> None:
                 fresh = json.loads(RESULTS.read_text())  # another run may have added peers meanwhile
                 fresh["scenes"][scene]["variants"] = variants(version, scene, args)
                 RESULTS.write_text(json.dumps(json_safe(fresh), indent=1) + "\n")
-            continue
-        if args.peers_only:
-            if scene in results["scenes"] and "peers" not in results["scenes"][scene]:
-                print(f"== {scene} peers", flush=True)
-                results["scenes"][scene]["peers"] = peers(scene, args)
-                RESULTS.write_text(json.dumps(json_safe(results), indent=1) + "\n")
             continue
         if scene in results["scenes"] and not args.force:
             continue
@@ -231,9 +198,7 @@ def main() -> None:
             )
         )
         row["variants"] = variants(version, scene, args)
-        if not args.no_peers:
-            row["peers"] = peers(scene, args)
-        elif "peers" in results["scenes"].get(scene, {}):
+        if "peers" in results["scenes"].get(scene, {}):
             row["peers"] = results["scenes"][scene]["peers"]  # a rebuild keeps the peers measured before
         results["scenes"][scene] = row
         RESULTS.parent.mkdir(parents=True, exist_ok=True)
