@@ -15,11 +15,12 @@ import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TextIO
+from typing import Any, TextIO
 
 import numpy as np
 
 from soar_client.results import StreamItem
+from soar_client.sensor_image import SensorIntrinsics  # numpy only
 
 
 @dataclass(frozen=True)
@@ -30,6 +31,17 @@ class RecordedScan:
     pose: np.ndarray | None  # (4, 4) ground truth, sensor -> map, when recorded
     gravity: tuple[float, float, float] | None
     gravity_sigma_deg: float = 1.0
+    sensor: SensorIntrinsics | None = None  # a known sensor's scan goes as sensor-range
+    ranges: np.ndarray | None = None  # (beams, columns) metres of ``sensor``, 0: no return
+
+    def query(self) -> tuple[np.ndarray, dict[str, Any]]:
+        """The points and keywords ``Client.localize`` takes: a known sensor's organized image
+        with ``sensor=`` and ``ranges=`` (sensor-range), else the (N, 3) points."""
+        if self.sensor is None or self.ranges is None:
+            return self.points, {}
+        grid, on = np.zeros((*self.ranges.shape, 3), np.float32), self.ranges > 0
+        grid[on] = self.sensor.points(self.ranges[on], np.flatnonzero(on))
+        return grid, {"sensor": self.sensor, "ranges": self.ranges}
 
 
 def read_native(folder: Path) -> list[RecordedScan]:
@@ -89,7 +101,11 @@ def read_recording(path: Path, topic: str | None = None, metadata: Path | None =
         for b in bag.frames():
             g = None if b.gravity is None else (float(b.gravity[0]), float(b.gravity[1]), float(b.gravity[2]))
             pose = None if poses is None else poses[b.index]
-            scans.append(RecordedScan(f"{b.index:06d}", b.timestamp, b.scan.points, pose, g))
+            scans.append(
+                RecordedScan(
+                    f"{b.index:06d}", b.timestamp, b.scan.points, pose, g, 1.0, bag.intrinsics, b.ranges
+                )
+            )
         return scans
     if suffix in (".pcap", ".osf"):
         from soar_client.ouster import OusterRecording
@@ -103,7 +119,10 @@ def read_recording(path: Path, topic: str | None = None, metadata: Path | None =
                 pose = np.eye(4)
                 pose[:3, :4] = table[f.index].reshape(3, 4)
             g = None if f.gravity is None else (float(f.gravity[0]), float(f.gravity[1]), float(f.gravity[2]))
-            scans.append(RecordedScan(f"{f.index:06d}", f.timestamp, f.points(), pose, g))
+            r = f.ranges if f.ranges2 is None else None  # sensor-range carries one return
+            scans.append(
+                RecordedScan(f"{f.index:06d}", f.timestamp, f.points(), pose, g, 1.0, f.intrinsics, r)
+            )
         return scans
     raise ValueError(f"{path}: not a recording (a native folder, a ROS bag or an Ouster .pcap/.osf)")
 

@@ -15,26 +15,31 @@ any damage is one ``RecordingError``. A bag gives:
 - the LiDAR -> body extrinsic from ``/tf_static`` (the chain from the cloud's frame up to the
   body frame: the odometry's child frame, else ``base_link``, else the tree's root);
 - ground-truth LiDAR poses from ``nav_msgs/msg/Odometry`` or ``geometry_msgs/msg/PoseStamped``
-  (the body pose nearest in time, times the extrinsic). ``write_bag`` writes such a bag.
+  (the body pose nearest in time, times the extrinsic). ``write_bag`` writes such a bag;
+- an ouster-ros bag's sensor: ``intrinsics`` from its metadata JSON (``std_msgs/msg/String`` on
+  ``/ouster/metadata``), and each organized cloud of that sensor's ``ranges`` (its ``range``
+  field, mm, once its points are checked on the sensor's rays), what ``sensor-range`` sends.
 """
 
 from __future__ import annotations
 
 import io
+import json
 import os
 import shutil
 import tempfile
 import warnings
 from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager, suppress
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from soar_client.codec_bits import DecodedScan
-from soar_client.pointcloud2 import message_cloud
+from soar_client.codec_bits import CodecError, DecodedScan
+from soar_client.pointcloud2 import DATATYPES, message_cloud
+from soar_client.sensor_image import SensorIntrinsics
 
 SUFFIXES = (".bag", ".db3", ".mcap")
 CLOUD = "sensor_msgs/msg/PointCloud2"
@@ -42,6 +47,7 @@ IMU = "sensor_msgs/msg/Imu"
 TF = "tf2_msgs/msg/TFMessage"
 ODOMETRY = "nav_msgs/msg/Odometry"
 POSE = "geometry_msgs/msg/PoseStamped"
+STRING = "std_msgs/msg/String"  # ouster-ros' /ouster/metadata: the sensor's metadata JSON
 # Where a topic is named on the command line (the error for a bag with several clouds says so).
 TOPIC_OPTIONS = "--topic of soar-client replay and soar data stats, cloud_topic= in Python"
 
@@ -218,6 +224,8 @@ class BagFrame:
     frame_id: str
     scan: DecodedScan  # points (N, 3) in the LiDAR frame, times within the sweep
     gravity: np.ndarray | None = None  # unit, down, LiDAR frame
+    shape: tuple[int, int] = (1, 0)  # the cloud's (height, width): (beams, columns) organized
+    ranges: np.ndarray | None = None  # (beams, columns) m of the bag's ``intrinsics``, 0: none
 
 
 class BagRecording:
@@ -251,6 +259,8 @@ class BagRecording:
         self.cloud_topic: str = cloud_topic or next(iter(clouds))
         self.imu_topic = imu_topic or self._topic_of(IMU)
         self.pose_topic = pose_topic or self._topic_of(ODOMETRY) or self._topic_of(POSE)
+        strings = (t for t, s in sorted(self.topics.items()) if s == STRING and t.endswith("metadata"))
+        self.metadata_topic, self._metadata = next(strings, None), ""
         for name, topic in (("cloud", self.cloud_topic), ("IMU", self.imu_topic), ("pose", self.pose_topic)):
             if topic is not None and topic not in self.topics:
                 raise RecordingError(f"{self.path}: no {name} topic {topic!r} (has {sorted(self.topics)})")
@@ -264,6 +274,7 @@ class BagRecording:
             self._read_all()
         self.body_frame = body_frame or self._default_body()
         self.extrinsic = self.transform(self._lidar_frame, self.body_frame)  # LiDAR -> body
+        self.intrinsics = self._intrinsics()  # the sensor of an ouster-ros bag, else None
 
     # ---- reading ---------------------------------------------------------------------------
     def _topic_of(self, schema: str) -> str | None:
@@ -278,7 +289,7 @@ class BagRecording:
         its frame is asked for), the static tree, the IMU and the poses."""
         # Only the static tree: /tf's moving frames (odom -> base_link) are no extrinsic.
         topics = [t for t, s in self.topics.items() if s == TF and t.endswith("tf_static")]
-        topics += [t for t in (self.cloud_topic, self.imu_topic, self.pose_topic) if t]
+        topics += [t for t in (self.cloud_topic, self.imu_topic, self.pose_topic, self.metadata_topic) if t]
         for topic, log_time, msg in self._messages(topics):
             if topic == self.cloud_topic:
                 self._times.append(int(log_time))
@@ -300,8 +311,39 @@ class BagRecording:
                 pose = msg.pose.pose if hasattr(msg.pose, "pose") else msg.pose
                 child = str(getattr(msg, "child_frame_id", "")) or ""
                 self._poses.append((_stamp(msg.header), child, _transform(pose.position, pose.orientation)))
+            elif topic == self.metadata_topic:
+                self._metadata = self._metadata or str(msg.data)
         if not self._times:
             raise RecordingError(f"{self.path}: no messages on {self.cloud_topic}")
+
+    def _intrinsics(self) -> SensorIntrinsics | None:
+        """The metadata's sensor; clouds in its LiDAR frame (ouster-ros' ``point_cloud_frame``
+        ``os_lidar``) are its points without the lidar -> sensor transform."""
+        try:
+            intr = SensorIntrinsics.from_ouster(json.loads(self._metadata)) if self._metadata else None
+        except (ValueError, AttributeError) as exc:  # bad JSON, not a dict, not Ouster's (CodecError)
+            warnings.warn(f"{self.path}: {self.metadata_topic} is no sensor metadata ({exc})", stacklevel=3)
+            return None
+        return replace(intr, lidar_to_sensor=None) if intr and self._lidar_frame.endswith("lidar") else intr
+
+    def _ranges(self, msg: Any, index: int) -> np.ndarray | None:
+        """An organized cloud of ``intrinsics``' sensor -> its (beams, columns) ranges, metres:
+        its ``range`` field (mm), else measured from x, y, z; None for any other cloud."""
+        intr, shape, step = self.intrinsics, (int(msg.height), int(msg.width)), int(msg.point_step)
+        if intr is None or shape != (intr.beams, intr.columns):
+            return None
+        f = {str(x.name): x for x in msg.fields}
+        names = [n for n in ("x", "y", "z", "range") if n in f]
+        kinds, offsets = ["<" + DATATYPES[f[n].datatype] for n in names], [f[n].offset for n in names]
+        dt = np.dtype({"names": names, "formats": kinds, "offsets": offsets, "itemsize": step})
+        rows = np.frombuffer(bytes(msg.data), np.uint8).reshape(shape[0], -1)[:, : shape[1] * step]
+        rec = np.ascontiguousarray(rows).view(dt)
+        try:  # the points checked on the sensor's rays: a cloud of another frame or sensor is not
+            r = intr.ranges_from_points(np.stack([rec[a] for a in "xyz"], axis=-1))
+        except CodecError as exc:
+            warnings.warn(f"{self.path}: frame {index} is no image of the sensor ({exc})", stacklevel=4)
+            return None
+        return np.where(r > 0, rec["range"] / 1000.0, 0.0) if "range" in f else r
 
     def _default_body(self) -> str:
         children = {c for _, c, _ in self._poses if c}
@@ -370,7 +412,8 @@ class BagRecording:
         index %= len(self)
         with _failing(self.path, f"frame {index}"):  # a CodecError, or a message of another shape
             scan, stamp, frame = message_cloud(msg), _stamp(msg.header), str(msg.header.frame_id)
-        return BagFrame(index, stamp, frame, scan, self.gravity_at(stamp))
+            shape, ranges = (int(msg.height), int(msg.width)), self._ranges(msg, index)
+        return BagFrame(index, stamp, frame, scan, self.gravity_at(stamp), shape, ranges)
 
     def frames(self) -> Iterator[BagFrame]:
         return (self.frame(i) for i in range(len(self)))
