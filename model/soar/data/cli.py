@@ -50,6 +50,9 @@ def synth(
         None, "--survey", help="A real airborne LiDAR tile (LAS/LAZ/PLY/PCD): the scene is its DSM mesh."
     ),
     survey_units: str = typer.Option("auto", "--survey-units", help="Survey units: auto, m or ft."),
+    platform: str = typer.Option(
+        "uav", "--platform", help="uav, or ground-car / ground-walk: an upright sensor on open ground."
+    ),
 ) -> None:
     """Generate scenes, UAV flights (01, 02 train; 03, 04 test) and simulated scans."""
     from soar.data.synth import SynthConfig
@@ -63,7 +66,7 @@ def synth(
         real = _realism(realism, imu_bias, imu_noise, imu_spikes, imu_sigma, motion, changes, change_seed,
                         test_sensor, altitude, outside)  # fmt: skip
         kinds = () if survey is not None else tuple(s.strip() for s in scenes.split(",") if s.strip())
-        cfg = SynthConfig(kinds, seed, preset, extent, frames, rate, real)
+        cfg = SynthConfig(kinds, seed, preset, extent, frames, rate, real, platform)
     except ValueError as exc:
         raise typer.BadParameter(str(exc)) from exc
     _synth_all(list(cfg.scenes) if survey is None else [survey], out, cfg, seqs, survey_units)

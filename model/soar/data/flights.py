@@ -1,4 +1,4 @@
-"""UAV flights over a scene: routes, speeds, altitude profiles, headings and attitude.
+"""UAV flights over a scene (and ground runs: `drive`): routes, speeds, altitudes, headings, attitude.
 
 Each sequence has its own route family (lawn-mower sweeps at different angles and lane
 offsets, loops, random waypoint tours), a smooth varying speed, an altitude profile with
@@ -10,6 +10,7 @@ it through the full circle. Roll and pitch follow from the acceleration as for a
 
 from __future__ import annotations
 
+from collections import namedtuple
 from dataclasses import dataclass
 
 import numpy as np
@@ -240,13 +241,9 @@ def fly(
     duration = frames / rate_hz
     n = int(np.ceil(duration / DT)) + 1
     path = _catmull_rom(_waypoints(plan, rng, half_extent - margin))
-    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
-    s_path = np.concatenate([[0], np.cumsum(seg)])
     # Speed varies smoothly between about 0.4x and 1.6x its mean, never below 1 m/s (hover-ish).
     speed = np.maximum(plan.speed_mean * (1 + 0.35 * _smooth_noise(rng, n, 80)), 1.0)
-    s = np.concatenate([[0], np.cumsum(speed[:-1] * DT)]) + rng.uniform(0, 0.1) * s_path[-1]
-    s = np.abs((s + s_path[-1]) % (2 * s_path[-1]) - s_path[-1])  # turn back at the route's end
-    xy = np.column_stack([np.interp(s, s_path, path[:, 0]), np.interp(s, s_path, path[:, 1])])
+    xy = _along(path, speed, rng)
     xy = np.column_stack([_lowpass(xy[:, 0], 1.0), _lowpass(xy[:, 1], 1.0)])
     # Altitude above the scene datum: a ramp start -> end, a mid-flight step and slow drift.
     t = np.arange(n) * DT
@@ -260,7 +257,20 @@ def fly(
     heading = np.unwrap(np.arctan2(vel[:, 1], vel[:, 0]))
     yaw = _yaw_offsets(rng, heading)
     rot = _attitude(acc, yaw) @ _small_rotations(rng, n, 0.7)
-    idx = np.minimum(np.round(np.arange(frames) / rate_hz / DT).astype(int), n - 1)
+    return _sample(pos, rot, frames, rate_hz)
+
+
+def _along(path: np.ndarray, speed: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Positions every DT at `speed` along `path` from a start in its first tenth; back at its end."""
+    s_path = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    s = np.concatenate([[0], np.cumsum(speed[:-1] * DT)]) + rng.uniform(0, 0.1) * s_path[-1]
+    s = np.abs((s + s_path[-1]) % (2 * s_path[-1]) - s_path[-1])
+    return np.column_stack([np.interp(s, s_path, path[:, 0]), np.interp(s, s_path, path[:, 1])])
+
+
+def _sample(pos: np.ndarray, rot: np.ndarray, frames: int, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:
+    """Body->world poses (frames, 4, 4) and stamps at `rate_hz` from the DT steps' positions and attitudes."""
+    idx = np.minimum(np.round(np.arange(frames) / rate_hz / DT).astype(int), len(pos) - 1)
     poses = np.tile(np.eye(4), (frames, 1, 1))
     poses[:, :3, :3] = rot[idx]
     poses[:, :3, 3] = pos[idx]
@@ -269,3 +279,61 @@ def fly(
 
 def _lowpass_cols(x: np.ndarray, seconds: float) -> np.ndarray:
     return np.column_stack([_lowpass(x[:, k], seconds) for k in range(x.shape[1])])
+
+
+# A ground platform: speed band (m/s), gait bob (m), sway (deg), clearance from obstacles (m), sensor heights.
+Platform = namedtuple("Platform", "speed bob sway_deg clearance height")
+PLATFORMS = {  # speeds a margin inside 5-10 and 1-1.5 m/s: a frame's chord across a bend is shorter
+    "ground-car": Platform((5.5, 9.5), 0.0, 0.0, 2.5, (1.8, 1.8)),
+    "ground-walk": Platform((1.05, 1.45), 0.03, 2.5, 1.0, (1.45, 1.65)),
+}
+
+
+def street_route(xs: np.ndarray, clear: np.ndarray, min_clear: float, length: float, rng) -> np.ndarray:
+    """Waypoints (K, 2) >= `length` m over grid cells (axes xs, xs) `min_clear` from obstacles: shortest
+    paths in the largest open area that keep to the middle of streets, each leg to a cell ahead."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components, dijkstra
+
+    n, step, c, ok = len(xs), xs[1] - xs[0], clear.ravel(), clear >= min_clear
+    ok[[0, -1]] = ok[:, [0, -1]] = False  # so that np.roll links no cells across the border
+    rows, cols, costs = [], [], []
+    for di, dj in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        rows.append(np.flatnonzero(ok & np.roll(ok, (-di, -dj), (0, 1))))
+        cols.append(rows[-1] + di * n + dj)
+        costs.append(step * np.hypot(di, dj) * (1 + 8 / np.minimum(c[rows[-1]], c[cols[-1]])))
+    graph = coo_matrix((np.concatenate(costs), (np.concatenate(rows), np.concatenate(cols))), (n * n,) * 2)
+    label = connected_components(graph, directed=False)[1]
+    big = np.flatnonzero(ok.ravel() & (label == np.bincount(label[ok.ravel()]).argmax()))
+    cell_xy = np.column_stack([xs[np.arange(n * n) % n], xs[np.arange(n * n) // n]])
+    node, route, heading = rng.choice(big), [], rng.normal(size=2)
+    while len(route) < length / step:
+        dist, pred = dijkstra(graph, directed=False, indices=node, return_predecessors=True)
+        d = dist[big] / dist[big].max()
+        cand = rng.choice(big[(d > 0.2) & (d < 0.6)], 16)
+        leg = [cand[np.argmax((cell_xy[cand] - cell_xy[node]) @ heading / (dist[cand] + 1e-9))]]
+        while leg[-1] != node:
+            leg.append(pred[leg[-1]])
+        route += leg[:0:-1]  # from the node to the cell before the target (the next node)
+        node, heading = leg[0], cell_xy[leg[0]] - cell_xy[leg[min(8, len(leg) - 1)]]
+    wp = cell_xy[np.array([*route, node])[:: max(1, round(4 / step))]]  # a waypoint every ~4 m
+    for _ in range(10):  # no hairpins (a dead end's U-turn): drop the tips of turns sharper than 120 deg
+        d = np.diff(wp, axis=0) / (np.linalg.norm(np.diff(wp, axis=0), axis=1, keepdims=True) + 1e-9)
+        wp = np.delete(wp, 1 + np.flatnonzero((d[1:] * d[:-1]).sum(1) < -0.5), axis=0)
+    return wp
+
+
+def drive(plan: FlightPlan, platform: Platform, rng: np.random.Generator, route: np.ndarray, height_fn,
+          frames: int, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Body->world poses and stamps of a ground run along `route`, `plan.alt_start` above the
+    terrain (height_fn), level with its yaw along the path, plus the walker's gait bob and sway."""
+    n = int(np.ceil(frames / rate_hz / DT)) + 1
+    speed = np.clip(plan.speed_mean * (1 + 0.15 * _smooth_noise(rng, n, 50)), *platform.speed)
+    xy = _along(_catmull_rom(route, 20), speed, rng)
+    t, f = np.arange(n) * DT, rng.uniform(1.7, 2.0)  # f: steps per second
+    pos = np.column_stack([xy, height_fn(xy) + plan.alt_start + platform.bob * np.sin(2 * np.pi * f * t)])
+    vel = np.gradient(pos, DT, axis=0)
+    yaw = _lowpass(np.unwrap(np.arctan2(vel[:, 1], vel[:, 0])), 0.5)
+    sway = np.tan(np.radians(platform.sway_deg) * np.sin(np.pi * f * t + rng.uniform(0, 2 * np.pi)))
+    rot = _attitude(G * sway[:, None] * np.column_stack([-np.sin(yaw), np.cos(yaw), 0 * yaw]), yaw)  # roll
+    return _sample(pos, rot, frames, rate_hz)

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from soar.data.flights import FlightPlan, default_plans, fly
+from soar.data.flights import PLATFORMS, FlightPlan, default_plans, drive, fly, street_route
 from soar.data.native import SequenceWriter
 from soar.data.realism import RealismConfig, remap_altitude
 from soar.data.scenes import KINDS, Scene, build_scene
@@ -35,6 +35,7 @@ class SynthConfig:
     frames: int = 200  # stored frames per sequence
     rate_hz: float = 1.0  # stored frame rate; the sensor itself spins at 20 Hz
     realism: RealismConfig = field(default_factory=RealismConfig)  # test flights' realism (plain: none)
+    platform: str = "uav"  # or a ground platform of soar.data.flights.PLATFORMS (upright sensor)
 
     def __post_init__(self) -> None:
         bad = [s for s in self.scenes if s not in KINDS]
@@ -42,6 +43,8 @@ class SynthConfig:
             raise ValueError(f"unknown scenes {bad}; expected some of {', '.join(KINDS)}")
         if self.frames < 1 or self.rate_hz <= 0:
             raise ValueError("frames must be >= 1 and rate_hz > 0")
+        if self.platform != "uav" and (self.platform not in PLATFORMS or not self.realism.is_plain):
+            raise ValueError(f"platform must be uav or {', '.join(PLATFORMS)} (the latter plain only)")
 
 
 IMU_SIGMA_DEG = 0.3  # the 1-sigma a flight controller's attitude filter reports for roll/pitch
@@ -89,7 +92,10 @@ def synth_sequence(
         return _synth_realistic(scene, sensor, plan, seq, out, cfg, sim, on_frame)
     kind_id = _kind_id(scene)
     rng = np.random.default_rng([cfg.seed, kind_id, 2, int(seq)])
-    body, stamps = fly(plan, rng, scene.extent / 2, ground_datum(scene), cfg.frames, cfg.rate_hz)
+    if cfg.platform == "uav":
+        body, stamps = fly(plan, rng, scene.extent / 2, ground_datum(scene), cfg.frames, cfg.rate_hz)
+    else:
+        body, stamps = ground_run(scene, sim, plan, cfg, rng)
     poses = body @ sensor.mount_transform
     gravity = imu_gravity(poses, np.random.default_rng([cfg.seed, kind_id, 4, int(seq)]))
     sensor_meta = sensor.to_dict() | {"plan": plan.__dict__, "stored_rate_hz": cfg.rate_hz}
@@ -106,6 +112,28 @@ def synth_sequence(
                 if on_frame:
                     on_frame()
     return total
+
+
+def ground_run(scene: Scene, sim, plan: FlightPlan, cfg: SynthConfig, rng: np.random.Generator):
+    """Body poses and stamps of a ground run (cfg.platform), clear at sensor height of all but terrain."""
+    from soar.data.lidar import LidarSimulator
+
+    platform = PLATFORMS[cfg.platform]
+    ground = [i for i, (tag, _) in enumerate(scene.objects) if tag in ("ground", "kerb")]
+    obstacles = LidarSimulator(scene.vertices, scene.faces[~np.isin(scene.face_object, ground)], sim.sensor)
+    xs = np.arange(-scene.extent / 2 + 3, scene.extent / 2 - 3 + 1e-9, 1.0)
+    xy = np.stack(np.meshgrid(xs, xs), -1).reshape(-1, 2)
+    q = np.column_stack([xy, scene.ground_height(xy) + plan.alt_start])
+    up = replace(sim.sensor, beams=1, columns=1, fov_down_deg=89.0, fov_up_deg=90.0, mount_tilt_deg=0.0)
+    at_q = np.tile(np.eye(4), (len(q), 1, 1))
+    at_q[:, :3, 3] = q  # open sky above (not in a hall, under a tree) and no kerb raised over the terrain
+    sky = ~np.isfinite(LidarSimulator(scene.vertices, scene.faces, up).ranges(at_q)[:, 0])
+    clear = np.where(
+        sky & (sim.distance_to_surface(q) > 0.75 * plan.alt_start), obstacles.distance_to_surface(q), 0
+    )
+    length = 1.2 * platform.speed[1] * cfg.frames / cfg.rate_hz  # never turns back
+    route = street_route(xs, clear.reshape(len(xs), -1), platform.clearance, length, rng)
+    return drive(plan, platform, rng, route, scene.ground_height, cfg.frames, cfg.rate_hz)
 
 
 def _kind_id(scene: Scene) -> int:
@@ -166,8 +194,6 @@ def _realistic_route(
 ) -> tuple[FlightPlan, np.ndarray, np.ndarray]:
     """The test flight's (plan, body poses, stamps): its altitudes remapped into the realism's band,
     the whole flight shifted partly outside the mapped area where the realism says so."""
-    from dataclasses import replace
-
     real = cfg.realism
     # The flight itself draws from the same seeds as the plain benchmark's: the same route.
     alt_range = (40.0, 85.0)
@@ -194,8 +220,6 @@ def _realistic_route(
 def _test_sensor(sensor: SensorConfig, name: str | None, level: MotionLevel | None) -> SensorConfig:
     """The test flights' sensor: the preset ``name`` instead of the mapping one where given; a
     spinning one turns at the motion level's rate."""
-    from dataclasses import replace
-
     test_sensor = preset(name) if name else sensor
     if level is not None and test_sensor.pattern == "spinning":
         test_sensor = replace(test_sensor, rate_hz=level.spin_hz)
@@ -269,10 +293,17 @@ def synth_scene(kind: str, out_root: Path, cfg: SynthConfig, on_frame=None, sequ
     }
     if not cfg.realism.is_plain:
         meta["realism"] = cfg.realism.to_dict()
+    if cfg.platform != "uav":
+        meta["platform"] = cfg.platform
     (out / "scene.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
-    sensor = preset(cfg.preset)
+    sensor, plan_rng = preset(cfg.preset), np.random.default_rng([cfg.seed, KINDS.index(kind), 1])
+    plans = default_plans(plan_rng, cfg.extent)
+    if cfg.platform != "uav":  # upright (a rosette looking forward) at the body origin
+        p, tilt = PLATFORMS[cfg.platform], 0.0 if sensor.pattern == "spinning" else 90.0
+        sensor = replace(sensor, mount_tilt_deg=tilt, mount_offset=(0.0, 0.0, 0.0))
+        h, v = plan_rng.uniform(*p.height, 4), plan_rng.uniform(*p.speed, 4)  # alt_*: over the terrain
+        plans = {s: FlightPlan("street", 0.0, 0.0, 0.0, h[k], h[k], v[k]) for k, s in enumerate(TRAIN + TEST)}
     sim = LidarSimulator(scene.vertices, scene.faces, sensor)
-    plans = default_plans(np.random.default_rng([cfg.seed, KINDS.index(kind), 1]), cfg.extent)
     points = {
         seq: synth_sequence(scene, sensor, plans[seq], seq, out, cfg, sim, on_frame) for seq in sequences
     }
