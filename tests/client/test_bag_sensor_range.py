@@ -124,3 +124,26 @@ def test_an_ouster_pcap_replays_as_sensor_range() -> None:
     grid, kw = scan.query()
     sent = prepare_query(grid, None, sensor=codec.SensorEncoder(kw["sensor"]), ranges=kw["ranges"])
     assert sent.encoding == "sensor-range" and len(sent.payload) <= scan.points.nbytes / 15
+
+
+def test_soar_client_replay_streams_the_bag_as_sensor_range(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    # The command itself, against a served map: the stream's bytes against the raw xyz floats.
+    from support.maps import make_tiny_map
+    from support.service import running_service
+
+    from soar_client.cli import main
+
+    path, points = _bag(tmp_path / "ouster.mcap")
+    store = tmp_path / "store"
+    make_tiny_map(store, "tiny")
+    with running_service(store, max_points=200_000) as svc:
+        code = main(
+            ["--target", svc.grpc_target, "replay", str(path), "--map", "tiny", "--rate", "max", "--json"]
+        )
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    summary = rows[-1]["summary"]
+    assert code == 0 and summary["scans"] == 1 and rows[0]["status"] != "error"
+    assert summary["raw_bytes"] == points.nbytes
+    assert summary["bytes_sent"] <= points.nbytes / 15, (summary["bytes_sent"], points.nbytes)

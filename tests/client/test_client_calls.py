@@ -34,8 +34,8 @@ def _sensor_scan() -> tuple[codec.SensorEncoder, np.ndarray]:
     return codec.SensorEncoder(intr), intr.points(ranges).astype(np.float32).reshape(8, 90, 3)
 
 
-def _prepare(points: np.ndarray, sensor: codec.SensorEncoder | None) -> object:
-    return prepare_query(points, None, prepare=False, sensor=sensor)
+def _prepare(points: np.ndarray, sensor: codec.SensorEncoder | None, ranges: np.ndarray | None) -> object:
+    return prepare_query(points, None, prepare=False, sensor=sensor, ranges=ranges)
 
 
 def test_an_id_only_scan_is_resent_once_with_the_intrinsics() -> None:

@@ -94,3 +94,22 @@ def test_a_scan_of_another_shape_or_a_forced_encoding_skips_the_sensor(service: 
         forced = c.localize("tiny", grid, sensor=intr, encoding="zstd-q")
     assert flat.encoding != "sensor-range" and forced.encoding == "zstd-q"
     assert intr.sensor_id not in codec.SENSORS
+
+
+def test_a_stream_sends_a_sensor_scan_as_sensor_range_even_to_a_server_that_lost_it(service: Any) -> None:
+    # Each SensorScan carries the intrinsics: a stream needs no resend after a restart.
+    from soar_client.stream import SensorScan
+
+    intr, grid = _sensor(14.0)
+    ranges = np.linalg.norm(grid, axis=2)
+    with Client(service.grpc_target, timeout=30.0) as c:
+        plain = list(c.localize_stream("tiny", [("p", grid.reshape(-1, 3)[ranges.reshape(-1) > 0])]))
+        before = _refusals(service)
+        items = []
+        for k in range(2):
+            codec.SENSORS.clear()  # what a restarted server holds
+            items += list(c.localize_stream("tiny", [(f"s{k}", SensorScan(grid, intr, ranges), None)]))
+    assert [it.error for it in items] == [None, None] and _refusals(service) == before
+    assert all(it.result is not None and it.result.num_points == 8 * 360 for it in items)
+    assert intr.sensor_id in codec.SENSORS  # the server decoded a sensor-range payload's intrinsics
+    assert max(it.bytes_sent for it in items) < plain[0].bytes_sent

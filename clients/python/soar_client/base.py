@@ -63,7 +63,7 @@ class ClientBase:
         """How the call's scans are cropped, reduced and encoded for ``info``'s map with this
         client's step (given a sensor encoder, or None)."""
 
-        def prepare(points: Any, sensor: SensorEncoder | None) -> Prepared:
+        def prepare(points: Any, sensor: SensorEncoder | None, scan_ranges: np.ndarray | None) -> Prepared:
             return prepare_query(
                 points,
                 info,
@@ -72,7 +72,7 @@ class ClientBase:
                 prepare=query.prepare,
                 step=self.options.step,
                 sensor=sensor,
-                ranges=ranges,
+                ranges=ranges if scan_ranges is None else scan_ranges,
             )
 
         return prepare

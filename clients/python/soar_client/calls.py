@@ -13,6 +13,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, TypedDict
 
+import numpy as np
+
 from soar_client.codec import SensorEncoder
 from soar_client.errors import PreconditionError
 from soar_client.gravity import gravity_message
@@ -20,10 +22,10 @@ from soar_client.prepare import Prepared
 from soar_client.priors import motion_message, pose_prior_message
 from soar_client.proto import localization_pb2 as pb
 from soar_client.results import LocalizeResult, result_from_proto
-from soar_client.stream import scan_gravity
+from soar_client.stream import SensorScan, scan_gravity
 
 # One scan cropped, reduced and encoded for its map, with the given sensor encoder (or None).
-PrepareFn = Callable[[Any, SensorEncoder | None], Prepared]
+PrepareFn = Callable[[Any, SensorEncoder | None, np.ndarray | None], Prepared]  # points, sensor, ranges
 
 
 class QueryKeywords(TypedDict, total=False):
@@ -111,7 +113,7 @@ class LocalizeCall:
 
     def request(self) -> pb.LocalizeRequest:
         q = self.query
-        self._sent = self._prepare(self._points, self._sensor)
+        self._sent = self._prepare(self._points, self._sensor, None)
         req = pb.LocalizeRequest(
             map_id=q.map_id,
             request_id=self.request_id,
@@ -159,7 +161,10 @@ class StreamRequests:
     def __call__(self, rid: str, scan: Any) -> tuple[pb.LocalizeStreamRequest, int]:
         q = self.query
         points, gravity_here = scan_gravity(scan, q.gravity)
-        prepared = self._prepare(points, None)
+        if isinstance(points, SensorScan):  # a fresh encoder: the intrinsics go with each scan
+            prepared = self._prepare(points.points, SensorEncoder(points.sensor), points.ranges)
+        else:
+            prepared = self._prepare(points, None, None)
         with self._lock:
             if self._first is None:
                 self._first = rid

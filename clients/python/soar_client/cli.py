@@ -283,6 +283,7 @@ def cmd_stream(args: argparse.Namespace) -> int:
 
 def cmd_replay(args: argparse.Namespace) -> int:
     from soar_client import replay
+    from soar_client.stream import SensorScan
 
     scans = replay.read_recording(Path(args.recording), topic=args.topic, metadata=args.metadata)
     rate = None if args.rate == "max" else float(args.rate)
@@ -293,10 +294,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
     rows = []
     names = {s.name for s in scans}
 
-    def source() -> Iterator[tuple[str, np.ndarray, object]]:
-        # Paced by the recording's timestamps; each scan with its own IMU gravity.
+    def source() -> Iterator[tuple[str, object, object]]:
+        # Paced by the recording's timestamps; each scan with its own IMU gravity; a known
+        # sensor's scan (an Ouster recording, an ouster-ros bag) as its range image.
         for _, s in zip(replay.paced(scans, rate), scans, strict=True):
-            yield s.name, s.points, (s.gravity, s.gravity_sigma_deg) if s.gravity else None
+            points, kw = s.query()
+            scan = SensorScan(points, **kw) if kw else points
+            yield s.name, scan, (s.gravity, s.gravity_sigma_deg) if s.gravity else None
 
     out = sys.stdout
     if not args.json:
@@ -314,6 +318,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
             else:
                 replay.print_row(row, out)
     summary = replay.summary(rows, time.monotonic() - t0)
+    summary["raw_bytes"] = sum(12 * len(s.points) for s in scans)  # float32 x, y, z of every return
     plot = Path(args.plot) if args.plot else Path(args.recording).resolve().name + "-replay.png"
     drawn = replay.plot_trajectory(scans, items, Path(plot))
     summary["plot"] = str(plot) if drawn else "not drawn (matplotlib is not installed)"

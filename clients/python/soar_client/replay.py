@@ -152,12 +152,13 @@ class ReplayRow:
     mode: str
     error_m: float  # nan without ground truth or pose
     latency_ms: float
+    bytes_sent: int = 0  # the request(s) on the wire, a resend after a reconnect included
 
 
 def row_for(item: StreamItem, truth: np.ndarray | None) -> ReplayRow:
     r = item.result
     if r is None:
-        return ReplayRow(item.request_id, "error", "-", math.nan, item.latency_ms)
+        return ReplayRow(item.request_id, "error", "-", math.nan, item.latency_ms, item.bytes_sent)
     err = math.nan
     if truth is not None and r.success:
         err = float(np.linalg.norm(r.translation - truth[:3, 3]))
@@ -167,6 +168,7 @@ def row_for(item: StreamItem, truth: np.ndarray | None) -> ReplayRow:
         r.mode or "-",
         err,
         item.latency_ms,
+        item.bytes_sent,
     )
 
 
@@ -188,6 +190,7 @@ def summary(rows: Sequence[ReplayRow], elapsed_s: float, ok_m: float = 5.0) -> d
         "latency_p90_ms": float(np.percentile(lat, 90)) if lat.size else math.nan,
         "latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else math.nan,
         "elapsed_s": elapsed_s,
+        "bytes_sent": sum(r.bytes_sent for r in rows),
     }
 
 

@@ -17,6 +17,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
 from typing import Any
 
 import grpc
@@ -25,10 +26,24 @@ import numpy as np
 from soar_client.codec import CodecError
 from soar_client.core import Fail, Reconnect, StreamCore
 from soar_client.results import StreamItem
+from soar_client.sensor_image import SensorIntrinsics
 
-# A scan: its points, (request_id, points), or (request_id, points, gravity) where gravity is
-# this scan's own IMU down vector (or (down, sigma_deg)), replacing the stream's one prior.
-ScanInput = np.ndarray | tuple[str, np.ndarray] | tuple[str, np.ndarray, Any]
+
+@dataclass(frozen=True)
+class SensorScan:
+    """A known sensor's organized scan (beams, columns, 3) and its range image (m), in place of
+    points: it goes as ``sensor-range`` with the intrinsics in every payload (~5 % more bytes), so
+    a stream resumed on a restarted server needs no resend of them."""
+
+    points: np.ndarray
+    sensor: SensorIntrinsics
+    ranges: np.ndarray | None = None
+
+
+# A scan: its points (or a SensorScan), (request_id, points), or (request_id, points, gravity)
+# where gravity is this scan's own IMU down vector (or (down, sigma_deg)), replacing the
+# stream's one prior.
+ScanInput = np.ndarray | SensorScan | tuple[str, Any] | tuple[str, Any, Any]
 _POLL_S = 0.05
 
 
