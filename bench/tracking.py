@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import time
 from pathlib import Path
 
@@ -45,7 +46,7 @@ def main() -> None:
     ap.add_argument("--frames", type=Path, nargs="+", default=[demo_scans_dir()])
     ap.add_argument("--every", type=int, default=2)
     args = ap.parse_args()
-    model, rng = open_map(args.map), np.random.default_rng(7)
+    model, rng, load = open_map(args.map), np.random.default_rng(7), os.getloadavg()
     rows: dict[str, dict[str, float]] = {}
     for seq in map(open_sequence, args.frames):
         for f in (seq[i] for i in range(0, len(seq), args.every)):
@@ -89,7 +90,15 @@ def main() -> None:
         row["right_localized_pct"] = round(100.0 * row["right_localized"] / max(1, row["right"]), 1)
         print(f"{key:18s} " + "  ".join(f"{k} {v}" for k, v in row.items()))
     RESULTS.write_text(
-        json.dumps({"map": str(args.map), "frames": [str(p) for p in args.frames], "rows": rows}, indent=2)
+        json.dumps(
+            {
+                "map": str(args.map),
+                "frames": [str(p) for p in args.frames],
+                "load_avg_before": load,
+                "rows": rows,
+            },
+            indent=2,
+        )
         + "\n"
     )
 
