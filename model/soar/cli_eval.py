@@ -30,6 +30,7 @@ def eval_command(
     ),
     seqs: str = typer.Option("03,04", "--seqs", help="Comma-separated test sequences."),
     every: int = typer.Option(1, "--every", min=1, help="Evaluate every N-th frame."),
+    topic: str = typer.Option(None, "--topic", help="Bags' PointCloud2 topic (where they have several)."),
     seed: int = typer.Option(0, "--seed", help="RANSAC seed."),
     gravity: str = typer.Option(
         "imu",
@@ -41,8 +42,10 @@ def eval_command(
     """Evaluate a map: Recall@1, SR, RTE/RRE, errors, confidence calibration."""
     from rich.console import Console
 
+    from soar.data.recording import BAG_TOPIC
     from soar.evaluate import run_evaluation
 
+    BAG_TOPIC.set(topic)  # this command's bags, opened in this context
     sequences = _test_sequences(data, seqs, gravity)
     model = _load_map(map_dir)
     confidence = _confidence_for(model, gravity)

@@ -21,6 +21,7 @@ def localize_cmd(
         "(Ouster .pcap/.osf, ROS 2 .mcap: see --frame).",
     ),
     frame: int = typer.Option(0, "--frame", help="Which frame of a recording (0 = the first)."),
+    topic: str = typer.Option(None, "--topic", help="A bag's PointCloud2 topic (where it has several)."),
     map_dir: Path = typer.Option(None, "--map", help="Map version or map directory (default: the demo map)."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
     gravity: str = typer.Option(
@@ -44,7 +45,7 @@ def localize_cmd(
     try:
         prior = _gravity_prior(gravity, roll_pitch, gravity_sigma_deg)
         model = open_map(map_dir or demo_map_dir())
-        points, prior = _read_scan(scan, frame, prior, gravity_sigma_deg)
+        points, prior = _read_scan(scan, frame, prior, gravity_sigma_deg, topic)
         result = model.localize(points, gravity=prior)
     except (MapError, CodecError, PointFileError, ValueError, OSError) as exc:
         typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
@@ -75,7 +76,7 @@ def _gravity_prior(gravity: str | None, roll_pitch: str | None, sigma_deg: float
 
 
 def _read_scan(
-    scan: Path, frame: int, prior: GravityPrior | None, sigma_deg: float
+    scan: Path, frame: int, prior: GravityPrior | None, sigma_deg: float, topic: str | None = None
 ) -> tuple[np.ndarray, GravityPrior | None]:
     """The scan's points and the gravity prior to send with them: a recording's own IMU gravity
     where the command line gave none."""
@@ -85,7 +86,7 @@ def _read_scan(
     from soar_client.pointfiles import read_points
 
     if is_recording(scan):
-        recorded = read_frame(scan, frame)
+        recorded = read_frame(scan, frame, topic)
         if prior is None and recorded.gravity is not None:
             prior = GravityPrior(tuple(float(v) for v in recorded.gravity), sigma_deg)
         return recorded.points, prior

@@ -154,6 +154,15 @@ def test_a_bag_of_two_clouds_needs_its_topic(tmp_path: Path) -> None:
         assert read_frame(path).points.shape == (4, 3)
     finally:
         BAG_TOPIC.reset(token)
+    # The command line: soar localize says which option, and takes it.
+    from typer.testing import CliRunner
+
+    from soar.cli import build_app
+
+    refused = CliRunner().invoke(build_app(), ["localize", str(path)])
+    assert refused.exit_code != 0 and "--topic" in refused.output
+    taken = CliRunner().invoke(build_app(), ["localize", str(path), "--topic", "/b", "--json"])
+    assert "the scan of 6 points" in taken.output, taken.output  # /b's cloud, read (too small to map)
 
 
 def test_ouster_recording_as_a_sequence() -> None:

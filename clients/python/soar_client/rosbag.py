@@ -49,7 +49,7 @@ ODOMETRY = "nav_msgs/msg/Odometry"
 POSE = "geometry_msgs/msg/PoseStamped"
 STRING = "std_msgs/msg/String"  # ouster-ros' /ouster/metadata: the sensor's metadata JSON
 # Where a topic is named on the command line (the error for a bag with several clouds says so).
-TOPIC_OPTIONS = "--topic of soar-client replay and soar data stats, cloud_topic= in Python"
+TOPIC_OPTIONS = "--topic of soar-client replay, soar localize, eval and data stats; cloud_topic= in Python"
 
 
 class RecordingError(ValueError):
