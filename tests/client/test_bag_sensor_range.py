@@ -140,7 +140,19 @@ def test_soar_client_replay_streams_the_bag_as_sensor_range(
     make_tiny_map(store, "tiny")
     with running_service(store, max_points=200_000) as svc:
         code = main(
-            ["--target", svc.grpc_target, "replay", str(path), "--map", "tiny", "--rate", "max", "--json"]
+            [
+                "--target",
+                svc.grpc_target,
+                "replay",
+                str(path),
+                "--map",
+                "tiny",
+                "--rate",
+                "max",
+                "--json",
+                "--plot",
+                str(tmp_path / "r.png"),
+            ]
         )
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     summary = rows[-1]["summary"]
