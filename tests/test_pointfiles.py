@@ -115,3 +115,26 @@ def test_pointfiles_is_numpy_only() -> None:
         "assert not bad, bad\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_pcd_binary_compressed_as_open3d_writes_it(tmp_path: Path) -> None:
+    # PCL's LZF layout, written by a library that is not ours; a repeated run exercises the
+    # back references, random points the literal runs.
+    o3d = pytest.importorskip("open3d")
+    pts = np.random.default_rng(3).normal(0, 20, (5000, 3)).astype(np.float32)
+    pts[:700] = [1.5, -2.0, 0.25]
+    path = tmp_path / "c.pcd"
+    o3d.io.write_point_cloud(
+        str(path), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)), compressed=True
+    )
+    data = path.read_bytes()
+    assert b"DATA binary_compressed" in data
+    np.testing.assert_array_equal(read_points(data, "pcd"), pts)
+    head, body = data.split(b"binary_compressed\n", 1)
+    for bad, message in (
+        (body[:8] + bytes(len(body) - 8), "gives"),  # zeros: literal runs that end short
+        (body[:-20], "cut short"),
+        (body[:4] + (10**9).to_bytes(4, "little") + body[8:], "compressed block"),  # a size claim
+    ):
+        with pytest.raises(PointFileError, match=message):
+            read_points(head + b"binary_compressed\n" + bad, "pcd")

@@ -13,6 +13,7 @@ origin (Ouster's zero fill for missing returns) are dropped by default: neither 
 from __future__ import annotations
 
 import io
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -154,6 +155,33 @@ def _split_header(data: bytes, end_marker: bytes, what: str) -> tuple[list[str],
             raise PointFileError(f"{what}: header longer than {_MAX_HEADER} bytes")
 
 
+def _lzf(src: bytes, size: int) -> bytes:
+    """liblzf's decompression (PCL's binary_compressed), bounded by the ``size`` the file declares."""
+    out, i = bytearray(), 0
+    try:
+        while i < len(src):
+            ctrl, i = src[i], i + 1
+            if ctrl < 32:  # a literal run of ctrl + 1 bytes
+                out += src[i : i + ctrl + 1]
+                i += ctrl + 1
+                continue
+            length, back = ctrl >> 5, (ctrl & 0x1F) << 8
+            if length == 7:
+                length, i = length + src[i], i + 1
+            ref, i = len(out) - back - src[i] - 1, i + 1
+            if ref < 0:
+                raise IndexError("a reference before the start")
+            for k in range(length + 2):  # may overlap what it writes
+                out.append(out[ref + k])
+            if len(out) > size:
+                break
+    except IndexError as exc:
+        raise PointFileError(f"pcd: corrupt binary_compressed data ({exc})") from None
+    if len(out) != size:
+        raise PointFileError(f"pcd: binary_compressed data gives {len(out)} bytes, the header {size}")
+    return bytes(out)
+
+
 def _read_pcd(data: bytes) -> np.ndarray:
     lines, body_start = _split_header(data, b"DATA", "pcd")
     header: dict[str, list[str]] = {}
@@ -207,8 +235,17 @@ def _read_pcd(data: bytes) -> np.ndarray:
             raise PointFileError(f"pcd: header declares {points} points ({need} bytes), body has {len(body)}")
         rec = np.frombuffer(body, dtype=dtype, count=points)
         return np.stack([rec[a].astype(np.float64).reshape(points, -1)[:, 0] for a in "xyz"], axis=1)
-    if encoding == "binary_compressed":
-        raise PointFileError("pcd: DATA binary_compressed is not supported; save as binary or ascii")
+    if encoding == "binary_compressed":  # PCL's: sizes, then LZF of the fields one after another
+        body, dtype = data[body_start:], np.dtype(dtype_fields)
+        csize, usize = struct.unpack_from("<II", body) if len(body) >= 8 else (-1, -1)
+        # LZF expands at most 88x (3 bytes -> 264): a larger claim is a bad file, not an allocation.
+        if usize != points * dtype.itemsize or not 0 <= csize <= len(body) - 8 or usize > 88 * csize:
+            raise PointFileError(f"pcd: compressed block of {usize} bytes for {points} points, or cut short")
+        raw, out = _lzf(body[8 : 8 + csize], usize), {}
+        for name, base, shape in dtype_fields:
+            n = points * (shape[0] if shape else 1)
+            out[name] = np.frombuffer(raw, base, n, sum(v.nbytes for v in out.values())).reshape(points, -1)
+        return np.stack([out[a][:, 0].astype(np.float64) for a in "xyz"], axis=1)
     raise PointFileError(f"pcd: unknown DATA encoding {encoding!r}")
 
 
