@@ -27,7 +27,7 @@ def build_cmd(
     survey: Path = typer.Option(
         None,
         "--survey",
-        help="Instead of --scene: a survey tile (LAS/LAZ/PLY/PCD); flights are simulated over it.",
+        help="Instead of --scene: a survey tile (LAS/LAZ/E57/PLY/PCD); flights are simulated over it.",
     ),
     survey_units: str = typer.Option("auto", "--survey-units", help="With --survey: auto, m, ft or us-ft."),
     recording: Path = typer.Option(None, help="Instead of --scene: a log (pcap/OSF, bag, scan folder)."),

@@ -206,3 +206,26 @@ def test_too_sparse_or_geographic_tiles_are_refused_with_what_to_do(tmp_path: Pa
         _write_points(path, lon - 400_000.0 + 13.4, lat - 5_000_000.0 + 52.5, np.full(len(lon), 40.0), (vlr,))
         with pytest.raises(DatasetError, match=r"degrees.*reproject"):
             read_survey(path)
+
+
+def test_an_e57_with_two_posed_scans_reads_in_its_world_frame(tmp_path: Path) -> None:
+    # Written by pye57 (libE57Format): each scan's pose is applied; a corrupt file is one error.
+    from soar.data.base import DatasetError
+
+    pye57 = pytest.importorskip("pye57")
+    rng = np.random.default_rng(5)
+    a, b = rng.uniform(0, 50, (3000, 3)), rng.uniform(0, 50, (2000, 3))
+    path = tmp_path / "site.e57"
+    e57 = pye57.E57(str(path), mode="w")
+    for pts, shift in ((a, np.zeros(3)), (b, np.array([100.0, 0.0, 2.0]))):
+        cols = {"cartesianX": pts[:, 0], "cartesianY": pts[:, 1], "cartesianZ": pts[:, 2]}
+        e57.write_scan_raw(cols, translation=shift)
+    e57.close()
+    cloud = read_survey(path)
+    assert len(cloud.points) == 5000 and cloud.units == "m"
+    world = cloud.points + cloud.origin
+    np.testing.assert_allclose(world, np.vstack([a, b + [100.0, 0.0, 2.0]]), atol=1e-4)
+    bad = tmp_path / "bad.e57"
+    bad.write_bytes(path.read_bytes()[:2000])
+    with pytest.raises(DatasetError, match="bad.e57"):
+        read_survey(bad)

@@ -47,7 +47,7 @@ def synth(
     ),
     sequences: str = typer.Option("01,02,03,04", "--sequences", help="Which sequences to write."),
     survey: Path = typer.Option(
-        None, "--survey", help="A real airborne LiDAR tile (LAS/LAZ/PLY/PCD): the scene is its DSM mesh."
+        None, "--survey", help="A real LiDAR survey (LAS/LAZ/E57/PLY/PCD): the scene is its DSM mesh."
     ),
     survey_units: str = typer.Option("auto", "--survey-units", help="Survey units: auto, m or ft."),
     platform: str = typer.Option(

@@ -90,6 +90,29 @@ def _check_las_header(path: Path) -> None:
         )
 
 
+def _read_e57(path: Path) -> np.ndarray:
+    """Every scan of an E57 file in its world frame (each scan's pose applied), through pye57."""
+    try:
+        import pye57
+    except ImportError as exc:  # an optional extra
+        raise DatasetError("reading E57 needs pye57: pip install 'soar[survey]'") from exc
+    try:
+        e57, out = pye57.E57(str(path)), []
+        # A point takes at least a byte of the file: a larger count is a corrupt header, refused
+        # before pye57 allocates its arrays.
+        claimed = sum(e57.get_header(i).point_count for i in range(e57.scan_count))
+        if claimed > path.stat().st_size:
+            raise DatasetError(f"{path}: its scans claim {claimed} points in {path.stat().st_size} bytes")
+        for i in range(e57.scan_count):
+            scan = e57.read_scan(i, ignore_missing_fields=True, transform=True)
+            out.append(np.column_stack([scan["cartesianX"], scan["cartesianY"], scan["cartesianZ"]]))
+    except DatasetError:
+        raise
+    except Exception as exc:  # libE57Format's own errors
+        raise DatasetError(f"{path}: cannot read the E57 ({exc})") from None
+    return np.concatenate(out or [np.zeros((0, 3))]).astype(np.float64)
+
+
 def read_survey(path: str | Path, units: str = "auto") -> SurveyCloud:
     """The points of a survey tile in metres, centred horizontally on the tile."""
     path = Path(path)
@@ -113,6 +136,9 @@ def read_survey(path: str | Path, units: str = "auto") -> SurveyCloud:
         if chunks:  # every LAS point format has a classification
             pts = pts[~np.isin(np.concatenate([c.classification for c in chunks]), NOISE_CLASSES)]
         found = _las_units(header) if units == "auto" else (units, units)
+    elif suffix == ".e57":
+        pts = _read_e57(path)
+        found = ("m", "m") if units == "auto" else (units, units)  # E57 is metres by its standard
     elif suffix in (".ply", ".pcd"):
         from soar_client.pointfiles import PointFileError, read_points
 
@@ -122,7 +148,7 @@ def read_survey(path: str | Path, units: str = "auto") -> SurveyCloud:
             raise DatasetError(f"{path}: {exc}") from None
         found = ("m", "m") if units == "auto" else (units, units)
     else:
-        raise DatasetError(f"{path}: a survey must be .las, .laz, .ply or .pcd")
+        raise DatasetError(f"{path}: a survey must be .las, .laz, .e57, .ply or .pcd")
     pts = pts[np.isfinite(pts).all(axis=1)]
     if len(pts) < 100:
         raise DatasetError(f"{path}: {len(pts)} points is too few for a survey tile")
