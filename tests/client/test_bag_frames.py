@@ -220,3 +220,39 @@ def test_clouds_sharing_one_log_time_are_separate_frames(tmp_path: Path) -> None
         assert frame.index == i % 3 and frame.scan.points.shape == (10 * n, 3)
         np.testing.assert_array_equal(frame.scan.points, np.full((10 * n, 3), n, np.float32))
     assert [len(f.scan.points) for f in bag.frames()] == [10, 20, 30]
+
+
+LIVOX_MSGS = {  # livox_ros_driver2's message definitions, as the driver ships them
+    "livox_ros_driver2/msg/CustomPoint": "uint32 offset_time\nfloat32 x\nfloat32 y\nfloat32 z\n"
+    "uint8 reflectivity\nuint8 tag\nuint8 line",
+    "livox_ros_driver2/msg/CustomMsg": "std_msgs/Header header\nuint64 timebase\nuint32 point_num\n"
+    "uint8 lidar_id\nuint8[3] rsvd\nCustomPoint[] points",
+}
+
+
+@pytest.mark.parametrize("name", ["livox.bag", "livox.mcap"])
+def test_a_livox_custom_msg_bag_gives_points_with_their_times(tmp_path: Path, name: str) -> None:
+    # Livox drones record the driver's CustomMsg, not PointCloud2: offset_time is ns from timebase.
+    from rosbags.typesys import get_types_from_msg
+
+    m = rosbag.Messages(ros1=name.endswith(".bag"))
+    for typ, text in LIVOX_MSGS.items():
+        m.store.register(get_types_from_msg(text, typ))
+    point, custom = m.t["livox_ros_driver2/msg/CustomPoint"], m.t["livox_ros_driver2/msg/CustomMsg"]
+    rng = np.random.default_rng(2)
+    xyz = rng.uniform(-30, 30, (2, 500, 3)).astype(np.float32)
+    offsets = np.sort(rng.integers(0, 100_000_000, (2, 500)), axis=1)  # a 0.1 s sweep, ns
+    msgs = []
+    for k in range(2):
+        pts = [point(int(o), *map(float, p), 10, 0, 1) for o, p in zip(offsets[k], xyz[k], strict=True)]
+        stamp = 5.0 + 0.1 * k
+        msg = custom(m.header(stamp, "livox_frame"), int(stamp * 1e9), 500, 0, np.zeros(3, np.uint8), pts)
+        msgs.append(("/livox/lidar", stamp, msg))
+    path = rosbag.write_messages(tmp_path / name, m.store, msgs)
+    bag = rosbag.BagRecording(path)
+    assert bag.cloud_topic == "/livox/lidar" and len(bag) == 2
+    frame = bag.frame(1)
+    np.testing.assert_array_equal(frame.scan.points, xyz[1])
+    assert frame.scan.times is not None
+    np.testing.assert_allclose(frame.scan.times, offsets[1] * 1e-9, atol=1e-7)
+    assert frame.frame_id == "livox_frame" and abs(frame.timestamp - 5.1) < 1e-6 and frame.ranges is None

@@ -48,6 +48,8 @@ TF = "tf2_msgs/msg/TFMessage"
 ODOMETRY = "nav_msgs/msg/Odometry"
 POSE = "geometry_msgs/msg/PoseStamped"
 STRING = "std_msgs/msg/String"  # ouster-ros' /ouster/metadata: the sensor's metadata JSON
+# Livox's own point message (livox_ros_driver and driver2): points with ns offsets from timebase.
+LIVOX = ("livox_ros_driver2/msg/CustomMsg", "livox_ros_driver/msg/CustomMsg")
 # Where a topic is named on the command line (the error for a bag with several clouds says so).
 TOPIC_OPTIONS = "--topic of soar-client replay, soar localize, eval and data stats; cloud_topic= in Python"
 
@@ -228,6 +230,16 @@ class BagFrame:
     ranges: np.ndarray | None = None  # (beams, columns) m of the bag's ``intrinsics``, 0: none
 
 
+def _scan_of(msg: Any) -> DecodedScan:
+    """A PointCloud2's points and times, or a Livox CustomMsg's (``offset_time``: ns from the
+    message's ``timebase``, the times within its sweep)."""
+    if msg.__msgtype__ not in LIVOX:
+        return message_cloud(msg)
+    pts = msg.points
+    xyz = np.array([(p.x, p.y, p.z) for p in pts], np.float32).reshape(-1, 3)
+    return DecodedScan(xyz, np.array([p.offset_time for p in pts], np.float64).astype(np.float32) * 1e-9)
+
+
 class BagRecording:
     """One LiDAR's frames in a ROS bag (read lazily: a frame is read when asked for; frames
     asked for in order are read in one pass)."""
@@ -250,7 +262,7 @@ class BagRecording:
             raise RecordingError("reading ROS bags needs rosbags: pip install 'soar-client[ros]'") from exc
         self._source = _open(self.path)
         self.topics = {t: typ for t, (typ, _) in self._source.topics.items()}
-        clouds = {t: n for t, (typ, n) in sorted(self._source.topics.items()) if typ == CLOUD}
+        clouds = {t: n for t, (typ, n) in sorted(self._source.topics.items()) if typ in (CLOUD, *LIVOX)}
         if cloud_topic is None and len(clouds) != 1:
             if not clouds:
                 raise RecordingError(f"{self.path}: no {CLOUD} topic (has {sorted(self.topics)})")
@@ -411,8 +423,11 @@ class BagRecording:
         msg = self.message(index)  # which checks the index
         index %= len(self)
         with _failing(self.path, f"frame {index}"):  # a CodecError, or a message of another shape
-            scan, stamp, frame = message_cloud(msg), _stamp(msg.header), str(msg.header.frame_id)
-            shape, ranges = (int(msg.height), int(msg.width)), self._ranges(msg, index)
+            scan, stamp, frame = _scan_of(msg), _stamp(msg.header), str(msg.header.frame_id)
+            if msg.__msgtype__ in LIVOX:  # a rosette: no image to send as sensor-range
+                shape, ranges = (1, len(scan.points)), None
+            else:
+                shape, ranges = (int(msg.height), int(msg.width)), self._ranges(msg, index)
         return BagFrame(index, stamp, frame, scan, self.gravity_at(stamp), shape, ranges)
 
     def frames(self) -> Iterator[BagFrame]:
