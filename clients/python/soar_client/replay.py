@@ -87,6 +87,7 @@ def read_recording(path: Path, topic: str | None = None, metadata: Path | None =
     readers: ground truth from the bag's odometry, or from the recording's
     ``<stem>_poses_kitti.txt``; gravity from their IMU)."""
     from soar_client.rosbag import is_bag  # numpy only: rosbags comes when a bag is opened
+    from soar_client.velodyne import VelodyneRecording, is_velodyne_pcap  # the decoder when opened
 
     path = Path(path)
     suffix = path.suffix.lower()
@@ -107,6 +108,9 @@ def read_recording(path: Path, topic: str | None = None, metadata: Path | None =
                 )
             )
         return scans
+    if suffix == ".pcap" and is_velodyne_pcap(path):
+        frames = enumerate(VelodyneRecording(path).frames())
+        return [RecordedScan(f"{i:06d}", t, scan.points, None, None) for i, (t, scan) in frames]
     if suffix in (".pcap", ".osf"):
         from soar_client.ouster import OusterRecording
 
@@ -124,7 +128,9 @@ def read_recording(path: Path, topic: str | None = None, metadata: Path | None =
                 RecordedScan(f"{f.index:06d}", f.timestamp, f.points(), pose, g, 1.0, f.intrinsics, r)
             )
         return scans
-    raise ValueError(f"{path}: not a recording (a native folder, a ROS bag or an Ouster .pcap/.osf)")
+    raise ValueError(
+        f"{path}: not a recording (a native folder, a ROS bag, a Velodyne or Ouster .pcap, an .osf)"
+    )
 
 
 def paced(

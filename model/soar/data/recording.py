@@ -55,10 +55,11 @@ def _reading() -> Iterator[None]:
     """The client readers' RecordingError (each has its own) as the data tools' DatasetError."""
     from soar_client.ouster import RecordingError as OusterError
     from soar_client.rosbag import RecordingError as BagError
+    from soar_client.velodyne import RecordingError as VelodyneError
 
     try:
         yield
-    except (OusterError, BagError) as exc:
+    except (OusterError, BagError, VelodyneError) as exc:
         raise DatasetError(str(exc)) from exc
 
 
@@ -69,8 +70,14 @@ def read_frame(path: str | Path, index: int = 0, topic: str | None = None) -> Re
         raise DatasetError(f"{p}: not a recording ({', '.join(SUFFIXES)})")
     from soar_client.ouster import OusterRecording
     from soar_client.rosbag import BagRecording
+    from soar_client.velodyne import VelodyneRecording, is_velodyne_pcap
 
     with _reading():
+        if is_velodyne_pcap(p):
+            for i, (stamp, scan) in enumerate(VelodyneRecording(p).frames()):
+                if i == index:
+                    return RecordedFrame(scan.points, scan.times, stamp, None)
+            raise DatasetError(f"{p}: no frame {index}")
         if p.suffix.lower() not in OUSTER_SUFFIXES:
             b = BagRecording(p, cloud_topic=topic or BAG_TOPIC.get()).frame(index)
             return RecordedFrame(b.scan.points, b.scan.times, b.timestamp, b.gravity)

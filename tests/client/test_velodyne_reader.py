@@ -1,0 +1,61 @@
+"""Velodyne pcaps through velodyne-decoder: a VLP-16 capture written here packet by packet (the
+manual's layout: 12 blocks of 32 returns, 2 mm units, azimuth in 0.01 deg, product id 0x22)
+reads as rotations of points at the ranges sent, with times within each sweep; Ouster's pcaps
+are not taken for Velodyne's."""
+
+from __future__ import annotations
+
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from soar_client.velodyne import RecordingError, VelodyneRecording, is_velodyne_pcap
+
+OUSTER = Path(__file__).resolve().parents[1] / "data" / "ouster" / "OS-1-128_v2.3.0_1024x10_lb_n1.pcap"
+
+
+def _vlp16(path: Path, rotations: int = 2, dist_m: float = 10.0) -> Path:
+    out, az, t_us = [struct.pack("<IHHiIII", 0xA1B2C3D4, 2, 4, 0, 0, 65535, 1)], 0.0, 0
+    for _ in range(75 * rotations + 1):  # 75 packets a turn at 10 Hz (12 blocks of 0.4 deg)
+        blocks = b""
+        for _ in range(12):
+            returns = struct.pack("<HB", round(dist_m / 0.002), 50) * 32
+            blocks += struct.pack("<HH", 0xEEFF, round(az * 100) % 36000) + returns
+            az = (az + 0.4) % 360
+        payload = blocks + struct.pack("<IBB", t_us, 0x37, 0x22)
+        t_us += 1327
+        udp = struct.pack(">HHHH", 2368, 2368, 8 + len(payload), 0) + payload
+        src, dst = bytes([192, 168, 1, 201]), bytes([255] * 4)
+        ip = struct.pack(">BBHHHBBH4s4s", 0x45, 0, 20 + len(udp), 0, 0, 64, 17, 0, src, dst) + udp
+        eth, ts = b"\xff" * 6 + b"\x00" * 6 + b"\x08\x00" + ip, 1000 + t_us / 1e6
+        out.append(struct.pack("<IIII", int(ts), int(ts % 1 * 1e6), len(eth), len(eth)) + eth)
+    path.write_bytes(b"".join(out))
+    return path
+
+
+def test_a_vlp16_capture_reads_as_rotations_with_times(tmp_path: Path) -> None:
+    pytest.importorskip("velodyne_decoder")
+    path = _vlp16(tmp_path / "vlp16.pcap")
+    assert is_velodyne_pcap(path) and not is_velodyne_pcap(OUSTER)
+    frames = list(VelodyneRecording(path).frames())
+    assert len(frames) >= 1
+    stamp, scan = frames[0]
+    # A turn is 75 packets of 384 returns; the decoder cuts turns at a firing, not a packet.
+    assert abs(len(scan.points) - 75 * 12 * 32) <= 2 * 384 and stamp > 1000
+    np.testing.assert_allclose(np.linalg.norm(scan.points, axis=1), 10.0, atol=0.01)
+    assert scan.times is not None and scan.times.min() == 0.0 and 0.09 < scan.times.max() < 0.11
+
+
+def test_replay_and_read_frame_take_it_and_an_ouster_pcap_is_not_one(tmp_path: Path) -> None:
+    pytest.importorskip("velodyne_decoder")
+    from soar.data.recording import read_frame
+    from soar_client.replay import read_recording
+
+    path = _vlp16(tmp_path / "v.pcap")
+    scans = read_recording(path)
+    assert len(scans) >= 1 and scans[0].pose is None
+    np.testing.assert_array_equal(read_frame(path, 0).points, scans[0].points)
+    with pytest.raises(RecordingError, match="not a Velodyne pcap"):
+        VelodyneRecording(OUSTER)
