@@ -224,8 +224,8 @@ def test_an_e57_with_two_posed_scans_reads_in_its_world_frame(tmp_path: Path) ->
     cloud = read_survey(path)
     assert len(cloud.points) == 5000 and cloud.units == "m"
     world = cloud.points + cloud.origin
-    np.testing.assert_allclose(world, np.vstack([a, b + [100.0, 0.0, 2.0]]), atol=1e-4)
+    np.testing.assert_allclose(world, np.vstack([a, b + np.array([100.0, 0.0, 2.0])]), atol=1e-4)
     bad = tmp_path / "bad.e57"
     bad.write_bytes(path.read_bytes()[:2000])
-    with pytest.raises(DatasetError, match="bad.e57"):
+    with pytest.raises(DatasetError, match=r"bad\.e57"):
         read_survey(bad)
