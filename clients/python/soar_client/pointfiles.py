@@ -241,7 +241,7 @@ def _read_pcd(data: bytes) -> np.ndarray:
         # LZF expands at most 88x (3 bytes -> 264): a larger claim is a bad file, not an allocation.
         if usize != points * dtype.itemsize or not 0 <= csize <= len(body) - 8 or usize > 88 * csize:
             raise PointFileError(f"pcd: compressed block of {usize} bytes for {points} points, or cut short")
-        raw, out = _lzf(body[8 : 8 + csize], usize), {}
+        raw, out = _lzf(body[8 : 8 + csize], usize), dict[str, np.ndarray]()
         for name, base, shape in dtype_fields:
             n = points * (shape[0] if shape else 1)
             out[name] = np.frombuffer(raw, base, n, sum(v.nbytes for v in out.values())).reshape(points, -1)
