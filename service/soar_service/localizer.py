@@ -311,8 +311,9 @@ class Localizer:
     def _record(self, call: Call, code: str, outcome: LocalizeResult | None, started: float) -> None:
         """The end of one call: counted by map, code and transport, and logged once, under its
         front end's logger ("grpc-stream" is gRPC's) as before the path was shared."""
+        latency_ms = elapsed_ms(started)
         self.metrics.observe(call.transport, call.map_id, code, outcome)
-        self.fleet.record(call, code, outcome, elapsed_ms(started))
+        self.fleet.record(call, code, outcome, latency_ms)
         logging.getLogger(f"soar_service.{call.transport.split('-')[0]}").info(
             "localize %s %s",
             call.map_id,
@@ -321,7 +322,7 @@ class Localizer:
                 "request_id": call.request_id,
                 "map_id": call.map_id,
                 "code": code,
-                "latency_ms": round(elapsed_ms(started), 2),
+                "latency_ms": round(latency_ms, 2),
                 "transport": call.transport,
                 "mode": outcome.mode if outcome is not None else None,
             },

@@ -11,6 +11,7 @@ it through the full circle. Roll and pitch follow from the acceleration as for a
 from __future__ import annotations
 
 from collections import namedtuple
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -289,7 +290,9 @@ PLATFORMS = {  # speeds a margin inside 5-10 and 1-1.5 m/s: a frame's chord acro
 }
 
 
-def street_route(xs: np.ndarray, clear: np.ndarray, min_clear: float, length: float, rng) -> np.ndarray:
+def street_route(
+    xs: np.ndarray, clear: np.ndarray, min_clear: float, length: float, rng: np.random.Generator
+) -> np.ndarray:
     """Waypoints (K, 2) >= `length` m over grid cells (axes xs, xs) `min_clear` from obstacles: shortest
     paths in the largest open area that keep to the middle of streets, each leg to a cell ahead."""
     from scipy.sparse import coo_matrix
@@ -323,8 +326,15 @@ def street_route(xs: np.ndarray, clear: np.ndarray, min_clear: float, length: fl
     return wp
 
 
-def drive(plan: FlightPlan, platform: Platform, rng: np.random.Generator, route: np.ndarray, height_fn,
-          frames: int, rate_hz: float) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+def drive(
+    plan: FlightPlan,
+    platform: Platform,
+    rng: np.random.Generator,
+    route: np.ndarray,
+    height_fn: Callable[[np.ndarray], np.ndarray],
+    frames: int,
+    rate_hz: float,
+) -> tuple[np.ndarray, np.ndarray]:
     """Body->world poses and stamps of a ground run along `route`, `plan.alt_start` above the
     terrain (height_fn), level with its yaw along the path, plus the walker's gait bob and sway."""
     n = int(np.ceil(frames / rate_hz / DT)) + 1

@@ -114,7 +114,9 @@ def synth_sequence(
     return total
 
 
-def ground_run(scene: Scene, sim, plan: FlightPlan, cfg: SynthConfig, rng: np.random.Generator):
+def ground_run(
+    scene: Scene, sim: LidarSimulator, plan: FlightPlan, cfg: SynthConfig, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     """Body poses and stamps of a ground run (cfg.platform), clear at sensor height of all but terrain."""
     from soar.data.lidar import LidarSimulator
 
