@@ -16,49 +16,23 @@ from pathlib import Path
 import numpy as np
 
 from soar_client.codec_bits import DecodedScan
+from soar_client.udp_pcap import RecordingError, payloads, rotations, sniff
+
+__all__ = ["HesaiRecording", "RecordingError", "is_hesai_pcap"]
 
 CHANNELS = {568: 16, 1080: 32}  # payload bytes -> channels: XT16, XT32 (8 blocks each)
 _STEP = {16: 2.0, 32: 1.0}  # degrees between beams, from +15 down
 _CHANNEL_NS = {16: 3024, 32: 1512}  # firing delay between channels (the user manuals)
-_SNIFF = 32  # packets looked at
 _MAX_BLOCKS = 8 * 4000  # a rotation at 5 Hz dual return is 1,000 packets: more is no rotation
 
 
-class RecordingError(ValueError):
-    """A Hesai pcap that cannot be read; the message says why."""
-
-
-def _payloads(path: Path, strict: bool) -> Iterator[tuple[float, bytes]]:
-    """(host time, UDP payload) of each Ethernet/IPv4/UDP packet in a classic pcap."""
-    with open(path, "rb") as f:
-        magic = f.read(24)[:4]
-        if magic not in (b"\xd4\xc3\xb2\xa1", b"\x4d\x3c\xb2\xa1"):  # little-endian, us or ns
-            raise RecordingError(f"{path}: not a little-endian classic pcap")
-        tick = 1e-6 if magic[0] == 0xD4 else 1e-9
-        while len(head := f.read(16)) == 16:
-            sec, frac, size = struct.unpack("<III", head[:12])
-            frame = f.read(size)
-            if len(frame) < size:
-                if strict:
-                    raise RecordingError(f"{path}: truncated (its last packet is cut short)")
-                return
-            if len(frame) >= 42 and frame[12:14] == b"\x08\x00" and frame[23] == 17:
-                yield sec + frac * tick, frame[14 + 4 * (frame[14] & 15) + 8 :]
-        if head and strict:
-            raise RecordingError(f"{path}: truncated (a packet header is cut short)")
+def _is_data(p: bytes) -> bool:
+    return len(p) in CHANNELS and p[:3] == b"\xee\xff\x06"
 
 
 def is_hesai_pcap(path: str | Path) -> bool:
     """Whether ``path`` is a classic pcap whose first packets are Hesai XT16/XT32 data."""
-    try:
-        for k, (_, p) in enumerate(_payloads(Path(path), strict=False)):
-            if len(p) in CHANNELS and p[:3] == b"\xee\xff\x06":
-                return True
-            if k >= _SNIFF:
-                break
-    except (OSError, RecordingError):
-        return False
-    return False
+    return sniff(path, _is_data)
 
 
 def _decode(p: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -96,28 +70,16 @@ class HesaiRecording:
             raise RecordingError(f"{self.path}: not a Hesai XT16/XT32 pcap (no 568/1,080-byte packets)")
 
     def frames(self) -> Iterator[tuple[float, DecodedScan]]:
-        """(the rotation's host time, its points and times) for each whole rotation: the
-        azimuth's first wrap starts the first, and what follows the last is dropped."""
-        pts: list[np.ndarray] = []
-        times: list[np.ndarray] = []
-        stamp, last, started, blocks = 0.0, -1.0, False, 0
-        for k, (host, p) in enumerate(_payloads(self.path, strict=True)):
-            if len(p) not in CHANNELS or p[:3] != b"\xee\xff\x06":
+        """(the rotation's host time, its points and times) for each whole rotation."""
+        return rotations(self.path, self._firings(), _MAX_BLOCKS)
+
+    def _firings(self) -> Iterator[tuple[float, float, np.ndarray, np.ndarray]]:
+        for k, (host, p) in enumerate(payloads(self.path)):
+            if not _is_data(p):
                 continue  # another port's packets (Hesai's GPS/PTC ones)
             try:
                 az, xyz, t, keep = _decode(p)
             except ValueError as exc:
                 raise RecordingError(f"{self.path}: packet {k} is not XT16/XT32 data ({exc})") from None
             for b in range(8):
-                if az[b] < last - 180:  # the azimuth wrapped: a rotation ends
-                    if started and pts:
-                        tt = np.concatenate(times)
-                        scan = DecodedScan(np.concatenate(pts), (tt - tt.min()).astype(np.float32))
-                        yield stamp, scan
-                    pts, times, started, blocks, stamp = [], [], True, 0, host
-                last, blocks = float(az[b]), blocks + 1
-                if blocks > _MAX_BLOCKS:
-                    raise RecordingError(f"{self.path}: no rotation in {_MAX_BLOCKS // 8} packets")
-                if started:
-                    pts.append(xyz[b][keep[b]])
-                    times.append(t[b][keep[b]])
+                yield host, float(az[b]), xyz[b][keep[b]], t[b][keep[b]]

@@ -7,39 +7,22 @@ data payload; Ouster pcaps (``soar_client.ouster``) never do.
 
 from __future__ import annotations
 
-import struct
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
 from soar_client.codec_bits import DecodedScan
+from soar_client.udp_pcap import RecordingError, sniff
+
+__all__ = ["RecordingError", "VelodyneRecording", "is_velodyne_pcap"]
 
 DATA_PAYLOAD = 1206  # bytes of a Velodyne data packet's UDP payload
-_SNIFF = 32  # packets looked at
-
-
-class RecordingError(ValueError):
-    """A Velodyne pcap that cannot be read; the message says why."""
 
 
 def is_velodyne_pcap(path: str | Path) -> bool:
     """Whether ``path`` is a classic pcap whose first packets are Velodyne data (Ethernet/IPv4/UDP)."""
-    try:
-        with open(path, "rb") as f:
-            if f.read(24)[:4] not in (b"\xd4\xc3\xb2\xa1", b"\x4d\x3c\xb2\xa1"):  # little-endian pcap
-                return False
-            for _ in range(_SNIFF):
-                head = f.read(16)
-                if len(head) < 16:
-                    return False
-                size = struct.unpack("<I", head[8:12])[0]
-                frame = f.read(size)
-                if len(frame) >= 42 and frame[23] == 17 and len(frame) - 42 == DATA_PAYLOAD:  # UDP
-                    return True
-    except OSError:
-        return False
-    return False
+    return sniff(path, lambda p: len(p) == DATA_PAYLOAD)
 
 
 class VelodyneRecording:

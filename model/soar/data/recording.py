@@ -53,14 +53,13 @@ class RecordedFrame:
 @contextmanager
 def _reading() -> Iterator[None]:
     """The client readers' RecordingError (each has its own) as the data tools' DatasetError."""
-    from soar_client.hesai import RecordingError as HesaiError
     from soar_client.ouster import RecordingError as OusterError
     from soar_client.rosbag import RecordingError as BagError
-    from soar_client.velodyne import RecordingError as VelodyneError
+    from soar_client.udp_pcap import RecordingError as PcapError  # Velodyne, Hesai, RoboSense, Livox
 
     try:
         yield
-    except (OusterError, BagError, VelodyneError, HesaiError) as exc:
+    except (OusterError, BagError, PcapError) as exc:
         raise DatasetError(str(exc)) from exc
 
 
