@@ -12,17 +12,8 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+from soar_client.gravity import _finite  # one check of a numeric vector for both priors
 from soar_client.proto import localization_pb2 as pb
-
-
-def _finite(values: Sequence[float], n: int, what: str) -> tuple[float, ...]:
-    try:
-        out = tuple(float(v) for v in values)
-    except (TypeError, ValueError):
-        raise ValueError(f"{what} must be {n} numbers, got {values!r}") from None
-    if len(out) != n or not all(math.isfinite(v) for v in out):
-        raise ValueError(f"{what} must be {n} finite numbers, got {values!r}")
-    return out
 
 
 def pose_prior_message(

@@ -80,17 +80,6 @@ def read_native(folder: Path) -> list[RecordedScan]:
     return out
 
 
-def spinning_pcap(path: Path) -> Any:
-    """The reader class of a Velodyne or Hesai pcap (each rotation a frame: ``cls(path).frames()``
-    gives (stamp, scan)), told apart by their packets; None for any other file."""
-    from soar_client.hesai import HesaiRecording, is_hesai_pcap  # numpy only
-    from soar_client.velodyne import VelodyneRecording, is_velodyne_pcap  # the decoder when opened
-
-    if is_velodyne_pcap(path):
-        return VelodyneRecording
-    return HesaiRecording if is_hesai_pcap(path) else None
-
-
 def read_recording(path: Path, topic: str | None = None, metadata: Path | None = None) -> list[RecordedScan]:
     """A native folder (``read_native``), a ROS bag (``.bag``, ``.db3``, ``.mcap``, a ROS 2 bag
     folder; ``topic``: its cloud topic) or an Ouster ``.pcap``/``.osf`` (``metadata``: its
@@ -98,6 +87,7 @@ def read_recording(path: Path, topic: str | None = None, metadata: Path | None =
     readers: ground truth from the bag's odometry, or from the recording's
     ``<stem>_poses_kitti.txt``; gravity from their IMU)."""
     from soar_client.rosbag import is_bag  # numpy only: rosbags comes when a bag is opened
+    from soar_client.udp_pcap import vendor_reader
 
     path = Path(path)
     suffix = path.suffix.lower()
@@ -118,8 +108,8 @@ def read_recording(path: Path, topic: str | None = None, metadata: Path | None =
                 )
             )
         return scans
-    if suffix == ".pcap" and (spinning := spinning_pcap(path)) is not None:
-        frames = enumerate(spinning(path).frames())
+    if suffix == ".pcap" and (vendor := vendor_reader(path)) is not None:
+        frames = enumerate(vendor(path).frames())
         return [RecordedScan(f"{i:06d}", t, scan.points, None, None) for i, (t, scan) in frames]
     if suffix in (".pcap", ".osf"):
         from soar_client.ouster import OusterRecording
@@ -139,7 +129,8 @@ def read_recording(path: Path, topic: str | None = None, metadata: Path | None =
             )
         return scans
     raise ValueError(
-        f"{path}: not a recording (a native folder, a ROS bag, a Velodyne, Hesai or Ouster .pcap, an .osf)"
+        f"{path}: not a recording (a native folder, a ROS bag, an .osf, or an Ouster, Velodyne, Hesai, "
+        "RoboSense or Livox .pcap)"
     )
 
 

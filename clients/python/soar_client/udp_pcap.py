@@ -7,6 +7,7 @@ from __future__ import annotations
 import struct
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -75,3 +76,22 @@ def rotations(path: Path, firings: Iterable[Firing], most: int) -> Iterator[tupl
         if started and len(xyz):
             pts.append(xyz)
             times.append(t)
+
+
+def vendor_reader(path: Path) -> Any:
+    """The reader class of a Velodyne, Hesai, RoboSense or Livox pcap (``cls(path).frames()``
+    gives (stamp, scan)), told apart by their packets; None for any other file (an Ouster pcap)."""
+    from soar_client.hesai import HesaiRecording, is_hesai_pcap
+    from soar_client.livox import LivoxRecording, is_livox_pcap
+    from soar_client.robosense import RoboSenseRecording, is_robosense_pcap
+    from soar_client.velodyne import VelodyneRecording, is_velodyne_pcap  # the decoder when opened
+
+    for is_vendor, reader in (
+        (is_velodyne_pcap, VelodyneRecording),
+        (is_hesai_pcap, HesaiRecording),
+        (is_robosense_pcap, RoboSenseRecording),
+        (is_livox_pcap, LivoxRecording),
+    ):
+        if is_vendor(path):
+            return reader
+    return None

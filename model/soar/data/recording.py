@@ -69,12 +69,12 @@ def read_frame(path: str | Path, index: int = 0, topic: str | None = None) -> Re
     if not is_recording(p):
         raise DatasetError(f"{p}: not a recording ({', '.join(SUFFIXES)})")
     from soar_client.ouster import OusterRecording
-    from soar_client.replay import spinning_pcap
     from soar_client.rosbag import BagRecording
+    from soar_client.udp_pcap import vendor_reader
 
     with _reading():
-        if (spinning := spinning_pcap(p)) is not None:
-            for i, (stamp, scan) in enumerate(spinning(p).frames()):
+        if (vendor := vendor_reader(p)) is not None:
+            for i, (stamp, scan) in enumerate(vendor(p).frames()):
                 if i == index:
                     return RecordedFrame(scan.points, scan.times, stamp, None)
             raise DatasetError(f"{p}: no frame {index}")
@@ -169,9 +169,9 @@ class BagSequence(Sequence):
             return self.bag.frame(i).scan.points
 
 
-class SpinningSequence(Sequence):
-    """A Velodyne or Hesai pcap: each rotation a frame, its poses from a ``--trajectory`` (a pcap
-    has none)."""
+class PcapSequence(Sequence):
+    """A Velodyne, Hesai, RoboSense or Livox pcap: each rotation (Livox: each 0.1 s) a frame, its
+    poses from a ``--trajectory`` (a pcap has none)."""
 
     def __init__(self, path: str | Path, reader: Any) -> None:
         self.path, self.name = Path(path), Path(path).stem
@@ -191,13 +191,14 @@ class SpinningSequence(Sequence):
 
 def open_recording(path: str | Path, need_poses: bool = True) -> Sequence:
     """A recording as a sequence; ``need_poses=False`` when a ``--trajectory`` will give them."""
-    from soar_client.replay import spinning_pcap
+    from soar_client.udp_pcap import vendor_reader
 
     p = Path(path)
-    if (spinning := spinning_pcap(p)) is not None:
+    if (vendor := vendor_reader(p)) is not None:
         if need_poses:
-            raise DatasetError(f"{p}: a spinning-LiDAR pcap has no poses: give them with --trajectory FILE")
-        return SpinningSequence(p, spinning)
+            kind = vendor.__name__.removesuffix("Recording")
+            raise DatasetError(f"{p}: a {kind} pcap has no poses: give them with --trajectory FILE")
+        return PcapSequence(p, vendor)
     if p.suffix.lower() in OUSTER_SUFFIXES:
         return OusterSequence(p, need_poses)
     if is_recording(p):
