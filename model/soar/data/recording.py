@@ -180,10 +180,16 @@ class PcapSequence(Sequence):
             self.timestamps = np.array([stamp for stamp, _ in self.recording.frames()])
         self.poses, self.gravity = _no_poses(len(self.timestamps)), None
         self.sensor = {"format": reader.__name__.removesuffix("Recording").lower()}
+        self._cursor: Any = None
+        self._next = 0
 
     def load_points(self, i: int) -> np.ndarray:
+        # As OusterSequence's: decoded in order, restarting only for a frame already passed.
+        if self._cursor is None or i < self._next:
+            self._cursor, self._next = enumerate(self.recording.frames()), 0
         with _reading():
-            for k, (_, scan) in enumerate(self.recording.frames()):
+            for k, (_, scan) in self._cursor:
+                self._next = k + 1
                 if k == i:
                     return scan.points
         raise DatasetError(f"{self.path}: no frame {i}")
