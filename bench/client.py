@@ -97,13 +97,9 @@ def timed_cpu(fn: Callable[[], Prepared], repeats: int = 5) -> tuple[Prepared, f
 
 
 def timed(fn: Callable[[], Prepared], repeats: int = 3) -> tuple[Prepared, float]:
-    best = float("inf")
-    out = None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t0)
-    return out, best * 1000.0
+    """Best wall ms of ``repeats`` runs."""
+    out, wall_ms, _ = timed_cpu(fn, repeats)
+    return out, wall_ms
 
 
 # Variants: (name, encoding for prepare_query or None for automatic, prepared?, bandwidth hint)

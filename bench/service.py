@@ -40,10 +40,7 @@ RESULTS = Path(__file__).resolve().parent / "results" / "service.json"
 
 
 def rss_bytes() -> int:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) * 1024
-    return 0
+    return proc_kb(os.getpid(), "VmRSS") * 1024
 
 
 def proc_kb(pid: int, key: str) -> int:

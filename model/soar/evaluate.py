@@ -337,18 +337,10 @@ def results_table(summaries: Mapping[str, Mapping[str, Any]], title: str = "SOAR
     return table
 
 
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
-
-
 def write_json(obj: Any, path: Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(json_safe(obj), indent=1, default=_json_default, allow_nan=False))
+    path.write_text(json.dumps(json_safe(obj), indent=1, allow_nan=False))
     return path
 
 

@@ -94,15 +94,26 @@ def build_cmd(
         scene = recording_scene(recording, trajectory, (map_share, test_every), refine, work)
         train_seqs, test_seqs = "01", "02"
     t0 = time.perf_counter()
-    opts = _cell_options(minutes, steps, cell_size, copies, holdout_every, eval_every, seed)
+    from soar.cellmap.build import CellBuildOptions  # torch: once the inputs are known
+    from soar.cellmap.head import HeadTraining
+
+    training = HeadTraining(steps=steps or 0, seed=seed)
+    if minutes is not None:
+        training.max_minutes = minutes
+    opts = CellBuildOptions(
+        cell_size=cell_size,
+        copies=copies,
+        training=training,
+        holdout_every=holdout_every,
+        eval_every=eval_every,
+        seed=seed,
+    )
     _head_layout(opts, cell_dim, sampled_cells)
+    job = _Build(scene, store, map_id, split_list(train_seqs), split_list(test_seqs), opts, work)
+    tiling = None
     if tile_size > 0 or tile_index is not None:
         tiling = _Tiling(tile_size, tile_overlap, workers, tile_index, staging or work / "tiles")
-        _build_tiled(
-            scene, store, map_id, split_list(train_seqs), split_list(test_seqs), opts, work, tiling, t0
-        )
-        return
-    _build_cells(scene, store, map_id, split_list(train_seqs), split_list(test_seqs), opts, work, t0)
+    _build(job, tiling, t0)
 
 
 def survey_flights(survey: Path, units: str, work: Path, seed: int, bounds: str | None = None) -> Path:
@@ -144,54 +155,48 @@ def recording_scene(
     return work / "recording"
 
 
-def _build_cells(
-    scene: Path,
-    store: Path,
-    map_id: str,
-    train_seqs: list[str],
-    test_seqs: list[str],
-    opts: Any,
-    work: Path,
-    t0: float,
-) -> None:
+@dataclass
+class _Build:
+    """What one `soar map build` builds from, where to and how."""
+
+    scene: Path
+    store: Path
+    map_id: str
+    train_seqs: list[str]
+    test_seqs: list[str]
+    opts: Any
+    work: Path
+
+
+def _build(job: _Build, tiling: _Tiling | None, t0: float) -> None:
+    """One map (``tiling`` None) or a tiled one (``_build_tiled``), reported; a bad input is an
+    error line and exit code 2."""
     from soar.cellmap.build import build_cell_map
     from soar.data.sequence import DatasetError
     from soar.mappkg import load_map
 
+    timings: dict[str, float] = {}
     try:
-        path, summary, timings = build_cell_map(
-            scene, store, map_id, train_seqs, test_seqs, opts, work, load=load_map
-        )
+        if tiling is None:
+            path, summary, timings = build_cell_map(
+                job.scene,
+                job.store,
+                job.map_id,
+                job.train_seqs,
+                job.test_seqs,
+                job.opts,
+                job.work,
+                load=load_map,
+            )
+        else:
+            built = _build_tiled(job, tiling, timings)
+            if built is None:
+                return  # another tile is still building, or another caller assembles
+            path, summary = built
     except (ValueError, FileNotFoundError, DatasetError) as exc:
         typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
         raise typer.Exit(2) from None
     report(path, summary, timings, time.perf_counter() - t0)
-
-
-def _cell_options(
-    minutes: float | None,
-    steps: int | None,
-    cell_size: float,
-    copies: int,
-    holdout_every: int,
-    eval_every: int,
-    seed: int,
-) -> Any:
-    """The cell route's options from the command line (one place for single and tiled maps)."""
-    from soar.cellmap.build import CellBuildOptions
-    from soar.cellmap.head import HeadTraining
-
-    training = HeadTraining(steps=steps or 0, seed=seed)
-    if minutes is not None:
-        training.max_minutes = minutes
-    return CellBuildOptions(
-        cell_size=cell_size,
-        copies=copies,
-        training=training,
-        holdout_every=holdout_every,
-        eval_every=eval_every,
-        seed=seed,
-    )
 
 
 def _head_layout(opts: Any, cell_dim: int | None, sampled_cells: int | None) -> None:
@@ -217,51 +222,57 @@ class _Tiling:
 
 
 def _build_tiled(
-    scene: Path,
-    store: Path,
-    map_id: str,
-    train_seqs: list[str],
-    test_seqs: list[str],
-    opts: Any,
-    work: Path,
-    tiling: _Tiling,
-    t0: float,
-) -> None:
+    job: _Build, tiling: _Tiling, timings: dict[str, float]
+) -> tuple[Path, dict[str, Any]] | None:
     """A tiled map: every tile here (``workers`` at a time), or one tile (``--tile-index``) and,
-    when it finds every tile staged, the assembly."""
+    when it finds every tile staged, the assembly (None when this caller does not assemble)."""
     from soar.cellmap import tilebuild
-    from soar.data.sequence import DatasetError
+    from soar.mappkg import load_map
+    from soar.tiles import plan_tiles
 
-    timings: dict[str, float] = {}
-    try:
-        if tiling.size <= 0:
-            raise ValueError("--tile-index needs --tile-size")
-        tiles = tilebuild.plan_scene(scene, train_seqs, tiling.size, tiling.overlap)
-        tiling.staging.mkdir(parents=True, exist_ok=True)
-        if tiling.index is not None:
-            packages = _stage_one_tile(scene, tiles, tiling.index, map_id, train_seqs, opts, tiling, timings)
-            if packages is None:
-                return  # another tile is still building, or another caller assembles
-        else:
-            packages = _stage_every_tile(scene, tiles, map_id, train_seqs, opts, tiling, timings)
-        path, summary = _assemble_tiles(
-            scene, store, map_id, train_seqs, test_seqs, opts, work, tiling, tiles, packages, timings
+    if tiling.size <= 0:
+        raise ValueError("--tile-index needs --tile-size")
+    tiles = plan_tiles(tilebuild.flight_positions(job.scene, job.train_seqs), tiling.size, tiling.overlap)
+    tiling.staging.mkdir(parents=True, exist_ok=True)
+    if tiling.index is not None:
+        packages = _stage_one_tile(job, tiles, tiling.index, tiling, timings)
+        if packages is None:
+            return None
+    else:
+        typer.echo(f"{len(tiles)} tiles of {tiling.size:g} m, {tiling.workers} at a time", err=True)
+        with Phase(timings, "tiles"):
+            tilebuild.build_tiles(
+                job.scene,
+                tiles,
+                job.map_id,
+                job.train_seqs,
+                job.opts,
+                tiling.staging,
+                load_map,
+                tiling.workers,
+            )
+        packages = [tilebuild.staged_tile(tiling.staging, t, job.map_id) for t in tiles]
+    # The staged tiles as one tiled map in the store, evaluated on the test sequences.
+    record = tilebuild.plan_record(tiles, tiling.size, tiling.overlap, tiling.workers)
+    record.update({"scene": job.scene.name, "sequences": job.train_seqs})
+    with Phase(timings, "assemble"):
+        return tilebuild.assemble(
+            job.store,
+            job.map_id,
+            tiles,
+            [p for p in packages if p is not None],
+            job.scene,
+            job.test_seqs,
+            job.opts,
+            job.work,
+            record,
+            timings,
+            load_map,
         )
-    except (ValueError, FileNotFoundError, DatasetError) as exc:
-        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
-        raise typer.Exit(2) from None
-    report(path, summary, timings, time.perf_counter() - t0)
 
 
 def _stage_one_tile(
-    scene: Path,
-    tiles: list[Any],
-    index: int,
-    map_id: str,
-    train_seqs: list[str],
-    opts: Any,
-    tiling: _Tiling,
-    timings: dict[str, float],
+    job: _Build, tiles: list[Any], index: int, tiling: _Tiling, timings: dict[str, float]
 ) -> list[Path | None] | None:
     """`--tile-index`: build tile ``index`` into the staging directory (one pod of an Indexed Job).
     Returns every tile's staged package when this caller is the one to assemble them, else None
@@ -273,70 +284,14 @@ def _stage_one_tile(
         raise ValueError(f"--tile-index {index}: the plan has {len(tiles)} tiles (0-{len(tiles) - 1})")
     tile = tiles[index]
     with Phase(timings, f"tile {tile.name}"):
-        tilebuild.build_tile(scene, tile, map_id, train_seqs, opts, tiling.staging, load_map)
-    packages = [tilebuild.staged_tile(tiling.staging, t, map_id) for t in tiles]
+        tilebuild.build_tile(job.scene, tile, job.map_id, job.train_seqs, job.opts, tiling.staging, load_map)
+    packages = [tilebuild.staged_tile(tiling.staging, t, job.map_id) for t in tiles]
     missing = [t.name for t, p in zip(tiles, packages, strict=True) if p is None]
     # Claimed only once every tile is staged: of the pods that find them all, exactly one assembles.
     if missing or not tilebuild.claim_assembly(tiling.staging):
         typer.echo(f"staged tile {tile.name}; waiting for {missing or 'the assembler'}", err=True)
         return None
     return packages
-
-
-def _stage_every_tile(
-    scene: Path,
-    tiles: list[Any],
-    map_id: str,
-    train_seqs: list[str],
-    opts: Any,
-    tiling: _Tiling,
-    timings: dict[str, float],
-) -> list[Path | None]:
-    """Every tile built here, ``tiling.workers`` at a time; their staged packages."""
-    from soar.cellmap import tilebuild
-    from soar.mappkg import load_map
-
-    typer.echo(f"{len(tiles)} tiles of {tiling.size:g} m, {tiling.workers} at a time", err=True)
-    with Phase(timings, "tiles"):
-        tilebuild.build_tiles(
-            scene, tiles, map_id, train_seqs, opts, tiling.staging, load_map, tiling.workers
-        )
-    return [tilebuild.staged_tile(tiling.staging, t, map_id) for t in tiles]
-
-
-def _assemble_tiles(
-    scene: Path,
-    store: Path,
-    map_id: str,
-    train_seqs: list[str],
-    test_seqs: list[str],
-    opts: Any,
-    work: Path,
-    tiling: _Tiling,
-    tiles: list[Any],
-    packages: list[Path | None],
-    timings: dict[str, float],
-) -> tuple[Path, dict[str, Any]]:
-    """The staged tiles as one tiled map in the store, evaluated on the test sequences."""
-    from soar.cellmap import tilebuild
-    from soar.mappkg import load_map
-
-    record = tilebuild.plan_record(tiles, tiling.size, tiling.overlap, tiling.workers)
-    record.update({"scene": scene.name, "sequences": train_seqs})
-    with Phase(timings, "assemble"):
-        return tilebuild.assemble(
-            store,
-            map_id,
-            tiles,
-            [p for p in packages if p is not None],
-            scene,
-            test_seqs,
-            opts,
-            work,
-            record,
-            timings,
-            load_map,
-        )
 
 
 def tiles_cmd(

@@ -47,7 +47,6 @@ from soar.tiles import DEFAULT_CACHE, INDEX_FILE, METHOD, PRIOR_SIGMAS, TILES_DI
 
 if TYPE_CHECKING:
     from soar.geometry.gravity import GravityPrior
-    from soar.pose.tracking import PosePrior
 
 __all__ = [
     "DEFAULT_LIMITS",

@@ -53,6 +53,8 @@ def package_checkpoint(
     config_name: str = "",
 ) -> tuple[Path, dict[str, Any]]:
     """Phases export -> calibrate -> evaluate -> package for a loaded checkpoint."""
+    from soar.data.sequence import open_sequence
+    from soar.evaluate import run_evaluation
     from soar.package import write_map_package
     from soar.pose import Confidence, RansacParams
     from soar_paper.evaluate import correspondence_frame
@@ -71,10 +73,16 @@ def package_checkpoint(
             sensor = sensor_of(scene_dir, (calib_seqs or eval_seqs)[0])
             with Phase(timings, "calibrate"):
                 confidence = _fit_confidence(model, frame_fn, scene_dir, calib_seqs, holdout_every)
-            if eval_seqs:
+            if eval_seqs:  # the paper's metrics through the draft map (reports in OUT/eval)
                 with Phase(timings, "evaluate"):
-                    summary = _evaluate(
-                        model, frame_fn, scene_dir, eval_seqs, eval_every, confidence, out_dir
+                    seqs = [open_sequence(scene_dir / s) for s in eval_seqs]
+                    summary = run_evaluation(
+                        model,
+                        seqs,
+                        out_dir / "eval",
+                        frame_fn=frame_fn,
+                        every=eval_every,
+                        confidence=confidence,
                     )
         with Phase(timings, "package"):
             manifest = _final_manifest(
@@ -128,25 +136,6 @@ def _fit_confidence(
     ok = sum(f["success"] for f in frames)
     typer.echo(f"confidence fitted on {len(frames)} held-out frames ({ok} successes)", err=True)
     return confidence
-
-
-def _evaluate(
-    model: Any,
-    frame_fn: Any,
-    scene_dir: Path,
-    eval_seqs: list[str],
-    eval_every: int,
-    confidence: Any,
-    out_dir: Path,
-) -> dict[str, Any]:
-    """The paper's metrics on the test sequences through the draft map (reports in OUT/eval)."""
-    from soar.data.sequence import open_sequence
-    from soar.evaluate import run_evaluation
-
-    seqs = [open_sequence(scene_dir / s) for s in eval_seqs]
-    return run_evaluation(
-        model, seqs, out_dir / "eval", frame_fn=frame_fn, every=eval_every, confidence=confidence
-    )
 
 
 def _final_manifest(

@@ -133,6 +133,8 @@ def build_cell_map(
     import torch
 
     from soar.buildsteps import Phase, sensor_of
+    from soar.data.sequence import open_sequence
+    from soar.evaluate import run_evaluation
     from soar.package import write_map_package
 
     timings: dict[str, float] = {}
@@ -156,13 +158,26 @@ def build_cell_map(
         with Phase(timings, "calibrate"):
             calibration = calibrate_cells(model, train_paths, opts)
             held = _frames(train_paths, opts.holdout_every, held_out=True, region=opts.region)
-            decoys = [_Decoy.of(f) for f in held]
+            decoys = [_decoy(f) for f in held]
             track_conf, track_report = calibrate_tracking(model, held, decoys, opts.seed)
             calibration[2]["tracking"] = track_report
             _warn_if_weak(calibration[2]["imu"])
             # the evaluation below reports the statuses the package will serve, not the draft's prior
             model.use_confidence(calibration[0], calibration[1], calibration[3], track_conf)
-        summary = _evaluate(model, scene, test_seqs, opts, calibration[0], work, timings)
+        # The paper's metrics on the test sequences through the exported map, levelled with the IMU's
+        # gravity (an empty summary, and no evaluate phase, without test sequences).
+        summary: dict[str, Any] = {"sequences": {}, "calibration": {}}
+        if test_seqs:
+            with Phase(timings, "evaluate"):
+                seqs = [open_sequence(scene / s) for s in test_seqs]
+                summary = run_evaluation(
+                    model,
+                    seqs,
+                    work / "eval",
+                    every=opts.eval_every,
+                    confidence=calibration[0],
+                    gravity="imu",
+                )
         with Phase(timings, "package"):
             manifest = _final_manifest(model.manifest, calibration, summary, test_seqs, opts, timings)
             manifest["confidence_tracking"] = track_conf.to_dict()  # soar.cellmap.track_calibration
@@ -204,30 +219,6 @@ def _surface_file(
     path = layer.save(tmp / SURFACE_FILE)
     training["surface"] = {"voxels": len(layer), "voxel_m": layer.voxel, "bytes": layer.nbytes()}
     return path
-
-
-def _evaluate(
-    model: Any,
-    scene: Path,
-    test_seqs: list[str],
-    opts: CellBuildOptions,
-    confidence: Any,
-    work: Path,
-    timings: dict[str, float],
-) -> dict[str, Any]:
-    """The paper's metrics on the test sequences through the exported map, levelled with the IMU's
-    gravity (an empty summary, and no evaluate phase, without test sequences)."""
-    from soar.buildsteps import Phase
-    from soar.data.sequence import open_sequence
-    from soar.evaluate import run_evaluation
-
-    if not test_seqs:
-        return {"sequences": {}, "calibration": {}}
-    with Phase(timings, "evaluate"):
-        seqs = [open_sequence(scene / s) for s in test_seqs]
-        return run_evaluation(
-            model, seqs, work / "eval", every=opts.eval_every, confidence=confidence, gravity="imu"
-        )
 
 
 def _final_manifest(
@@ -392,29 +383,20 @@ def cell_manifest(
     }
 
 
-@dataclass
-class _Decoy:
+def _decoy(frame: Any) -> Any:
     """A held-out frame mirrored left-right: the same descriptors (they see only r and dz), the
     same cells, but no rigid motion puts it onto the map, so any pose found for it is wrong."""
+    from soar.data.perturb import PerturbedFrame
 
-    points: np.ndarray
-    pose: np.ndarray
-    gravity: np.ndarray | None
-    gravity_sigma_deg: float
-    index: int
-    timestamp: float = 0.0
-
-    @classmethod
-    def of(cls, frame: Any) -> _Decoy:
-        flip = np.array([1.0, -1.0, 1.0])
-        g = getattr(frame, "gravity", None)
-        return cls(
-            frame.points * flip.astype(np.float32),
-            frame.pose,
-            None if g is None else np.asarray(g) * flip,
-            float(getattr(frame, "gravity_sigma_deg", 1.0)),
-            int(getattr(frame, "index", 0)),
-        )
+    flip = np.array([1.0, -1.0, 1.0])
+    g = getattr(frame, "gravity", None)
+    return PerturbedFrame(
+        frame.points * flip.astype(np.float32),
+        frame.pose,
+        None if g is None else np.asarray(g) * flip,
+        float(getattr(frame, "gravity_sigma_deg", 1.0)),
+        int(getattr(frame, "index", 0)),
+    )
 
 
 def calibrate_cells(
@@ -424,7 +406,7 @@ def calibrate_cells(
     (conf4, conf6, report, the confidence threshold for the manifest).
 
     Held-out frames of a map's own flights nearly all succeed, which would leave a constant
-    confidence; mirrored copies of them (``_Decoy``) add what a wrong pose's statistics look like,
+    confidence; mirrored copies of them (``_decoy``) add what a wrong pose's statistics look like,
     and perturbed copies (soar.data.perturb: IMU error, changed objects, an undeskewed sweep, a
     sparser sensor) what the world does to a map after it is built.
     """
@@ -459,7 +441,7 @@ def _calibration_records(
         for f in frames
         for _ in range(opts.calib_perturbed_copies)
     ]
-    decoys = [evaluate_frame(model, _Decoy.of(f), seed=opts.seed, gravity=gravity) for f in frames]
+    decoys = [evaluate_frame(model, _decoy(f), seed=opts.seed, gravity=gravity) for f in frames]
     for d in decoys:
         d["success"] = False  # no pose of a mirrored scan is right
     return clean, perturbed, decoys

@@ -20,6 +20,7 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 from dataclasses import replace
+from functools import partial
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
@@ -27,9 +28,8 @@ from typing import Any
 import numpy as np
 
 from soar.cellmap.build import CellBuildOptions
-from soar.tiles import Tile, plan_tiles
+from soar.tiles import Tile
 
-PLAN_FILE = "plan.json"
 LOCK_FILE = "assemble.lock"
 
 
@@ -38,10 +38,6 @@ def flight_positions(scene: Path, seqs: list[str]) -> np.ndarray:
     from soar.data.sequence import open_sequence
 
     return np.concatenate([open_sequence(scene / s).poses[:, :2, 3] for s in seqs])
-
-
-def plan_scene(scene: Path, train_seqs: list[str], size: float, overlap: float) -> list[Tile]:
-    return plan_tiles(flight_positions(scene, train_seqs), size, overlap)
 
 
 def build_tile(
@@ -74,10 +70,6 @@ def staged_tile(staging: Path, tile: Tile, map_id: str) -> Path | None:
     return staging / tile.name / map_id / versions[-1] if versions else None
 
 
-def _build_one(args: tuple[Path, Tile, str, list[str], CellBuildOptions, Path, Callable[..., Any]]) -> Path:
-    return build_tile(*args)
-
-
 def build_tiles(
     scene: Path,
     tiles: list[Tile],
@@ -98,12 +90,14 @@ def build_tiles(
         return [build_tile(scene, t, map_id, train_seqs, opts, staging, load) for t in tiles]
     threads = worker_threads(opts.training.threads, workers)
     split = replace(opts, training=replace(opts.training, threads=threads))
-    jobs = [(scene, t, map_id, train_seqs, split, staging, load) for t in tiles]
+    build = partial(
+        build_tile, scene, map_id=map_id, train_seqs=train_seqs, opts=split, staging=staging, load=load
+    )
     with (
         _thread_env(threads),
         ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool,
     ):
-        return list(pool.map(_build_one, jobs))
+        return list(pool.map(build, tiles))
 
 
 def worker_threads(threads: int, workers: int) -> int:

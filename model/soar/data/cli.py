@@ -146,17 +146,12 @@ def _realism(
     from soar.data.imu import ImuError
     from soar.data.realism import preset
 
-    over: dict = {}
+    given = dict(
+        motion=motion, changes=changes, change_seed=change_seed, test_sensor=test_sensor, outside=outside
+    )
+    over: dict = {k: v for k, v in given.items() if v is not None}
     if imu_bias is not None:
         over["imu"] = ImuError(bias_deg=imu_bias, noise_deg=imu_noise, spike_deg=imu_spikes, sigma=imu_sigma)
-    if motion is not None:
-        over["motion"] = motion
-    if changes is not None:
-        over["changes"] = changes
-    if change_seed is not None:
-        over["change_seed"] = change_seed
-    if test_sensor is not None:
-        over["test_sensor"] = test_sensor
     if altitude is not None:
         try:
             lo, hi = (float(v) for v in altitude.split("-"))
@@ -165,8 +160,6 @@ def _realism(
                 f"--altitude must be LOW-HIGH in metres, e.g. 100-150, got {altitude!r}"
             ) from None
         over["altitude"] = (lo, hi)
-    if outside is not None:
-        over["outside"] = outside
     return preset(name, **over)
 
 

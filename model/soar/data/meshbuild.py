@@ -84,20 +84,16 @@ def box(cx: float, cy: float, length: float, width: float, yaw: float, z0: float
 
 
 def gable_roof(cx, cy, length, width, yaw, z_eave, rise):
-    """Gabled roof: ridge along the length, two slopes and two gable triangles."""
-    c = footprint_corners(cx, cy, length, width, yaw)
-    ridge = footprint_corners(cx, cy, length, 0.0, yaw)[[0, 1]]
-    verts = np.concatenate(
-        [np.column_stack([c, np.full(4, z_eave)]), np.column_stack([ridge, np.full(2, z_eave + rise)])]
-    )
-    faces = np.array([[0, 1, 5], [0, 5, 4], [3, 2, 5], [3, 5, 4], [0, 3, 4], [1, 2, 5]])
-    return verts, faces
+    """Gabled roof: ridge along the length, two slopes and two gable triangles (the hipped roof's
+    faces with a full-length ridge)."""
+    return hipped_roof(cx, cy, length, width, yaw, z_eave, rise, ridge_len=length)
 
 
-def hipped_roof(cx, cy, length, width, yaw, z_eave, rise):
-    """Hipped roof: all four sides slope; the ridge is shortened by the width."""
+def hipped_roof(cx, cy, length, width, yaw, z_eave, rise, ridge_len=None):
+    """Hipped roof: all four sides slope; the ridge is shortened by the width (unless ``ridge_len``)."""
     c = footprint_corners(cx, cy, length, width, yaw)
-    ridge_len = max(length - width, 0.0)
+    if ridge_len is None:
+        ridge_len = max(length - width, 0.0)
     ridge = footprint_corners(cx, cy, ridge_len, 0.0, yaw)[[0, 1]]
     verts = np.concatenate(
         [np.column_stack([c, np.full(4, z_eave)]), np.column_stack([ridge, np.full(2, z_eave + rise)])]

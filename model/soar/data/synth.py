@@ -90,22 +90,19 @@ def synth_sequence(
     """Fly `plan`, simulate and write one sequence; returns the number of points written."""
     if cfg.realism.applies(seq):
         return _synth_realistic(scene, sensor, plan, seq, out, cfg, sim, on_frame)
-    kind_id = _kind_id(scene)
-    rng = np.random.default_rng([cfg.seed, kind_id, 2, int(seq)])
+    rng = _rng(cfg, scene, 2, seq)
     if cfg.platform == "uav":
         body, stamps = fly(plan, rng, scene.extent / 2, ground_datum(scene), cfg.frames, cfg.rate_hz)
     else:
         body, stamps = ground_run(scene, sim, plan, cfg, rng)
     poses = body @ sensor.mount_transform
-    gravity = imu_gravity(poses, np.random.default_rng([cfg.seed, kind_id, 4, int(seq)]))
+    gravity = imu_gravity(poses, _rng(cfg, scene, 4, seq))
     sensor_meta = sensor.to_dict() | {"plan": plan.__dict__, "stored_rate_hz": cfg.rate_hz}
     total = 0
     with SequenceWriter(out / seq, sensor_meta) as writer:
         for start in range(0, len(poses), BATCH):
             chunk = poses[start : start + BATCH]
-            rngs = [
-                np.random.default_rng([cfg.seed, kind_id, 3, int(seq), start + k]) for k in range(len(chunk))
-            ]
+            rngs = [_rng(cfg, scene, 3, seq, start + k) for k in range(len(chunk))]
             for k, pts in enumerate(sim.scan_batch(chunk, rngs)):
                 writer.add(pts, chunk[k], stamps[start + k], (gravity[start + k], IMU_SIGMA_DEG))
                 total += len(pts)
