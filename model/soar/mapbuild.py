@@ -40,6 +40,8 @@ def build_cmd(
         0, help="With --recording: every k-th frame a query, the rest the map (a pass that never returns)."
     ),
     refine: bool = typer.Option(True, help="With --recording: refine the map's poses by scan-to-map ICP."),
+    topic: str = typer.Option(None, help="With --recording: a bag's cloud topic (where it has several)."),
+    pose_topic: str = typer.Option(None, help="With --recording: a bag's odometry/pose topic (of several)."),
     train_seqs: str = typer.Option("01,02", help="Training sequences."),
     test_seqs: str = typer.Option("03,04", help="Test sequences for the metrics in the manifest."),
     minutes: float = typer.Option(
@@ -91,7 +93,9 @@ def build_cmd(
     if survey is not None:
         scene = survey_flights(survey, survey_units, work, seed, bounds)
     if recording is not None:
-        scene = recording_scene(recording, trajectory, (map_share, test_every), refine, work)
+        scene = recording_scene(
+            recording, trajectory, (map_share, test_every), refine, work, (topic, pose_topic)
+        )
         train_seqs, test_seqs = "01", "02"
     t0 = time.perf_counter()
     from soar.cellmap.build import CellBuildOptions  # torch: once the inputs are known
@@ -133,16 +137,26 @@ def survey_flights(survey: Path, units: str, work: Path, seed: int, bounds: str 
 
 
 def recording_scene(
-    log: Path, trajectory: Path | None, split: tuple[float, int], refine: bool, work: Path
+    log: Path,
+    trajectory: Path | None,
+    split: tuple[float, int],
+    refine: bool,
+    work: Path,
+    topics: tuple[str | None, str | None] = (None, None),
 ) -> Path:
     """`--recording`: the log split (in time, or every k-th frame) into WORK/recording/01 (the map)
-    and 02 (the test)."""
+    and 02 (the test); ``topics``: a bag's cloud and pose topics."""
     from soar.data.fromlog import prepare_recording
+    from soar.data.recording import BAG_POSE_TOPIC, BAG_TOPIC
 
+    tokens = BAG_TOPIC.set(topics[0]), BAG_POSE_TOPIC.set(topics[1])
     try:
         s = prepare_recording(log, work / "recording", trajectory, split[0], refine, split[1])
     except (ValueError, OSError) as exc:  # DatasetError is a ValueError
         raise typer.BadParameter(str(exc), param_hint="--recording") from None
+    finally:
+        BAG_TOPIC.reset(tokens[0])
+        BAG_POSE_TOPIC.reset(tokens[1])
     n, skipped, r = s["frames"], s["skipped_without_pose"], s.get("refine")
     typer.echo(f"{log.name}: {n['01']} map + {n['02']} test frames, {skipped} without a pose", err=True)
     if (lv := s["level"]).get("levelled"):

@@ -196,3 +196,36 @@ def test_data_stats_reads_a_scene_of_bags(tmp_path: Path) -> None:
     )
     out = run_stats(tmp_path / "bags", [], tmp_path / "stats")
     assert out["all"]["frames"] == 4 and (tmp_path / "stats" / "stats.json").is_file()
+
+
+def test_a_bag_of_two_odometry_topics_needs_its_pose_topic(tmp_path: Path) -> None:
+    """Two nav_msgs/Odometry topics (a SLAM's and the wheels'): a sequence that needs poses names
+    them and --pose-topic rather than take the first; the topic given (BAG_POSE_TOPIC, as `soar
+    map build --pose-topic` sets it) gives its poses; a frame alone needs none."""
+    from soar.data.recording import BAG_POSE_TOPIC
+
+    m = bags.Messages()
+    shifted = np.eye(4)
+    shifted[0, 3] = 1.0
+    msgs = [("/points", 1.0, m.cloud(np.full((4, 3), 1.0), None, 1.0, "base_link"))]
+    msgs += [(t, 1.0, m.odometry(1.0, "base_link", p)) for t, p in (("/odom", np.eye(4)), ("/slam", shifted))]
+    path = bags.write_messages(tmp_path / "two.mcap", m.store, msgs)
+    with pytest.raises(
+        DatasetError, match="pose topics /odom, /slam; name one \\(--pose-topic of soar map build\\)"
+    ):
+        open_sequence(path)
+    assert read_frame(path).points.shape == (4, 3)
+    token = BAG_POSE_TOPIC.set("/slam")
+    try:
+        np.testing.assert_allclose(open_sequence(path).poses[0], shifted, atol=1e-9)
+    finally:
+        BAG_POSE_TOPIC.reset(token)
+    # The command line: soar map build says which option, and takes it (one frame then leaves
+    # the test empty: past the topic).
+    from soar.cli import build_app
+
+    args = ["map", "build", "--recording", str(path), "--out", str(tmp_path / "store" / "m")]
+    refused = CliRunner().invoke(build_app(), [*args, "--work", str(tmp_path / "w")])
+    assert refused.exit_code == 2 and "--pose-topic" in refused.output
+    taken = CliRunner().invoke(build_app(), [*args, "--work", str(tmp_path / "w"), "--pose-topic", "/slam"])
+    assert taken.exit_code == 2 and "leaves the map" in taken.output and "pose topics" not in taken.output

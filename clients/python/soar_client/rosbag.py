@@ -57,7 +57,9 @@ PACKETS = ("ouster_sensor_msgs/msg/PacketMsg", "ouster_ros/msg/PacketMsg")
 OUSTER_FRAME = "os_sensor"  # ouster-ros' sensor_frame: where the SDK's points lie
 _NO_SDK = "reading Ouster packets in a bag needs ouster-sdk: pip install 'soar-client[ouster]'"
 # Where a topic is named on the command line (the error for a bag with several clouds says so).
-TOPIC_OPTIONS = "--topic of soar-client replay, soar localize, eval and data stats; cloud_topic= in Python"
+TOPIC_OPTIONS = (
+    "--topic of soar-client replay, soar localize, eval, data stats, map build; cloud_topic= in Python"
+)
 
 
 class RecordingError(ValueError):
@@ -322,7 +324,11 @@ class BagRecording:
             raise RecordingError(f"{self.path}: {CLOUD} topics {listed}; name one ({TOPIC_OPTIONS})")
         self.cloud_topic: str = cloud_topic or next(iter(clouds))
         self.imu_topic = imu_topic or self._topic_of(IMU)
-        self.pose_topic = pose_topic or self._topic_of(ODOMETRY) or self._topic_of(POSE)
+        # the odometry topics, else the pose ones: of several, the first unless one is named
+        self.pose_topics = [t for t, s in sorted(self.topics.items()) if s == ODOMETRY] or [
+            t for t, s in sorted(self.topics.items()) if s == POSE
+        ]
+        self.pose_topic = pose_topic or next(iter(self.pose_topics), None)
         strings = (t for t, s in sorted(self.topics.items()) if s == STRING and t.endswith("metadata"))
         self.metadata_topic, self._metadata = next(strings, None), ""
         for name, topic in (("cloud", self.cloud_topic), ("IMU", self.imu_topic), ("pose", self.pose_topic)):

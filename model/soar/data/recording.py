@@ -31,6 +31,8 @@ BAG_SUFFIXES = (".mcap", ".bag", ".db3")  # and ROS 2 bag folders
 SUFFIXES = OUSTER_SUFFIXES + BAG_SUFFIXES
 # The cloud topic of bags with several (`soar data stats --topic`), for the bags opened within.
 BAG_TOPIC: ContextVar[str | None] = ContextVar("bag_topic", default=None)
+# Its odometry or pose topic (`soar map build --pose-topic`): a bag of several must name one.
+BAG_POSE_TOPIC: ContextVar[str | None] = ContextVar("bag_pose_topic", default=None)
 
 
 def is_recording(path: Path) -> bool:
@@ -151,7 +153,14 @@ class BagSequence(Sequence):
         from soar_client.rosbag import BagRecording
 
         with _reading():
-            self.bag = BagRecording(self.path, cloud_topic=topic or BAG_TOPIC.get())
+            self.bag = BagRecording(
+                self.path, cloud_topic=topic or BAG_TOPIC.get(), pose_topic=BAG_POSE_TOPIC.get()
+            )
+        if need_poses and BAG_POSE_TOPIC.get() is None and len(self.bag.pose_topics) > 1:
+            topics = ", ".join(self.bag.pose_topics)
+            raise DatasetError(
+                f"{self.path}: pose topics {topics}; name one (--pose-topic of soar map build)"
+            )
         poses = self.bag.poses()
         if poses is None and need_poses:
             raise DatasetError(
