@@ -5,6 +5,7 @@ runs it: discovery, preload, the poll for new versions and the reload fan-out.""
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
@@ -109,6 +110,14 @@ class MapCache:
         with self._lock:
             entry = self._entries.get(map_id) or _Entry(map_id)
         return self.store.describe(map_id, entry.model, self.pinned_version(map_id), entry.error)
+
+    def infos(self) -> list[dict[str, Any]]:
+        """``info`` of every map in the store; a map removed while listing is left out."""
+        out = []
+        for map_id in self.map_ids():
+            with contextlib.suppress(ServiceError):
+                out.append(self.info(map_id))
+        return out
 
     @contextmanager
     def lease(self, map_id: str, version: str | None = None) -> Iterator[ServedMap]:

@@ -59,12 +59,30 @@ async def abort(context: grpc.aio.ServicerContext, err: ServiceError) -> None:
     await context.abort(err.grpc_code, err.message, trailing_metadata=trailing)
 
 
-def _unary(behavior: Callable[..., Any]) -> Callable[..., Any]:
-    if inspect.isasyncgenfunction(behavior):  # unary request, streamed responses
+async def _parsed(request: Any, context: grpc.aio.ServicerContext) -> Any:
+    """``request``, or INVALID_ARGUMENT (the call aborted) for one that did not parse."""
+    if isinstance(request, Unparsable):
+        await context.abort(grpc.StatusCode.INVALID_ARGUMENT, request.message)
+    return request
+
+
+async def _each_parsed(requests: AsyncIterator[Any], context: grpc.aio.ServicerContext) -> AsyncIterator[Any]:
+    async for request in requests:
+        # The stream cannot pair an unreadable message with a request id: it ends.
+        yield await _parsed(request, context)
+
+
+def _wrap(behavior: Callable[..., Any], request_streaming: bool) -> Callable[..., Any]:
+    """``behavior`` with unparsable requests answered INVALID_ARGUMENT and its ServiceErrors
+    as their statuses; a behaviour that streams its responses stays an async generator."""
+
+    async def parsed(request: Any, context: grpc.aio.ServicerContext) -> Any:
+        return _each_parsed(request, context) if request_streaming else await _parsed(request, context)
+
+    if inspect.isasyncgenfunction(behavior):
 
         async def run_stream(request: Any, context: grpc.aio.ServicerContext) -> AsyncIterator[Any]:
-            if isinstance(request, Unparsable):
-                await context.abort(grpc.StatusCode.INVALID_ARGUMENT, request.message)
+            request = await parsed(request, context)
             try:
                 async for response in behavior(request, context):
                     yield response
@@ -74,41 +92,9 @@ def _unary(behavior: Callable[..., Any]) -> Callable[..., Any]:
         return run_stream
 
     async def run(request: Any, context: grpc.aio.ServicerContext) -> Any:
-        if isinstance(request, Unparsable):
-            await context.abort(grpc.StatusCode.INVALID_ARGUMENT, request.message)
+        request = await parsed(request, context)
         try:
             return await behavior(request, context)
-        except ServiceError as err:
-            await abort(context, err)
-
-    return run
-
-
-def _streaming(behavior: Callable[..., Any]) -> Callable[..., Any]:
-    def checked(requests: AsyncIterator[Any], context: grpc.aio.ServicerContext) -> AsyncIterator[Any]:
-        async def gen() -> AsyncIterator[Any]:
-            async for request in requests:
-                if isinstance(request, Unparsable):
-                    # The stream cannot pair an unreadable message with a request id: end it.
-                    await context.abort(grpc.StatusCode.INVALID_ARGUMENT, request.message)
-                yield request
-
-        return gen()
-
-    if inspect.isasyncgenfunction(behavior):
-
-        async def run_stream(requests: AsyncIterator[Any], context: grpc.aio.ServicerContext) -> Any:
-            try:
-                async for response in behavior(checked(requests, context), context):
-                    yield response
-            except ServiceError as err:
-                await abort(context, err)
-
-        return run_stream
-
-    async def run(requests: AsyncIterator[Any], context: grpc.aio.ServicerContext) -> Any:
-        try:
-            return await behavior(checked(requests, context), context)
         except ServiceError as err:
             await abort(context, err)
 
@@ -124,9 +110,8 @@ class StatusInterceptor(grpc.aio.ServerInterceptor):
         handler = await continuation(details)
         if handler is None or not hasattr(handler, "_replace"):
             return handler
-        wrap = _streaming if handler.request_streaming else _unary
         behaviors = {
-            name: wrap(fn)
+            name: _wrap(fn, handler.request_streaming)
             for name in ("unary_unary", "unary_stream", "stream_unary", "stream_stream")
             if (fn := getattr(handler, name)) is not None
         }

@@ -51,6 +51,11 @@ def map_info(info: dict[str, Any]) -> pb.MapInfo:
     return pb.MapInfo(**{k: v for k, v in info.items() if k in MAPINFO_FIELDS and v is not None})
 
 
+def client_host(host: str) -> str:
+    """The address a client on this machine reaches a server listening on ``host`` at."""
+    return {"0.0.0.0": "127.0.0.1", "::": "::1", "": "127.0.0.1"}.get(host, host)
+
+
 def _remaining(context: grpc.aio.ServicerContext) -> float | None:
     try:
         return context.time_remaining()
@@ -144,16 +149,8 @@ class LocalizationServicer(pb_grpc.LocalizationServiceServicer):
     async def ListMaps(
         self, request: pb.ListMapsRequest, context: grpc.aio.ServicerContext
     ) -> pb.ListMapsResponse:
-        def collect() -> list[pb.MapInfo]:
-            maps = []
-            for map_id in self.registry.map_ids():
-                try:
-                    maps.append(map_info(self.registry.info(map_id)))
-                except ServiceError:
-                    continue  # removed while listing
-            return maps
-
-        return pb.ListMapsResponse(maps=await asyncio.to_thread(collect))
+        infos = await asyncio.to_thread(self.registry.infos)
+        return pb.ListMapsResponse(maps=[map_info(info) for info in infos])
 
     async def GetMap(self, request: pb.GetMapRequest, context: grpc.aio.ServicerContext) -> pb.GetMapResponse:
         info = await asyncio.to_thread(self.registry.info, request.map_id)
@@ -227,12 +224,10 @@ class AdminServicer(admin_pb2_grpc.AdminServiceServicer):
         self.settings = settings
         self.registry = registry
 
-    def _auth(self, context: grpc.aio.ServicerContext) -> None:
+    async def _call(self, context: grpc.aio.ServicerContext, fn: Callable[[], T]) -> T:
+        """``fn`` off the loop, for a call that carries the admin token (else UNAUTHENTICATED)."""
         header = dict(context.invocation_metadata() or ()).get("authorization")
         check_bearer(header, self.settings.admin_token)
-
-    async def _call(self, context: grpc.aio.ServicerContext, fn: Callable[[], T]) -> T:
-        self._auth(context)
         return await asyncio.to_thread(fn)  # loading a map takes seconds: off the loop
 
     async def LoadMap(self, request: admin_pb2.LoadMapRequest, context: grpc.aio.ServicerContext):
@@ -387,8 +382,7 @@ class GrpcRunner:
         before it has served anything can wait forever for its shutdown to complete (seen
         with grpcio 1.86 when a test stops it right after starting it); after one call it
         stops at once."""
-        host = self.localizer.settings.host
-        host = {"0.0.0.0": "127.0.0.1", "::": "::1", "": "127.0.0.1"}.get(host, host)
+        host = client_host(self.localizer.settings.host)
         target = f"[{host}]:{self.port}" if ":" in host else f"{host}:{self.port}"
         async with grpc.aio.insecure_channel(target) as channel:
             stub = health_pb2_grpc.HealthStub(channel)

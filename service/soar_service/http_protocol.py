@@ -103,8 +103,7 @@ class LimitedH11Protocol(H11Protocol):
             self.cycle.disconnected = True
             self.cycle.message_event.set()
         log.info("closing a slow HTTP connection: %s", err.message)
-        self.transport.write(raw_error(err))
-        self.transport.close()
+        self._refuse(err)
 
     def _follow_state(self) -> None:
         """Arm the timer that matches where the request stands."""
@@ -125,8 +124,7 @@ class LimitedH11Protocol(H11Protocol):
                 f"too many open connections (max_connections {self.settings.max_connections})",
                 status=503,
             )
-            transport.write(raw_error(err))
-            transport.close()
+            self._refuse(err)
             return
         self._arm("headers", self.settings.header_timeout_s)
 

@@ -3,7 +3,8 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from collections.abc import Callable
+from typing import Annotated, Any
 
 from fastapi import Depends, Header, Request
 
@@ -14,20 +15,13 @@ from soar_service.registry import MapRegistry
 from soar_service.settings import Settings
 
 
-def get_settings(request: Request) -> Settings:
-    return request.app.state.settings
+def _state(name: str) -> Callable[[Request], Any]:
+    """A dependency on ``app.state.<name>``."""
 
+    def get(request: Request) -> Any:
+        return getattr(request.app.state, name)
 
-def get_registry(request: Request) -> MapRegistry:
-    return request.app.state.registry
-
-
-def get_localizer(request: Request) -> Localizer:
-    return request.app.state.localizer
-
-
-def get_metrics(request: Request) -> ServiceMetrics:
-    return request.app.state.metrics
+    return get
 
 
 def request_id(request: Request) -> str:
@@ -40,10 +34,10 @@ def request_id(request: Request) -> str:
     return rid
 
 
-SettingsDep = Annotated[Settings, Depends(get_settings)]
-RegistryDep = Annotated[MapRegistry, Depends(get_registry)]
-LocalizerDep = Annotated[Localizer, Depends(get_localizer)]
-MetricsDep = Annotated[ServiceMetrics, Depends(get_metrics)]
+SettingsDep = Annotated[Settings, Depends(_state("settings"))]
+RegistryDep = Annotated[MapRegistry, Depends(_state("registry"))]
+LocalizerDep = Annotated[Localizer, Depends(_state("localizer"))]
+MetricsDep = Annotated[ServiceMetrics, Depends(_state("metrics"))]
 RequestIdDep = Annotated[str, Depends(request_id)]
 
 

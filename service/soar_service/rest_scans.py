@@ -113,15 +113,14 @@ async def read_scan(request: Request, localizer: Localizer, fmt: str | None, lim
         pts, inside = await run_in_threadpool(_json_scan, body)
         points, priors = await run_in_threadpool(localizer.check_points, pts), inside.merged(outside)
     else:
-        points, priors = await points_from_request(request, body, localizer, fmt), outside
+        points, priors = await points_from_request(request, body, localizer, fmt, ctype), outside
     return Scan(points, None, priors, elapsed_ms(t0))
 
 
 async def points_from_request(
-    request: Request, body: bytes, localizer: Localizer, fmt: str | None
+    request: Request, body: bytes, localizer: Localizer, fmt: str | None, ctype: str
 ) -> np.ndarray:
-    """Decode the body by its content type; parsing runs off the event loop."""
-    ctype = (request.headers.get("content-type") or "").split(";")[0].strip().lower()
+    """Decode the body by its content type ``ctype`` (read_scan's); parsing runs off the event loop."""
     if fmt is not None and fmt not in FILE_FORMATS:
         raise invalid(f"unknown format {fmt!r}: expected one of {', '.join(FILE_FORMATS)}")
     if ctype == SCAN_CONTENT_TYPE or (ctype == "application/octet-stream" and fmt is None):

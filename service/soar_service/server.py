@@ -23,7 +23,7 @@ from fastapi import FastAPI
 
 from soar_service import memory
 from soar_service.executor import AdmissionExecutor
-from soar_service.grpc_server import GrpcRunner
+from soar_service.grpc_server import GrpcRunner, client_host
 from soar_service.http_protocol import protocol_for
 from soar_service.localizer import Localizer
 from soar_service.metrics import ServiceMetrics
@@ -69,11 +69,11 @@ class Service:
 
     @property
     def grpc_target(self) -> str:
-        return f"{_client_host(self.settings.host)}:{self.grpc_port}"
+        return f"{client_host(self.settings.host)}:{self.grpc_port}"
 
     @property
     def http_url(self) -> str:
-        return f"http://{_client_host(self.settings.host)}:{self.http_port}"
+        return f"http://{client_host(self.settings.host)}:{self.http_port}"
 
     def start(self) -> None:
         s = self.settings
@@ -147,10 +147,6 @@ def http_listener(host: str, port: int) -> socket.socket:
     sock.listen(128)
     sock.set_inheritable(True)
     return sock
-
-
-def _client_host(host: str) -> str:
-    return {"0.0.0.0": "127.0.0.1", "::": "::1", "": "127.0.0.1"}.get(host, host)
 
 
 def serve(settings: Settings) -> None:

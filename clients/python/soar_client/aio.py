@@ -17,7 +17,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from soar_client.base import ClientBase
 from soar_client.calls import Query, QueryKeywords
 from soar_client.codec import CodecError
-from soar_client.core import Action, Fail, Reconnect, StreamCore
+from soar_client.core import Fail, Reconnect, StreamCore
 from soar_client.errors import PreconditionError
 from soar_client.options import ClientOptions
 from soar_client.proto import localization_pb2 as pb
@@ -250,20 +250,13 @@ class _AsyncResumableStream:
                     kind, attempt, value = await asyncio.wait_for(self._events.get(), _POLL_S)
                 except TimeoutError:
                     kind, attempt, value = "tick", -1, None
-                action: Action | None = None
-                if kind == "resp":
-                    item = core.receive(value, time.monotonic())
-                    self._poke()  # room for the feeder
-                    if item is not None:
-                        yield item
-                elif kind == "fail":
+                if kind == "fail":
                     raise value
-                elif kind == "end":
-                    action = core.stream_ended(attempt, value, time.monotonic())
-                elif kind == "cancelled":
-                    action = core.cancelled_here(attempt)
-                elif kind == "tick":
-                    action = core.tick(time.monotonic())
+                item, action = core.event(kind, attempt, value, time.monotonic())
+                if kind == "resp":
+                    self._poke()  # room for the feeder
+                if item is not None:
+                    yield item
                 if isinstance(action, Fail):
                     raise action.error
                 if isinstance(action, Reconnect):

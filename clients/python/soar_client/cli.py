@@ -70,22 +70,17 @@ def glue_negative_values(argv: Sequence[str]) -> list[str]:
     argparse reads a separate value that starts with "-" and is not a plain number as the
     next option, so a down vector or roll with a negative first component was refused."""
     out: list[str] = []
-    i = 0
-    while i < len(argv):
-        arg = argv[i]
-        nxt = argv[i + 1] if i + 1 < len(argv) else None
+    for arg in argv:
         if (
-            arg in LIST_FLAGS
-            and nxt is not None
-            and len(nxt) > 1
-            and nxt[0] == "-"
-            and (nxt[1].isdigit() or nxt[1] == ".")
+            out
+            and out[-1] in LIST_FLAGS
+            and len(arg) > 1
+            and arg[0] == "-"
+            and (arg[1].isdigit() or arg[1] == ".")
         ):
-            out.append(f"{arg}={nxt}")
-            i += 2
-            continue
-        out.append(arg)
-        i += 1
+            out[-1] = f"{out[-1]}={arg}"
+        else:
+            out.append(arg)
     return out
 
 

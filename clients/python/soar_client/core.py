@@ -185,6 +185,20 @@ class StreamCore:
             return self._broken(UnavailableError(stalled), now)
         return CONTINUE
 
+    def event(
+        self, kind: str, attempt: int, value: Any, now: float
+    ) -> tuple[StreamItem | None, Action | None]:
+        """A driver's event (a response, a stream's end or cancel, a tick) -> what to yield, what to do."""
+        if kind == "resp":
+            return self.receive(value, now), None
+        if kind == "end":
+            return None, self.stream_ended(attempt, value, now)
+        if kind == "cancelled":
+            return None, self.cancelled_here(attempt)
+        if kind == "tick":
+            return None, self.tick(now)
+        return None, None  # a wake-up
+
     def _broken(self, error: SoarError, now: float) -> Action:
         """Reconnect after a backoff while the retries and their budget last, counted from
         the first break since the last answer (an outage), as a unary call's from its first try."""

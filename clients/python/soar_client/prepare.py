@@ -87,14 +87,18 @@ def voxel_mean_times(
 def _organized_crop(grid: np.ndarray, info: MapInfo | None) -> np.ndarray:
     """Empty the cells of an organized scan outside the useful range (its shape stays)."""
     g = np.array(grid, dtype=np.float32)
-    r = np.linalg.norm(g, axis=2)
+    g[_no_use(np.linalg.norm(g, axis=2), info)] = 0.0
+    return g
+
+
+def _no_use(r: np.ndarray, info: MapInfo | None) -> np.ndarray:
+    """Which ranges the map cannot use: no return (not finite), or outside its range."""
     bad = ~np.isfinite(r)
     if info is not None and info.min_range_m > 0:
         bad |= r < info.min_range_m
     if info is not None and info.max_range_m > 0:
         bad |= r > info.max_range_m
-    g[bad] = 0.0
-    return g
+    return bad
 
 
 def _flat_times(points: np.ndarray, times: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
@@ -239,12 +243,7 @@ def _sensor_query(
         raise CodecError(f"ranges of shape {r.shape} do not fit the sensor's {intr.beams} x {intr.columns}")
     # Crop on the range itself: within the beam origin's few centimetres of the distance
     # crop_range measures for clouds, and no pass over the points.
-    bad = ~np.isfinite(r)
-    if info is not None and info.min_range_m > 0:
-        bad |= r < info.min_range_m
-    if info is not None and info.max_range_m > 0:
-        bad |= r > info.max_range_m
-    r[bad] = 0.0
+    r[_no_use(r, info)] = 0.0
     t = None if times is None else np.asarray(times, dtype=np.float64)
     if t is not None and t.shape == (intr.columns,):
         payload = sensor.encode(r, column_times=t)  # one time per firing column

@@ -74,22 +74,12 @@ class LocalizeResult:
     def to_proto(self) -> pb.LocalizeResult:
         t, q = self.translation.tolist(), self.quaternion.tolist()
         msg = pb.LocalizeResult(
-            request_id=self.request_id,
-            map_id=self.map_id,
-            map_version=self.map_version,
-            success=self.success,
+            **{name: getattr(self, name) for name in _WIRE_FIELDS},
             pose=pb.Pose(tx=t[0], ty=t[1], tz=t[2], qw=q[0], qx=q[1], qy=q[2], qz=q[3]),
-            num_points=self.num_points,
-            num_correspondences=self.num_correspondences,
-            num_inliers=self.num_inliers,
-            inlier_ratio=self.inlier_ratio,
-            confidence=self.confidence,
             timings=pb.Timings(**self.timings.as_dict()),
             gravity_source=_to_proto(GRAVITY_SOURCES, self.gravity_source),
             status=_to_proto(STATUSES, self.status),
             mode=_to_proto(MODES, self.mode),
-            deskewed=self.deskewed,
-            points_dropped=self.points_dropped,
         )
         msg.pose.matrix.extend(self.pose.reshape(-1).tolist())
         return msg
@@ -191,6 +181,9 @@ STATUSES = {
     pb.LOCALIZATION_STATUS_FAILED: "failed",
 }
 MODES = {pb.LOCALIZATION_MODE_GLOBAL: "global", pb.LOCALIZATION_MODE_TRACKING: "tracking"}
+# The fields a LocalizeResult and its message share as they are, by the same names.
+_WIRE_FIELDS = ("request_id", "map_id", "map_version", "success", "num_points", "num_correspondences",
+                "num_inliers", "inlier_ratio", "confidence", "deskewed", "points_dropped")  # fmt: skip
 
 
 def _to_proto(names: Mapping[Any, str], name: str) -> Any:
@@ -212,18 +205,10 @@ def result_from_proto(
         pose[:3, 3] = t
     tm = msg.timings
     return LocalizeResult(
-        request_id=msg.request_id,
-        map_id=msg.map_id,
-        map_version=msg.map_version,
-        success=msg.success,
+        **{name: getattr(msg, name) for name in _WIRE_FIELDS},
         pose=pose,
         translation=t,
         quaternion=q,
-        num_points=msg.num_points,
-        num_correspondences=msg.num_correspondences,
-        num_inliers=msg.num_inliers,
-        inlier_ratio=msg.inlier_ratio,
-        confidence=msg.confidence,
         timings=Timings(**{name: getattr(tm, name) for name in Timings.__dataclass_fields__}),
         bytes_sent=bytes_sent,
         encoding=encoding,
@@ -231,26 +216,10 @@ def result_from_proto(
         gravity_source=GRAVITY_SOURCES.get(msg.gravity_source, ""),
         status=STATUSES.get(msg.status, ""),
         mode=MODES.get(msg.mode, ""),
-        deskewed=msg.deskewed,
-        points_dropped=msg.points_dropped,
     )
 
 
 def map_from_proto(msg: pb.MapInfo) -> MapInfo:
-    return MapInfo(
-        map_id=msg.map_id,
-        version=msg.version,
-        versions=tuple(msg.versions),
-        loaded=msg.loaded,
-        ready=msg.ready,
-        voxel_size_m=msg.voxel_size_m,
-        min_range_m=msg.min_range_m,
-        max_range_m=msg.max_range_m,
-        model_config=msg.model_config,
-        model_bytes=msg.model_bytes,
-        metrics=dict(msg.metrics),
-        min_points=msg.min_points,
-        max_points=msg.max_points,
-        confidence_threshold=msg.confidence_threshold,
-        tiles=max(1, msg.tiles),
-    )
+    same: dict[str, Any] = {name: getattr(msg, name) for name in MapInfo.__dataclass_fields__}
+    same.update(versions=tuple(msg.versions), metrics=dict(msg.metrics), tiles=max(1, msg.tiles))
+    return MapInfo(**same)

@@ -186,16 +186,9 @@ class ResumableStream:
                 if kind == "fail":
                     raise value
                 with self._cond:
+                    item, action = core.event(kind, attempt, value, time.monotonic())
                     if kind == "resp":
-                        item = core.receive(value, time.monotonic())
                         self._cond.notify_all()  # room for the feeder
-                        action = None
-                    elif kind == "end":
-                        item, action = None, core.stream_ended(attempt, value, time.monotonic())
-                    elif kind == "tick":
-                        item, action = None, core.tick(time.monotonic())
-                    else:
-                        item, action = None, None
                 if item is not None:
                     yield item
                 if isinstance(action, Fail):

@@ -7,7 +7,6 @@ from typing import Any
 
 from fastapi import APIRouter
 
-from soar_service.errors import ServiceError
 from soar_service.rest_deps import RegistryDep
 from soar_service.rest_models import MapInfoModel, MapListModel
 from soar_service.routers.responses import ERROR_RESPONSES
@@ -17,16 +16,7 @@ router = APIRouter(prefix="/v1/maps", tags=["maps"])
 
 @router.get("", response_model=MapListModel, summary="Every map in the store, loaded or not")
 async def list_maps(registry: RegistryDep) -> dict[str, Any]:
-    def collect() -> list[dict[str, Any]]:
-        out = []
-        for map_id in registry.map_ids():
-            try:
-                out.append(registry.info(map_id))
-            except ServiceError:
-                continue
-        return out
-
-    return {"maps": await asyncio.to_thread(collect)}
+    return {"maps": await asyncio.to_thread(registry.infos)}
 
 
 @router.get(

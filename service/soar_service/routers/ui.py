@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import asyncio
 import base64
-import contextlib
 import functools
 import logging
 import struct
@@ -22,7 +21,6 @@ from fastapi.responses import HTMLResponse
 from soar.geometry.surface import SurfaceLayer
 from soar.mapconfig import CellMapConfig
 from soar.package import read_manifest
-from soar_service.errors import ServiceError
 from soar_service.rest_deps import LocalizerDep, RegistryDep, SettingsDep
 
 router = APIRouter(prefix="/ui", tags=["ui"], include_in_schema=False)
@@ -39,14 +37,8 @@ async def page() -> HTMLResponse:
 
 @router.get("/maps")
 async def maps(registry: RegistryDep) -> dict[str, Any]:
-    def collect() -> list[dict[str, Any]]:
-        out = []
-        for map_id in registry.map_ids():
-            with contextlib.suppress(ServiceError):  # gone since the listing
-                out.append({k: v for k, v in registry.info(map_id).items() if k in SHOWN})
-        return out
-
-    return {"maps": await asyncio.to_thread(collect)}
+    infos = await asyncio.to_thread(registry.infos)
+    return {"maps": [{k: v for k, v in info.items() if k in SHOWN} for info in infos]}
 
 
 @router.get("/maps/{map_id}/top")

@@ -101,8 +101,7 @@ def pose_prior_from_header(value: str | None) -> PosePrior | None:
     parts = [p.strip() for p in value.split(";")]
     if len(parts) < 2 or len(parts) > 4:
         raise invalid("X-Pose-Prior must be x,y,z;sigma_m[;yaw_deg[;yaw_sigma_deg]]")
-    parts += [None] * (4 - len(parts))  # type: ignore[list-item]
-    return pose_prior_from_text(parts[0], parts[1], parts[2], parts[3])
+    return pose_prior_from_text(*parts)
 
 
 def _one_of(what: str, header: str, from_query: T | None, from_header: T | None) -> T | None:
