@@ -164,21 +164,29 @@ def test_a_cut_corrupt_or_oversized_capture_is_an_error(tmp_path: Path, monkeypa
         LivoxRecording(path, frame_s=0)
 
 
-def test_the_products_routes_open_a_livox_pcap(tmp_path: Path) -> None:
+def test_the_products_routes_open_a_livox_pcap(tmp_path: Path, monkeypatch) -> None:
     """`soar-client replay`, `soar localize --frame` and `soar map build --recording` (which
-    asks for a --trajectory: a pcap has no poses) all take a Livox capture."""
+    asks for a --trajectory: a pcap has no poses) all take a Livox capture, each frame with the
+    gravity its IMU packets read (here a sensor tilted 5 degrees about y)."""
     from soar.data.base import DatasetError
     from soar.data.recording import read_frame
     from soar.data.sequence import open_sequence
     from soar_client.replay import read_recording
 
+    tilt = np.radians(5.0)
+    monkeypatch.setitem(globals(), "IMU", struct.pack("<6f", 0.0, 0.0, 0.0, np.sin(tilt), 0.0, np.cos(tilt)))
+    down = -np.array([np.sin(tilt), 0.0, np.cos(tilt)])
     path, want = _capture(tmp_path / "mid360.pcap", "mid360-high")
     scans = read_recording(path)
     assert len(scans) == 3 and scans[1].pose is None
+    for s in scans:
+        np.testing.assert_allclose(s.gravity, down, atol=1e-6)
+    np.testing.assert_allclose(read_frame(path, 1).gravity, down, atol=1e-6)
     np.testing.assert_allclose(scans[1].points, want[1][1], atol=1e-5)
     np.testing.assert_array_equal(read_frame(path, 2).points, scans[2].points)
     with pytest.raises(DatasetError, match=r"Livox pcap has no poses.*--trajectory"):
         open_sequence(path)
     seq = open_sequence(path, need_poses=False)
     assert len(seq.timestamps) == 3 and seq.sensor == {"format": "livox"}
+    np.testing.assert_allclose(seq.gravity, np.tile(down, (3, 1)), atol=1e-6)
     np.testing.assert_array_equal(seq.load_points(0), scans[0].points)

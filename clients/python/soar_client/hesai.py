@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from soar_client.codec_bits import DecodedScan
-from soar_client.udp_pcap import RecordingError, payloads, rotations, sniff
+from soar_client.udp_pcap import PcapRecording, RecordingError, payloads, rotations, sniff
 
 __all__ = ["HesaiRecording", "RecordingError", "is_hesai_pcap"]
 
@@ -63,7 +63,7 @@ def _decode(p: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     return body["az"] / 100.0, xyz, t0 + usec * 1e-6 + delay_ns * 1e-9, keep
 
 
-class HesaiRecording:
+class HesaiRecording(PcapRecording):
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         if not is_hesai_pcap(self.path):

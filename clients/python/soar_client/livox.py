@@ -6,8 +6,9 @@ RawPoint), Livox-SDK2 08f523c9 livox_lidar_def.h (LivoxLidarEthernetPacket, -Car
 -DoubleEchoRawPoint); times as livox_ros_driver 3d240d56 (lds.h, lddc.cpp: firing i at timestamp + i
 intervals, SDK1's 4,167 ns Horizon/Tele/Avia or 10,000 Mid-40/70: here the nearer the packet spacing) and
 livox_ros_driver2 13eb05e4 pub_handler.cpp (time_interval x 100 ns / dot_num; length: the packet's size).
-SDK1: version 5 (lds_lvx.cpp) and a data type's size; SDK2: version 0 and the header's length; IMU packets
-skipped, spherical not read; one sensor a capture; a clock going back (SDK1 PPS: each s) ends a frame."""
+SDK1: version 5 (lds_lvx.cpp) and a data type's size; SDK2: version 0 and the header's length; a frame's
+gravity from its IMU packets (``gravity_at``); spherical not read; one sensor a capture; a clock going
+back (SDK1 PPS: each s) ends a frame."""
 
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from soar_client.codec_bits import DecodedScan
-from soar_client.udp_pcap import RecordingError, payloads, sniff
+from soar_client.udp_pcap import PcapRecording, RecordingError, payloads, sniff
 
 __all__ = ["LivoxRecording", "RecordingError", "is_livox_pcap"]
 
@@ -31,8 +32,9 @@ MAX_POINTS = 2_000_000  # held a frame (Avia's triple return is 72,000 a 0.1 s)
 Packet = tuple[int, int, np.ndarray, np.ndarray, int]  # timestamp ns, records, xyz, their records, interval
 
 
-def _decode(p: bytes) -> Packet | str | None:
-    """A point packet, None for an IMU packet or another payload, or why it is inconsistent."""
+def _decode(p: bytes) -> Packet | np.ndarray | str | None:
+    """A point packet, an IMU packet's acceleration, None for another payload, or why it is
+    inconsistent."""
     if p[:1] == b"\x05" and len(p) in _SIZES1:
         kind, head, table = p[9], 18, SDK1
     elif len(p) >= 36 and p[0] == 0 and struct.unpack_from("<H", p, 1)[0] == len(p):
@@ -44,8 +46,8 @@ def _decode(p: bytes) -> Packet | str | None:
     size, n, echoes = table[kind]
     if len(p) != head + (n := n or struct.unpack_from("<H", p, 5)[0]) * size:
         return f"{len(p)} bytes for {n} points of data type {kind}"
-    if not echoes:
-        return None
+    if not echoes:  # IMU: gyro x, y, z, then acceleration x, y, z (g, the LiDAR's axes)
+        return np.frombuffer(p, "<f4", 3, head + 12).astype(np.float64)
     ts = struct.unpack_from("<Q", p, head - 8)[0]
     if head == 18 and p[8] == 3:  # PPS+GPS: UTC year, month, day, hour, then microseconds in the hour
         ts = (p[13] * 3_600_000_000 + struct.unpack_from("<I", p, 14)[0]) * 1000
@@ -62,9 +64,10 @@ def is_livox_pcap(path: str | Path) -> bool:
     return sniff(path, lambda p: isinstance(_decode(p), tuple))
 
 
-class LivoxRecording:
+class LivoxRecording(PcapRecording):
     def __init__(self, path: str | Path, frame_s: float = 0.1) -> None:
         self.path, self.frame_ns = Path(path), round(frame_s * 1e9)
+        self._down: dict[float, np.ndarray] = {}
         if self.frame_ns <= 0:
             raise ValueError(f"frame_s {frame_s} is not a positive time")
         if not is_livox_pcap(self.path):
@@ -73,20 +76,34 @@ class LivoxRecording:
     def frames(self) -> Iterator[tuple[float, DecodedScan]]:
         """(first packet's host time, points and times) of each frame a later packet ends; not the last."""
         held: list[tuple[float, Packet]] = []
+        acc = np.zeros(4)  # the frame's IMU readings summed, and their count
         t0 = count = 0
         for k, (host, p) in enumerate(payloads(self.path)):
             if isinstance(got := _decode(p), str):
                 raise RecordingError(f"{self.path}: packet {k} is not Livox point data ({got})")
-            if got is None:
-                continue  # an IMU packet or another payload
+            if got is None or isinstance(got, np.ndarray):
+                acc += 0 if got is None else np.append(got, 1)  # another payload, or the IMU's
+                continue
             if not held or not 0 <= got[0] - t0 < self.frame_ns:  # a new frame, on a grid while in time
                 if count:
-                    yield _frame(held)
-                held, count = [], 0
+                    yield self._gravity(_frame(held), acc)
+                held, acc, count = [], np.zeros(4), 0
                 t0 = t0 + self.frame_ns if self.frame_ns <= got[0] - t0 < 2 * self.frame_ns else got[0]
             held.append((host, got))
             if (count := count + len(got[2])) > MAX_POINTS:
                 raise RecordingError(f"{self.path}: more than {MAX_POINTS:,} points in a frame (packet {k})")
+
+    def _gravity(self, frame: tuple[float, DecodedScan], acc: np.ndarray) -> tuple[float, DecodedScan]:
+        """Keep the frame's down (``gravity_at``): its IMU's mean specific force, reversed."""
+        mean = acc[:3] / max(acc[3], 1)
+        if np.linalg.norm(mean) > 0.5:  # g: a sensor at rest or in level flight reads about 1
+            self._down[frame[0]] = -mean / np.linalg.norm(mean)
+        return frame
+
+    def gravity_at(self, stamp: float) -> np.ndarray | None:
+        """Down (unit, sensor frame) from the IMU packets of the frame stamped ``stamp`` (once
+        ``frames`` has yielded it); None without them."""
+        return self._down.get(stamp)
 
 
 def _frame(held: list[tuple[float, Packet]]) -> tuple[float, DecodedScan]:

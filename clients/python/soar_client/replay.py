@@ -80,6 +80,10 @@ def read_native(folder: Path) -> list[RecordedScan]:
     return out
 
 
+def _down(g: np.ndarray | None) -> tuple[float, float, float] | None:
+    return None if g is None else (float(g[0]), float(g[1]), float(g[2]))
+
+
 def read_recording(path: Path, topic: str | None = None, metadata: Path | None = None) -> list[RecordedScan]:
     """A native folder (``read_native``), a ROS bag (``.bag``, ``.db3``, ``.mcap``, a ROS 2 bag
     folder; ``topic``: its cloud topic) or an Ouster ``.pcap``/``.osf`` (``metadata``: its
@@ -100,8 +104,7 @@ def read_recording(path: Path, topic: str | None = None, metadata: Path | None =
         poses = bag.poses()
         scans = []
         for b in bag.frames():
-            g = None if b.gravity is None else (float(b.gravity[0]), float(b.gravity[1]), float(b.gravity[2]))
-            pose = None if poses is None else poses[b.index]
+            pose, g = None if poses is None else poses[b.index], _down(b.gravity)
             scans.append(
                 RecordedScan(
                     f"{b.index:06d}", b.timestamp, b.scan.points, pose, g, 1.0, bag.intrinsics, b.ranges
@@ -109,8 +112,11 @@ def read_recording(path: Path, topic: str | None = None, metadata: Path | None =
             )
         return scans
     if suffix == ".pcap" and (vendor := vendor_reader(path)) is not None:
-        frames = enumerate(vendor(path).frames())
-        return [RecordedScan(f"{i:06d}", t, scan.points, None, None) for i, (t, scan) in frames]
+        reader = vendor(path)
+        frames = enumerate(reader.frames())
+        return [
+            RecordedScan(f"{i:06d}", t, s.points, None, _down(reader.gravity_at(t))) for i, (t, s) in frames
+        ]
     if suffix in (".pcap", ".osf"):
         from soar_client.ouster import OusterRecording
 
@@ -122,7 +128,7 @@ def read_recording(path: Path, topic: str | None = None, metadata: Path | None =
             if table is not None and f.index < len(table) and table.shape[1] == 12:
                 pose = np.eye(4)
                 pose[:3, :4] = table[f.index].reshape(3, 4)
-            g = None if f.gravity is None else (float(f.gravity[0]), float(f.gravity[1]), float(f.gravity[2]))
+            g = _down(f.gravity)
             r = f.ranges if f.ranges2 is None else None  # sensor-range carries one return
             scans.append(
                 RecordedScan(f"{f.index:06d}", f.timestamp, f.points(), pose, g, 1.0, f.intrinsics, r)

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from soar_client.codec_bits import DecodedScan
-from soar_client.udp_pcap import RecordingError, payloads, rotations, sniff
+from soar_client.udp_pcap import PcapRecording, RecordingError, payloads, rotations, sniff
 
 __all__ = ["RecordingError", "RoboSenseRecording", "is_robosense_pcap"]
 
@@ -44,7 +44,7 @@ def is_robosense_pcap(path: str | Path) -> bool:
     return sniff(path, _is_msop)
 
 
-class RoboSenseRecording:
+class RoboSenseRecording(PcapRecording):
     def __init__(self, path: str | Path) -> None:
         self.path, msop, difop = Path(path), b"", b""
         if not is_robosense_pcap(self.path):

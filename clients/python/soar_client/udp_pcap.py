@@ -54,6 +54,14 @@ def sniff(path: str | Path, is_data: Callable[[bytes], bool]) -> bool:
     return False
 
 
+class PcapRecording:
+    """What every vendor reader gives beside ``frames()``: a frame's gravity, where the sensor
+    sends its IMU's packets (Livox); None for the spinners, which have none."""
+
+    def gravity_at(self, stamp: float) -> np.ndarray | None:
+        return None
+
+
 Firing = tuple[float, float, np.ndarray, np.ndarray]  # host time, azimuth deg, points (L, 3), times (L,)
 
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from soar_client.codec_bits import DecodedScan
-from soar_client.udp_pcap import RecordingError, sniff
+from soar_client.udp_pcap import PcapRecording, RecordingError, sniff
 
 __all__ = ["RecordingError", "VelodyneRecording", "is_velodyne_pcap"]
 
@@ -25,7 +25,7 @@ def is_velodyne_pcap(path: str | Path) -> bool:
     return sniff(path, lambda p: len(p) == DATA_PAYLOAD)
 
 
-class VelodyneRecording:
+class VelodyneRecording(PcapRecording):
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         if not is_velodyne_pcap(self.path):

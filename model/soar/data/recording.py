@@ -76,9 +76,10 @@ def read_frame(path: str | Path, index: int = 0, topic: str | None = None) -> Re
 
     with _reading():
         if (vendor := vendor_reader(p)) is not None:
-            for i, (stamp, scan) in enumerate(vendor(p).frames()):
+            reader = vendor(p)
+            for i, (stamp, scan) in enumerate(reader.frames()):
                 if i == index:
-                    return RecordedFrame(scan.points, scan.times, stamp, None)
+                    return RecordedFrame(scan.points, scan.times, stamp, reader.gravity_at(stamp))
             raise DatasetError(f"{p}: no frame {index}")
         if p.suffix.lower() not in OUSTER_SUFFIXES:
             b = BagRecording(p, cloud_topic=topic or BAG_TOPIC.get()).frame(index)
@@ -187,7 +188,9 @@ class PcapSequence(Sequence):
         with _reading():
             self.recording = reader(self.path)
             self.timestamps = np.array([stamp for stamp, _ in self.recording.frames()])
-        self.poses, self.gravity = _no_poses(len(self.timestamps)), None
+        self.poses = _no_poses(len(self.timestamps))
+        grav = [self.recording.gravity_at(float(s)) for s in self.timestamps]  # Livox's IMU packets
+        self.gravity = np.stack(grav) if grav and all(g is not None for g in grav) else None
         self.sensor = {"format": reader.__name__.removesuffix("Recording").lower()}
         self._cursor: Any = None
         self._next = 0
