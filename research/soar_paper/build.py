@@ -58,13 +58,24 @@ def package_checkpoint(
     from soar.package import write_map_package
     from soar.pose import Confidence, RansacParams
     from soar_paper.evaluate import correspondence_frame
+    from soar_paper.export import export_map
     from soar_paper.maps import NetworkMap
 
     net = ckpt.build_model()
     sensor: dict[str, Any] = {}  # the draft's; the package gets the data set's sensor below
     with tempfile.TemporaryDirectory() as tmp:
-        with Phase(timings, "export"):
-            draft_dir = _export_draft(net, ckpt, map_id, config_name, sensor, training, Path(tmp))
+        with Phase(timings, "export"):  # ONNX, checked against torch, in a draft package
+            draft_dir, exported = export_map(
+                net,
+                ckpt.geometry_config,
+                ckpt.scene_centre,
+                Path(tmp),
+                map_id,
+                config_name=config_name,
+                sensor=sensor,
+                training=training or {},
+            )
+            typer.echo(f"ONNX parity vs torch: max |diff| {exported.parity_max_abs_m:.2e} m", err=True)
         model = NetworkMap(draft_dir)
         frame_fn = correspondence_frame("own", RansacParams())
         confidence = Confidence()
@@ -90,32 +101,6 @@ def package_checkpoint(
             )
             path = write_map_package(store, manifest, draft_dir / "model.onnx", version=version)
     return path, summary
-
-
-def _export_draft(
-    net: Any,
-    ckpt: Any,
-    map_id: str,
-    config_name: str,
-    sensor: dict[str, Any],
-    training: dict[str, Any] | None,
-    tmp: Path,
-) -> Path:
-    """The checkpoint's network ``net`` as ONNX, checked against torch, in a draft package under ``tmp``."""
-    from soar_paper.export import export_map
-
-    draft_dir, result = export_map(
-        net,
-        ckpt.geometry_config,
-        ckpt.scene_centre,
-        tmp,
-        map_id,
-        config_name=config_name,
-        sensor=sensor,
-        training=training or {},
-    )
-    typer.echo(f"ONNX parity vs torch: max |diff| {result.parity_max_abs_m:.2e} m", err=True)
-    return draft_dir
 
 
 def _fit_confidence(

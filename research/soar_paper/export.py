@@ -19,6 +19,7 @@ import torch
 from soar.data.samples import synthetic_scan
 from soar.package import SCHEMA_VERSION, new_version, write_map_package
 from soar_paper.geometry import GeometryConfig, preprocess
+from soar_paper.nn.predict import to_tensors
 
 OPSET = 17
 __all__ = ["export_map", "export_onnx", "onnx_parity", "synthetic_scan"]
@@ -34,10 +35,6 @@ class _PositionalInputs(torch.nn.Module):
 
     def forward(self, *tensors: torch.Tensor) -> torch.Tensor:
         return self.net(dict(zip(self.names, tensors, strict=True)))
-
-
-def _to_tensors(arrays: dict[str, np.ndarray], names: list[str]) -> tuple[torch.Tensor, ...]:
-    return tuple(torch.from_numpy(np.ascontiguousarray(arrays[n])) for n in names)
 
 
 def _dynamic_axes(a: dict[str, np.ndarray], b: dict[str, np.ndarray], names: list[str]) -> dict:
@@ -75,7 +72,7 @@ def export_onnx(
     with torch.no_grad():
         torch.onnx.export(
             wrapper,
-            _to_tensors(large, names),
+            tuple(to_tensors(large, names).values()),
             str(out_path),
             input_names=names,
             output_names=["offsets"],
@@ -95,7 +92,7 @@ def onnx_parity(net: torch.nn.Module, onnx_path: Path, arrays: dict[str, np.ndar
 
     names = list(net.input_names)
     with torch.no_grad():
-        ref = net(dict(zip(names, _to_tensors(arrays, names), strict=True))).numpy()
+        ref = net(to_tensors(arrays, names)).numpy()
     sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
     (got,) = sess.run(["offsets"], {n: arrays[n] for n in names})
     return float(np.max(np.abs(ref.astype(np.float64) - got.astype(np.float64))))
@@ -109,19 +106,14 @@ def build_manifest(
     scene_centre: np.ndarray,
     config_name: str,
     input_names: list[str],
-    ransac: dict[str, Any] | None = None,
-    confidence: dict[str, Any] | None = None,
     sensor: dict[str, Any] | None = None,
     training: dict[str, Any] | None = None,
-    metrics: dict[str, Any] | None = None,
-    limits: dict[str, int] | None = None,
-    extra: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     from datetime import UTC, datetime
 
     from soar.pose import Confidence, RansacParams
 
-    manifest = {
+    return {
         "schema_version": SCHEMA_VERSION,
         "method": "network",
         "map_id": map_id,
@@ -138,16 +130,13 @@ def build_manifest(
         },
         "geometry": geometry.to_dict(),
         "scene_centre": [float(c) for c in np.asarray(scene_centre, dtype=np.float64)],
-        "ransac": ransac if ransac is not None else RansacParams().to_dict(),
-        "confidence": confidence if confidence is not None else Confidence().to_dict(),
+        "ransac": RansacParams().to_dict(),
+        "confidence": Confidence().to_dict(),
         "sensor": sensor or {},
-        "limits": limits or {"min_points": 100, "max_points": 400_000},
+        "limits": {"min_points": 100, "max_points": 400_000},
         "training": training or {},
-        "metrics": metrics or {},
+        "metrics": {},
     }
-    if extra:
-        manifest.update(extra)
-    return manifest
 
 
 def export_map(

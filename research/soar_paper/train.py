@@ -122,27 +122,6 @@ def world_targets(coarse_xyz: np.ndarray, pose: np.ndarray, centre: np.ndarray) 
     return coarse_xyz @ pose[:3, :3].T + pose[:3, 3] - centre
 
 
-def augment(
-    points: np.ndarray,
-    pose: np.ndarray,
-    rng: np.random.Generator,
-    dropout: float,
-    jitter: float,
-    min_points: int = 16,
-) -> tuple[np.ndarray, np.ndarray]:
-    """A random yaw about the sensor's vertical axis folded into the pose, point dropout and
-    jitter: (float32 points, new pose) of the same world points, so targets computed from the
-    new pose stay exact. Shared by full training, encoder pretraining and the feature buffer."""
-    rot = yaw_matrix(rng.uniform(-math.pi, math.pi))
-    keep = rng.random(len(points)) >= dropout
-    if keep.sum() < min_points:
-        keep[:] = True
-    pts = points[keep].astype(np.float64) @ rot.T + rng.normal(0.0, jitter, (int(keep.sum()), 3))
-    new_pose = pose.copy()
-    new_pose[:3, :3] = pose[:3, :3] @ rot.T  # R p = (R rot^T)(rot p): same world points
-    return pts.astype(np.float32), new_pose
-
-
 class SampleMaker:
     """Frame i -> (network inputs, target offsets); clean frames come from the per-frame cache."""
 
@@ -173,11 +152,18 @@ class SampleMaker:
     def augmented(
         self, i: int, rng: np.random.Generator, dropout: float, jitter: float
     ) -> tuple[dict, np.ndarray, np.ndarray]:
-        """``augment`` of frame i; the geometry is recomputed, so targets stay exact for the new
-        coarse points."""
+        """Frame i with a random yaw about the sensor's vertical axis folded into the pose, point
+        dropout and jitter; the geometry is recomputed from those points, so targets computed from
+        the new pose stay exact for the new coarse points."""
         points, pose = self.source.load(i)
-        pts, new_pose = augment(points, pose, rng, dropout, jitter, self.geom.min_points)
-        geo = preprocess(pts, self.geom)
+        rot = yaw_matrix(rng.uniform(-math.pi, math.pi))
+        keep = rng.random(len(points)) >= dropout
+        if keep.sum() < self.geom.min_points:
+            keep[:] = True
+        pts = points[keep].astype(np.float64) @ rot.T + rng.normal(0.0, jitter, (int(keep.sum()), 3))
+        new_pose = pose.copy()
+        new_pose[:3, :3] = pose[:3, :3] @ rot.T  # R p = (R rot^T)(rot p): same world points
+        geo = preprocess(pts.astype(np.float32), self.geom)
         return geo.as_arrays(), geo.coarse_xyz, new_pose
 
 
@@ -197,21 +183,12 @@ def l1_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return (pred - target).abs().sum(dim=-1).mean()
 
 
-class Schedule(Protocol):
-    """What the learning-rate schedule reads from a training run's options."""
-
-    lr: float
-    warmup_steps: int
-    steps: int | None
-    minutes: float | None
-
-
-def budget_spent(opts: Schedule, step: int, elapsed_s: float) -> bool:
+def budget_spent(opts: TrainOptions, step: int, elapsed_s: float) -> bool:
     """Whether a run has used up its step or time budget (whichever is given)."""
     return bool((opts.steps and step >= opts.steps) or (opts.minutes and elapsed_s >= 60.0 * opts.minutes))
 
 
-def lr_at(opts: Schedule, step: int, elapsed_s: float) -> float:
+def lr_at(opts: TrainOptions, step: int, elapsed_s: float) -> float:
     """Linear warm-up, then cosine decay over whichever budget (steps or minutes) runs out first."""
     frac = 0.0
     if opts.steps:
@@ -220,12 +197,6 @@ def lr_at(opts: Schedule, step: int, elapsed_s: float) -> float:
         frac = max(frac, elapsed_s / (60.0 * opts.minutes))
     warm = min(1.0, (step + 1) / max(opts.warmup_steps, 1))
     return opts.lr * warm * 0.5 * (1.0 + math.cos(math.pi * min(frac, 1.0)))
-
-
-def _dist_info() -> tuple[int, int]:
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
-    return world, rank
 
 
 def train(
@@ -314,7 +285,8 @@ class _Run:
         out: Path,
         resume: bool,
     ) -> _Run:
-        world, rank = _dist_info()
+        world = int(os.environ.get("WORLD_SIZE", "1"))
+        rank = int(os.environ.get("RANK", "0"))
         device = _device(world)
         maker = SampleMaker(source, geom_cfg, opts.cache_dir)
         ckpt_path = out / "last.pt"
@@ -383,18 +355,19 @@ class _Run:
         return float(loss.detach())
 
     def save(self, elapsed: float) -> None:
-        _save(
-            self.ckpt_path,
-            self.net,
+        extra = {"elapsed_s": elapsed, "options": asdict(self.opts)}
+        ckpt = Checkpoint(
             self.model_cfg,
             self.geom_cfg,
             self.centre,
             self.scale,
+            self.net.state_dict(),
             self.step,
-            self.optim,
-            self.opts,
-            elapsed,
+            self.optim.state_dict(),
+            None,
+            extra,
         )
+        save_checkpoint(self.ckpt_path, ckpt)
 
     def summary(self, elapsed: float) -> dict[str, Any]:
         return {
@@ -462,24 +435,3 @@ def _network(
             net, device_ids=[device.index] if device.type == "cuda" else None
         )
     return net, optim, model
-
-
-def _save(
-    path: Path,
-    net: SoarNet,
-    model_cfg: ModelConfig,
-    geom_cfg: GeometryConfig,
-    centre: np.ndarray,
-    scale: float,
-    step: int,
-    optim: torch.optim.Optimizer,
-    opts: TrainOptions,
-    elapsed: float,
-) -> None:
-    extra = {"elapsed_s": elapsed, "options": asdict(opts)}
-    save_checkpoint(
-        path,
-        Checkpoint(
-            model_cfg, geom_cfg, centre, scale, net.state_dict(), step, optim.state_dict(), None, extra
-        ),
-    )

@@ -89,11 +89,11 @@ def voxel_centroids(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.nd
     return means, counts
 
 
-def _subsample(n: int, cap: int) -> np.ndarray | None:
-    """A deterministic, spatially even subset of ``cap`` of ``n`` key-ordered items (None: keep all)."""
-    if n <= cap:
-        return None
-    return np.unique(np.linspace(0, n - 1, cap).round().astype(np.int64))
+def _capped(items: np.ndarray, cap: int) -> np.ndarray:
+    """A deterministic, spatially even subset of at most ``cap`` of the key-ordered ``items``."""
+    if len(items) <= cap:
+        return items
+    return items[np.unique(np.linspace(0, len(items) - 1, cap).round().astype(np.int64))]
 
 
 @lru_cache(maxsize=8)
@@ -220,14 +220,8 @@ def level(points: np.ndarray, down: np.ndarray | None) -> tuple[np.ndarray, np.n
 
 def describe_levelled(levelled: np.ndarray, cfg: DescriptorConfig) -> tuple[np.ndarray, np.ndarray, int]:
     """Levelled points -> (anchors (A, 3), descriptors (A, dim), neighbour count)."""
-    nbr, _ = voxel_centroids(levelled, cfg.neighbour_voxel)
-    keep = _subsample(len(nbr), cfg.max_neighbours)
-    if keep is not None:
-        nbr = nbr[keep]
-    anchors, _ = voxel_centroids(nbr, cfg.anchor_voxel)
-    keep = _subsample(len(anchors), cfg.max_anchors)
-    if keep is not None:
-        anchors = anchors[keep]
+    nbr = _capped(voxel_centroids(levelled, cfg.neighbour_voxel)[0], cfg.max_neighbours)
+    anchors = _capped(voxel_centroids(nbr, cfg.anchor_voxel)[0], cfg.max_anchors)
     if len(anchors) < cfg.min_anchors:
         raise ValueError(
             f"the scan gives {len(anchors)} anchors at {cfg.anchor_voxel} m; "

@@ -36,6 +36,12 @@ def voxel_keys(ijk: np.ndarray) -> np.ndarray:
     return (u[:, 0] << (2 * KEY_BITS)) | (u[:, 1] << KEY_BITS) | u[:, 2]
 
 
+def _index_of(keys: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """Index of each key ``k`` in the sorted ``keys``, -1 where absent."""
+    pos = np.minimum(np.searchsorted(keys, k), len(keys) - 1)
+    return np.where(keys[pos] == k, pos, -1)
+
+
 HASH = np.uint64(0x9E3779B97F4A7C15)  # Fibonacci hashing: the golden ratio's 64-bit fraction
 
 
@@ -78,9 +84,7 @@ class SurfaceLayer:
         if cached is None:
             cached = np.full((len(self.keys), 6), -1, dtype=np.int32)
             for j, off in enumerate(FACES):
-                k = voxel_keys(self.ijk.astype(np.int64) + off)
-                pos = np.minimum(np.searchsorted(self.keys, k), len(self.keys) - 1)
-                cached[:, j] = np.where(self.keys[pos] == k, pos, -1)
+                cached[:, j] = _index_of(self.keys, voxel_keys(self.ijk.astype(np.int64) + off))
             self._faces = cached
         return cached
 
@@ -98,11 +102,7 @@ class SurfaceLayer:
 
     def lookup(self, points: np.ndarray) -> np.ndarray:
         """Index of the voxel holding each point (relative to the scene centre), -1 where empty."""
-        ijk = np.floor(points / self.voxel).astype(np.int64)
-        k = voxel_keys(ijk)
-        pos = np.searchsorted(self.keys, k)
-        pos = np.minimum(pos, len(self.keys) - 1)
-        return np.where(self.keys[pos] == k, pos, -1)
+        return _index_of(self.keys, voxel_keys(np.floor(points / self.voxel).astype(np.int64)))
 
     def nbytes(self) -> int:
         buf = io.BytesIO()
@@ -221,9 +221,8 @@ def build_surface(points: np.ndarray, voxel: float = 1.0, min_points: int = 2) -
             for dz in (-1, 0, 1):
                 if dx == dy == dz == 0:
                     continue
-                k = voxel_keys(vox_ijk + np.array([dx, dy, dz]))
-                pos = np.minimum(np.searchsorted(uniq, k), len(uniq) - 1)
-                hit = uniq[pos] == k
+                pos = _index_of(uniq, voxel_keys(vox_ijk + np.array([dx, dy, dz])))
+                hit = pos >= 0
                 n_s[hit] += counts[pos[hit]]
                 s1[hit] += m1[pos[hit]]
                 s2[hit] += m2[pos[hit]]

@@ -89,7 +89,8 @@ def _score(r: np.ndarray, t: np.ndarray, src_t: np.ndarray, dst_t: np.ndarray, t
     return counts, sse
 
 
-def _residuals2(pose: np.ndarray, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+def squared_residuals(pose: np.ndarray, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """Squared residuals ||R src + t - dst||^2 (M,) of a pose on correspondences."""
     diff = src @ pose[:3, :3].T + pose[:3, 3] - dst
     return np.einsum("mi,mi->m", diff, diff)
 
@@ -168,7 +169,7 @@ def _refit(pose: np.ndarray, src: np.ndarray, dst: np.ndarray, params: RansacPar
     """Least squares on the inliers beats the minimal sample: refits, each kept while it holds 98 %
     of the most inliers any kept fit had (small losses must not add up). (pose, d2, mask)."""
     thr2 = params.inlier_threshold**2
-    d2 = _residuals2(pose, src, dst)
+    d2 = squared_residuals(pose, src, dst)
     mask = d2 < thr2
     most = int(mask.sum())
     stats["refits"] = 0.0
@@ -176,7 +177,7 @@ def _refit(pose: np.ndarray, src: np.ndarray, dst: np.ndarray, params: RansacPar
         if mask.sum() < SAMPLE_SIZE:
             break
         cand = kabsch(src[mask], dst[mask])
-        cd2 = _residuals2(cand, src, dst)
+        cd2 = squared_residuals(cand, src, dst)
         cmask = cd2 < thr2
         if cmask.sum() < 0.98 * most:
             break
@@ -213,7 +214,7 @@ def solve_pose(src, dst, params: RansacParams = RansacParams(), seed: int = 0) -
     pose = np.eye(4)
     pose[:3, :3], pose[:3, 3] = hyp.r[ib], positions[ib]
     pose, d2, mask = _refit(pose, src, dst, params, stats)
-    stats.update(support_stats(src, dst, mask, np.sqrt(d2), params.inlier_threshold))
+    stats.update(support_stats(src, mask, np.sqrt(d2), params.inlier_threshold))
     reason = judge(stats, params.min_inliers)
     if reason:
         return failure(m, reason, stats)

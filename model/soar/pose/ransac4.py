@@ -24,7 +24,7 @@ import numpy as np
 from soar.jit import njit
 from soar.manifest_params import ManifestParams
 from soar.pose.params import PoseResult, failure, solved
-from soar.pose.support import runner_up_ratio, spread
+from soar.pose.support import runner_up_ratio, support_stats
 
 
 @dataclass(frozen=True)
@@ -283,25 +283,13 @@ def solve_pose_4dof(
     stats["hypothesis_inliers"] = float(found.best_n)
     yaw_b, t_b, mask, pick, res = _polish(sc, dc, found.best[0], found.best[1], params)
     n_in = int(mask.sum())
-    sp = spread(src[mask]) if n_in >= 2 else np.zeros(3)
-    stats.update(
-        {
-            "num_inliers": float(n_in),
-            "num_correspondences": float(m),
-            "inlier_ratio": n_in / m,
-            "residual_mean": float(res[mask].mean()) if n_in else float("nan"),
-            "residual_median": float(np.median(res[mask])) if n_in else float("nan"),
-            "spread_min": float(sp[0]),
-            "spread_mid": float(sp[1]),
-            "spread_max": float(sp[2]),
-            "yaw_deg": math.degrees(yaw_b),
-        }
-    )
+    stats.update(support_stats(src, mask, res, None))  # the yaw's degeneracy: the spread below
+    stats["yaw_deg"] = math.degrees(yaw_b)
     pose = np.eye(4)
     pose[:3, :3] = yaw_matrix(np.array(yaw_b))
     pose[:3, 3] = t_b + mu_d - pose[:3, :3] @ mu_s
     if n_in < params.min_inliers:
         return failure(m, f"too few inliers ({n_in} < {params.min_inliers})", stats)
-    if sp[1] < params.inlier_threshold:
+    if stats["spread_mid"] < params.inlier_threshold:
         return failure(m, "the inliers lie along one line: the yaw is undetermined", stats)
     return solved(pose, mask, stats, chosen=pick)

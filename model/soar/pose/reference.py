@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from soar.pose.params import PoseResult, RansacParams, failure
-from soar.pose.ransac import validate
-from soar.pose.support import judge, residuals, support_stats
+from soar.pose.params import PoseResult, RansacParams, failure, solved
+from soar.pose.ransac import squared_residuals, validate
+from soar.pose.support import judge, support_stats
 
 
 def solve_pose_open3d(src, dst, params: RansacParams = RansacParams(), seed: int = 0) -> PoseResult:
@@ -46,14 +46,13 @@ def solve_pose_open3d(src, dst, params: RansacParams = RansacParams(), seed: int
         reg.RANSACConvergenceCriteria(params.max_iterations, params.confidence),
     )
     pose = np.asarray(out.transformation, dtype=np.float64).copy()
-    res = residuals(pose, src, dst)
+    res = np.sqrt(squared_residuals(pose, src, dst))
     mask = res < params.inlier_threshold
     stats: dict = {"iterations": float("nan"), "runner_up_ratio": float("nan"), "fitness": float(out.fitness)}
-    stats.update(support_stats(src, dst, mask, res, params.inlier_threshold))
+    stats.update(support_stats(src, mask, res, params.inlier_threshold))
     if out.fitness <= 0.0:
         return failure(m, "no sample passed the edge-length and distance checks", stats)
     reason = judge(stats, params.min_inliers)
     if reason:
         return failure(m, reason, stats)
-    n_in = int(mask.sum())
-    return PoseResult(True, pose, mask, n_in, m, n_in / m, {"reason": "", **stats})
+    return solved(pose, mask, stats)

@@ -41,12 +41,6 @@ def runner_up_ratio(
     return float(counts[far].max() / counts[best])
 
 
-def residuals(pose: np.ndarray, src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """Euclidean residuals ||R src + t - dst|| (M,) of a pose on correspondences."""
-    diff = src @ pose[:3, :3].T + pose[:3, 3] - dst
-    return np.sqrt(np.einsum("mi,mi->m", diff, diff))
-
-
 def off_line_count(points: np.ndarray, threshold: float) -> int:
     """Points farther than ``threshold`` from their principal line: only these fix the roll about it."""
     if len(points) < 3:
@@ -58,13 +52,14 @@ def off_line_count(points: np.ndarray, threshold: float) -> int:
 
 
 def support_stats(
-    src: np.ndarray, dst: np.ndarray, mask: np.ndarray, res: np.ndarray, threshold: float
+    src: np.ndarray, mask: np.ndarray, res: np.ndarray, off_line_threshold: float | None
 ) -> dict[str, float]:
-    """Inlier count, ratio, residuals and spatial spread (sensor frame) of a pose's inliers."""
+    """Inlier count, ratio, residuals and spatial spread (sensor frame) of a pose's inliers, and
+    given a threshold, how many of them lie off their principal line (what ``judge`` reads)."""
     n_in = int(mask.sum())
     sp = spread(src[mask])
     inl = res[mask]
-    return {
+    stats = {
         "num_inliers": float(n_in),
         "num_correspondences": float(len(src)),
         "inlier_ratio": n_in / max(len(src), 1),
@@ -73,8 +68,10 @@ def support_stats(
         "spread_min": float(sp[0]),
         "spread_mid": float(sp[1]),
         "spread_max": float(sp[2]),
-        "off_line_inliers": float(off_line_count(src[mask], threshold)),
     }
+    if off_line_threshold is not None:
+        stats["off_line_inliers"] = float(off_line_count(src[mask], off_line_threshold))
+    return stats
 
 
 def judge(stats: dict, min_inliers: int) -> str:

@@ -53,15 +53,8 @@ def save_checkpoint(path: str | Path, ckpt: Checkpoint) -> None:
         "scheduler": ckpt.scheduler,
         "extra": ckpt.extra,
     }
-    save_atomic(blob, path)
-
-
-def save_atomic(obj: Any, path: str | Path) -> None:
-    """torch.save to a temporary file beside ``path``, then rename: an interrupted write never
-    leaves half a file under the real name."""
-    path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
+    torch.save(blob, tmp)
     os.replace(tmp, path)
 
 

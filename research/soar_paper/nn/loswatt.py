@@ -156,13 +156,7 @@ class LoSWAtt(nn.Module):
             qk2 = torch.bmm(q2.transpose(0, 1), wk).transpose(0, 1)  # (N or 1, H, J)
             pos = torch.matmul(hid, qk2[0].t()) if shared else torch.bmm(hid, qk2.transpose(1, 2))
             logits = logits + pos + (q2 * b_out[:hd2].view(h, self.pos_dim)).sum(-1).unsqueeze(1)
-        m = mask.unsqueeze(-1)  # (N, W, 1)
-        if self.softmax:
-            a = torch.softmax(logits + (m - 1.0) * 1e4, dim=1)
-        else:
-            a = logits * m
-            if self.mean_free:
-                a = a / m.sum(dim=1, keepdim=True)
+        a = self._weights(logits, mask)
         # (N, H, Dh); with one shared row only how much weight falls inside the sequence matters
         out = (a * valid).sum(1).unsqueeze(-1) * v.view(1, h, dh) if shared else self._band_values(a, v)
         if self.pos_values:
@@ -172,6 +166,15 @@ class LoSWAtt(nn.Module):
             out = out + torch.bmm(g.transpose(0, 1), wv).transpose(0, 1)
             out = out + a.sum(1).unsqueeze(-1) * b_out[hd2:].view(1, h, dh)
         return self.proj(out.reshape(n, self.dim)).index_select(0, inv)
+
+    def _weights(self, logits: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """(N, W, H) weights of the logits: a softmax over the valid slots, or (softmax-free) the
+        masked logits, divided by the number of valid slots when ``mean_free``."""
+        m = mask.unsqueeze(-1)  # (N, W, 1)
+        if self.softmax:
+            return torch.softmax(logits + (m - 1.0) * 1e4, dim=1)
+        a = logits * m
+        return a / m.sum(dim=1, keepdim=True) if self.mean_free else a
 
     def _inside(self, n: int, mask: torch.Tensor) -> torch.Tensor:
         """(N, W, 1): 1 where slot d of item i (item i + d - k) lies inside the sequence."""
@@ -222,12 +225,6 @@ def reference_forward(
         logits = logits + (q2 * k2).sum(-1) / math.sqrt(layer.pos_dim)
         if layer.pos_values:
             vw = vw + t[..., h * layer.pos_dim :].unflatten(-1, (h, dh))
-    m = mask.unsqueeze(-1)  # (N, W, 1)
-    if layer.softmax:
-        a = torch.softmax(logits + (m - 1.0) * 1e4, dim=1)
-    else:
-        a = logits * m
-        if layer.mean_free:
-            a = a / m.sum(dim=1, keepdim=True)
+    a = layer._weights(logits, mask)
     out = (a.unsqueeze(-1) * vw).sum(dim=1).flatten(1)  # (N, C)
     return layer.proj(out).index_select(0, inv)

@@ -94,8 +94,6 @@ class Pool(nn.Module):
 
 
 class SoarNet(nn.Module):
-    output_names = ("offsets",)
-
     def __init__(self, cfg: ModelConfig, geom: GeometryConfig, target_scale: float = 1.0) -> None:
         super().__init__()
         if geom.num_levels != cfg.num_levels:
@@ -150,16 +148,6 @@ class SoarNet(nn.Module):
             if isinstance(mod, LoSWAtt):
                 mod.reference = on
         return self
-
-    def dynamic_axes(self) -> dict[str, dict[int, str]]:
-        """Dynamic dimensions for ``torch.onnx.export``: one point count per level."""
-        axes: dict[str, dict[int, str]] = {"offsets": {0: f"n{self.cfg.num_levels - 1}"}}
-        for name in self.input_names:
-            level = "n0" if name == "xyz" else f"n{int(name[1:].split('_')[0])}"
-            if name.endswith("_parent"):
-                level = f"n{int(name[1:].split('_')[0]) - 1}"
-            axes[name] = {0: level}
-        return axes
 
     def _inputs(self, args: tuple, kwargs: dict) -> dict[str, torch.Tensor]:
         if len(args) == 1 and isinstance(args[0], dict):
