@@ -1,9 +1,10 @@
-"""Classic pcaps of a LiDAR's UDP packets: the one packet walk the vendor readers (Velodyne,
+"""pcaps of a LiDAR's UDP packets: the one packet walk the vendor readers (Velodyne,
 Hesai, RoboSense, Livox) share, the sniffing that tells them apart, and the assembly of a
 spinning sensor's firings into rotations."""
 
 from __future__ import annotations
 
+import io
 import struct
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
@@ -20,25 +21,82 @@ class RecordingError(ValueError):
     """A LiDAR pcap that cannot be read; the message says why."""
 
 
+# A pcap's link type -> bytes before the IPv4 header and where the EtherType is (None: raw IP):
+# Ethernet, Linux cooked v1 and v2 (`tcpdump -i any`), raw IPv4.
+_LINKS = {1: (14, 12), 113: (16, 14), 276: (20, 0), 101: (0, None), 228: (0, None)}
+_MAGICS = {b"\xd4\xc3\xb2\xa1": ("<", 1e-6), b"\x4d\x3c\xb2\xa1": ("<", 1e-9)}
+_MAGICS |= {m[::-1]: (">", tick) for m, (_, tick) in _MAGICS.items()}
+
+
 def payloads(path: Path, strict: bool = True) -> Iterator[tuple[float, bytes]]:
-    """(host time, UDP payload) of each Ethernet/IPv4/UDP packet in a little-endian classic pcap
-    (micro- or nanosecond); ``strict``: a cut-short file is an error, not a quiet end."""
+    """(host time, UDP payload) of each IPv4/UDP packet (Ethernet, VLAN-tagged or not, Linux
+    cooked or raw IP) in a classic pcap (micro- or nanosecond, either byte order) or a pcapng
+    (Wireshark's); ``strict``: a cut-short file is an error, not a quiet end."""
     with open(path, "rb") as f:
-        magic = f.read(24)[:4]
-        if magic not in (b"\xd4\xc3\xb2\xa1", b"\x4d\x3c\xb2\xa1"):
-            raise RecordingError(f"{path}: not a little-endian classic pcap")
-        tick = 1e-6 if magic[0] == 0xD4 else 1e-9
-        while len(head := f.read(16)) == 16:
-            sec, frac, size = struct.unpack("<III", head[:12])
-            frame = f.read(size)
-            if len(frame) < size:
-                if strict:
-                    raise RecordingError(f"{path}: truncated (its last packet is cut short)")
-                return
-            if len(frame) >= 42 and frame[12:14] == b"\x08\x00" and frame[23] == 17:
-                yield sec + frac * tick, frame[14 + 4 * (frame[14] & 15) + 8 :]
-        if head and strict:
-            raise RecordingError(f"{path}: truncated (a packet header is cut short)")
+        for stamp, link, frame in _records(path, f, strict):
+            if link not in _LINKS:
+                raise RecordingError(f"{path}: link type {link}, not Ethernet, Linux cooked or raw IP")
+            ip, ether = _LINKS[link]
+            vlan = 4 * (link == 1 and frame[12:14] == b"\x81\x00")  # an 802.1Q tag before the EtherType
+            at = ip + vlan
+            if ether is not None and frame[ether + vlan : ether + vlan + 2] != b"\x08\x00":
+                continue  # not IPv4
+            if len(frame) >= at + 28 and frame[at] >> 4 == 4 and frame[at + 9] == 17:  # UDP
+                yield stamp, frame[at + 4 * (frame[at] & 15) + 8 :]
+
+
+def _cut(path: Path, strict: bool, what: str) -> None:
+    if strict:
+        raise RecordingError(f"{path}: truncated ({what} is cut short)")
+
+
+def _records(path: Path, f: io.BufferedReader, strict: bool) -> Iterator[tuple[float, int, bytes]]:
+    """(time, link type, frame) of each packet record."""
+    head = f.read(24)
+    if head[:4] == b"\x0a\x0d\x0d\x0a":
+        yield from _pcapng(path, f, strict)
+        return
+    if head[:4] not in _MAGICS or len(head) < 24:
+        raise RecordingError(f"{path}: not a classic pcap or a pcapng")
+    order, tick = _MAGICS[head[:4]]
+    link = struct.unpack(order + "I", head[20:24])[0] & 0xFFFF
+    while len(rec := f.read(16)) == 16:
+        sec, frac, size = struct.unpack(order + "III", rec[:12])
+        if len(frame := f.read(size)) < size:
+            return _cut(path, strict, "its last packet")
+        yield sec + frac * tick, link, frame
+    if rec:
+        _cut(path, strict, "a packet header")
+
+
+def _pcapng(path: Path, f: io.BufferedReader, strict: bool) -> Iterator[tuple[float, int, bytes]]:
+    """pcapng's blocks: section headers (their byte order), interfaces (link type and clock
+    resolution, option 9) and enhanced packets; others skipped."""
+    f.seek(0)
+    order, links = "<", list[tuple[int, float]]()
+    while len(block := f.read(8)) == 8:
+        if block[:4] == b"\x0a\x0d\x0d\x0a":  # a new section: its byte-order magic says how to read it
+            order, links = "<" if f.peek(4)[:4] == b"\x4d\x3c\x2b\x1a" else ">", []
+        kind, size = struct.unpack(order + "II", block)
+        if size < 12 or size % 4:
+            raise RecordingError(f"{path}: a pcapng block of {size} bytes")
+        if len(body := f.read(size - 8)) < size - 8:
+            return _cut(path, strict, "its last block")
+        if kind == 1:  # interface description: link type, then options
+            tick, at = 1e-6, 8
+            while at + 4 <= len(body) - 4 and (code := struct.unpack_from(order + "H", body, at)[0]):
+                n = struct.unpack_from(order + "H", body, at + 2)[0]
+                if code == 9 and n:  # if_tsresol: 10^-v, or 2^-v with the top bit
+                    tick = 2.0 ** -(body[at + 4] & 127) if body[at + 4] & 128 else 10.0 ** -body[at + 4]
+                at += 4 + (n + 3) // 4 * 4
+            links.append((struct.unpack_from(order + "H", body)[0], tick))
+        elif kind == 6 and len(body) >= 24:  # enhanced packet: interface, time high/low, captured length
+            iface, hi, lo, cap = struct.unpack_from(order + "IIII", body)
+            if iface >= len(links):
+                raise RecordingError(f"{path}: a packet of interface {iface}, not described")
+            yield ((hi << 32) | lo) * links[iface][1], links[iface][0], body[20 : 20 + cap]
+    if block:
+        _cut(path, strict, "a block header")
 
 
 def sniff(path: str | Path, is_data: Callable[[bytes], bool]) -> bool:

@@ -26,7 +26,7 @@ import numpy as np
 from soar.data.base import DatasetError, Sequence
 from soar.data.native import parse_poses
 
-OUSTER_SUFFIXES = (".pcap", ".osf")
+OUSTER_SUFFIXES = (".pcap", ".osf", ".pcapng")  # a pcapng: a vendor's (Wireshark saves them)
 BAG_SUFFIXES = (".mcap", ".bag", ".db3")  # and ROS 2 bag folders
 SUFFIXES = OUSTER_SUFFIXES + BAG_SUFFIXES
 # The cloud topic of bags with several (`soar data stats --topic`), for the bags opened within.
