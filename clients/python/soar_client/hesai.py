@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from soar_client.codec_bits import DecodedScan
-from soar_client.udp_pcap import PcapRecording, RecordingError, payloads, rotations, sniff
+from soar_client.udp_pcap import PcapRecording, RecordingError, rotations, sniff
 
 __all__ = ["HesaiRecording", "RecordingError", "is_hesai_pcap"]
 
@@ -71,15 +71,4 @@ class HesaiRecording(PcapRecording):
 
     def frames(self) -> Iterator[tuple[float, DecodedScan]]:
         """(the rotation's host time, its points and times) for each whole rotation."""
-        return rotations(self.path, self._firings(), _MAX_BLOCKS)
-
-    def _firings(self) -> Iterator[tuple[float, float, np.ndarray, np.ndarray]]:
-        for k, (host, p) in enumerate(payloads(self.path)):
-            if not _is_data(p):
-                continue  # another port's packets (Hesai's GPS/PTC ones)
-            try:
-                az, xyz, t, keep = _decode(p)
-            except ValueError as exc:
-                raise RecordingError(f"{self.path}: packet {k} is not XT16/XT32 data ({exc})") from None
-            for b in range(8):
-                yield host, float(az[b]), xyz[b][keep[b]], t[b][keep[b]]
+        return rotations(self.path, _is_data, _decode, "XT16/XT32", _MAX_BLOCKS)

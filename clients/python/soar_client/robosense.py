@@ -82,18 +82,13 @@ class RoboSenseRecording(PcapRecording):
 
     def frames(self) -> Iterator[tuple[float, DecodedScan]]:
         """(the rotation's host time, its points and times) for each whole rotation."""
-        return rotations(self.path, self._firings(), _MOST)
+        msop = lambda p: len(p) == 1248 and p[:2] == b"\x55\xaa"  # noqa: E731  (not DIFOP nor others)
+        return rotations(self.path, msop, self._decode, self.model, _MOST)
 
-    def _firings(self) -> Iterator[tuple[float, float, np.ndarray, np.ndarray]]:
-        for k, (host, p) in enumerate(payloads(self.path)):
-            if len(p) == 1248 and p[:2] == b"\x55\xaa":  # not DIFOP nor other packets
-                az, xyz, t, keep = self._decode(p, k)
-                yield from ((host, float(az[b]), xyz[b][keep[b]], t[b][keep[b]]) for b in range(12))
-
-    def _decode(self, p: bytes, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _decode(self, p: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         b = np.frombuffer(p, _BLOCKS, 12, 42)
         if p[: len(self.id)] != self.id or (b["id"] != 0xFFEE).any() or (b["az"] >= 36000).any():
-            raise RecordingError(f"{self.path}: packet {k} is not {self.model} data (ids, azimuth)")
+            raise ValueError("its ids or azimuths")
         y, mo, d, hh, mi, s, ms, us = struct.unpack(">6B2H", p[20:30])  # an unset clock's month 0 reads 1
         t0 = calendar.timegm((2000 + y, min(max(mo, 1), 12), d, hh, mi, s)) + ms * 1e-3 + us * 1e-6
         if self.id == HELIOS_ID or self.model == "Bpearl V4":

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import io
 import struct
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -120,28 +120,39 @@ class PcapRecording:
         return None
 
 
-Firing = tuple[float, float, np.ndarray, np.ndarray]  # host time, azimuth deg, points (L, 3), times (L,)
+Firings = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # azimuths, points, times, which kept
 
 
-def rotations(path: Path, firings: Iterable[Firing], most: int) -> Iterator[tuple[float, DecodedScan]]:
+def rotations(
+    path: Path, is_data: Callable[[bytes], bool], decode: Callable[[bytes], Firings], what: str, most: int
+) -> Iterator[tuple[float, DecodedScan]]:
     """(the rotation's host time, its points and per-point times from its first) for each whole
-    rotation of a spinner's firings: the azimuth's first wrap starts the first, what follows
-    the last is dropped, and more than ``most`` firings without a wrap is no rotation."""
+    rotation of a spinner's data packets (``is_data``; ``decode``: each firing's azimuth in
+    degrees, points (L, 3), times (L,) and which of them to keep, a ValueError saying why not
+    ``what``'s): the azimuth's first wrap starts the first, what follows the last is dropped,
+    and more than ``most`` firings without a wrap is no rotation."""
     pts: list[np.ndarray] = []
     times: list[np.ndarray] = []
     stamp, last, started, count = 0.0, -1.0, False, 0
-    for host, az, xyz, t in firings:
-        if az < last - 180:  # the azimuth wrapped: a rotation ends
-            if started and pts:
-                tt = np.concatenate(times)
-                yield stamp, DecodedScan(np.concatenate(pts), (tt - tt.min()).astype(np.float32))
-            pts, times, started, count, stamp = [], [], True, 0, host
-        last, count = az, count + 1
-        if count > most:
-            raise RecordingError(f"{path}: no rotation in {most} firings")
-        if started and len(xyz):
-            pts.append(xyz)
-            times.append(t)
+    for k, (host, p) in enumerate(payloads(path)):
+        if not is_data(p):
+            continue  # another port's packets (GPS, PTP, the sensor's status)
+        try:
+            azimuths, xyz, t, keep = decode(p)
+        except ValueError as exc:
+            raise RecordingError(f"{path}: packet {k} is not {what} data ({exc})") from None
+        for az, b in zip(azimuths.tolist(), range(len(azimuths)), strict=True):
+            if az < last - 180:  # the azimuth wrapped: a rotation ends
+                if started and pts:
+                    tt = np.concatenate(times)
+                    yield stamp, DecodedScan(np.concatenate(pts), (tt - tt.min()).astype(np.float32))
+                pts, times, started, count, stamp = [], [], True, 0, host
+            last, count = az, count + 1
+            if count > most:
+                raise RecordingError(f"{path}: no rotation in {most} firings")
+            if started and keep[b].any():
+                pts.append(xyz[b][keep[b]])
+                times.append(t[b][keep[b]])
 
 
 def vendor_reader(path: Path) -> Any:
@@ -152,12 +163,6 @@ def vendor_reader(path: Path) -> Any:
     from soar_client.robosense import RoboSenseRecording, is_robosense_pcap
     from soar_client.velodyne import VelodyneRecording, is_velodyne_pcap  # the decoder when opened
 
-    for is_vendor, reader in (
-        (is_velodyne_pcap, VelodyneRecording),
-        (is_hesai_pcap, HesaiRecording),
-        (is_robosense_pcap, RoboSenseRecording),
-        (is_livox_pcap, LivoxRecording),
-    ):
-        if is_vendor(path):
-            return reader
-    return None
+    vendors = ((is_velodyne_pcap, VelodyneRecording), (is_hesai_pcap, HesaiRecording),
+               (is_robosense_pcap, RoboSenseRecording), (is_livox_pcap, LivoxRecording))  # fmt: skip
+    return next((reader for is_vendor, reader in vendors if is_vendor(path)), None)
