@@ -85,20 +85,16 @@ class LivoxRecording(PcapRecording):
                 acc += 0 if got is None else np.append(got, 1)  # another payload, or the IMU's
                 continue
             if not held or not 0 <= got[0] - t0 < self.frame_ns:  # a new frame, on a grid while in time
-                if count:
-                    yield self._gravity(_frame(held), acc)
+                if count:  # the frame's down: its IMU's mean specific force (g: about 1), reversed
+                    stamp, scan = _frame(held)
+                    if np.linalg.norm(mean := acc[:3] / max(acc[3], 1)) > 0.5:
+                        self._down[stamp] = -mean / np.linalg.norm(mean)
+                    yield stamp, scan
                 held, acc, count = [], np.zeros(4), 0
                 t0 = t0 + self.frame_ns if self.frame_ns <= got[0] - t0 < 2 * self.frame_ns else got[0]
             held.append((host, got))
             if (count := count + len(got[2])) > MAX_POINTS:
                 raise RecordingError(f"{self.path}: more than {MAX_POINTS:,} points in a frame (packet {k})")
-
-    def _gravity(self, frame: tuple[float, DecodedScan], acc: np.ndarray) -> tuple[float, DecodedScan]:
-        """Keep the frame's down (``gravity_at``): its IMU's mean specific force, reversed."""
-        mean = acc[:3] / max(acc[3], 1)
-        if np.linalg.norm(mean) > 0.5:  # g: a sensor at rest or in level flight reads about 1
-            self._down[frame[0]] = -mean / np.linalg.norm(mean)
-        return frame
 
     def gravity_at(self, stamp: float) -> np.ndarray | None:
         """Down (unit, sensor frame) from the IMU packets of the frame stamped ``stamp`` (once

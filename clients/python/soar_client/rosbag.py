@@ -325,9 +325,8 @@ class BagRecording:
         self.cloud_topic: str = cloud_topic or next(iter(clouds))
         self.imu_topic = imu_topic or self._topic_of(IMU)
         # the odometry topics, else the pose ones: of several, the first unless one is named
-        self.pose_topics = [t for t, s in sorted(self.topics.items()) if s == ODOMETRY] or [
-            t for t, s in sorted(self.topics.items()) if s == POSE
-        ]
+        odometry, poses = ([t for t, s in sorted(self.topics.items()) if s == k] for k in (ODOMETRY, POSE))
+        self.pose_topics = odometry or poses
         self.pose_topic = pose_topic or next(iter(self.pose_topics), None)
         strings = (t for t, s in sorted(self.topics.items()) if s == STRING and t.endswith("metadata"))
         self.metadata_topic, self._metadata = next(strings, None), ""

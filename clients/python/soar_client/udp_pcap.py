@@ -5,6 +5,7 @@ spinning sensor's firings into rotations."""
 from __future__ import annotations
 
 import io
+import itertools
 import struct
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -102,14 +103,9 @@ def _pcapng(path: Path, f: io.BufferedReader, strict: bool) -> Iterator[tuple[fl
 def sniff(path: str | Path, is_data: Callable[[bytes], bool]) -> bool:
     """Whether one of a pcap's first UDP payloads is the vendor's data (``is_data``)."""
     try:
-        for k, (_, p) in enumerate(payloads(Path(path), strict=False)):
-            if is_data(p):
-                return True
-            if k >= SNIFF:
-                break
+        return any(is_data(p) for _, p in itertools.islice(payloads(Path(path), strict=False), SNIFF + 1))
     except (OSError, RecordingError):
         return False
-    return False
 
 
 class PcapRecording:
