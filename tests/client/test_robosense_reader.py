@@ -87,12 +87,13 @@ def _capture(
     vert: np.ndarray | None = None,
     horiz: np.ndarray | None = None,
     reverse: bool = False,
+    range_m: float = 10.0,
 ) -> Path:
     """Two turns at 10 Hz from 90 deg: 1,800 firings a turn 0.2 deg apart, every first return at
-    10 m, every second (dual return) at 12 m on odd firings and a repeat of the first on even ones."""
+    ``range_m``, every second (dual return) at 12 m on odd firings and a repeat of the first on even ones."""
     n, res = LASERS[model], RES[model]
     fires, returns = (2 if n == 16 and not dual else 1), (2 if dual else 1)
-    units = np.full((1800 * 2 + 24, returns, n), round(10 / res), np.uint16)
+    units = np.full((1800 * 2 + 24, returns, n), round(range_m / res), np.uint16)
     if dual:
         units[1::2, 1] = round(12 / res)
     az = (9000 + 20 * np.arange(len(units))) % 36000
@@ -260,3 +261,11 @@ def test_the_products_routes_open_a_robosense_pcap(tmp_path: Path) -> None:
         open_sequence(path)
     seq = open_sequence(path, need_poses=False)
     assert seq.sensor == {"format": "robosense"} and len(seq.timestamps) == len(scans)
+
+
+@pytest.mark.parametrize("model", list(LASERS))
+def test_far_returns_keep_their_range(tmp_path: Path, model: str) -> None:
+    """100 m is 20,000 units of 5 mm: times an integer unit a uint16 would wrap past 65.5 m
+    (rs_driver multiplies in float, and so must the reader)."""
+    _, scan = next(RoboSenseRecording(_capture(tmp_path / "far.pcap", model, range_m=100.0)).frames())
+    np.testing.assert_allclose(np.linalg.norm(scan.points, axis=1), 100.0, atol=0.2)  # the lens offsets: cm

@@ -23,10 +23,19 @@ __all__ = ["RecordingError", "RoboSenseRecording", "is_robosense_pcap"]
 
 V1_ID, HELIOS_ID, DIFOP_ID = (bytes.fromhex(h) for h in ("55aa050a5aa550a0", "55aa055a", "a5ff005a11115555"))
 c = np.arange(32)  # a block's channels
-_MODELS = {  # lasers, then in mm: a distance unit, the range kept, lens centre RX, RZ; block us, firing us
-    "RS16": (16, 5, 400, 230e3, 38.25, 0, 55.5, 2.8 * (c % 16) + 55.5 * (c // 16)),
-    "RS32": (32, 5, 400, 230e3, 39.97, 0, 55.52, 1.44 * (2 * (c % 16) + (c % 16 == 15) + c // 16)),
-    "Bpearl": (32, 5, 100, 150e3, 14.73, 94.27, 55.52, 1.28 * (2 * (c % 8) + c // 16) + 25.68 * (c // 8 % 2)),
+_MODELS = {  # lasers, then mm (float: uint16 x int wraps): unit, range kept, lens RX, RZ; block, firing us
+    "RS16": (16, 5.0, 400, 230e3, 38.25, 0, 55.5, 2.8 * (c % 16) + 55.5 * (c // 16)),
+    "RS32": (32, 5.0, 400, 230e3, 39.97, 0, 55.52, 1.44 * (2 * (c % 16) + (c % 16 == 15) + c // 16)),
+    "Bpearl": (
+        32,
+        5.0,
+        100,
+        150e3,
+        14.73,
+        94.27,
+        55.52,
+        1.28 * (2 * (c % 8) + c // 16) + 25.68 * (c // 8 % 2),
+    ),
     "Bpearl V4": (32, 2.5, 100, 150e3, 16.19, 95.71, 55.56, np.round(1.668 * c, 2)),
     "Helios": (32, 2.5, 100, 180e3, 34.98, 0, 55.56, 1.73 * c),
     "Helios-16P": (16, 2.5, 100, 180e3, 34.98, 0, 55.56, 1.73 * c),
