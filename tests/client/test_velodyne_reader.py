@@ -77,3 +77,36 @@ def test_a_velodyne_pcap_builds_with_a_trajectory_by_time(tmp_path: Path) -> Non
     test = NativeSequence(tmp_path / "rec" / "02")
     np.testing.assert_allclose(test.poses[:, 0, 3], 2.0 * np.arange(summary["frames"]["01"], len(stamps)))
     assert len(test.load_points(0)) > 0
+
+
+@pytest.mark.parametrize("suffix", [".bag", ".mcap", ".db3"])
+def test_a_bag_of_velodyne_packets_reads_a_frame_a_scan_message(tmp_path: Path, suffix: str) -> None:
+    """velodyne_driver's bags: a velodyne_msgs/VelodyneScan of one turn's packets a message,
+    decoded by velodyne-decoder (the model from its packets) into the same points as the pcap's,
+    with the bag's own message types or, where it carries none, the reader's."""
+    pytest.importorskip("velodyne_decoder")
+    pytest.importorskip("rosbags")
+    from rosbags.typesys import get_types_from_msg
+    from support.bags import Messages, write_messages
+
+    from soar_client.rosbag import VELODYNE, VELODYNE_MSGS, BagRecording
+    from soar_client.udp_pcap import payloads
+
+    pcap = _vlp16(tmp_path / "v.pcap", rotations=3)
+    m = Messages(ros1=suffix == ".bag")
+    m.store.register({k: v for n, d in VELODYNE_MSGS.items() for k, v in get_types_from_msg(d, n).items()})
+    packet, scan = m.t["velodyne_msgs/msg/VelodynePacket"], m.t[VELODYNE]
+    sent = [(t, np.frombuffer(p, np.uint8)) for t, p in payloads(pcap)]
+    msgs = []
+    for k in range(0, len(sent) - 75, 75):  # a turn a message, as velodyne_driver publishes them
+        turn = [packet(m.header(t, "velodyne").stamp, data) for t, data in sent[k : k + 75]]
+        msgs.append(("/velodyne_packets", sent[k][0], scan(m.header(sent[k][0], "velodyne"), turn)))
+    bag = BagRecording(write_messages(tmp_path / f"v{suffix}", m.store, msgs))
+    assert bag.cloud_topic == "/velodyne_packets" and len(bag) == len(msgs) == 3
+    frames = list(bag.frames())
+    for f in frames:
+        assert len(f.scan.points) == 75 * 12 * 32 and f.scan.times is not None
+        np.testing.assert_allclose(np.linalg.norm(f.scan.points, axis=1), 10.0, atol=0.01)
+    ours = np.concatenate([f.scan.points for f in frames])
+    pcap_points = np.concatenate([s.points for _, s in VelodyneRecording(pcap).frames()])[: len(ours)]
+    np.testing.assert_allclose(ours, pcap_points, atol=1e-6)  # packet by packet, the same points

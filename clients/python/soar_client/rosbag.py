@@ -52,6 +52,10 @@ POSE = "geometry_msgs/msg/PoseStamped"
 STRING = "std_msgs/msg/String"  # ouster-ros' /ouster/metadata: the sensor's metadata JSON
 # Livox's own point message (livox_ros_driver and driver2): points with ns offsets from timebase.
 LIVOX = ("livox_ros_driver2/msg/CustomMsg", "livox_ros_driver/msg/CustomMsg")
+# velodyne_driver's packets of one rotation (decoded by velodyne-decoder, the ``velodyne`` extra).
+VELODYNE = "velodyne_msgs/msg/VelodyneScan"
+VELODYNE_MSGS = {VELODYNE: "std_msgs/Header header\nvelodyne_msgs/VelodynePacket[] packets",
+                 "velodyne_msgs/msg/VelodynePacket": "time stamp\nuint8[1206] data"}  # fmt: skip
 # ouster-ros' raw UDP payloads (``uint8[] buf``; ouster_ros' own before driver 0.10).
 PACKETS = ("ouster_sensor_msgs/msg/PacketMsg", "ouster_ros/msg/PacketMsg")
 OUSTER_FRAME = "os_sensor"  # ouster-ros' sensor_frame: where the SDK's points lie
@@ -126,9 +130,10 @@ class _Rosbags:
 
     def __init__(self, path: Path) -> None:
         from rosbags.highlevel import AnyReader
-        from rosbags.typesys import Stores, get_typestore
+        from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
         store = get_typestore(Stores.ROS1_NOETIC if path.suffix == ".bag" else Stores.LATEST)
+        store.register({k: v for m, d in VELODYNE_MSGS.items() for k, v in get_types_from_msg(d, m).items()})
         self.reader = lambda: AnyReader([_BoundedPath(path)], default_typestore=store)  # a bag without types
         with self.reader() as r:
             self.topics = {t: (i.msgtype or "", i.msgcount) for t, i in r.topics.items()}
@@ -214,6 +219,7 @@ def _transform(translation: Any, rotation: Any) -> np.ndarray:
 
 
 def _stamp(header: Any) -> float:
+    """A header's (or a VelodynePacket's) stamp, seconds."""
     return float(header.stamp.sec) + 1e-9 * float(header.stamp.nanosec)
 
 
@@ -283,7 +289,11 @@ class _OusterPackets:
 
 def _scan_of(msg: Any) -> DecodedScan:
     """A PointCloud2's points and times, or a Livox CustomMsg's (``offset_time``: ns from the
-    message's ``timebase``, the times within its sweep)."""
+    message's ``timebase``, the times within its sweep), or a VelodyneScan's (its packets decoded)."""
+    if msg.__msgtype__ == VELODYNE:
+        from soar_client.velodyne import decode_scan
+
+        return decode_scan([(_stamp(p), bytes(p.data)) for p in msg.packets])
     if msg.__msgtype__ not in LIVOX:
         return message_cloud(msg)
     pts = msg.points
@@ -313,7 +323,9 @@ class BagRecording:
             raise RecordingError("reading ROS bags needs rosbags: pip install 'soar-client[ros]'") from exc
         self._source = _open(self.path)
         self.topics = {t: typ for t, (typ, _) in self._source.topics.items()}
-        clouds = {t: n for t, (typ, n) in sorted(self._source.topics.items()) if typ in (CLOUD, *LIVOX)}
+        clouds = {
+            t: n for t, (typ, n) in sorted(self._source.topics.items()) if typ in (CLOUD, *LIVOX, VELODYNE)
+        }
         if not clouds:  # an ouster-ros bag of raw packets: its lidar packets (not its IMU's)
             clouds = {t: n for t, (typ, n) in sorted(self._source.topics.items())
                       if typ in PACKETS and not t.endswith("imu_packets")}  # fmt: skip
@@ -509,7 +521,7 @@ class BagRecording:
                 stamp = self._stamps[index]
                 return BagFrame(index, stamp, OUSTER_FRAME, scan, self.gravity_at(stamp), f.ranges.shape, r)
             scan, stamp, frame = _scan_of(msg), _stamp(msg.header), str(msg.header.frame_id)
-            if msg.__msgtype__ in LIVOX:  # a rosette: no image to send as sensor-range
+            if msg.__msgtype__ in (*LIVOX, VELODYNE):  # a rosette, packets: no image to send as sensor-range
                 shape, ranges = (1, len(scan.points)), None
             else:
                 shape, ranges = (int(msg.height), int(msg.width)), self._ranges(msg, index)
