@@ -111,3 +111,39 @@ def test_an_unknown_link_is_a_clear_error(tmp_path: Path) -> None:
     with pytest.raises(RecordingError, match="link type 189, not Ethernet"):
         next(udp_pcap.payloads(usb))
     assert vendor_reader(usb) is None
+
+
+def test_a_damaged_capture_is_frames_or_one_clear_error(tmp_path: Path) -> None:
+    """Bytes overwritten at random (1 to 200 of them) and files cut anywhere, in captures of every
+    vendor reader, classic and pcapng: each gives frames or one RecordingError, never another
+    exception (a seeded draw, so a failure repeats)."""
+    import random
+
+    from test_hesai_reader import _xt32
+    from test_robosense_reader import _capture as robosense
+
+    captures = [
+        _capture(tmp_path / "livox.pcap", "avia-dual")[0],
+        robosense(tmp_path / "rs32.pcap", "RS32"),
+        robosense(tmp_path / "rs16.pcap", "RS16", difop=False),
+        _xt32(tmp_path / "xt32.pcap"),
+    ]
+    captures.append(_pcapng(captures[1], tmp_path / "rs32-ng.pcap", ">"))
+    rng, outcomes = random.Random(7), {"frames": 0, "error": 0, "not a vendor's": 0}
+    for src in captures:
+        data = src.read_bytes()
+        for _ in range(12):
+            b = bytearray(data)
+            for _ in range(rng.choice([1, 20, 200])):
+                b[rng.randrange(len(b))] = rng.randrange(256)
+            damaged = tmp_path / "damaged.pcap"
+            damaged.write_bytes(bytes(b[: rng.randrange(len(b))] if rng.random() < 0.3 else b))
+            if (reader := vendor_reader(damaged)) is None:
+                outcomes["not a vendor's"] += 1
+                continue
+            try:
+                list(reader(damaged).frames())
+                outcomes["frames"] += 1
+            except RecordingError:
+                outcomes["error"] += 1
+    assert outcomes["frames"] and outcomes["error"], outcomes
