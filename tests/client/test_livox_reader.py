@@ -190,3 +190,17 @@ def test_the_products_routes_open_a_livox_pcap(tmp_path: Path, monkeypatch) -> N
     assert len(seq.timestamps) == 3 and seq.sensor == {"format": "livox"}
     np.testing.assert_allclose(seq.gravity, np.tile(down, (3, 1)), atol=1e-6)
     np.testing.assert_array_equal(seq.load_points(0), scans[0].points)
+
+
+def test_a_gps_clock_runs_on_across_midnight() -> None:
+    """PPS+GPS stamps carry the UTC date (livox_ros_driver's RawLdsStampToNs): 23:59:59.9 on New
+    Year's Eve comes 0.1 s before midnight, not 24 hours after it."""
+    body = struct.pack("<iiiBB", 5000, 0, 0, 40, 0) * 96
+
+    def stamp(year: int, month: int, day: int, hour: int, us: int) -> int:
+        date = bytes([year - 2000, month, day, hour]) + struct.pack("<I", us)
+        got = livox._decode(struct.pack("<BBBBIBB", 5, 0, 1, 0, 0, 3, 2) + date + body)
+        assert isinstance(got, tuple)
+        return got[0]
+
+    assert stamp(2025, 1, 1, 0, 0) - stamp(2024, 12, 31, 23, 3_599_900_000) == 100_000_000  # ns

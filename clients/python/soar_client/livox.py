@@ -12,6 +12,7 @@ back (SDK1 PPS: each s) ends a frame."""
 
 from __future__ import annotations
 
+import calendar
 import struct
 from collections.abc import Iterator
 from pathlib import Path
@@ -49,8 +50,9 @@ def _decode(p: bytes) -> Packet | np.ndarray | str | None:
     if not echoes:  # IMU: gyro x, y, z, then acceleration x, y, z (g, the LiDAR's axes)
         return np.frombuffer(p, "<f4", 3, head + 12).astype(np.float64)
     ts = struct.unpack_from("<Q", p, head - 8)[0]
-    if head == 18 and p[8] == 3:  # PPS+GPS: UTC year, month, day, hour, then microseconds in the hour
-        ts = (p[13] * 3_600_000_000 + struct.unpack_from("<I", p, 14)[0]) * 1000
+    if head == 18 and p[8] == 3:  # PPS+GPS: UTC year (from 2000), month, day, hour, then us in the hour
+        hour = calendar.timegm((2000 + p[10], min(max(p[11], 1), 12), p[12], p[13], 0, 0))  # lds.cpp's
+        ts = (hour * 1_000_000 + struct.unpack_from("<I", p, 14)[0]) * 1000
     dt = 0 if head == 18 else struct.unpack_from("<H", p, 3)[0] * 100 // max(n, 1)
     low = table is SDK2 and kind == 2  # int16 cm, else int32 mm
     xyz = np.frombuffer(p, _REC[2 if low else 4, size // echoes], n * echoes, head)["v"]
