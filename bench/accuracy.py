@@ -20,20 +20,11 @@ import sys
 import time
 from pathlib import Path
 
+from soar.buildsteps import SUMMARY_KEYS
 from soar.mappkg import json_safe
 
 RESULTS = Path(__file__).resolve().parent / "results" / "accuracy.json"
-FIELDS = (
-    "sr",
-    "recall_5m",
-    "rte_m",
-    "rre_deg",
-    "mean_t_m",
-    "mean_r_deg",
-    "median_t_m",
-    "median_r_deg",
-    "frames",
-)
+FIELDS = (*SUMMARY_KEYS, "frames")
 ABLATIONS = {"soar": {}, "xyz": {"xyz_input": True}, "softmax": {"first_softmax": True}}
 
 

@@ -96,12 +96,6 @@ def timed_cpu(fn: Callable[[], Prepared], repeats: int = 5) -> tuple[Prepared, f
     return out, wall * 1000.0, cpu * 1000.0
 
 
-def timed(fn: Callable[[], Prepared], repeats: int = 3) -> tuple[Prepared, float]:
-    """Best wall ms of ``repeats`` runs."""
-    out, wall_ms, _ = timed_cpu(fn, repeats)
-    return out, wall_ms
-
-
 # Variants: (name, encoding for prepare_query or None for automatic, prepared?, bandwidth hint)
 VARIANTS = [
     ("raw-f32", "raw-f32", False, None),
@@ -121,10 +115,11 @@ def bytes_bench(grids: list[np.ndarray], info: MapInfo) -> dict[str, dict]:
         sizes, ms, ratios, points, chosen = [], [], [], [], set()
         for g in grids:
             raw_bytes = codec.HEADER_BYTES + 12 * int((np.abs(g).sum(axis=2) > 0).sum())
-            q, t = timed(
+            q, t, _ = timed_cpu(
                 lambda g=g, enc=enc, prep=prep, bw=bw: prepare_query(
                     g, info if prep else None, encoding=enc, prepare=prep, bandwidth_kbps=bw
-                )
+                ),
+                3,
             )
             sizes.append(len(q.payload))
             ms.append(t)

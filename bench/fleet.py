@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import os
 import resource
@@ -25,6 +26,7 @@ import sys
 import tempfile
 import time
 import urllib.request
+from collections.abc import AsyncIterator
 from pathlib import Path
 
 import grpc
@@ -199,12 +201,22 @@ def measure(replica: Replica | list[Replica], reqs: list, clients: int, seconds:
     return out
 
 
-async def _idle_streams(target: str, n: int, probes: int) -> dict:
+@contextlib.asynccontextmanager
+async def _streams_open(target: str, n: int) -> AsyncIterator[None]:
+    """``n`` idle LocalizeStream calls over 4 connections, open on the server when the block starts."""
     channels = [grpc.aio.insecure_channel(target, options=OWN_CONNECTION) for _ in range(4)]
     calls = [pb_grpc.LocalizationServiceStub(channels[i % 4]).LocalizeStream() for i in range(n)]
     await asyncio.sleep(3.0)  # every stream open on the server (its metric says so too)
+    yield
+    for c in calls:
+        c.cancel()
+    for ch in channels:
+        await ch.close()
+
+
+async def _idle_streams(target: str, n: int, probes: int) -> dict:
     health_ms, list_ms = [], []
-    async with grpc.aio.insecure_channel(target, options=OWN_CONNECTION) as probe:
+    async with _streams_open(target, n), grpc.aio.insecure_channel(target, options=OWN_CONNECTION) as probe:
         health = health_pb2_grpc.HealthStub(probe)
         stub = pb_grpc.LocalizationServiceStub(probe)
         for _ in range(probes):
@@ -215,10 +227,6 @@ async def _idle_streams(target: str, n: int, probes: int) -> dict:
             health_ms.append(1000 * (t1 - t0))
             list_ms.append(1000 * (time.perf_counter() - t1))
             await asyncio.sleep(0.05)
-    for c in calls:
-        c.cancel()
-    for ch in channels:
-        await ch.close()
     return {
         "idle_streams": n,
         "health_p50_ms": float(np.median(health_ms)),
@@ -333,18 +341,8 @@ def main() -> None:
     try:
 
         async def held() -> float:
-            chans = [grpc.aio.insecure_channel(rep2.target, options=OWN_CONNECTION) for _ in range(4)]
-            calls = [
-                pb_grpc.LocalizationServiceStub(chans[i % 4]).LocalizeStream()
-                for i in range(args.idle_streams)
-            ]
-            await asyncio.sleep(3.0)
-            seen = await asyncio.to_thread(_open_streams_metric, rep2)
-            for c in calls:
-                c.cancel()
-            for ch in chans:
-                await ch.close()
-            return seen
+            async with _streams_open(rep2.target, args.idle_streams):
+                return await asyncio.to_thread(_open_streams_metric, rep2)
 
         open_seen = asyncio.run(held())
     finally:

@@ -27,12 +27,6 @@ import numpy as np
 RESULTS = Path(__file__).resolve().parent / "results" / "latency.json"
 
 
-def scans_for(preset: str, count: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    from soar.data.samples import simulate_scans
-
-    return simulate_scans(count, kind="town", seed=11, sensor_preset=preset, extent=160.0)
-
-
 def measure(model, scans, poses, gravity: str) -> dict:
     from soar import metrics
     from soar.geometry.gravity import GravityPrior
@@ -71,15 +65,14 @@ def measure(model, scans, poses, gravity: str) -> dict:
 
 def main() -> None:
     from soar.assets import demo_map_dir
+    from soar.data.samples import simulate_scans
     from soar.mappkg import json_safe, open_map
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scans", type=int, default=20)
     ap.add_argument("--map", type=Path, default=demo_map_dir())
     args = ap.parse_args()
-    model = open_map(args.map)
-    if model.pipeline is None:
-        raise SystemExit(f"{args.map} is not a cell map")
+    model = open_map(args.map)  # a cell map (the loader refuses any other)
     size = model.model_bytes
     old = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {}
     previous = old.get("previous", old if "configs" in old else {})
@@ -97,7 +90,7 @@ def main() -> None:
         "previous": previous,
     }
     for preset in ("os1-32-512", "os1-128"):
-        scans, poses = scans_for(preset, args.scans)
+        scans, poses = simulate_scans(args.scans, kind="town", seed=11, sensor_preset=preset, extent=160.0)
         for gravity in ("imu", "scan"):
             key = f"cells-{preset}-{gravity}"
             out["configs"][key] = measure(model, scans, poses, gravity)

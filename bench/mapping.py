@@ -32,7 +32,6 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT / "bench"))
 RESULTS = ROOT / "bench" / "results" / "mapping.json"
 SOAR = [sys.executable, "-m", "soar.cli"]
 GEN = {"gen-town": ("town", 7777), "gen-campus": ("campus", 9001)}

@@ -183,16 +183,6 @@ def row_of(frames: list[dict[str, Any]], axis: str, level: str, scene: str) -> d
     }  # fmt: skip
 
 
-def _clean(x: Any) -> Any:
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _clean(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_clean(v) for v in x]
-    return x
-
-
 def load_results() -> dict[str, Any]:
     if RESULTS.is_file():
         return json.loads(RESULTS.read_text())
@@ -200,15 +190,28 @@ def load_results() -> dict[str, Any]:
 
 
 def save(results: dict[str, Any], frames: dict[str, Any]) -> None:
+    from soar.package import json_safe
+
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(_clean(results), indent=1) + "\n")
+    RESULTS.write_text(json.dumps(json_safe(results), indent=1) + "\n")
     FRAMES_FILE.write_text(json.dumps(frames) + "\n")
 
 
-def put_row(results: dict[str, Any], row: dict[str, Any]) -> None:
+def put_row(
+    results: dict[str, Any], frames_store: dict[str, Any], frames: list[dict[str, Any]], *key: str
+) -> dict[str, Any]:
+    """The row of one (axis, level, scene) put into the results, its frames' confidence and
+    outcome into the stored frames, both files saved; the row."""
+    row = row_of(frames, *key)
     rows = results["axes"].setdefault(row["axis"], [])
     rows[:] = [r for r in rows if not (r["level"] == row["level"] and r["scene"] == row["scene"])]
     rows.append({k: v for k, v in row.items() if k != "axis"})
+    frames_store["|".join(key)] = (
+        [float(f["pipeline_confidence"]) for f in frames],
+        [bool(f["success"]) for f in frames],
+    )
+    save(results, frames_store)
+    return row
 
 
 def has_row(results: dict[str, Any], axis: str, level: str, scene: str) -> bool:
@@ -301,13 +304,7 @@ def main() -> None:
             t0 = time.perf_counter()
             data = level_data(kind, preset, args)
             frames = evaluate_level(model, [data / "03", data / "04"], gravity, deskew, args.every)
-            row = row_of(frames, axis, level, kind)
-            put_row(results, row)
-            frames_store[f"{axis}|{level}|{kind}"] = (
-                [float(f["pipeline_confidence"]) for f in frames],
-                [bool(f["success"]) for f in frames],
-            )
-            save(results, frames_store)
+            row = put_row(results, frames_store, frames, axis, level, kind)
             print(f"{kind:>8} {axis:>12} {level:<45} SR {row['sr']:.3f} ECE {row['ece']:.3f} "
                   f"AUROC {row['auroc'] if row['auroc'] == row['auroc'] else float('nan'):.3f} "
                   f"({time.perf_counter() - t0:.0f} s)", flush=True)  # fmt: skip
@@ -323,13 +320,7 @@ def main() -> None:
             ("no_gravity", "6-DoF, no gravity", "none"),
         ):
             frames = evaluate_level(model, [scene / "03", scene / "04"], gravity, True, args.survey_every)
-            row = row_of(frames, axis, level, name)
-            put_row(results, row)
-            frames_store[f"{axis}|{level}|{name}"] = (
-                [float(f["pipeline_confidence"]) for f in frames],
-                [bool(f["success"]) for f in frames],
-            )
-            save(results, frames_store)
+            row = put_row(results, frames_store, frames, axis, level, name)
             print(f"{name:>8} {axis:>12} {level:<45} SR {row['sr']:.3f} ECE {row['ece']:.3f}", flush=True)
     plots(frames_store)
     print(table(results))

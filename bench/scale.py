@@ -191,11 +191,8 @@ def plot(results: dict[str, Any]) -> None:
     rows = sorted(results["scenes"].values(), key=lambda r: r["extent_m"])
     fig, axes = plt.subplots(1, 4, figsize=(16, 3.8))
 
-    def query_ms(r: dict[str, Any]) -> float:
-        return float(np.mean([s["query_p50_ms"] for s in r["sequences"].values()]))
-
-    def prior_ms(r: dict[str, Any]) -> float:
-        return float(np.mean([s["query_p50_ms"] for s in r["sequences_prior"].values()]))
+    def query_ms(r: dict[str, Any], runs: str = "sequences") -> float:
+        return float(np.mean([s["query_p50_ms"] for s in r[runs].values()]))
 
     def worst_sr(r: dict[str, Any]) -> float:
         return 100 * min(s["sr"] for s in r.get("sequences_prior", r["sequences"]).values())
@@ -211,7 +208,7 @@ def plot(results: dict[str, Any]) -> None:
                     x = [r["area_km2"] for r in tiled]
                     ax.plot(
                         x,
-                        [prior_ms(r) for r in tiled],
+                        [query_ms(r, "sequences_prior") for r in tiled],
                         "^",
                         color=line.get_color(),
                         label=name + ", 100 m prior",

@@ -48,7 +48,8 @@ def eval_command(
     BAG_TOPIC.set(topic)  # this command's bags, opened in this context
     sequences = _test_sequences(data, seqs, gravity)
     model = _load_map(map_dir)
-    confidence = _confidence_for(model, gravity)
+    # The map's confidence model for the route evaluated: the 6-DoF one without gravity.
+    confidence = model.config.confidence6 if gravity == "none" else model.config.confidence4
     console = Console()
     try:
         summary = run_evaluation(
@@ -82,11 +83,6 @@ def _test_sequences(data: Path, seqs: str, gravity: str) -> list[Any]:
         return [open_sequence(data / name) for name in names]
     except DatasetError as exc:
         raise typer.BadParameter(str(exc)) from None
-
-
-def _confidence_for(model: Any, gravity: str) -> Any:
-    """The map's confidence model for the route evaluated: the 6-DoF one without gravity."""
-    return model.config.confidence6 if gravity == "none" else model.config.confidence4
 
 
 def _print_results(console: Any, summary: dict[str, Any], out: Path) -> None:

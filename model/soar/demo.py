@@ -52,12 +52,6 @@ def _gravity_query(frame) -> str:
     return f"?gravity={g}&gravity_sigma_deg={frame.gravity_sigma_deg:g}"
 
 
-def _errors(gt: np.ndarray, est: np.ndarray) -> tuple[float, float]:
-    from soar.metrics import rotation_error, translation_error
-
-    return float(translation_error(gt, est)), float(rotation_error(gt, est))
-
-
 def _start_server(grpc_port: int, http_port: int, log_path: Path) -> subprocess.Popen:
     """`soar serve` as a real process on the bundled map store, its output in ``log_path``."""
     env = dict(os.environ, SOAR_LOG_FORMAT="text")
@@ -186,8 +180,10 @@ def _add_row(
     table: Any, i: int, name: str, frame: Any, answer: tuple[np.ndarray, bool, float, float, float, int, str]
 ) -> tuple[float, float]:
     """One answer's row (``_via_grpc`` / ``_via_curl``); its translation and rotation errors."""
+    from soar.metrics import rotation_error, translation_error
+
     pose, ok, ratio, conf, ms, size, source = answer
-    t, r = _errors(frame.pose, pose)
+    t, r = float(translation_error(frame.pose, pose)), float(rotation_error(frame.pose, pose))
     table.add_row(
         str(i),
         name,

@@ -94,10 +94,17 @@ def frame_record(
     }
 
 
-def _localize_record(
-    predictor: Any, frame: Any, gravity: str, confidence: Confidence | None, seed: int, deskew: bool = True
-):
-    """A cell map's frame: the whole serving pipeline (``MapModel.localize``) with the frame's gravity
+def evaluate_frame(
+    model: Any,
+    frame: Any,
+    confidence: Confidence | None = None,
+    seed: int = 0,
+    gravity: str = "imu",
+    deskew: bool = True,
+) -> dict[str, Any]:
+    """One frame -> its per-frame record (errors, success, inliers, confidence, timings, poses).
+
+    A cell map's frame: the whole serving pipeline (``MapModel.localize``) with the frame's gravity
     and, with ``deskew``, its per-point time and sweep motion where the data set records them."""
     prior, mode = frame_prior(frame, gravity)
     times = getattr(frame, "times", None) if deskew else None
@@ -105,7 +112,7 @@ def _localize_record(
     t0 = time.perf_counter()
     try:
         sweep = {"times": times, "motion": motion} if times is not None and motion is not None else {}
-        loc = predictor.localize(frame.points, gravity=prior, gravity_mode=mode, seed=seed, **sweep)
+        loc = model.localize(frame.points, gravity=prior, gravity_mode=mode, seed=seed, **sweep)
         reason = str(loc.stats.get("reason", ""))
     except ValueError as exc:
         loc, reason = None, f"prediction refused: {exc}"
@@ -119,18 +126,6 @@ def _localize_record(
     rec["status"] = str(getattr(loc, "status", "failed"))
     rec["deskewed"] = bool(getattr(loc, "deskewed", False))
     return rec
-
-
-def evaluate_frame(
-    model: Any,
-    frame: Any,
-    confidence: Confidence | None = None,
-    seed: int = 0,
-    gravity: str = "imu",
-    deskew: bool = True,
-) -> dict[str, Any]:
-    """One frame -> its per-frame record (errors, success, inliers, confidence, timings, poses)."""
-    return _localize_record(model, frame, gravity, confidence, seed, deskew)
 
 
 # The per-frame step of an evaluation: (predictor, frame, confidence, seed, gravity) -> record;
@@ -242,18 +237,9 @@ def calibrate(
 # -- plots -----------------------------------------------------------------------------------------
 
 
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def plot_error_cdf(frames_by_seq: Mapping[str, list[dict[str, Any]]], path: Path) -> Path:
     """Cumulative distribution of translation and rotation errors per sequence (failures never arrive)."""
-    plt = _pyplot()
+    plt = metrics.pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for name, frames in frames_by_seq.items():
         n = max(len(frames), 1)
@@ -271,12 +257,12 @@ def plot_error_cdf(frames_by_seq: Mapping[str, list[dict[str, Any]]], path: Path
         if ax.get_legend_handles_labels()[0]:
             ax.legend()
     fig.tight_layout()
-    return _save(fig, plt, path)
+    return metrics.save_figure(fig, plt, path)
 
 
 def plot_trajectory(frames: list[dict[str, Any]], path: Path, title: str = "") -> Path:
     """Top view: ground-truth track, estimated positions coloured by translation error, failures as x."""
-    plt = _pyplot()
+    plt = metrics.pyplot()
     fig, ax = plt.subplots(figsize=(7, 6))
     gt = np.array([np.asarray(f["gt_pose"])[:3, 3] for f in frames]).reshape(-1, 3)
     ax.plot(gt[:, 0], gt[:, 1], "-", color="grey", lw=1, label="ground truth")
@@ -296,15 +282,7 @@ def plot_trajectory(frames: list[dict[str, Any]], path: Path, title: str = "") -
     ax.set_title(title)
     ax.legend(loc="best")
     fig.tight_layout()
-    return _save(fig, plt, path)
-
-
-def _save(fig, plt, path: Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return metrics.save_figure(fig, plt, path)
 
 
 # -- table and the whole run -----------------------------------------------------------------------

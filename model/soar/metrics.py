@@ -154,11 +154,7 @@ def plot_reliability(
     probs, outcomes, path: Path, bins: int = 10, title: str = "Confidence reliability"
 ) -> Path:
     """Reliability diagram (observed success frequency vs predicted probability) as a PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     curve = reliability_curve(probs, outcomes, bins)
     summary = calibration_summary(probs, outcomes, bins)
     fig, (ax, axh) = plt.subplots(2, 1, figsize=(5, 6), height_ratios=[3, 1], sharex=True)
@@ -174,6 +170,20 @@ def plot_reliability(
     axh.set_xlabel("predicted probability of success (5 m, 5 deg)")
     axh.set_ylabel("frames")
     fig.tight_layout()
+    return save_figure(fig, plt, path)
+
+
+def pyplot():
+    """matplotlib.pyplot on the Agg backend (no display): the plots of metrics and evaluation."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save_figure(fig, plt, path: Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100)

@@ -410,15 +410,10 @@ def _keep(new: Solved, old: Solved, take_new: bool) -> Solved:
 
 def refit_gravity(solved: Solved, min_inliers: int = 6) -> np.ndarray | None:
     """Gravity (down, sensor frame) from a 6-DoF least-squares fit of a levelled solve's inliers."""
-    res, desc = solved.result, solved.descriptors
-    if desc is None:
-        return None
-    if not res.success or res.chosen is None or res.num_inliers < min_inliers:
+    res, desc, xyz = solved.result, solved.descriptors, solved.candidates
+    if desc is None or xyz is None or not res.success or res.chosen is None or res.num_inliers < min_inliers:
         return None
     idx = np.flatnonzero(res.inlier_mask)
-    xyz = solved.candidates
-    if xyz is None:
-        return None
     src = desc.anchors[idx] @ desc.levelling  # levelled = R @ sensor, so sensor rows = levelled rows @ R
     full = kabsch(src, xyz[idx, res.chosen[idx]])
     return full[:3, :3].T @ np.array([0.0, 0.0, -1.0])

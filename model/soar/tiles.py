@@ -184,6 +184,3 @@ def write_tiled_package(
 def _centre(entries: list[dict[str, Any]]) -> list[float]:
     b = np.array([e["bounds"] for e in entries], dtype=np.float64)
     return [float((b[:, 0].min() + b[:, 2].max()) / 2), float((b[:, 1].min() + b[:, 3].max()) / 2), 0.0]
-
-
-# --- serving ------------------------------------------------------------------------------------
