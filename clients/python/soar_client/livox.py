@@ -83,8 +83,10 @@ class LivoxRecording(PcapRecording):
         for k, (host, p) in enumerate(payloads(self.path)):
             if isinstance(got := _decode(p), str):
                 raise RecordingError(f"{self.path}: packet {k} is not Livox point data ({got})")
-            if got is None or isinstance(got, np.ndarray):
-                acc += 0 if got is None else np.append(got, 1)  # another payload, or the IMU's
+            if got is None:
+                continue  # another payload
+            if isinstance(got, np.ndarray):  # the IMU's acceleration: summed for the frame's down
+                acc += np.append(got, 1)
                 continue
             if not held or not 0 <= got[0] - t0 < self.frame_ns:  # a new frame, on a grid while in time
                 if count:  # the frame's down: its IMU's mean specific force (g: about 1), reversed

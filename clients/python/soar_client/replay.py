@@ -111,7 +111,7 @@ def read_recording(path: Path, topic: str | None = None, metadata: Path | None =
                 )
             )
         return scans
-    if suffix in (".pcap", ".pcapng") and (vendor := vendor_reader(path)) is not None:
+    if (vendor := vendor_reader(path)) is not None:
         reader = vendor(path)
         frames = enumerate(reader.frames())
         return [

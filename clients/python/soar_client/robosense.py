@@ -98,10 +98,11 @@ class RoboSenseRecording(PcapRecording):
         b = np.frombuffer(p, _BLOCKS, 12, 42)
         if p[: len(self.id)] != self.id or (b["id"] != 0xFFEE).any() or (b["az"] >= 36000).any():
             raise ValueError("its ids or azimuths")
-        y, mo, d, hh, mi, s, ms, us = struct.unpack(">6B2H", p[20:30])  # an unset clock's month 0 reads 1
-        t0 = calendar.timegm((2000 + y, min(max(mo, 1), 12), d, hh, mi, s)) + ms * 1e-3 + us * 1e-6
-        if self.id == HELIOS_ID or self.model == "Bpearl V4":
+        if self.id == HELIOS_ID or self.model == "Bpearl V4":  # seconds, then microseconds
             t0 = int.from_bytes(p[20:26], "big") + int.from_bytes(p[26:30], "big") * 1e-6
+        else:  # year from 2000, month, day, hour, minute, second, ms, us; an unset month 0 reads 1
+            y, mo, d, hh, mi, s, ms, us = struct.unpack(">6B2H", p[20:30])
+            t0 = calendar.timegm((2000 + y, min(max(mo, 1), 12), d, hh, mi, s)) + ms * 1e-3 + us * 1e-6
         az = b["az"].astype(np.float64)
         gap = np.append(np.diff(az[:: self.k]) % 36000, np.inf)
         gap = np.repeat(np.where(gap <= 100, gap, self.gap), self.k)[:, None]

@@ -137,7 +137,7 @@ def rotations(
             azimuths, xyz, t, keep = decode(p)
         except ValueError as exc:
             raise RecordingError(f"{path}: packet {k} is not {what} data ({exc})") from None
-        for az, b in zip(azimuths.tolist(), range(len(azimuths)), strict=True):
+        for b, az in enumerate(azimuths.tolist()):
             if az < last - 180:  # the azimuth wrapped: a rotation ends
                 if started and pts:
                     tt = np.concatenate(times)
@@ -153,7 +153,10 @@ def rotations(
 
 def vendor_reader(path: Path) -> Any:
     """The reader class of a Velodyne, Hesai, RoboSense or Livox pcap (``cls(path).frames()``
-    gives (stamp, scan)), told apart by their packets; None for any other file (an Ouster pcap)."""
+    gives (stamp, scan)), told apart by their packets; None for any other file (an Ouster pcap,
+    a bag: only a ``.pcap`` or ``.pcapng`` is read)."""
+    if Path(path).suffix.lower() not in (".pcap", ".pcapng"):
+        return None
     from soar_client.hesai import HesaiRecording, is_hesai_pcap
     from soar_client.livox import LivoxRecording, is_livox_pcap
     from soar_client.robosense import RoboSenseRecording, is_robosense_pcap

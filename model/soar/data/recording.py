@@ -106,7 +106,8 @@ class OusterSequence(Sequence):
         with _reading():
             self.recording = OusterRecording(self.path)
         pose_file = self.path.with_name(self.path.stem + "_poses_kitti.txt")
-        if not pose_file.is_file() and need_poses:
+        has_file = pose_file.is_file()
+        if not has_file and need_poses:
             raise DatasetError(
                 f"{self.path}: no ground-truth poses ({pose_file.name} beside it, or --trajectory FILE)"
             )
@@ -116,7 +117,6 @@ class OusterSequence(Sequence):
             grav.append(f.gravity)
             self.indices.append(f.index)  # its place in the recording: a dropped frame keeps its pose row
         frames = len(stamps) + self.recording.dropped
-        has_file = pose_file.is_file()
         table = parse_poses(pose_file.read_text(), str(pose_file))[1] if has_file else _no_poses(frames)
         if frames != len(table):
             raise DatasetError(f"{self.path}: {frames} frames but {len(table)} poses in {pose_file.name}")
